@@ -1,0 +1,1 @@
+"""Alembic migrations of the RaC console schema (script location of ``storage.migrate``)."""

@@ -1,0 +1,105 @@
+"""The method's vocabulary as enums, shared by every package (see DESIGN.md)."""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+
+class Protocol(StrEnum):
+    """How an experiment collects data after round 0."""
+
+    RAC = "rac"  # recovery then correction, episode ends with the intervention
+    HG_DAGGER = "hg_dagger"  # corrections only, the policy resumes after hand-back
+    BATCHED_DEMOS = "batched_demos"  # only full demonstrations, (K+1)*B frames
+
+
+class ExperimentStatus(StrEnum):
+    """Lifecycle of an experiment."""
+
+    ACTIVE = "active"
+    FINISHED = "finished"
+    ARCHIVED = "archived"
+
+
+class RoundStatus(StrEnum):
+    """Lifecycle of a round: collect until the budget is spent, then train."""
+
+    COLLECTING = "collecting"
+    CLOSED = "closed"
+    TRAINING = "training"
+    TRAINED = "trained"
+
+
+class Role(StrEnum):
+    """What a user may do: operators record, supervisors manage, admins manage users."""
+
+    OPERATOR = "operator"
+    SUPERVISOR = "supervisor"
+    ADMIN = "admin"
+
+
+ROLE_RANK = {Role.OPERATOR: 0, Role.SUPERVISOR: 1, Role.ADMIN: 2}
+
+
+class EpisodeMode(StrEnum):
+    """Who may drive during an episode."""
+
+    DEMO = "demo"  # every frame human
+    INTERVENTION = "intervention"  # policy drives, a human may take over
+    EVAL = "eval"  # no human
+
+
+class EpisodeStatus(StrEnum):
+    """Lifecycle of a recorded episode."""
+
+    RECORDING = "recording"
+    COMPLETE = "complete"
+    INCOMPLETE = "incomplete"  # left recording by a crash; committed frames kept
+    ABORTED = "aborted"
+
+
+class Outcome(StrEnum):
+    """How an episode ended."""
+
+    SUCCESS = "success"
+    FAILURE = "failure"
+
+
+class Actor(StrEnum):
+    """Who produced a frame's action."""
+
+    POLICY = "policy"
+    HUMAN = "human"
+
+
+class SegmentKind(StrEnum):
+    """The label of a run of frames."""
+
+    POLICY = "policy"
+    RECOVERY = "recovery"
+    CORRECTION = "correction"
+    DEMO = "demo"
+
+
+class LabeledBy(StrEnum):
+    """Who decided a segment label."""
+
+    OPERATOR = "operator"
+    AUTO = "auto"
+
+
+class JobStatus(StrEnum):
+    """Lifecycle of a training job."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    SUCCEEDED = "succeeded"
+    FAILED = "failed"
+
+
+class EvaluationStatus(StrEnum):
+    """Lifecycle of an evaluation."""
+
+    RUNNING = "running"
+    COMPLETE = "complete"
+    FAILED = "failed"

@@ -1,0 +1,1 @@
+"""FastAPI application, settings, auth, routes, the station and the worker entry points."""

@@ -1,0 +1,1 @@
+"""Persistence: the only package that imports sqlalchemy. ORM models, repositories, the frame store."""

@@ -1,0 +1,1 @@
+"""The viser operator console, the supervisor dashboard and the WebXR page."""
