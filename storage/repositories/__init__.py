@@ -1,0 +1,1 @@
+"""Repository functions: the only way anything touches the database. Each takes a Session."""

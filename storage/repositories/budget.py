@@ -1,0 +1,279 @@
+"""Rounds, the budget ledger and the episode lifecycle that charges it.
+
+Every function here runs inside the caller's transaction and takes the round's row
+lock first (``SELECT ... FOR UPDATE`` on PostgreSQL; on SQLite every transaction is
+``BEGIN IMMEDIATE``, which serialises writers on the database lock). Because of that:
+
+- no episode starts in a round that is not collecting;
+- the charge that reaches the budget closes the round;
+- episodes already running when the round closes still finish and are charged
+  (the overspend is reported, human work is never thrown away);
+- an episode is charged at most once (a unique ledger row per episode backs this up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from rac_core.budget import allowed_modes, default_round_budget, episode_accounting, max_round_index
+from rac_core.errors import Conflict, InvalidInput, NotFound
+from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, RoundStatus
+from storage.models import BudgetEntry, Episode, Experiment, Round, utcnow
+
+
+@dataclass(frozen=True)
+class BudgetSummary:
+    """Where a round's budget stands."""
+
+    round_id: int
+    status: RoundStatus
+    budget: int  # frames
+    charged: int  # frames
+    remaining: int  # frames, never negative
+    overspend: int  # frames charged past the budget by episodes that were running at close
+    charged_episodes: int
+    recording_episodes: int
+
+
+def _lock_round(session: Session, round_id: int) -> Round:
+    rnd = session.execute(select(Round).where(Round.id == round_id).with_for_update()).scalar_one_or_none()
+    if rnd is None:
+        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+    return rnd
+
+
+def get_round(session: Session, round_id: int) -> Round:
+    """The round with this id, or NotFound."""
+    rnd = session.get(Round, round_id)
+    if rnd is None:
+        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+    return rnd
+
+
+def open_round(session: Session, experiment_id: int, *, budget: int | None = None) -> Round:
+    """Open the experiment's next round. Conflict while an earlier round is still collecting."""
+    exp = session.execute(
+        select(Experiment).where(Experiment.id == experiment_id).with_for_update()
+    ).scalar_one_or_none()
+    if exp is None:
+        raise NotFound(f"experiment {experiment_id} does not exist", experiment_id=experiment_id)
+    last = session.execute(
+        select(Round).where(Round.experiment_id == experiment_id).order_by(Round.index.desc()).limit(1)
+    ).scalar_one_or_none()
+    if last is not None and last.status == RoundStatus.COLLECTING:
+        raise Conflict(
+            f"round {last.index} of experiment {experiment_id} is still collecting; close it first",
+            round_id=last.id,
+        )
+    index = 0 if last is None else last.index + 1
+    if index > max_round_index(exp.protocol, exp.num_rounds):
+        raise Conflict(
+            f"experiment {experiment_id} has all its rounds (last index {max_round_index(exp.protocol, exp.num_rounds)})",
+            experiment_id=experiment_id,
+        )
+    if budget is not None and budget <= 0:
+        raise InvalidInput(f"budget must be a positive number of frames, got {budget}", budget=budget)
+    rnd = Round(
+        experiment_id=experiment_id,
+        index=index,
+        status=RoundStatus.COLLECTING,
+        budget=budget if budget is not None else default_round_budget(
+            exp.protocol, index, exp.round_budget, exp.num_rounds
+        ),
+        charged=0,
+    )
+    session.add(rnd)
+    session.flush()
+    return rnd
+
+
+def close_round(session: Session, round_id: int) -> Round:
+    """Close a collecting round by hand. Conflict if it is not collecting."""
+    rnd = _lock_round(session, round_id)
+    if rnd.status != RoundStatus.COLLECTING:
+        raise Conflict(f"round {round_id} is {rnd.status.value}, not collecting", round_id=round_id)
+    rnd.status = RoundStatus.CLOSED
+    rnd.closed_at = utcnow()
+    session.flush()
+    return rnd
+
+
+def set_round_status(session: Session, round_id: int, status: RoundStatus, *, expect: RoundStatus) -> Round:
+    """Move a round from ``expect`` to ``status`` (training bookkeeping). Conflict otherwise."""
+    rnd = _lock_round(session, round_id)
+    if rnd.status != expect:
+        raise Conflict(
+            f"round {round_id} is {rnd.status.value}, expected {expect.value}", round_id=round_id
+        )
+    rnd.status = status
+    session.flush()
+    return rnd
+
+
+def budget_summary(session: Session, round_id: int) -> BudgetSummary:
+    """The round's budget, charged frames, remaining frames and overspend."""
+    rnd = get_round(session, round_id)
+    charged_episodes = session.scalar(
+        select(func.count()).select_from(BudgetEntry).where(BudgetEntry.round_id == round_id)
+    ) or 0
+    recording = session.scalar(
+        select(func.count())
+        .select_from(Episode)
+        .where(Episode.round_id == round_id, Episode.status == EpisodeStatus.RECORDING)
+    ) or 0
+    return BudgetSummary(
+        round_id=rnd.id,
+        status=rnd.status,
+        budget=rnd.budget,
+        charged=rnd.charged,
+        remaining=max(0, rnd.budget - rnd.charged),
+        overspend=max(0, rnd.charged - rnd.budget),
+        charged_episodes=int(charged_episodes),
+        recording_episodes=int(recording),
+    )
+
+
+def start_episode(
+    session: Session,
+    round_id: int,
+    *,
+    mode: EpisodeMode,
+    station_id: int | None = None,
+    operator_id: int | None = None,
+    seed: int | None = None,
+    initial_config: dict[str, Any] | None = None,
+    policy_checkpoint_id: int | None = None,
+) -> Episode:
+    """Create a ``recording`` episode. Conflict if the round is not collecting or refuses the mode."""
+    rnd = _lock_round(session, round_id)
+    if rnd.status != RoundStatus.COLLECTING:
+        raise Conflict(
+            f"round {round_id} is {rnd.status.value}: no episode may start in it", round_id=round_id
+        )
+    exp = session.get(Experiment, rnd.experiment_id)
+    assert exp is not None
+    modes = allowed_modes(exp.protocol, rnd.index)
+    if mode not in modes:
+        raise Conflict(
+            f"round {rnd.index} of a {exp.protocol.value} experiment takes modes "
+            f"{sorted(m.value for m in modes)}, not {mode.value}",
+            round_id=round_id,
+        )
+    episode = Episode(
+        round_id=round_id,
+        station_id=station_id,
+        operator_id=operator_id,
+        mode=mode,
+        status=EpisodeStatus.RECORDING,
+        seed=seed,
+        initial_config=initial_config or {},
+        policy_checkpoint_id=policy_checkpoint_id,
+    )
+    session.add(episode)
+    session.flush()
+    return episode
+
+
+def _charge(session: Session, rnd: Round, episode: Episode, frames: int) -> BudgetEntry | None:
+    existing = session.execute(
+        select(BudgetEntry).where(BudgetEntry.episode_id == episode.id)
+    ).scalar_one_or_none()
+    if existing is not None:
+        return existing
+    if frames <= 0:
+        return None
+    entry = BudgetEntry(round_id=rnd.id, episode_id=episode.id, frames=frames)
+    session.add(entry)
+    rnd.charged += frames
+    if rnd.status == RoundStatus.COLLECTING and rnd.charged >= rnd.budget:
+        rnd.status = RoundStatus.CLOSED
+        rnd.closed_at = utcnow()
+    session.flush()
+    return entry
+
+
+def finish_episode(
+    session: Session,
+    episode_id: int,
+    *,
+    outcome: Outcome,
+    progress: int,
+    length: int,
+    human_frames: int,
+    intervened: bool,
+    status: EpisodeStatus = EpisodeStatus.COMPLETE,
+) -> tuple[Episode, BudgetEntry | None]:
+    """End a recording episode and charge its round per Algorithm 1, atomically and idempotently.
+
+    Calling it again for an episode already finished with the same figures returns the
+    existing ledger entry and charges nothing; different figures are a Conflict.
+    """
+    episode = session.get(Episode, episode_id)
+    if episode is None:
+        raise NotFound(f"episode {episode_id} does not exist", episode_id=episode_id)
+    rnd = _lock_round(session, episode.round_id)
+    session.refresh(episode)
+    if status not in (EpisodeStatus.COMPLETE, EpisodeStatus.INCOMPLETE, EpisodeStatus.ABORTED):
+        raise InvalidInput(f"cannot finish an episode as {status.value}", status=status.value)
+    accounting = episode_accounting(
+        episode.mode,
+        length=length,
+        human_frames=human_frames,
+        intervened=intervened,
+        success=outcome == Outcome.SUCCESS,
+    )
+    if episode.status != EpisodeStatus.RECORDING:
+        same = (episode.length, episode.human_frames, episode.outcome) == (length, human_frames, outcome)
+        if not same:
+            raise Conflict(
+                f"episode {episode_id} is already {episode.status.value}", episode_id=episode_id
+            )
+        entry = session.execute(
+            select(BudgetEntry).where(BudgetEntry.episode_id == episode_id)
+        ).scalar_one_or_none()
+        return episode, entry
+    episode.status = status
+    episode.outcome = outcome
+    episode.progress = progress
+    episode.length = length
+    episode.human_frames = human_frames
+    episode.intervened = intervened
+    episode.ended_at = utcnow()
+    entry = _charge(session, rnd, episode, accounting.charged)
+    return episode, entry
+
+
+def mark_incomplete(session: Session, episode_id: int, *, committed_frames: int) -> Episode:
+    """After a crash: a ``recording`` episode becomes ``incomplete`` with its committed length.
+
+    Nothing is charged here; a ledger row written before the crash is kept as it is.
+    """
+    episode = session.get(Episode, episode_id)
+    if episode is None:
+        raise NotFound(f"episode {episode_id} does not exist", episode_id=episode_id)
+    if episode.status != EpisodeStatus.RECORDING:
+        return episode
+    episode.status = EpisodeStatus.INCOMPLETE
+    episode.length = committed_frames
+    episode.ended_at = utcnow()
+    session.flush()
+    return episode
+
+
+def recording_episode_ids(session: Session) -> list[int]:
+    """Ids of episodes left in ``recording`` (after a crash these need recovery)."""
+    return list(
+        session.scalars(select(Episode.id).where(Episode.status == EpisodeStatus.RECORDING).order_by(Episode.id))
+    )
+
+
+def ledger_total(session: Session, round_id: int) -> int:
+    """Sum of the ledger's frames for a round (equals ``Round.charged``)."""
+    return int(
+        session.scalar(select(func.coalesce(func.sum(BudgetEntry.frames), 0)).where(BudgetEntry.round_id == round_id))
+        or 0
+    )
