@@ -1,0 +1,77 @@
+"""Dataset snapshots follow Algorithm 1 exactly on a constructed database."""
+
+from __future__ import annotations
+
+from rac_core.vocabulary import EpisodeMode, LabeledBy, Outcome, Protocol, SegmentKind
+from storage.models import Experiment, Segment, Task
+from storage.repositories import budget, snapshots
+
+
+def _setup(session):
+    task = Task(name="assembly", subtasks=["insert", "seat", "place"])
+    session.add(task)
+    session.flush()
+    exp = Experiment(name="snap", task_id=task.id, protocol=Protocol.RAC, round_budget=10_000, num_rounds=2)
+    session.add(exp)
+    session.flush()
+    return exp
+
+
+def _episode(session, round_id, mode, *, length, human=0, intervened=False, outcome=Outcome.SUCCESS, segments=()):
+    ep = budget.start_episode(session, round_id, mode=mode)
+    for kind, first, last, by in segments:
+        session.add(Segment(episode_id=ep.id, kind=kind, first_frame=first, last_frame=last, labeled_by=by))
+    budget.finish_episode(
+        session, ep.id, outcome=outcome, progress=1, length=length, human_frames=human, intervened=intervened
+    )
+    return ep.id
+
+
+def test_snapshot_follows_algorithm_1(sqlite_db):
+    with sqlite_db.session() as s:
+        exp = _setup(s)
+        r0 = budget.open_round(s, exp.id)
+        demo = _episode(s, r0.id, EpisodeMode.DEMO, length=100, human=100)
+        excluded = _episode(s, r0.id, EpisodeMode.DEMO, length=50, human=50)
+        budget.close_round(s, r0.id)
+        r1 = budget.open_round(s, exp.id)
+        intervened = _episode(
+            s,
+            r1.id,
+            EpisodeMode.INTERVENTION,
+            length=300,
+            human=120,
+            intervened=True,
+            segments=[
+                (SegmentKind.POLICY, 0, 179, LabeledBy.OPERATOR),
+                (SegmentKind.RECOVERY, 180, 229, LabeledBy.OPERATOR),
+                (SegmentKind.CORRECTION, 230, 299, LabeledBy.OPERATOR),
+                # the labeller's proposal is stored too, but the operator's labels win
+                (SegmentKind.RECOVERY, 180, 239, LabeledBy.AUTO),
+                (SegmentKind.CORRECTION, 240, 299, LabeledBy.AUTO),
+            ],
+        )
+        success = _episode(s, r1.id, EpisodeMode.INTERVENTION, length=400)
+        failure = _episode(s, r1.id, EpisodeMode.INTERVENTION, length=250, outcome=Outcome.FAILURE)
+        evaluation = _episode(s, r1.id, EpisodeMode.EVAL, length=90)
+        from storage.models import Episode
+
+        s.get(Episode, excluded).excluded = True
+        budget.close_round(s, r1.id)
+        r2 = budget.open_round(s, exp.id)
+        later = _episode(s, r2.id, EpisodeMode.INTERVENTION, length=80)
+        r0_id, r1_id = r0.id, r1.id
+
+    with sqlite_db.session() as s:
+        snap0 = snapshots.create_snapshot(s, r0_id)
+        assert snap0.episodes == [{"episode_id": demo, "round_index": 0, "ranges": [[0, 99]]}]
+        assert snap0.num_frames == 100
+        snap1 = snapshots.create_snapshot(s, r1_id)
+        by_episode = {e["episode_id"]: e["ranges"] for e in snap1.episodes}
+        assert by_episode == {demo: [[0, 99]], intervened: [[180, 299]], success: [[0, 399]]}
+        assert failure not in by_episode and evaluation not in by_episode and later not in by_episode
+        assert snap1.num_frames == 100 + 120 + 400
+
+
+def test_merge_ranges():
+    assert snapshots.merge_ranges([(5, 9), (0, 3), (4, 4), (20, 25), (22, 30)]) == [[0, 9], [20, 30]]
