@@ -1,9 +1,88 @@
-"""CLI command (filled in by the issue that owns it)."""
+"""``rac collect``: headless scripted collection on the simulator into the DB and frame store."""
 
 from __future__ import annotations
 
+import json
+from typing import Annotated
+
 import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from rac_core.errors import RacError
+from rac_core.vocabulary import Protocol
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's command(s) to the top-level ``rac`` app."""
+    """Add ``rac collect`` to the top-level app."""
+
+    @app.command("collect")
+    def collect(
+        experiment: Annotated[int, typer.Option("--experiment", help="Experiment id.")],
+        round_index: Annotated[int, typer.Option("--round", help="Round index k (0 = demonstrations).")],
+        episodes: Annotated[int, typer.Option("--episodes", min=1, help="Most episodes to run; stops when the round closes.")] = 10,
+        operator: Annotated[str, typer.Option("--operator", help="Who intervenes: 'scripted' (the sim expert).")] = "scripted",
+        protocol: Annotated[Protocol | None, typer.Option("--protocol", help="Override the experiment's protocol.")] = None,
+        seed: Annotated[int, typer.Option("--seed", help="Episode i uses seed + i.")] = 0,
+        failure_rate: Annotated[float, typer.Option("--failure-rate", min=0.0, max=1.0, help="Mistakes per sub-task of the weak baseline policy.")] = 0.3,
+        max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Episode time limit (s).")] = 60.0,
+        as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
+    ) -> None:
+        """Run a headless collection into round K of an experiment and print the round's ledger."""
+        from server.settings import get_settings
+        from server.station.collect import CollectPlan, run_collection
+        from storage.db import Database
+        from storage.framestore import FrameStore
+
+        console = Console(highlight=False, stderr=as_json)
+        if operator != "scripted":
+            console.print(f"[red]unknown operator {operator!r}: only 'scripted' runs headless[/red]")
+            raise typer.Exit(2)
+        settings = get_settings()
+        db = Database(settings.resolved_database_url)
+        store = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
+        plan = CollectPlan(experiment_id=experiment, round_index=round_index, episodes=episodes,
+                           protocol=protocol, seed=seed, failure_rate=failure_rate, max_episode_s=max_seconds)
+        rows = []
+        try:
+            with Progress(TextColumn("collecting"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                          console=console, disable=as_json, transient=True) as bar:
+                task = bar.add_task("episodes", total=episodes)
+
+                def tick(result) -> None:
+                    bar.advance(task)
+
+                report = run_collection(db, store, plan, on_episode=tick)
+        except RacError as exc:
+            console.print(f"[red]{exc}[/red]")
+            raise typer.Exit(1) from None
+        finally:
+            db.dispose()
+        for r, ivs in zip(report.episodes, report.interventions):
+            s = r.summary
+            rows.append({
+                "episode_id": r.episode_id, "outcome": s.outcome.value, "progress": s.progress,
+                "length": s.length, "human_frames": s.human_frames, "intervened": s.intervened,
+                "charged": r.charged, "segments": [list(x) for x in r.segments],
+                "end": s.end_event.value if s.end_event else None, "interventions": ivs,
+                "error": r.error,
+            })
+        ledger = {"round_id": report.round_id, "budget": report.budget, "charged": report.charged,
+                  "ledger_total": report.ledger_total, "status": report.round_status,
+                  "stopped_because": report.stopped_because}
+        if as_json:
+            typer.echo(json.dumps({"episodes": rows, "ledger": ledger}, indent=2))
+            return
+        table = Table(title=f"experiment {experiment}, round {round_index}")
+        for col in ("episode", "outcome", "progress", "frames", "human", "charged", "segments", "ended by"):
+            table.add_column(col)
+        for row in rows:
+            segs = " ".join(f"{k}[{a}-{b}]" for k, a, b in row["segments"])
+            table.add_row(str(row["episode_id"]), row["outcome"], str(row["progress"]), str(row["length"]),
+                          str(row["human_frames"]), str(row["charged"]), segs, str(row["end"]))
+        console.print(table)
+        console.print(
+            f"ledger: charged {ledger['charged']} / {ledger['budget']} frames (ledger total {ledger['ledger_total']}), "
+            f"round {ledger['status']}; {ledger['stopped_because']}"
+        )

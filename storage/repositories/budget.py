@@ -40,7 +40,12 @@ class BudgetSummary:
 
 
 def _lock_round(session: Session, round_id: int) -> Round:
-    rnd = session.execute(select(Round).where(Round.id == round_id).with_for_update()).scalar_one_or_none()
+    # populate_existing: if the caller already holds this Round in the session, its attributes
+    # were read before the lock; without a refresh, ``charged += frames`` would overwrite
+    # charges other stations committed meanwhile (a lost update on PostgreSQL).
+    rnd = session.execute(
+        select(Round).where(Round.id == round_id).with_for_update().execution_options(populate_existing=True)
+    ).scalar_one_or_none()
     if rnd is None:
         raise NotFound(f"round {round_id} does not exist", round_id=round_id)
     return rnd
@@ -57,7 +62,10 @@ def get_round(session: Session, round_id: int) -> Round:
 def open_round(session: Session, experiment_id: int, *, budget: int | None = None) -> Round:
     """Open the experiment's next round. Conflict while an earlier round is still collecting."""
     exp = session.execute(
-        select(Experiment).where(Experiment.id == experiment_id).with_for_update()
+        select(Experiment)
+        .where(Experiment.id == experiment_id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
     ).scalar_one_or_none()
     if exp is None:
         raise NotFound(f"experiment {experiment_id} does not exist", experiment_id=experiment_id)
@@ -277,3 +285,13 @@ def ledger_total(session: Session, round_id: int) -> int:
         session.scalar(select(func.coalesce(func.sum(BudgetEntry.frames), 0)).where(BudgetEntry.round_id == round_id))
         or 0
     )
+
+
+def round_by_index(session: Session, experiment_id: int, index: int) -> Round:
+    """Round ``index`` of an experiment, or NotFound."""
+    rnd = session.execute(
+        select(Round).where(Round.experiment_id == experiment_id, Round.index == index)
+    ).scalar_one_or_none()
+    if rnd is None:
+        raise NotFound(f"experiment {experiment_id} has no round {index}", experiment_id=experiment_id, index=index)
+    return rnd

@@ -1,0 +1,645 @@
+"""The station's control loop: every tick decide who drives, filter the action, apply it, publish it.
+
+One :class:`StationLoop` owns one backend. Each tick (60 Hz by default):
+
+    observe -> arbitration (consume requested events) -> action from the policy runner or the
+    human input -> safety filter -> backend.act -> publish the frame to subscribers
+
+The loop never waits on the database, rendering, the UI or inference: subscribers receive a
+:class:`TickRecord` and must only enqueue it (the recorder hands it to the frame store's
+background writer), the policy runner infers on its own thread, cameras render in their own
+process, and input threads only *request* arbitration events (see ``rac_core.arbitration``).
+
+Time: in real-time mode the loop sleeps to nominal tick times ``t0 + k / hz``; a tick that starts
+late is counted, and when the loop falls more than one period behind it drops the missed slots
+(counted as dropped) instead of bursting to catch up. In headless mode (scripted studies, tests)
+ticks run back to back, faster than real time, and inference is waited for (a virtual clock):
+runs are deterministic for a seed.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from rac_core.arbitration import Arbiter, ArbitrationMode, Event, Phase, TickDecision
+from rac_core.backend import Backend, Observation, TaskState
+from rac_core.clutch import BimanualClutch, ClutchConfig
+from rac_core.errors import Conflict, RacError
+from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
+from rac_core.safety import SafetyConfig, SafetyFilter
+from rac_core.teleop import Hand, StaleInputGuard, TeleopDevice, TeleopSample
+from rac_core.vocabulary import Actor, Outcome, SegmentKind
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    """How the loop runs."""
+
+    control_hz: float = 60.0  # tick rate (Hz); must match the backend's control rate
+    camera_hz: float = 15.0  # rate at which camera frames are recorded and published (Hz)
+    max_episode_s: float = 60.0  # an episode that runs this long ends as a failure (s)
+    realtime: bool = True  # sleep to nominal tick times; False: back-to-back ticks, virtual clock
+    chunk_wait_s: float = 10.0  # headless mode: longest wait for a chunk before counting a stall (s)
+    runner: ChunkRunnerConfig = field(default_factory=ChunkRunnerConfig)  # chunk request point
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """What to run: mode, seed and the identity the recorder files it under."""
+
+    mode: ArbitrationMode
+    seed: int | None = None
+    episode_id: int | None = None  # the DB episode this run records into (None: not recorded)
+    max_episode_s: float | None = None  # overrides StationConfig.max_episode_s
+    metadata: dict[str, Any] = field(default_factory=dict)  # free-form, passed to subscribers
+
+
+@dataclass
+class TickRecord:
+    """One tick as subscribers see it: the frame to record and the station's live state."""
+
+    episode_id: int | None
+    frame_index: int
+    t_wall: float  # wall time the tick ran (s since the epoch)
+    t_sim: float  # sim time of the observation (s)
+    observation: Observation  # the observation the action was chosen from
+    action: np.ndarray  # float32 (14,) applied after the safety filter and the backend's clipping
+    actor: Actor
+    segment: SegmentKind  # the operator's label of this frame
+    phase: Phase
+    clutch: bool
+    subtask: int
+    progress: int
+    late_ms: float
+    safety: tuple[str, ...]  # safety limits that acted this tick
+    record_cameras: bool  # True on ticks whose camera frames are recorded (camera_hz)
+    stalled: bool  # the policy's next chunk was late: the robot held
+
+
+@dataclass
+class LoopStats:
+    """Timing counters of the loop (for the whole run of the station, and per episode)."""
+
+    ticks: int = 0
+    late_ticks: int = 0  # ticks that started more than LATE_TOLERANCE_S after their nominal time
+    dropped_ticks: int = 0  # nominal tick slots skipped because the loop fell behind
+    stall_ticks: int = 0  # policy ticks held because the next chunk was late
+    late_ms: list[float] = field(default_factory=list)  # lateness of every tick (ms), real-time mode
+
+
+LATE_TOLERANCE_S = 0.002  # a tick starting this much after its nominal time counts as late (s)
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    """How an episode ended, as the recorder and the API report it."""
+
+    spec: EpisodeSpec
+    outcome: Outcome
+    aborted: bool
+    end_event: Event | None
+    progress: int
+    length: int  # frames recorded
+    human_frames: int
+    intervened: bool
+    interventions: int
+    stall_ticks: int
+    late_ticks: int
+    dropped_ticks: int
+    safety: dict[str, int]  # per safety limit, ticks it acted
+    failure_reason: str | None
+    policy_name: str | None
+
+
+class Subscriber:
+    """Receives the loop's episodes and ticks; every method must return quickly (enqueue only)."""
+
+    def on_episode_start(self, spec: EpisodeSpec, first: Observation) -> None:
+        """A new episode began from observation ``first``."""
+
+    def on_step(self, record: TickRecord) -> None:
+        """One tick happened."""
+
+    def on_episode_end(self, summary: EpisodeSummary) -> None:
+        """The episode ended; no more ticks of it follow."""
+
+
+class HumanInput(ABC):
+    """Where human actions and button presses come from: a teleop device, or a scripted operator.
+
+    Each tick the loop first calls :meth:`events` (the events the human asks for, requested from
+    the arbiter and applied this tick), then, when a human drives, :meth:`action`.
+    """
+
+    def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
+        """A new episode starts on ``backend``."""
+
+    @abstractmethod
+    def events(self, phase: Phase, observation: Observation, task: TaskState, now: float) -> list[Event]:
+        """Arbitration events the human triggers this tick (clutch, marks)."""
+
+    @abstractmethod
+    def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:
+        """The human's 14-D action this tick, or None to hold the commanded pose."""
+
+    def end_episode(self) -> None:
+        """The episode ended."""
+
+
+class TeleopInput(HumanInput):
+    """A teleop device through the relative clutch mapping, with button edges as events.
+
+    Grip pressed on either controller -> clutch engage; both released -> clutch release;
+    A/X pressed -> mark correcting; B/Y pressed -> end intervention. With no input for the
+    stale-input timeout while engaged, the arms hold and the clutch is released: the operator
+    must re-engage, which re-latches the mapping (no jump).
+    """
+
+    def __init__(self, device: TeleopDevice, clutch: ClutchConfig | None = None, stale_after_s: float = 0.1) -> None:
+        self.device = device
+        self.clutch = BimanualClutch(clutch)
+        self.guard = StaleInputGuard(stale_after_s)
+        self._grip = False
+        self._a = False
+        self._b = False
+        self._need_regrip = False
+
+    def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
+        self.clutch.release()
+        self.guard.reset()
+        sample = self.device.latest()
+        # buttons already held when the episode starts must be released first
+        self._grip = self._held(sample, "grip")
+        self._a = self._held(sample, "a_x")
+        self._b = self._held(sample, "b_y")
+        self._need_regrip = self._grip
+
+    @staticmethod
+    def _held(sample: TeleopSample | None, button: str) -> bool:
+        return sample is not None and any(getattr(c, button) for c in sample.controllers.values())
+
+    def events(self, phase: Phase, observation: Observation, task: TaskState, now: float) -> list[Event]:
+        sample = self.device.latest()
+        grip = self._held(sample, "grip")
+        stale = self.guard.check(now, engaged=self._grip and not self._need_regrip,
+                                 last_input_at=None if sample is None else sample.t_received)
+        out: list[Event] = []
+        if stale and self._grip and not self._need_regrip:
+            self._need_regrip = True  # hold; re-engage needed
+            self.clutch.release()
+            out.append(Event.CLUTCH_RELEASE)
+        if self._need_regrip:
+            if not grip:
+                self._need_regrip = False
+            self._grip = grip
+        else:
+            if grip and not self._grip:
+                out.append(Event.CLUTCH_ENGAGE)
+            elif not grip and self._grip:
+                out.append(Event.CLUTCH_RELEASE)
+            self._grip = grip
+        a, b = self._held(sample, "a_x"), self._held(sample, "b_y")
+        if a and not self._a:
+            out.append(Event.MARK_CORRECTING)
+        if b and not self._b:
+            out.append(Event.END_INTERVENTION)
+        self._a, self._b = a, b
+        return out
+
+    def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:
+        if self._need_regrip or self.guard.tripped:
+            self.clutch.release()
+            return None
+        return self.clutch.command(self.device.latest(), commanded)
+
+    def end_episode(self) -> None:
+        self.clutch.release()
+
+
+class NoHuman(HumanInput):
+    """No human at the station (evaluation, or a policy-only run)."""
+
+    def events(self, phase: Phase, observation: Observation, task: TaskState, now: float) -> list[Event]:
+        return []
+
+    def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:
+        return None
+
+
+class VirtualTimeRunner:
+    """The chunk schedule of :class:`ChunkRunner` on a virtual clock, for headless runs.
+
+    Inference takes no virtual time: at the request point (``H // 2`` by default) the next chunk
+    is inferred synchronously from the current observation and replaces the current one, so the
+    first half of every chunk is executed, exactly as in real time when inference is on time.
+    Runs are deterministic for a seeded policy. Nothing is ever late, so nothing stalls.
+    """
+
+    def __init__(self, policy: Policy, config: ChunkRunnerConfig | None = None) -> None:
+        self.config = config or ChunkRunnerConfig()
+        self._policy = policy
+        self._pending: Policy | None = None
+        self._chunk: np.ndarray | None = None
+        self._index = 0
+        self.chunks = 0
+
+    @property
+    def policy(self) -> Policy:
+        """The policy driving the current episode."""
+        return self._policy
+
+    def swap_policy(self, policy: Policy) -> None:
+        """Use ``policy`` from the next :meth:`reset` on."""
+        self._pending = policy
+
+    def reset(self, hold_action: np.ndarray | None = None) -> None:
+        """Start an episode (installing a swapped policy)."""
+        if self._pending is not None:
+            self._policy, self._pending = self._pending, None
+        self._policy.reset()
+        self._chunk = None
+        self.chunks = 0
+
+    def flush(self, hold_action: np.ndarray | None = None) -> None:
+        """Drop the current chunk: the next step infers from its observation."""
+        self._chunk = None
+
+    def close(self) -> None:
+        """Nothing to stop: there is no worker thread."""
+
+    def step(self, observation: dict[str, Any]) -> RunnerStep:
+        """The action for this tick, inferring a new chunk when due."""
+        if self._chunk is not None:
+            at = self.config.request_at
+            due = len(self._chunk) // 2 if at is None else min(at, len(self._chunk))
+            if self._index >= max(1, due):
+                self._chunk = None
+        if self._chunk is None:
+            chunk = np.asarray(self._policy.infer(observation), dtype=np.float64)
+            if chunk.ndim != 2 or chunk.shape[1] != 14 or not np.all(np.isfinite(chunk)):
+                raise InvalidChunk(f"policy returned a chunk of shape {chunk.shape} or with non-finite entries")
+            self._chunk, self._index = chunk, 0
+            self.chunks += 1
+        action = self._chunk[self._index]
+        self._index += 1
+        return RunnerStep(action.copy(), held=False, stalled=False, chunk=self.chunks - 1, index=self._index - 1)
+
+
+@dataclass(frozen=True)
+class StationSnapshot:
+    """The live state of the station, for the UI and the state stream (a copy; safe to keep)."""
+
+    running: bool  # an episode is in progress
+    episode_id: int | None
+    mode: str | None
+    phase: str | None
+    clutch: bool
+    subtask: int
+    progress: int
+    n_subtasks: int
+    subtask_names: tuple[str, ...]
+    frame: int  # frames of the current (or last) episode
+    elapsed_s: float  # wall time since the episode started (s)
+    late_ticks: int
+    dropped_ticks: int
+    stall_ticks: int
+    interventions: int
+    policy: str | None  # name of the policy that drives (or will drive the next episode)
+    last_outcome: str | None  # outcome of the last finished episode
+    last_error: str | None  # the last error the loop hit (an episode that crashed)
+
+
+class StationLoop:
+    """Runs episodes on one backend; see the module docstring for what a tick does.
+
+    Use :meth:`run_episode` to run one episode on the calling thread (headless studies), or
+    :meth:`start` to run a loop thread that takes :meth:`start_episode` commands from any thread.
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        *,
+        policy: Policy | None = None,
+        human: HumanInput | None = None,
+        config: StationConfig | None = None,
+        safety: SafetyConfig | None = None,
+        subscribers: Sequence[Subscriber] = (),
+        clock: Callable[[], float] = time.monotonic,
+        wall_clock: Callable[[], float] = time.time,
+    ) -> None:
+        self.backend = backend
+        self.config = config or StationConfig(control_hz=backend.control_hz)
+        if abs(self.config.control_hz - backend.control_hz) > 1e-9:
+            raise Conflict(
+                f"station runs at {self.config.control_hz} Hz but the backend at {backend.control_hz} Hz"
+            )
+        spec = backend.action_spec
+        self.safety = SafetyFilter(safety or SafetyConfig.from_bounds(spec.low, spec.high))
+        self.human = human or NoHuman()
+        self.subscribers: list[Subscriber] = list(subscribers)
+        self.arbiter = Arbiter(ArbitrationMode.EVAL)
+        self._runner: ChunkRunner | VirtualTimeRunner | None = self._make_runner(policy) if policy is not None else None
+        self._pending_policy: Policy | None = None
+        self._clock = clock
+        self._wall = wall_clock
+        self._lock = threading.Lock()
+        self._commands: list[EpisodeSpec] = []
+        self._wake = threading.Condition(self._lock)
+        self._thread: threading.Thread | None = None
+        self._stop = False
+        self.stats = LoopStats()
+        self._snapshot = self._idle_snapshot(None, None)
+        self.on_policy_swap: list[Callable[[str], None]] = []  # told the new policy's name at each swap
+
+    # -- policy --------------------------------------------------------------------------------
+    def _make_runner(self, policy: Policy) -> ChunkRunner | VirtualTimeRunner:
+        if self.config.realtime:
+            return ChunkRunner(policy, self.config.runner)
+        return VirtualTimeRunner(policy, self.config.runner)
+
+    @property
+    def policy_name(self) -> str | None:
+        """Name of the policy the next (or current) episode runs."""
+        pending = self._pending_policy
+        if pending is not None:
+            return pending.metadata.name
+        return self._runner.policy.metadata.name if self._runner is not None else None
+
+    def swap_policy(self, policy: Policy) -> None:
+        """Run ``policy`` from the next episode on; never in the middle of one."""
+        with self._lock:
+            self._pending_policy = policy
+
+    def _install_pending_policy(self) -> None:
+        with self._lock:
+            policy, self._pending_policy = self._pending_policy, None
+        if policy is None:
+            return
+        if self._runner is None:
+            self._runner = self._make_runner(policy)
+        else:
+            self._runner.swap_policy(policy)
+        for callback in self.on_policy_swap:
+            callback(policy.metadata.name)
+
+    # -- commands from other threads -------------------------------------------------------------
+    def request(self, event: Event):  # -> Future[TransitionResult]
+        """Ask for an arbitration event at the next tick (thread-safe)."""
+        return self.arbiter.request(event)
+
+    def start_episode(self, spec: EpisodeSpec) -> None:
+        """Queue an episode for the loop thread. Conflict if one is running or queued."""
+        with self._lock:
+            if self._thread is None:
+                raise Conflict("the station loop is not running: call start() first")
+            if self._snapshot.running or self._commands:
+                raise Conflict("an episode is already running on this station")
+            self._commands.append(spec)
+            self._wake.notify_all()
+
+    def snapshot(self) -> StationSnapshot:
+        """The live state (cheap; safe from any thread)."""
+        with self._lock:
+            return self._snapshot
+
+    def start(self) -> None:
+        """Start the loop thread."""
+        with self._lock:
+            if self._thread is not None:
+                return
+            self._stop = False
+            self._thread = threading.Thread(target=self._serve, name="station-loop", daemon=True)
+            self._thread.start()
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Abort a running episode and stop the loop thread."""
+        with self._lock:
+            thread = self._thread
+            self._stop = True
+            self._wake.notify_all()
+        if thread is not None:
+            if self._snapshot.running:
+                self.arbiter.request(Event.OPERATOR_ABORT)
+            thread.join(timeout)
+        with self._lock:
+            self._thread = None
+        if self._runner is not None:
+            self._runner.close()
+
+    def _serve(self) -> None:
+        while True:
+            with self._lock:
+                while not self._commands and not self._stop:
+                    self._wake.wait()
+                if self._stop:
+                    return
+                spec = self._commands.pop(0)
+            try:
+                self.run_episode(spec)
+            except RacError as exc:
+                with self._lock:
+                    self._snapshot = replace(self._snapshot, running=False, last_error=str(exc))
+            except Exception as exc:  # keep the station alive; the error is shown to the operator
+                with self._lock:
+                    self._snapshot = replace(self._snapshot, running=False, last_error=f"{type(exc).__name__}: {exc}")
+
+    # -- the episode -------------------------------------------------------------------------------
+    def _idle_snapshot(self, spec: EpisodeSpec | None, task: TaskState | None) -> StationSnapshot:
+        return StationSnapshot(
+            running=False,
+            episode_id=spec.episode_id if spec else None,
+            mode=spec.mode.value if spec else None,
+            phase=None,
+            clutch=False,
+            subtask=task.subtask if task else 0,
+            progress=task.progress if task else 0,
+            n_subtasks=task.n_subtasks if task else 0,
+            subtask_names=task.subtask_names if task else (),
+            frame=0,
+            elapsed_s=0.0,
+            late_ticks=0,
+            dropped_ticks=0,
+            stall_ticks=0,
+            interventions=0,
+            policy=self.policy_name if hasattr(self, "_runner") else None,
+            last_outcome=None,
+            last_error=None,
+        )
+
+    def _publish(self, method: str, *args: Any) -> None:
+        for sub in self.subscribers:
+            getattr(sub, method)(*args)
+
+    def run_episode(self, spec: EpisodeSpec) -> EpisodeSummary:
+        """Run one episode to its end on the calling thread and return its summary."""
+        cfg = self.config
+        mode = ArbitrationMode(spec.mode)
+        self._install_pending_policy()
+        if mode != ArbitrationMode.DEMO and self._runner is None:
+            raise Conflict(f"a {mode.value} episode needs a policy, and the station has none")
+        obs = self.backend.reset(spec.seed)
+        commanded = np.asarray(self.backend.current_action(), dtype=np.float64) if hasattr(
+            self.backend, "current_action"
+        ) else np.zeros(14)
+        self.arbiter.start_episode(mode)
+        self.safety.reset(commanded)
+        if self._runner is not None:
+            self._runner.reset(commanded)
+        self.human.begin_episode(spec, self.backend)
+        task = self.backend.task_state()
+        self._publish("on_episode_start", spec, obs)
+
+        dt = 1.0 / cfg.control_hz
+        camera_every = max(1, int(round(cfg.control_hz / cfg.camera_hz)))
+        max_ticks = int(round((spec.max_episode_s or cfg.max_episode_s) * cfg.control_hz))
+        started = self._clock()
+        slot = 0  # nominal tick slot (advances past dropped slots)
+        frames = human_frames = stall_ticks = late_ticks = dropped = 0
+        last_camera_time = -np.inf
+        end_event: Event | None = None
+        policy_name = self._runner.policy.metadata.name if self._runner is not None and mode != ArbitrationMode.DEMO else None
+        with self._lock:
+            self._snapshot = replace(
+                self._idle_snapshot(spec, task), running=True, phase=self.arbiter.phase.value, policy=policy_name
+            )
+        time_up = False
+        while True:
+            # --- timing
+            late_s = 0.0
+            if cfg.realtime:
+                nominal = started + slot * dt
+                now = self._clock()
+                if now < nominal:
+                    time.sleep(nominal - now)
+                    now = self._clock()
+                late_s = now - nominal
+                if late_s > dt:  # fell behind: drop the missed slots instead of bursting
+                    missed = int(late_s // dt)
+                    dropped += missed
+                    slot += missed
+                    late_s -= missed * dt
+                if late_s > LATE_TOLERANCE_S:
+                    late_ticks += 1
+                self.stats.late_ms.append(late_s * 1000.0)
+            else:
+                now = started + slot * dt  # virtual clock
+            slot += 1
+            self.stats.ticks += 1
+
+            # --- arbitration: the task's detectors and the human's buttons request events
+            task = self.backend.task_state()
+            phase_now = self.arbiter.phase
+            for event in self.human.events(phase_now, obs, task, now):
+                self.arbiter.request(event)
+            if task.success:
+                self.arbiter.request(Event.TASK_SUCCESS)
+            elif task.failed or frames >= max_ticks:
+                time_up = not task.failed
+                self.arbiter.request(Event.TASK_FAILURE)
+            decision: TickDecision = self.arbiter.tick()
+            if decision.ended:
+                end_event = decision.end_event
+                break
+
+            # --- the action
+            stalled = False
+            if decision.actor == Actor.POLICY:
+                assert self._runner is not None
+                if decision.handover:
+                    self._runner.flush(commanded)
+                step = self._runner_step(obs)
+                action, stalled = step.action, step.stalled
+            else:
+                human = self.human.action(decision.phase, obs, commanded, now)
+                action = commanded if human is None else human
+            filtered = self.safety.filter(action, decision.actor)
+            applied = self.backend.act(filtered.action)
+            commanded = np.asarray(applied.action, dtype=np.float64)
+
+            record_cameras = frames % camera_every == 0
+            if record_cameras and obs.image_times:
+                newest = max(obs.image_times.values())
+                record_cameras = newest > last_camera_time
+                if record_cameras:
+                    last_camera_time = newest
+            record = TickRecord(
+                episode_id=spec.episode_id,
+                frame_index=frames,
+                t_wall=self._wall(),
+                t_sim=obs.t_sim,
+                observation=obs,
+                action=applied.action.astype(np.float32),
+                actor=decision.actor,
+                segment=decision.segment,
+                phase=decision.phase,
+                clutch=decision.clutch_engaged,
+                subtask=task.subtask,
+                progress=task.progress,
+                late_ms=late_s * 1000.0,
+                safety=tuple(sorted(str(limit) for limit in filtered.limits)),
+                record_cameras=record_cameras,
+                stalled=stalled,
+            )
+            self._publish("on_step", record)
+            frames += 1
+            human_frames += decision.actor == Actor.HUMAN
+            stall_ticks += stalled
+            obs = self.backend.observe()
+            with self._lock:
+                self._snapshot = replace(
+                    self._snapshot,
+                    phase=decision.phase.value,
+                    clutch=decision.clutch_engaged,
+                    subtask=task.subtask,
+                    progress=task.progress,
+                    frame=frames,
+                    elapsed_s=self._clock() - started if cfg.realtime else frames * dt,
+                    late_ticks=late_ticks,
+                    dropped_ticks=dropped,
+                    stall_ticks=stall_ticks,
+                    interventions=self.arbiter.interventions,
+                )
+
+        self.human.end_episode()
+        self.stats.late_ticks += late_ticks
+        self.stats.dropped_ticks += dropped
+        self.stats.stall_ticks += stall_ticks
+        task = self.backend.task_state()
+        aborted = end_event == Event.OPERATOR_ABORT
+        failure_reason = task.failure_reason or ("time limit" if time_up else None)
+        summary = EpisodeSummary(
+            spec=spec,
+            outcome=Outcome.SUCCESS if task.success and not aborted else Outcome.FAILURE,
+            aborted=aborted,
+            end_event=end_event,
+            progress=task.progress,
+            length=frames,
+            human_frames=human_frames,
+            intervened=self.arbiter.interventions > 0,
+            interventions=self.arbiter.interventions,
+            stall_ticks=stall_ticks,
+            late_ticks=late_ticks,
+            dropped_ticks=dropped,
+            safety=self.safety.counters.as_dict(),
+            failure_reason=failure_reason,
+            policy_name=policy_name,
+        )
+        with self._lock:
+            self._snapshot = replace(
+                self._snapshot, running=False, phase=Phase.ENDED.value, clutch=False,
+                progress=task.progress, last_outcome="aborted" if aborted else summary.outcome.value,
+            )
+        self._publish("on_episode_end", summary)
+        return summary
+
+    def _runner_step(self, obs: Observation):
+        assert self._runner is not None
+        return self._runner.step(obs.to_dict())

@@ -1,0 +1,1 @@
+"""The station as the service runs it: recorder subscriber, station manager, scripted collection."""

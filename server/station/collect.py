@@ -1,0 +1,140 @@
+"""Headless scripted collection into the DB and the frame store (``rac collect``).
+
+One simulator, one station loop on a virtual clock (faster than real time), a scripted operator
+and a policy: the same loop, arbitration, safety filter, recorder and budget accounting that a
+live station uses, only with a scripted human.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from rac_core.arbitration import ArbitrationMode
+from rac_core.errors import Conflict, InvalidInput
+from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
+from rac_core.runtime import Policy
+from rac_core.station import EpisodeSpec, StationConfig, StationLoop
+from rac_core.vocabulary import EpisodeMode, Protocol
+from server.station.recorder import EpisodeRecorder, FinishedEpisode
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories import budget, experiments
+
+
+@dataclass(frozen=True)
+class CollectPlan:
+    """What a headless collection run does."""
+
+    experiment_id: int
+    round_index: int
+    episodes: int  # upper bound; the run also stops when the round closes
+    protocol: Protocol | None = None  # default: the experiment's protocol
+    seed: int = 0  # episode i uses seed + i
+    failure_rate: float = 0.3  # the weak baseline policy's mistakes per sub-task
+    max_episode_s: float = 60.0  # episode time limit (s)
+    operator: OperatorConfig = field(default_factory=OperatorConfig)
+
+
+@dataclass
+class CollectReport:
+    """Per-episode results and the round's ledger after the run."""
+
+    episodes: list[FinishedEpisode]
+    stopped_because: str
+    round_id: int
+    budget: int
+    charged: int
+    ledger_total: int
+    round_status: str
+    interventions: list[list[dict]] = field(default_factory=list)  # the operator's true splits per episode
+
+
+def arbitration_for(protocol: Protocol, round_index: int) -> tuple[ArbitrationMode, EpisodeMode]:
+    """Station mode and DB episode mode for a protocol's round."""
+    if round_index == 0 or protocol == Protocol.BATCHED_DEMOS:
+        return ArbitrationMode.DEMO, EpisodeMode.DEMO
+    if protocol == Protocol.HG_DAGGER:
+        return ArbitrationMode.HG_DAGGER, EpisodeMode.INTERVENTION
+    return ArbitrationMode.RAC, EpisodeMode.INTERVENTION
+
+
+def run_collection(
+    db: Database,
+    store: FrameStore,
+    plan: CollectPlan,
+    *,
+    backend=None,
+    policy: Policy | None = None,
+    recorder: EpisodeRecorder | None = None,
+    on_episode: Callable[[FinishedEpisode], None] | None = None,
+) -> CollectReport:
+    """Run scripted episodes into the plan's round until ``episodes`` ran or the round closed."""
+    from rac_core.policies import WeakExpertPolicy
+    from rac_core.sim.env import SimBackend, SimConfig
+
+    if plan.episodes < 1:
+        raise InvalidInput(f"episodes must be >= 1, got {plan.episodes}", field="episodes")
+    with db.session() as session:
+        exp = experiments.get_experiment(session, plan.experiment_id)
+        rnd = budget.round_by_index(session, plan.experiment_id, plan.round_index)
+        protocol = plan.protocol or exp.protocol
+        round_id = rnd.id
+    mode, episode_mode = arbitration_for(protocol, plan.round_index)
+    own_backend = backend is None
+    backend = backend or SimBackend(SimConfig(episode_seconds=plan.max_episode_s))
+    if not backend.is_connected:
+        backend.connect()
+    operator_cls = {ArbitrationMode.DEMO: DemoOperator, ArbitrationMode.RAC: RacOperator,
+                    ArbitrationMode.HG_DAGGER: HgDaggerOperator}[mode]
+    operator = operator_cls(backend, plan.operator)
+    if policy is None and mode != ArbitrationMode.DEMO:
+        policy = WeakExpertPolicy(backend, failure_rate=plan.failure_rate, seed=plan.seed)
+    recorder = recorder or EpisodeRecorder(db, store)
+    loop = StationLoop(
+        backend,
+        policy=policy,
+        human=operator,
+        config=StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=plan.max_episode_s),
+        subscribers=[recorder],
+    )
+    finished: list[FinishedEpisode] = []
+    interventions: list[list[dict]] = []
+    stopped = f"ran {plan.episodes} episodes"
+    try:
+        for i in range(plan.episodes):
+            try:
+                with db.session() as session:
+                    episode = budget.start_episode(
+                        session, round_id, mode=episode_mode, seed=plan.seed + i,
+                        initial_config={"protocol": protocol.value, "operator": "scripted",
+                                        "policy": loop.policy_name},
+                    )
+                    episode_id = episode.id
+            except Conflict as exc:
+                stopped = f"round closed after {i} episodes ({exc})"
+                break
+            loop.run_episode(EpisodeSpec(mode=mode, seed=plan.seed + i, episode_id=episode_id))
+            recorder.wait_idle()
+            result = recorder.finished[-1]
+            finished.append(result)
+            interventions.append([vars(iv).copy() for iv in operator.interventions])
+            if on_episode is not None:
+                on_episode(result)
+    finally:
+        loop.stop()
+        if own_backend:
+            backend.close()
+    with db.session() as session:
+        summary = budget.budget_summary(session, round_id)
+        total = budget.ledger_total(session, round_id)
+    return CollectReport(
+        episodes=finished,
+        stopped_because=stopped,
+        round_id=round_id,
+        budget=summary.budget,
+        charged=summary.charged,
+        ledger_total=total,
+        round_status=summary.status.value,
+        interventions=interventions,
+    )

@@ -1,0 +1,206 @@
+"""The recorder: a station subscriber that writes frames to the frame store and files episodes in SQL.
+
+On the loop thread it only converts a tick to a :class:`~storage.framestore.Frame` and enqueues
+it (the frame writer encodes and fsyncs on its own thread). At the end of an episode the DB work
+(segment rows, the labeller's proposals, finishing the episode and charging the round's budget)
+runs on the recorder's own finisher thread, after the writer has committed every frame, so a
+crash between the two leaves an episode ``recording`` that recovery turns ``incomplete`` with all
+its committed frames, and never a charge without frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from itertools import groupby
+
+import numpy as np
+
+from rac_core.labeller import InterventionProposal, SegmentLabeller
+from rac_core.station import EpisodeSpec, EpisodeSummary, Subscriber, TickRecord
+from rac_core.vocabulary import EpisodeStatus, LabeledBy, Outcome, SegmentKind
+from rac_core.backend import Observation
+from storage.db import Database
+from storage.framestore import CAMERA_NAMES, Frame, FrameStore, FrameWriter
+from storage.repositories import budget, segments
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class FinishedEpisode:
+    """What the recorder filed for one episode."""
+
+    episode_id: int
+    summary: EpisodeSummary
+    committed_frames: int
+    charged: int  # frames charged to the round (0 when nothing was charged)
+    segments: list[tuple[str, int, int]]  # operator segments (kind, first, last)
+    proposals: list[InterventionProposal] = field(default_factory=list)  # the labeller's splits
+    error: str | None = None
+
+
+def label_runs(labels: list[str]) -> list[tuple[str, int, int]]:
+    """Maximal runs of equal labels as (label, first, last), inclusive."""
+    out = []
+    i = 0
+    for label, group in groupby(labels):
+        n = len(list(group))
+        out.append((label, i, i + n - 1))
+        i += n
+    return out
+
+
+class EpisodeRecorder(Subscriber):
+    """Records the station's episodes that carry an ``episode_id``; others are ignored."""
+
+    def __init__(
+        self,
+        db: Database,
+        store: FrameStore,
+        *,
+        labeller: SegmentLabeller | None = None,
+        labeller_features: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+    ) -> None:
+        self.db = db
+        self.store = store
+        self.labeller = labeller
+        # features the labeller scores: (states, privileged) -> (T, D); default state ++ privileged
+        self.labeller_features = labeller_features or (lambda s, p: np.concatenate([s, p], axis=1))
+        self._writer: FrameWriter | None = None
+        self._spec: EpisodeSpec | None = None
+        self._labels: list[str] = []
+        self._actors: list[str] = []
+        self._states: list[np.ndarray] = []
+        self._privileged: list[np.ndarray] = []
+        self._jobs: queue.Queue = queue.Queue()
+        self._finisher = threading.Thread(target=self._finish_loop, name="recorder-finisher", daemon=True)
+        self._finisher.start()
+        self.finished: list[FinishedEpisode] = []
+        self.on_finished: list[Callable[[FinishedEpisode], None]] = []
+
+    # -- loop thread -----------------------------------------------------------------------------
+    def on_episode_start(self, spec: EpisodeSpec, first: Observation) -> None:
+        self._spec = spec if spec.episode_id is not None else None
+        self._labels, self._actors, self._states, self._privileged = [], [], [], []
+        self._writer = self.store.open_writer(spec.episode_id) if self._spec is not None else None
+
+    def on_step(self, record: TickRecord) -> None:
+        if self._writer is None:
+            return
+        obs = record.observation
+        cameras = {}
+        times = {}
+        if record.record_cameras:
+            for name, image in obs.images.items():
+                if name in CAMERA_NAMES:
+                    cameras[name] = image
+                    times[name] = obs.image_times.get(name, obs.t_sim)
+        self._writer.append(
+            Frame(
+                frame_index=record.frame_index,
+                t_wall=record.t_wall,
+                t_sim=record.t_sim,
+                state=obs.state,
+                action=record.action,
+                actor=record.actor,
+                segment=record.segment,
+                subtask=record.subtask,
+                progress=record.progress,
+                phase=record.phase.value,
+                clutch=record.clutch,
+                late_ms=record.late_ms,
+                safety=record.safety,
+                privileged=obs.privileged if obs.privileged.size else None,
+                cameras=cameras,
+                camera_times=times,
+            )
+        )
+        self._labels.append(record.segment.value)
+        self._actors.append(record.actor.value)
+        self._states.append(obs.state)
+        self._privileged.append(obs.privileged)
+
+    def on_episode_end(self, summary: EpisodeSummary) -> None:
+        if self._writer is None or self._spec is None:
+            return
+        job = (self._writer, summary, self._labels, self._actors, self._states, self._privileged)
+        self._writer = None
+        self._jobs.put(job)
+
+    # -- finisher thread -------------------------------------------------------------------------
+    def wait_idle(self, timeout: float | None = None) -> bool:
+        """Block until every ended episode is filed (headless runs, tests, shutdown)."""
+        done = threading.Event()
+        self._jobs.put(done)
+        return done.wait(timeout)
+
+    def _finish_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if isinstance(job, threading.Event):
+                job.set()
+                continue
+            try:
+                finished = self._finish(*job)
+            except Exception as exc:  # the episode stays recording; recovery will mark it incomplete
+                log.exception("filing episode failed")
+                summary = job[1]
+                finished = FinishedEpisode(summary.spec.episode_id, summary, 0, 0, [], error=str(exc))
+            self.finished.append(finished)
+            for callback in self.on_finished:
+                callback(finished)
+
+    def _propose(self, states: np.ndarray, privileged: np.ndarray, actors: list[str]) -> list[InterventionProposal]:
+        if self.labeller is None or "human" not in actors:
+            return []
+        features = self.labeller_features(states, privileged)
+        return self.labeller.label_episode(features, actors)
+
+    def _finish(self, writer, summary, labels, actors, states, privileged) -> FinishedEpisode:
+        committed = writer.close()
+        episode_id = summary.spec.episode_id
+        length = min(committed, len(labels))
+        labels, actors = labels[:length], actors[:length]
+        runs = label_runs(labels)
+        proposals: list[InterventionProposal] = []
+        if length and summary.spec.mode.value in ("rac", "hg_dagger"):
+            try:
+                proposals = self._propose(np.stack(states[:length]), np.stack(privileged[:length]), actors)
+            except Exception:  # a labeller problem must not lose the episode
+                log.exception("labeller failed on episode %s", episode_id)
+        status = EpisodeStatus.ABORTED if summary.aborted else EpisodeStatus.COMPLETE
+        with self.db.session() as session:
+            for kind, first, last in runs:
+                segments.create_segment(
+                    session, episode_id, kind=SegmentKind(kind), first_frame=first, last_frame=last,
+                    labeled_by=LabeledBy.OPERATOR,
+                )
+            for p in proposals:
+                score = float(np.mean(p.distance_suffix[p.split - p.start:])) if p.end > p.split else None
+                if p.split > p.start:
+                    segments.create_segment(
+                        session, episode_id, kind=SegmentKind.RECOVERY, first_frame=p.start,
+                        last_frame=p.split - 1, labeled_by=LabeledBy.AUTO, score=None,
+                    )
+                if p.end > p.split:
+                    segments.create_segment(
+                        session, episode_id, kind=SegmentKind.CORRECTION, first_frame=p.split,
+                        last_frame=p.end - 1, labeled_by=LabeledBy.AUTO, score=score,
+                    )
+            human = sum(1 for a in actors if a == "human")
+            episode, entry = budget.finish_episode(
+                session,
+                episode_id,
+                outcome=Outcome.FAILURE if summary.aborted else summary.outcome,
+                progress=summary.progress,
+                length=length,
+                human_frames=human,
+                intervened=summary.intervened,
+                status=status,
+            )
+            charged = entry.frames if entry is not None else 0
+        return FinishedEpisode(episode_id, summary, committed, charged, runs, proposals)
