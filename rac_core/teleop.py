@@ -1,0 +1,367 @@
+"""Teleoperation input: the device interface, the ``/ws/teleop`` message schema and the stale-input guard.
+
+A browser (WebXR page on a VR headset, or a desktop stand-in) sends one JSON message per
+animation frame on ``/ws/teleop``::
+
+    {
+      "type": "teleop",
+      "seq": 1042,                      # strictly increasing per connection
+      "t_client": 1765540000.123,       # sender's clock, seconds
+      "left":  {"pose": {"position": [x, y, z], "quaternion": [qx, qy, qz, qw]},
+                "buttons": {"grip": true, "trigger": 0.8, "a_x": false, "b_y": false}},
+      "right": null                     # a controller that is not tracked
+    }
+
+Poses are in the headset's reference space (metres; quaternion scalar-last, as WebXR gives it).
+Buttons: ``grip`` held = clutch engaged (the human drives that arm); ``trigger`` in [0, 1] =
+gripper command (0 open, 1 closed); ``a_x`` = "recovered, now correcting"; ``b_y`` = "end
+intervention". The JSON schema is :func:`teleop_message_schema`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Mapping
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from rac_core.arbitration import Event
+from rac_core.errors import InvalidInput
+from rac_core.se3 import SE3, SO3
+
+STALE_AFTER_S = 0.100  # seconds without a message while engaged before the robot holds
+QUATERNION_NORM_TOLERANCE = 0.05  # accepted deviation of |q| from 1 before a pose is refused
+
+
+class Hand(StrEnum):
+    """Which controller, and which arm it drives (left controller drives the left arm)."""
+
+    LEFT = "left"
+    RIGHT = "right"
+
+
+class MalformedTeleopMessage(InvalidInput):
+    """A ``/ws/teleop`` message that does not follow the schema; it changes nothing."""
+
+
+class OutOfOrderTeleopMessage(InvalidInput):
+    """A message whose sequence number is not above the last accepted one; it changes nothing."""
+
+
+# -- wire schema -----------------------------------------------------------------------------
+
+# Strict: a JSON string "0.5" or a boolean 1 is refused rather than coerced.
+FiniteFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+StrictBool = Annotated[bool, Field(strict=True)]
+
+
+class PoseMessage(BaseModel):
+    """A controller pose in the headset reference space."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    position: tuple[FiniteFloat, FiniteFloat, FiniteFloat] = Field(description="metres, headset frame")
+    quaternion: tuple[FiniteFloat, FiniteFloat, FiniteFloat, FiniteFloat] = Field(
+        description="orientation as (x, y, z, w), unit norm"
+    )
+
+    @field_validator("quaternion")
+    @classmethod
+    def _unit_norm(cls, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        norm = math.sqrt(sum(c * c for c in q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise ValueError(f"quaternion must have unit norm (|q| = {norm:.4g})")
+        return q
+
+    def to_se3(self) -> SE3:
+        """The pose as ``T_headset_controller``."""
+        return SE3(SO3.from_xyzw(self.quaternion), self.position)
+
+
+class ButtonsMessage(BaseModel):
+    """Button state of one controller."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    grip: StrictBool = Field(description="clutch: held = the human drives this arm")
+    trigger: FiniteFloat = Field(ge=0.0, le=1.0, description="gripper command, 0 open .. 1 closed")
+    a_x: StrictBool = Field(default=False, description="A (right) / X (left): recovered, now correcting")
+    b_y: StrictBool = Field(default=False, description="B (right) / Y (left): end intervention")
+
+
+class ControllerMessage(BaseModel):
+    """Pose and buttons of one tracked controller."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    pose: PoseMessage
+    buttons: ButtonsMessage
+
+
+class TeleopMessage(BaseModel):
+    """One message on ``/ws/teleop``: both controllers (null when not tracked), stamped by the client."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    type: Literal["teleop"] = "teleop"
+    seq: int = Field(strict=True, ge=0, description="sequence number, strictly increasing per connection")
+    t_client: FiniteFloat = Field(ge=0.0, description="sender's clock when the poses were sampled, seconds")
+    left: ControllerMessage | None = None
+    right: ControllerMessage | None = None
+
+    @model_validator(mode="after")
+    def _at_least_one_controller(self) -> TeleopMessage:
+        if self.left is None and self.right is None:
+            raise ValueError("at least one of 'left' and 'right' must be present")
+        return self
+
+    def controller(self, hand: Hand) -> ControllerMessage | None:
+        """The message part of one hand."""
+        return self.left if hand == Hand.LEFT else self.right
+
+
+def teleop_message_schema() -> dict[str, Any]:
+    """The JSON schema of a ``/ws/teleop`` message (for OpenAPI / README)."""
+    return TeleopMessage.model_json_schema()
+
+
+def _describe(error: ValidationError) -> str:
+    parts = []
+    for item in error.errors():
+        where = ".".join(str(p) for p in item["loc"]) or "message"
+        parts.append(f"{where}: {item['msg']}")
+    return "; ".join(parts)
+
+
+def parse_teleop_message(raw: str | bytes | Mapping[str, Any]) -> TeleopMessage:
+    """Validate one message; raise :class:`MalformedTeleopMessage` saying what was wrong.
+
+    Non-finite numbers (``NaN``, ``Infinity``; Python's JSON reader accepts them), out-of-range
+    triggers, non-unit quaternions, unknown fields and wrong shapes are all refused.
+    """
+    if isinstance(raw, (str, bytes, bytearray)):
+        try:
+            data = json.loads(raw)
+        except (ValueError, UnicodeDecodeError) as exc:
+            raise MalformedTeleopMessage(f"message is not valid JSON: {exc}") from None
+    else:
+        data = raw
+    if not isinstance(data, Mapping):
+        raise MalformedTeleopMessage(f"message must be a JSON object, got {type(data).__name__}")
+    try:
+        return TeleopMessage.model_validate(data)
+    except ValidationError as exc:
+        raise MalformedTeleopMessage(f"invalid teleop message: {_describe(exc)}") from None
+
+
+# -- domain samples and the device interface -------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControllerState:
+    """What one controller says at one instant."""
+
+    pose: SE3  # T_headset_controller, metres
+    grip: bool  # clutch held
+    trigger: float  # gripper command, 0 open .. 1 closed
+    a_x: bool  # "recovered, now correcting" pressed
+    b_y: bool  # "end intervention" pressed
+
+
+@dataclass(frozen=True)
+class TeleopSample:
+    """The latest input of a teleop device: the controllers that are tracked, and when it arrived."""
+
+    controllers: Mapping[Hand, ControllerState]
+    seq: int  # sender's sequence number
+    t_client: float  # sender's clock, seconds
+    t_received: float  # receiver's monotonic clock (time.monotonic()), seconds
+
+    @classmethod
+    def from_message(cls, message: TeleopMessage, t_received: float) -> TeleopSample:
+        """Convert a validated wire message."""
+        controllers: dict[Hand, ControllerState] = {}
+        for hand in Hand:
+            part = message.controller(hand)
+            if part is not None:
+                b = part.buttons
+                controllers[hand] = ControllerState(part.pose.to_se3(), b.grip, b.trigger, b.a_x, b.b_y)
+        return cls(controllers, message.seq, message.t_client, t_received)
+
+    def clutch_held(self, hand: Hand) -> bool:
+        """Whether this hand's grip is held (an untracked controller is released)."""
+        state = self.controllers.get(hand)
+        return state is not None and state.grip
+
+
+class TeleopDevice(ABC):
+    """A source of controller poses and buttons, one per operator station (lerobot-style).
+
+    Implementations receive input on their own thread (a websocket, a SpaceMouse driver, a
+    scripted operator) and keep only the latest sample; the control loop polls it once per tick
+    with :meth:`latest` and never waits.
+    """
+
+    @abstractmethod
+    def connect(self) -> None:
+        """Start receiving input."""
+
+    @abstractmethod
+    def disconnect(self) -> None:
+        """Stop receiving input; :meth:`latest` keeps returning the last sample."""
+
+    @property
+    @abstractmethod
+    def is_connected(self) -> bool:
+        """Whether input is being received."""
+
+    @abstractmethod
+    def latest(self) -> TeleopSample | None:
+        """The most recent sample, or None if nothing has arrived yet. Never blocks."""
+
+
+class WebXRTeleopDevice(TeleopDevice):
+    """The device behind ``/ws/teleop``: the websocket handler calls :meth:`submit` per message.
+
+    A message that is malformed or out of order raises a typed error (the handler answers with an
+    error frame) and leaves the latest sample untouched.
+    """
+
+    def __init__(self, clock=time.monotonic) -> None:
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._latest: TeleopSample | None = None
+        self._connected = False
+        self.accepted = 0  # messages accepted
+        self.rejected = 0  # messages refused (malformed or out of order)
+
+    def connect(self) -> None:
+        """Accept messages (a new connection: sequence numbers start over)."""
+        with self._lock:
+            self._connected = True
+            self._last_seq: int | None = None
+
+    def disconnect(self) -> None:
+        """Refuse further messages."""
+        with self._lock:
+            self._connected = False
+
+    @property
+    def is_connected(self) -> bool:
+        """Whether a client is connected."""
+        return self._connected
+
+    def submit(self, raw: str | bytes | Mapping[str, Any]) -> TeleopSample:
+        """Validate and store one message; return the sample it became."""
+        try:
+            message = parse_teleop_message(raw)
+        except MalformedTeleopMessage:
+            with self._lock:
+                self.rejected += 1
+            raise
+        with self._lock:
+            if not self._connected:
+                self.rejected += 1
+                raise MalformedTeleopMessage("teleop device is not connected")
+            if self._last_seq is not None and message.seq <= self._last_seq:
+                self.rejected += 1
+                raise OutOfOrderTeleopMessage(
+                    f"seq must be greater than {self._last_seq}, got {message.seq}",
+                    seq=message.seq,
+                    last_seq=self._last_seq,
+                )
+            sample = TeleopSample.from_message(message, self._clock())
+            self._last_seq = message.seq
+            self._latest = sample
+            self.accepted += 1
+            return sample
+
+    def latest(self) -> TeleopSample | None:
+        """The most recent accepted sample."""
+        with self._lock:
+            return self._latest
+
+
+class StaleInputGuard:
+    """Holds the robot when teleop input stops while the clutch is engaged.
+
+    If no message arrived for ``timeout_s`` while engaged, the guard trips: the arm must hold its
+    commanded pose, and the guard stays tripped, even when messages resume, until the operator
+    releases the clutch; the next engagement then re-latches the clutch mapping, so input that
+    resumes from a moved controller cannot make the robot jump.
+    """
+
+    def __init__(self, timeout_s: float = STALE_AFTER_S) -> None:
+        if not timeout_s > 0:
+            raise InvalidInput(f"timeout_s must be positive, got {timeout_s}")
+        self.timeout_s = timeout_s  # seconds without input while engaged before tripping
+        self.tripped = False
+        self.trips = 0  # times the guard tripped (per episode; reset() clears it)
+
+    def reset(self) -> None:
+        """Start a new episode."""
+        self.tripped = False
+        self.trips = 0
+
+    def check(self, now: float, *, engaged: bool, last_input_at: float | None) -> bool:
+        """Return True when the arm must hold this tick. ``now``/``last_input_at`` on one monotonic clock."""
+        if not engaged:
+            self.tripped = False
+            return False
+        if self.tripped:
+            return True
+        if last_input_at is None or now - last_input_at > self.timeout_s:
+            self.tripped = True
+            self.trips += 1
+            return True
+        return False
+
+
+class ButtonEvents:
+    """Turns successive teleop samples into arbitration requests, on press/release edges only.
+
+    The clutch is engaged while either grip is held: the first grip pressed requests
+    ``clutch_engage``, the last one released ``clutch_release``. A/X pressed requests
+    ``mark_correcting``, B/Y ``end_intervention``. When the input goes stale the clutch is
+    released and no new engagement is requested until a sample shows both grips released.
+    """
+
+    def __init__(self) -> None:
+        self._held = False  # the clutch as last reported to the arbiter
+        self._a_x = False
+        self._b_y = False
+        self._blocked = False  # stale input: wait for a real release before engaging again
+
+    def update(self, sample: TeleopSample | None, *, stale: bool = False) -> list[Event]:
+        """The events to request this tick (``sample``: the device's latest, None if nothing yet)."""
+        controllers = sample.controllers.values() if sample is not None else ()
+        grip = any(c.grip for c in controllers)
+        a_x = any(c.a_x for c in controllers)
+        b_y = any(c.b_y for c in controllers)
+        events: list[Event] = []
+        if stale:
+            self._blocked = True
+            grip = False
+        elif self._blocked and not grip:
+            self._blocked = False
+        if self._blocked:
+            grip = False
+        if grip and not self._held:
+            events.append(Event.CLUTCH_ENGAGE)
+        if self._held and not grip:
+            events.append(Event.CLUTCH_RELEASE)
+        if not stale:
+            if a_x and not self._a_x:
+                events.append(Event.MARK_CORRECTING)
+            if b_y and not self._b_y:
+                events.append(Event.END_INTERVENTION)
+            self._a_x, self._b_y = a_x, b_y
+        self._held = grip
+        return events

@@ -1,0 +1,165 @@
+"""The ``/ws/teleop`` message schema, the WebXR device and the stale-input guard."""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from rac_core.arbitration import Event
+from rac_core.errors import InvalidInput
+from rac_core.se3 import SE3
+from rac_core.teleop import (
+    ButtonEvents,
+    ControllerState,
+    Hand,
+    MalformedTeleopMessage,
+    OutOfOrderTeleopMessage,
+    StaleInputGuard,
+    TeleopDevice,
+    TeleopSample,
+    WebXRTeleopDevice,
+    parse_teleop_message,
+    teleop_message_schema,
+)
+
+GOOD = {
+    "type": "teleop",
+    "seq": 7,
+    "t_client": 1765540000.25,
+    "left": {
+        "pose": {"position": [0.1, 1.2, -0.3], "quaternion": [0.0, 0.0, 0.38268343, 0.92387953]},
+        "buttons": {"grip": True, "trigger": 0.8, "a_x": False, "b_y": True},
+    },
+    "right": None,
+}
+
+
+def with_change(path: list, value) -> dict:
+    msg = copy.deepcopy(GOOD)
+    node = msg
+    for key in path[:-1]:
+        node = node[key]
+    node[path[-1]] = value
+    return msg
+
+
+def test_a_good_message_becomes_poses_and_buttons() -> None:
+    message = parse_teleop_message(json.dumps(GOOD))
+    assert message.seq == 7 and message.right is None
+    pose = message.left.pose.to_se3()
+    np.testing.assert_allclose(pose.translation, [0.1, 1.2, -0.3])
+    # (x, y, z, w) = 45 degrees about z
+    assert pose.rotation.angle() == pytest.approx(np.pi / 4, abs=1e-6)
+    np.testing.assert_allclose(pose.rotation.log() / pose.rotation.angle(), [0, 0, 1], atol=1e-6)
+    assert message.left.buttons.grip and message.left.buttons.b_y and not message.left.buttons.a_x
+
+
+@pytest.mark.parametrize(
+    ("raw", "complaint"),
+    [
+        ("{not json", "not valid JSON"),
+        ("[1, 2]", "JSON object"),
+        ('{"seq": 1, "t_client": 0, "left": {"pose": {"position": [NaN, 0, 0], "quaternion": [0, 0, 0, 1]}, '
+         '"buttons": {"grip": true, "trigger": 0}}}', "left.pose.position.0: Input should be a finite number"),
+        ('{"seq": 1, "t_client": 0, "left": {"pose": {"position": [Infinity, 0, 0], "quaternion": [0, 0, 0, 1]}, '
+         '"buttons": {"grip": true, "trigger": 0}}}', "finite"),
+    ],
+)
+def test_malformed_text_is_refused_with_a_message(raw: str, complaint: str) -> None:
+    with pytest.raises(MalformedTeleopMessage) as err:
+        parse_teleop_message(raw)
+    assert complaint in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "complaint"),
+    [
+        (["left", "pose", "position"], [0.1, 1.2], "left.pose.position"),
+        (["left", "pose", "quaternion"], [0.0, 0.0, 0.0, 0.0], "unit norm"),
+        (["left", "pose", "quaternion"], [0.0, 0.0, 0.0, 2.0], "unit norm"),
+        (["left", "buttons", "trigger"], 1.5, "left.buttons.trigger"),
+        (["left", "buttons", "trigger"], "0.5", "left.buttons.trigger"),
+        (["left", "buttons", "grip"], 1, "left.buttons.grip"),
+        (["left", "buttons", "extra"], True, "extra"),
+        (["seq"], -1, "seq"),
+        (["seq"], "7", "seq"),
+        (["type"], "pose", "type"),
+        (["left"], None, "at least one of 'left' and 'right'"),
+    ],
+)
+def test_invalid_fields_are_refused_naming_the_field(path, value, complaint) -> None:
+    with pytest.raises(MalformedTeleopMessage) as err:
+        parse_teleop_message(with_change(path, value))
+    assert complaint in str(err.value)
+
+
+def test_schema_documents_every_button() -> None:
+    schema = json.dumps(teleop_message_schema())
+    for name in ("grip", "trigger", "a_x", "b_y", "quaternion", "t_client", "seq"):
+        assert name in schema
+
+
+def test_device_keeps_the_latest_good_sample_and_bad_messages_change_nothing() -> None:
+    clock = iter([10.0, 10.02, 10.04, 10.06])
+    device = WebXRTeleopDevice(clock=lambda: next(clock))
+    assert isinstance(device, TeleopDevice) and device.latest() is None
+    device.connect()
+    sample = device.submit(json.dumps(GOOD))
+    assert device.latest() is sample and sample.t_received == 10.0 and sample.clutch_held(Hand.LEFT)
+    assert not sample.clutch_held(Hand.RIGHT)
+    with pytest.raises(MalformedTeleopMessage):
+        device.submit(json.dumps(with_change(["left", "buttons", "trigger"], float("nan"))))
+    with pytest.raises(OutOfOrderTeleopMessage, match="greater than 7"):
+        device.submit(json.dumps(with_change(["seq"], 7)))
+    assert device.latest() is sample and device.rejected == 2 and device.accepted == 1
+    newer = device.submit(with_change(["seq"], 8))
+    assert device.latest() is newer and newer.controllers[Hand.LEFT].trigger == 0.8
+    # a new connection restarts the sequence numbers
+    device.disconnect()
+    with pytest.raises(MalformedTeleopMessage, match="not connected"):
+        device.submit(with_change(["seq"], 9))
+    device.connect()
+    assert device.submit(with_change(["seq"], 0)).seq == 0
+
+
+def test_stale_input_while_engaged_holds_until_the_clutch_is_released_and_re_engaged() -> None:
+    guard = StaleInputGuard(timeout_s=0.1)
+    last = 0.0
+    assert not guard.check(0.05, engaged=True, last_input_at=last)
+    assert not guard.check(0.10, engaged=True, last_input_at=last)  # exactly 100 ms is still fresh
+    assert guard.check(0.11, engaged=True, last_input_at=last)  # 110 ms without input: hold
+    # input resumes but the clutch is still (reported) held: keep holding, re-engaging is required
+    assert guard.check(0.12, engaged=True, last_input_at=0.12)
+    assert guard.trips == 1
+    assert not guard.check(0.13, engaged=False, last_input_at=0.13)  # released
+    assert not guard.check(0.14, engaged=True, last_input_at=0.14)  # engaged again: drives
+    # released with no input is never stale (the policy or a hold drives anyway)
+    assert not guard.check(5.0, engaged=False, last_input_at=0.14)
+    # engaged before any input arrived: hold
+    assert StaleInputGuard().check(0.0, engaged=True, last_input_at=None)
+    with pytest.raises(InvalidInput, match="timeout_s"):
+        StaleInputGuard(timeout_s=0.0)
+
+
+def _buttons(grip=False, a_x=False, b_y=False, hand=Hand.RIGHT, seq=0):
+    return TeleopSample({hand: ControllerState(SE3.identity(), grip, 0.0, a_x, b_y)}, seq, 0.0, 0.0)
+
+
+def test_button_edges_become_arbitration_events() -> None:
+    edges = ButtonEvents()
+    assert edges.update(None) == []
+    assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+    assert edges.update(_buttons(grip=True)) == []  # held: no repeat
+    assert edges.update(_buttons(grip=True, a_x=True)) == [Event.MARK_CORRECTING]
+    assert edges.update(_buttons(grip=True, a_x=True)) == []
+    assert edges.update(_buttons(grip=False)) == [Event.CLUTCH_RELEASE]
+    assert edges.update(_buttons(grip=False, b_y=True, hand=Hand.LEFT)) == [Event.END_INTERVENTION]
+    # stale input while engaged: one release, and no engagement until the grip is really released
+    assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+    assert edges.update(_buttons(grip=True), stale=True) == [Event.CLUTCH_RELEASE]
+    assert edges.update(_buttons(grip=True)) == []
+    assert edges.update(_buttons(grip=False)) == []
+    assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
