@@ -617,7 +617,8 @@ class StationLoop:
         failure_reason = task.failure_reason or ("time limit" if time_up else None)
         summary = EpisodeSummary(
             spec=spec,
-            outcome=Outcome.SUCCESS if task.success and not aborted else Outcome.FAILURE,
+            # the detector requests task_success itself; an operator may also declare it (real robot)
+            outcome=Outcome.SUCCESS if end_event == Event.TASK_SUCCESS or (task.success and not aborted) else Outcome.FAILURE,
             aborted=aborted,
             end_event=end_event,
             progress=task.progress,

@@ -1,0 +1,255 @@
+"""Driving a live station: start episodes, mark, end interventions, set outcomes, abort, read state.
+
+Operators may drive only the station they are assigned to; supervisors and admins any station.
+The station must be live in this server process (``rac serve`` starts the sim station).
+Also the two websockets: ``/ws/station/{id}`` streams the station state, ``/ws/teleop/{id}``
+takes VR controller messages (schema in ``rac_core.teleop.TeleopMessage``; see README).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect, status
+from pydantic import BaseModel, ConfigDict, Field
+
+from rac_core.arbitration import Event
+from rac_core.errors import Conflict, PermissionDenied, RacError
+from rac_core.teleop import teleop_message_schema
+from rac_core.vocabulary import EpisodeMode, Outcome, Role
+from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
+from server.deps import AnyUser, PathId, SessionDep
+from server.errors import ERROR_RESPONSES
+from server.station.service import StationManager, StationService, validate_event_name
+from storage.repositories import stations as stations_repo
+from storage.repositories import users as users_repo
+
+router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR_RESPONSES)
+ws_router = APIRouter(tags=["station control"])
+
+STATE_STREAM_HZ = 10.0  # rate of the /ws/station state stream (Hz)
+
+
+class EpisodeStart(BaseModel):
+    """Start an episode on this station in a collecting round."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"round_id": 2, "mode": "intervention"}]})
+    round_id: int = Field(ge=1, le=2**31 - 1, description="Round to record into (must be collecting)")
+    mode: EpisodeMode = Field(EpisodeMode.INTERVENTION, description="demo | intervention | eval")
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="Initial-configuration seed (random if absent)")
+
+
+class EpisodeStarted(BaseModel):
+    """The episode that started."""
+
+    episode_id: int
+    station_id: int
+    mode: EpisodeMode
+
+
+class EventRequest(BaseModel):
+    """An operator event: clutch_engage, clutch_release, mark_correcting, end_intervention."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"event": "mark_correcting"}]})
+    event: str = Field(min_length=1, max_length=64)
+
+
+class OutcomeRequest(BaseModel):
+    """The operator's verdict, ending the episode."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"outcome": "success"}]})
+    outcome: Outcome
+
+
+class EventResult(BaseModel):
+    """What the station did with an event."""
+
+    event: str
+    accepted: bool
+    phase_before: str
+    phase_after: str
+    reason: str | None = None
+
+
+class StationStatePublic(BaseModel):
+    """The live state of a station."""
+
+    station_id: int
+    snapshot: dict[str, Any]
+    round_id: int | None
+    budget: dict[str, Any] | None
+    teleop: dict[str, Any]
+    last_episode: dict[str, Any] | None
+
+
+def _manager(request: Request) -> StationManager:
+    manager = getattr(request.app.state, "stations", None)
+    if manager is None:
+        manager = request.app.state.stations = StationManager()
+    return manager
+
+
+def _drivable(session, principal: Principal, station_id: int) -> None:
+    station = stations_repo.get_station(session, station_id)
+    if principal.has_role(Role.SUPERVISOR):
+        return
+    if station.operator_id is None or station.operator_id != principal.user_id:
+        raise PermissionDenied(
+            f"operators may drive only their own station; station {station_id} is not assigned to {principal.name}"
+        )
+
+
+def _live(request: Request, station_id: int) -> StationService:
+    return _manager(request).get(station_id)
+
+
+def _result(result) -> EventResult:
+    if not result.accepted:
+        raise Conflict(f"{result.event.value} refused: {result.reason}", phase=result.phase_before.value)
+    return EventResult(event=result.event.value, accepted=True, phase_before=result.phase_before.value,
+                       phase_after=result.phase_after.value)
+
+
+@router.post("/{station_id}/episodes", response_model=EpisodeStarted, status_code=status.HTTP_201_CREATED)
+def start_episode(station_id: PathId, body: EpisodeStart, request: Request, session: SessionDep,
+                  principal: AnyUser) -> EpisodeStarted:
+    """Start an episode (409 if one is running, the round is closed or refuses the mode)."""
+    _drivable(session, principal, station_id)
+    service = _live(request, station_id)
+    episode_id = service.start_episode(body.round_id, mode=body.mode, operator_id=principal.user_id, seed=body.seed)
+    return EpisodeStarted(episode_id=episode_id, station_id=station_id, mode=body.mode)
+
+
+@router.post("/{station_id}/events", response_model=EventResult)
+def post_event(station_id: PathId, body: EventRequest, request: Request, session: SessionDep,
+               principal: AnyUser) -> EventResult:
+    """Apply an operator event; 409 with the reason when the state machine refuses it."""
+    _drivable(session, principal, station_id)
+    event = validate_event_name(body.event)
+    return _result(_live(request, station_id).request(event))
+
+
+@router.post("/{station_id}/mark", response_model=EventResult)
+def mark_correcting(station_id: PathId, request: Request, session: SessionDep, principal: AnyUser) -> EventResult:
+    """"Recovered, now correcting" (409 outside a recovery)."""
+    _drivable(session, principal, station_id)
+    return _result(_live(request, station_id).request(Event.MARK_CORRECTING))
+
+
+@router.post("/{station_id}/end-intervention", response_model=EventResult)
+def end_intervention(station_id: PathId, request: Request, session: SessionDep, principal: AnyUser) -> EventResult:
+    """End the intervention (rac: ends the episode; hg_dagger: hands back to the policy)."""
+    _drivable(session, principal, station_id)
+    return _result(_live(request, station_id).request(Event.END_INTERVENTION))
+
+
+@router.post("/{station_id}/outcome", response_model=EventResult)
+def set_outcome(station_id: PathId, body: OutcomeRequest, request: Request, session: SessionDep,
+                principal: AnyUser) -> EventResult:
+    """End the episode with the operator's verdict."""
+    _drivable(session, principal, station_id)
+    event = Event.TASK_SUCCESS if body.outcome == Outcome.SUCCESS else Event.TASK_FAILURE
+    return _result(_live(request, station_id).request(event))
+
+
+@router.post("/{station_id}/abort", response_model=EventResult)
+def abort(station_id: PathId, request: Request, session: SessionDep, principal: AnyUser) -> EventResult:
+    """Abort the running episode (it is filed as aborted)."""
+    _drivable(session, principal, station_id)
+    return _result(_live(request, station_id).request(Event.OPERATOR_ABORT))
+
+
+@router.get("/{station_id}/state", response_model=StationStatePublic)
+def get_state(station_id: PathId, request: Request, session: SessionDep, _: AnyUser) -> StationStatePublic:
+    """Phase, clutch, sub-task, progress, budget and tick statistics of a live station."""
+    stations_repo.get_station(session, station_id)
+    state = _live(request, station_id).state()
+    return StationStatePublic(**state.__dict__)
+
+
+@router.get("/teleop/schema", response_model=dict[str, Any])
+def teleop_schema(_: AnyUser) -> dict[str, Any]:
+    """JSON schema of a ``/ws/teleop`` message."""
+    return teleop_message_schema()
+
+
+# -- websockets ---------------------------------------------------------------------------------
+
+
+def _ws_principal(websocket: WebSocket) -> Principal | None:
+    token = websocket.query_params.get("token") or ""
+    auth = websocket.headers.get("authorization", "")
+    if not token and auth.lower().startswith("bearer "):
+        token = auth[7:]
+    if not token:
+        return None
+    settings = websocket.app.state.settings
+    if is_bootstrap_token(token, settings.admin_token):
+        return Principal(user_id=None, name=BOOTSTRAP_NAME, role=Role.ADMIN)
+    with websocket.app.state.db.session() as session:
+        row = users_repo.find_active_token(session, hash_token(token))
+        if row is None:
+            return None
+        return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
+
+
+async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> StationService | None:
+    """Authenticate and authorise a websocket; on refusal send an error frame and close."""
+    await websocket.accept()
+    principal = _ws_principal(websocket)
+    if principal is None:
+        await websocket.send_json({"type": "error", "status": 401, "message": "missing or unknown token (?token=...)"})
+        await websocket.close(code=4401)
+        return None
+    try:
+        with websocket.app.state.db.session() as session:
+            if drive:
+                _drivable(session, principal, station_id)
+            else:
+                stations_repo.get_station(session, station_id)
+        manager = getattr(websocket.app.state, "stations", None) or StationManager()
+        return manager.get(station_id)
+    except RacError as exc:
+        code = 403 if isinstance(exc, PermissionDenied) else 404
+        await websocket.send_json({"type": "error", "status": code, "message": str(exc)})
+        await websocket.close(code=4000 + code)
+        return None
+
+
+@ws_router.websocket("/ws/station/{station_id}")
+async def station_stream(websocket: WebSocket, station_id: int) -> None:
+    """Stream ``{"type": "state", ...}`` frames at 10 Hz (phase, clutch, sub-task, budget, tick stats)."""
+    service = await _ws_guard(websocket, station_id, drive=False)
+    if service is None:
+        return
+    try:
+        while True:
+            state = await asyncio.to_thread(service.state)
+            await websocket.send_text(json.dumps({"type": "state", **state.__dict__}, default=str))
+            await asyncio.sleep(1.0 / STATE_STREAM_HZ)
+    except (WebSocketDisconnect, RuntimeError):
+        return
+
+
+@ws_router.websocket("/ws/teleop/{station_id}")
+async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
+    """Receive controller messages; answer each with ``ack`` or an ``error`` frame (nothing changes then)."""
+    service = await _ws_guard(websocket, station_id, drive=True)
+    if service is None:
+        return
+    device = service.teleop
+    device.connect()
+    try:
+        while True:
+            raw = await websocket.receive_text()
+            try:
+                sample = device.submit(raw)
+            except RacError as exc:
+                await websocket.send_json({"type": "error", "message": str(exc)})
+                continue
+            snap = service.loop.snapshot()
+            await websocket.send_json({"type": "ack", "seq": sample.seq, "phase": snap.phase, "clutch": snap.clutch})
+    except WebSocketDisconnect:
+        return

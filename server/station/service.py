@@ -1,0 +1,273 @@
+"""Live stations inside the service: backend + real-time control loop thread + recorder + teleop.
+
+:class:`StationService` is what ``rac serve`` runs for a station. API routes, websockets and the
+viser console only call its methods, which post commands to the loop or read its snapshots; none
+of them ever runs on the control thread or makes it wait.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
+from rac_core.backend import Backend, Observation
+from rac_core.errors import Conflict, InvalidInput, NotFound
+from rac_core.runtime import Policy
+from rac_core.station import EpisodeSpec, StationConfig, StationLoop, StationSnapshot, Subscriber, TeleopInput, TickRecord
+from rac_core.teleop import TeleopDevice, WebXRTeleopDevice
+from rac_core.vocabulary import EpisodeMode, Protocol
+from server.station.recorder import EpisodeRecorder, FinishedEpisode
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories import budget
+
+EVENT_WAIT_S = 1.0  # how long an API call waits for the loop to consume its event (s)
+
+
+def arbitration_mode(protocol: Protocol, episode_mode: EpisodeMode) -> ArbitrationMode:
+    """The station mode for an episode of ``episode_mode`` in an experiment of ``protocol``."""
+    if episode_mode == EpisodeMode.DEMO:
+        return ArbitrationMode.DEMO
+    if episode_mode == EpisodeMode.EVAL:
+        return ArbitrationMode.EVAL
+    return ArbitrationMode.HG_DAGGER if protocol == Protocol.HG_DAGGER else ArbitrationMode.RAC
+
+
+class LatestFrame(Subscriber):
+    """Keeps a reference to the newest tick for the UI publisher (no copy on the loop thread)."""
+
+    def __init__(self) -> None:
+        self.record: TickRecord | None = None
+        self.observation: Observation | None = None
+        self.seq = 0
+
+    def on_episode_start(self, spec: EpisodeSpec, first: Observation) -> None:
+        self.observation = first
+        self.seq += 1
+
+    def on_step(self, record: TickRecord) -> None:
+        self.record = record
+        self.observation = record.observation
+        self.seq += 1
+
+
+@dataclass
+class StationState:
+    """A station's live state as the API and the state stream report it."""
+
+    station_id: int
+    snapshot: dict[str, Any]
+    round_id: int | None
+    budget: dict[str, Any] | None
+    teleop: dict[str, Any]
+    last_episode: dict[str, Any] | None
+
+
+class StationService:
+    """One live station: its backend, control loop thread, recorder and teleop devices."""
+
+    def __init__(
+        self,
+        station_id: int,
+        db: Database,
+        store: FrameStore,
+        backend: Backend,
+        *,
+        policy_for: Callable[[int], Policy | None] | None = None,
+        control_hz: float | None = None,
+        max_episode_s: float = 120.0,
+        extra_devices: dict[str, TeleopDevice] | None = None,
+    ) -> None:
+        self.station_id = station_id
+        self.db = db
+        self.store = store
+        self.backend = backend
+        self.policy_for = policy_for  # experiment id -> the policy its next episode should run
+        self.teleop = WebXRTeleopDevice()
+        self.teleop.connect()
+        self.devices: dict[str, TeleopDevice] = {"webxr": self.teleop, **(extra_devices or {})}
+        self.human = TeleopInput(_AnyDevice(self.devices))
+        self.recorder = EpisodeRecorder(db, store)
+        self.latest = LatestFrame()
+        hz = control_hz or backend.control_hz
+        self.loop = StationLoop(
+            backend,
+            human=self.human,
+            config=StationConfig(control_hz=hz, realtime=True, max_episode_s=max_episode_s),
+            subscribers=[self.recorder, self.latest],
+        )
+        self._lock = threading.Lock()
+        self._round_id: int | None = None
+        self._policy_key: object = None
+        self.last_finished: FinishedEpisode | None = None
+        self.recorder.on_finished.append(self._on_finished)
+        self.swaps: list[tuple[float, str]] = []  # (time, policy name) of every hot swap
+        self.loop.on_policy_swap.append(lambda name: self.swaps.append((time.time(), name)))
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Connect the backend and start the loop thread."""
+        if not self.backend.is_connected:
+            self.backend.connect()
+        self.loop.start()
+
+    def stop(self) -> None:
+        """Abort a running episode, stop the loop, file what was recorded, release the backend."""
+        self.loop.stop()
+        self.recorder.wait_idle(30)
+        self.backend.close()
+
+    def _on_finished(self, finished: FinishedEpisode) -> None:
+        self.last_finished = finished
+
+    # -- commands ------------------------------------------------------------------------------------
+    def start_episode(
+        self, round_id: int, *, mode: EpisodeMode, operator_id: int | None, seed: int | None = None
+    ) -> int:
+        """Create the episode row in ``round_id`` and start it on the loop; returns its id.
+
+        Conflict if an episode is running here, the round is not collecting or refuses the mode.
+        """
+        with self._lock:
+            if self.loop.snapshot().running:
+                raise Conflict(f"station {self.station_id} is already running an episode")
+            self.recorder.wait_idle(30)
+            with self.db.session() as session:
+                rnd = budget.get_round(session, round_id)
+                protocol = rnd.experiment.protocol
+                experiment_id = rnd.experiment_id
+            arb = arbitration_mode(protocol, mode)
+            if arb != ArbitrationMode.DEMO:
+                policy = self.policy_for(experiment_id) if self.policy_for else None
+                if policy is not None:
+                    key = policy.metadata.name
+                    if key != self._policy_key:
+                        self.loop.swap_policy(policy)  # takes effect at this episode's start
+                        self._policy_key = key
+                elif self.loop.policy_name is None:
+                    raise Conflict("no policy is available for this experiment yet")
+            seed = int(seed if seed is not None else np.random.default_rng().integers(2**31))
+            with self.db.session() as session:
+                episode = budget.start_episode(
+                    session, round_id, mode=mode, station_id=self.station_id, operator_id=operator_id, seed=seed,
+                    initial_config={"protocol": protocol.value, "policy": self.loop.policy_name},
+                )
+                episode_id = episode.id
+            self._round_id = round_id
+            self.loop.start_episode(EpisodeSpec(mode=arb, seed=seed, episode_id=episode_id))
+            return episode_id
+
+    def request(self, event: Event) -> TransitionResult:
+        """Apply an arbitration event at the next tick and return what happened to it."""
+        if not self.loop.snapshot().running:
+            raise Conflict(f"station {self.station_id} has no episode running")
+        future = self.loop.request(Event(event))
+        try:
+            return future.result(timeout=EVENT_WAIT_S)
+        except TimeoutError:
+            raise Conflict("the control loop did not take the event in time") from None
+
+    def state(self) -> StationState:
+        """Snapshot, budget of the current round, teleop counters and the last filed episode."""
+        snap: StationSnapshot = self.loop.snapshot()
+        summary = None
+        if self._round_id is not None:
+            with self.db.session() as session:
+                try:
+                    summary = asdict(budget.budget_summary(session, self._round_id))
+                except NotFound:
+                    summary = None
+        last = None
+        if self.last_finished is not None:
+            f = self.last_finished
+            last = {
+                "episode_id": f.episode_id,
+                "outcome": f.summary.outcome.value,
+                "aborted": f.summary.aborted,
+                "progress": f.summary.progress,
+                "length": f.committed_frames,
+                "human_frames": f.summary.human_frames,
+                "charged": f.charged,
+                "error": f.error,
+            }
+        return StationState(
+            station_id=self.station_id,
+            snapshot=asdict(snap),
+            round_id=self._round_id,
+            budget=summary,
+            teleop={"connected": self.teleop.is_connected, "accepted": self.teleop.accepted,
+                    "rejected": self.teleop.rejected, "stale_trips": self.human.guard.trips},
+            last_episode=last,
+        )
+
+
+class _AnyDevice(TeleopDevice):
+    """Several teleop devices (VR page, desktop gizmo) behind one: the freshest sample wins."""
+
+    def __init__(self, devices: dict[str, TeleopDevice]) -> None:
+        self.devices = devices
+
+    def connect(self) -> None:
+        for d in self.devices.values():
+            d.connect()
+
+    def disconnect(self) -> None:
+        for d in self.devices.values():
+            d.disconnect()
+
+    @property
+    def is_connected(self) -> bool:
+        return any(d.is_connected for d in self.devices.values())
+
+    def latest(self):
+        samples = [s for s in (d.latest() for d in self.devices.values()) if s is not None]
+        return max(samples, key=lambda s: s.t_received) if samples else None
+
+
+class StationManager:
+    """The live stations of this process, by station id."""
+
+    def __init__(self) -> None:
+        self._stations: dict[int, StationService] = {}
+
+    def add(self, service: StationService) -> None:
+        """Register (and start) a live station."""
+        if service.station_id in self._stations:
+            raise Conflict(f"station {service.station_id} is already live")
+        service.start()
+        self._stations[service.station_id] = service
+
+    def get(self, station_id: int) -> StationService:
+        """The live station, or NotFound when it is not running in this process."""
+        service = self._stations.get(station_id)
+        if service is None:
+            raise NotFound(f"station {station_id} is not live in this server", station_id=station_id)
+        return service
+
+    def ids(self) -> list[int]:
+        """Ids of the live stations."""
+        return sorted(self._stations)
+
+    def stop_all(self) -> None:
+        """Stop every live station."""
+        for service in self._stations.values():
+            service.stop()
+        self._stations.clear()
+
+
+def validate_event_name(name: str) -> Event:
+    """An operator event by name, or InvalidInput listing the allowed ones."""
+    allowed = {Event.CLUTCH_ENGAGE, Event.CLUTCH_RELEASE, Event.MARK_CORRECTING, Event.END_INTERVENTION}
+    try:
+        event = Event(name)
+    except ValueError:
+        event = None
+    if event not in allowed:
+        raise InvalidInput(f"event must be one of {sorted(e.value for e in allowed)}, got {name!r}", field="event")
+    return event

@@ -1,0 +1,127 @@
+"""The station loop on the real simulator, headless: rules 1 and 2 per mode, labels, timing."""
+
+from __future__ import annotations
+
+from itertools import groupby
+
+import numpy as np
+import pytest
+
+from rac_core.arbitration import ArbitrationMode, Event
+from rac_core.errors import Conflict
+from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
+from rac_core.policies import WeakExpertPolicy
+from rac_core.sim.env import SimBackend, SimConfig
+from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
+from rac_core.vocabulary import Actor, Outcome
+
+
+class Collect(Subscriber):
+    def __init__(self):
+        self.records = []
+        self.summary = None
+        self.started = 0
+
+    def on_episode_start(self, spec, first):
+        self.started += 1
+        self.records = []
+
+    def on_step(self, record):
+        self.records.append(record)
+
+    def on_episode_end(self, summary):
+        self.summary = summary
+
+
+@pytest.fixture(scope="module")
+def backend():
+    b = SimBackend(SimConfig(episode_seconds=60))
+    b.connect()
+    yield b
+    b.close()
+
+
+def _loop(backend, human, policy=None, **config):
+    sub = Collect()
+    cfg = StationConfig(control_hz=backend.control_hz, realtime=False, **config)
+    return StationLoop(backend, policy=policy, human=human, config=cfg, subscribers=[sub]), sub
+
+
+def _runs(records):
+    return [(k, len(list(g))) for k, g in groupby(r.segment.value for r in records)]
+
+
+def test_demo_episode_is_all_human_demo_frames_and_succeeds(backend):
+    loop, sub = _loop(backend, DemoOperator(backend))
+    summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.DEMO, seed=1))
+    assert summary.outcome == Outcome.SUCCESS and summary.progress == 3
+    assert summary.length == len(sub.records) == summary.human_frames
+    assert _runs(sub.records) == [("demo", summary.length)]
+    assert [r.frame_index for r in sub.records] == list(range(summary.length))
+    assert all(r.actor == Actor.HUMAN for r in sub.records)
+
+
+def test_rac_intervention_is_recovery_then_correction_and_ends_the_episode(backend):
+    policy = WeakExpertPolicy(backend, failure_rate=1.0, seed=3)
+    op = RacOperator(backend, OperatorConfig(patience_s=6.0))
+    loop, sub = _loop(backend, op, policy)
+    summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.RAC, seed=4))
+    runs = [k for k, _ in _runs(sub.records)]
+    assert runs == ["policy", "recovery", "correction"], runs
+    assert summary.intervened and summary.interventions == 1
+    assert summary.end_event in (Event.END_INTERVENTION, Event.TASK_SUCCESS, Event.TASK_FAILURE)
+    # rule 2: the last recorded frame is the intervention's last human frame
+    assert sub.records[-1].actor == Actor.HUMAN
+    iv = op.interventions[0]
+    assert sub.records[iv.start].segment.value == "recovery"
+    assert sub.records[iv.mark].segment.value == "correction"
+    assert summary.human_frames == len(sub.records) - iv.start
+
+
+def test_hg_dagger_policy_resumes_after_hand_back(backend):
+    policy = WeakExpertPolicy(backend, failure_rate=1.0, seed=5)
+    op = HgDaggerOperator(backend, OperatorConfig(patience_s=6.0))
+    loop, sub = _loop(backend, op, policy)
+    summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.HG_DAGGER, seed=6))
+    runs = [k for k, _ in _runs(sub.records)]
+    assert "recovery" not in runs
+    assert runs[:3] == ["policy", "correction", "policy"], runs
+    assert summary.intervened
+
+
+def test_eval_has_no_human_and_same_seed_repeats_exactly(backend):
+    def run():
+        policy = WeakExpertPolicy(backend, failure_rate=0.0, seed=7)
+        loop, sub = _loop(backend, None, policy, max_episode_s=8)
+        summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=8))
+        return summary, np.stack([r.action for r in sub.records])
+
+    (a, actions_a), (b, actions_b) = run(), run()
+    assert a.human_frames == 0 and not a.intervened
+    assert a.length == 8 * 60 and a.failure_reason == "time limit"
+    np.testing.assert_array_equal(actions_a, actions_b)
+
+
+def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
+    policy = WeakExpertPolicy(backend, failure_rate=0.0, seed=9)
+    sub = Collect()
+    loop = StationLoop(backend, policy=policy, config=StationConfig(control_hz=backend.control_hz, max_episode_s=1.0),
+                       subscribers=[sub])
+    loop.start()
+    try:
+        loop.start_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=1))
+        with pytest.raises(Conflict):
+            loop.start_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=2))
+        import time
+
+        deadline = time.monotonic() + 10
+        while sub.summary is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert sub.summary is not None and sub.summary.length == 60
+        times = np.array([r.t_wall for r in sub.records])
+        # real time: 60 ticks span about one second of wall time
+        assert 0.9 < times[-1] - times[0] < 1.5
+        snap = loop.snapshot()
+        assert not snap.running and snap.frame == 60
+    finally:
+        loop.stop()
