@@ -23,6 +23,7 @@ from rac_core.budget import allowed_modes, default_round_budget, episode_account
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, RoundStatus
 from storage.models import BudgetEntry, Episode, Experiment, Round, utcnow
+from storage.repositories import job_queue
 
 
 @dataclass(frozen=True)
@@ -99,14 +100,20 @@ def open_round(session: Session, experiment_id: int, *, budget: int | None = Non
     return rnd
 
 
-def close_round(session: Session, round_id: int) -> Round:
-    """Close a collecting round by hand. Conflict if it is not collecting."""
-    rnd = _lock_round(session, round_id)
-    if rnd.status != RoundStatus.COLLECTING:
-        raise Conflict(f"round {round_id} is {rnd.status.value}, not collecting", round_id=round_id)
+def _closed(session: Session, rnd: Round) -> None:
+    """A round just closed: it stops taking episodes and its training job is queued."""
     rnd.status = RoundStatus.CLOSED
     rnd.closed_at = utcnow()
     session.flush()
+    job_queue.enqueue(session, rnd.experiment_id, round_id=rnd.id)
+
+
+def close_round(session: Session, round_id: int) -> Round:
+    """Close a collecting round by hand (queues its training job). Conflict if it is not collecting."""
+    rnd = _lock_round(session, round_id)
+    if rnd.status != RoundStatus.COLLECTING:
+        raise Conflict(f"round {round_id} is {rnd.status.value}, not collecting", round_id=round_id)
+    _closed(session, rnd)
     return rnd
 
 
@@ -197,10 +204,9 @@ def _charge(session: Session, rnd: Round, episode: Episode, frames: int) -> Budg
     entry = BudgetEntry(round_id=rnd.id, episode_id=episode.id, frames=frames)
     session.add(entry)
     rnd.charged += frames
-    if rnd.status == RoundStatus.COLLECTING and rnd.charged >= rnd.budget:
-        rnd.status = RoundStatus.CLOSED
-        rnd.closed_at = utcnow()
     session.flush()
+    if rnd.status == RoundStatus.COLLECTING and rnd.charged >= rnd.budget:
+        _closed(session, rnd)
     return entry
 
 

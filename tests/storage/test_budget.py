@@ -99,3 +99,21 @@ def test_round_rules(db):
         budget.close_round(s, r1.id)
         with pytest.raises(Conflict):
             budget.open_round(s, exp.id)  # K=1 rounds after round 0
+
+
+def test_closing_a_round_queues_its_training_job_once(db):
+    from rac_core.vocabulary import JobStatus
+    from storage.models import TrainingJob
+
+    with db.session() as s:
+        exp = _experiment(s, round_budget=100)
+        r0 = budget.open_round(s, exp.id)
+        ep = budget.start_episode(s, r0.id, mode=EpisodeMode.DEMO)
+        _finish(s, ep.id, length=150, human=150, intervened=False, outcome=Outcome.SUCCESS)  # closes r0
+        r0_id = r0.id
+        r1 = budget.open_round(s, exp.id)
+        budget.close_round(s, r1.id)
+        r1_id = r1.id
+    with db.session() as s:
+        jobs = s.query(TrainingJob).order_by(TrainingJob.id).all()
+        assert [(j.round_id, j.status) for j in jobs] == [(r0_id, JobStatus.QUEUED), (r1_id, JobStatus.QUEUED)]
