@@ -1,9 +1,86 @@
-"""CLI command (filled in by the issue that owns it)."""
+"""``rac serve``: migrate the embedded database if needed, recover crashed episodes, run the API."""
 
 from __future__ import annotations
 
+from typing import Annotated, Any
+
 import typer
+from pydantic import ValidationError
+from rich.console import Console
+
+from server.settings import Settings
+
+err = Console(stderr=True, highlight=False, soft_wrap=True)
+
+
+def load_settings(**overrides: Any) -> Settings:
+    """Settings from the environment with command-line overrides; a clean message and exit 2 if invalid."""
+    try:
+        return Settings(**{k: v for k, v in overrides.items() if v is not None})
+    except ValidationError as exc:
+        for error in exc.errors():
+            where = ".".join(str(p) for p in error.get("loc", ())) or "settings"
+            message = str(error.get("msg", "invalid")).removeprefix("Value error, ")
+            err.print(f"[red]error:[/red] {message}" if where == "settings" else f"[red]error:[/red] {where}: {message}")
+        raise typer.Exit(2) from None
+
+
+def prepare_database(settings: Settings) -> None:
+    """Bring the embedded SQLite database to the newest schema; on PostgreSQL only check it is there.
+
+    Shared PostgreSQL databases are migrated on purpose, with ``rac db upgrade``, not by
+    whichever server starts first.
+    """
+    from storage import migrate
+    from storage.db import is_sqlite
+
+    url = settings.resolved_database_url
+    if is_sqlite(url):
+        with err.status("Migrating the embedded database ..."):
+            migrate.upgrade(url)
+        return
+    current, head = migrate.current_revision(url), migrate.head_revision()
+    if current != head:
+        err.print(f"[red]error:[/red] the database is at revision {current or '<empty>'}, the code needs {head}: run `rac db upgrade`")
+        raise typer.Exit(1)
+
+
+def recover_crashed_episodes(settings: Settings) -> None:
+    """Episodes left ``recording`` by a crash become ``incomplete`` (embedded database only).
+
+    On a shared PostgreSQL database another machine's station may be recording right now
+    on its own frame store, so recovery there is left to ``rac db recover``.
+    """
+    from storage.db import Database, is_sqlite
+    from storage.framestore import FrameStore
+    from storage.recovery import recover
+
+    if not is_sqlite(settings.resolved_database_url):
+        return
+    db = Database(settings.resolved_database_url)
+    try:
+        recovered = [r for r in recover(db, FrameStore(settings.frames_dir)) if r.marked_incomplete]
+    finally:
+        db.dispose()
+    for r in recovered:
+        err.print(f"recovered episode {r.episode_id}: incomplete, {r.committed_frames} committed frames kept")
 
 
 def register(app: typer.Typer) -> None:
-    """Add this module's command(s) to the top-level ``rac`` app."""
+    """Add ``rac serve`` to the top-level ``rac`` app."""
+
+    @app.command("serve")
+    def serve(
+        host: Annotated[str | None, typer.Option(help="Address to bind (default RAC_HOST, 127.0.0.1).", show_default=False)] = None,
+        port: Annotated[int | None, typer.Option(help="Port to bind (default RAC_PORT, 8000).", show_default=False)] = None,
+    ) -> None:
+        """Run the REST API (docs at /docs); migrates the embedded SQLite database first."""
+        import uvicorn
+
+        from server.app import create_app
+
+        settings = load_settings(host=host, port=port)
+        prepare_database(settings)
+        recover_crashed_episodes(settings)
+        err.print(f"RaC API on http://{settings.host}:{settings.port}/api/v1 (docs: /docs), data in {settings.data_dir}")
+        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")

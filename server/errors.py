@@ -1,0 +1,120 @@
+"""The one place where errors become HTTP responses.
+
+Domain errors from ``rac_core.errors`` map to status codes (NotFound 404, Conflict 409,
+InvalidInput 422, PermissionDenied 403). Every error body has a readable top-level
+``message``; validation errors also keep FastAPI's ``detail`` list, which names each field.
+"""
+
+from __future__ import annotations
+
+import math
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from rac_core.errors import Conflict, InvalidInput, NotFound, PermissionDenied, RacError
+
+STATUS_OF: dict[type[RacError], int] = {
+    NotFound: 404,
+    Conflict: 409,
+    InvalidInput: 422,
+    PermissionDenied: 403,
+}
+
+
+class ErrorBody(BaseModel):
+    """What every error response carries."""
+
+    message: str = Field(description="What went wrong, in words", examples=["round 3 is closed, not collecting"])
+    error: str = Field(description="Error type", examples=["Conflict"])
+    detail: Any = Field(None, description="Field-level details (validation errors) or the message again")
+
+
+def status_for(exc: RacError) -> int:
+    """HTTP status for a domain error: the nearest mapped base class, 400 for any other RacError."""
+    for cls in type(exc).__mro__:
+        if cls in STATUS_OF:
+            return STATUS_OF[cls]
+    return 400
+
+
+def json_safe(value: Any) -> Any:
+    """``value`` made renderable as strict JSON.
+
+    Error bodies echo the offending input, which may be 1e999 parsed as infinity, raw
+    bytes that are not UTF-8, or an exception object; rendering them must not turn a 422
+    into a 500. Non-finite floats and unknown objects become strings, bytes are decoded
+    with replacement characters.
+    """
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if value is None or isinstance(value, str | int | float | bool):
+        return value
+    if isinstance(value, bytes | bytearray):
+        return bytes(value[:1000]).decode("utf-8", "replace")
+    if isinstance(value, dict):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | set | frozenset):
+        return [json_safe(v) for v in value]
+    return str(value)
+
+
+def _body(message: str, error: str, detail: Any = None) -> dict[str, Any]:
+    return json_safe({"message": message, "error": error, "detail": detail if detail is not None else message})
+
+
+def _context(exc: RacError) -> dict[str, Any]:
+    return json_safe(exc.context)
+
+
+async def _rac_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RacError)
+    body = _body(exc.message, type(exc).__name__)
+    if exc.context:
+        body["context"] = _context(exc)
+    return JSONResponse(body, status_code=status_for(exc))
+
+
+def _loc(loc: Any) -> str:
+    return ".".join(str(p) for p in loc) if isinstance(loc, (list, tuple)) else str(loc)
+
+
+async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    errors = json_safe(exc.errors())
+    message = "; ".join(f"{_loc(e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in errors) or "invalid request"
+    return JSONResponse(_body(f"invalid request: {message}", "ValidationError", errors), status_code=422)
+
+
+async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
+    try:
+        name = HTTPStatus(exc.status_code).phrase.title().replace(" ", "").replace("-", "")
+    except ValueError:
+        name = "HTTPError"
+    return JSONResponse(
+        _body(message, name), status_code=exc.status_code, headers=getattr(exc, "headers", None)
+    )
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the handlers on ``app``."""
+    app.add_exception_handler(RacError, _rac_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+
+
+# Responses every authenticated route may give, for the OpenAPI document.
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    401: {"model": ErrorBody, "description": "No or unknown bearer token"},
+    403: {"model": ErrorBody, "description": "The token's role does not allow this"},
+    404: {"model": ErrorBody, "description": "An id in the path or body does not exist"},
+    409: {"model": ErrorBody, "description": "The request conflicts with the current state"},
+    422: {"model": ErrorBody, "description": "Invalid input; the message names the field"},
+}

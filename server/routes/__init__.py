@@ -1,0 +1,45 @@
+"""One APIRouter per resource, all mounted under ``/api/v1`` by ``server.app``."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter
+
+from server.routes import (
+    checkpoints,
+    episodes,
+    evaluations,
+    experiments,
+    health,
+    rounds,
+    segments,
+    stations,
+    tasks,
+    tokens,
+    training_jobs,
+    users,
+)
+
+API_PREFIX = "/api/v1"
+
+ROUTERS: tuple[APIRouter, ...] = (
+    health.router,
+    tasks.router,
+    experiments.router,
+    rounds.router,
+    episodes.router,
+    segments.router,
+    checkpoints.router,
+    training_jobs.router,
+    evaluations.router,
+    stations.router,
+    users.router,
+    tokens.router,
+)
+
+
+def api_router() -> APIRouter:
+    """All resource routers under ``/api/v1``."""
+    api = APIRouter(prefix=API_PREFIX)
+    for router in ROUTERS:
+        api.include_router(router)
+    return api

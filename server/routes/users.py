@@ -1,0 +1,49 @@
+"""Users: admins manage them; anyone may ask who they are (``/users/me``)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, status
+
+from rac_core.vocabulary import Role
+from server.deps import Admin, AnyUser, PageDep, PathId, SessionDep
+from server.errors import ERROR_RESPONSES
+from server.routes._pages import to_page
+from server.schemas.common import Page
+from server.schemas.users import Me, UserCreate, UserPublic, UserUpdate
+from storage.repositories import users as repo
+
+router = APIRouter(prefix="/users", tags=["users"], responses=ERROR_RESPONSES)
+
+
+@router.get("/me", response_model=Me)
+def me(principal: AnyUser) -> Me:
+    """The caller's identity and role."""
+    return Me(user_id=principal.user_id, name=principal.name, role=principal.role)
+
+
+@router.get("", response_model=Page[UserPublic])
+def list_users(
+    session: SessionDep, _: Admin, page: PageDep, role: Annotated[Role | None, Query()] = None
+) -> Page[UserPublic]:
+    """All users, optionally of one role."""
+    return to_page(UserPublic, repo.list_users(session, role=role, offset=page.offset, limit=page.limit))
+
+
+@router.post("", response_model=UserPublic, status_code=status.HTTP_201_CREATED)
+def create_user(body: UserCreate, session: SessionDep, _: Admin) -> UserPublic:
+    """Create a user (409 if the name is taken); give them a token with POST /users/{id}/tokens."""
+    return UserPublic.model_validate(repo.create_user(session, name=body.name, role=body.role))
+
+
+@router.get("/{user_id}", response_model=UserPublic)
+def get_user(user_id: PathId, session: SessionDep, _: Admin) -> UserPublic:
+    """One user."""
+    return UserPublic.model_validate(repo.get_user(session, user_id))
+
+
+@router.patch("/{user_id}", response_model=UserPublic)
+def update_user(user_id: PathId, body: UserUpdate, session: SessionDep, _: Admin) -> UserPublic:
+    """Change a user's role or deactivate them (their tokens stop working)."""
+    return UserPublic.model_validate(repo.update_user(session, user_id, **body.model_dump(exclude_none=True)))

@@ -1,0 +1,59 @@
+"""Experiment schemas."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from rac_core.vocabulary import ExperimentStatus, Protocol
+from server.schemas.common import MAX_INT32, Id, JsonObject, Name, PublicModel
+
+
+class ExperimentCreate(BaseModel):
+    """A new experiment: one task, one protocol, budget B frames per round, K rounds."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "shirt-rac-b3000",
+                    "task_id": 1,
+                    "protocol": "rac",
+                    "round_budget": 3000,
+                    "num_rounds": 5,
+                    "config": {"chunk": 60},
+                }
+            ]
+        }
+    )
+    name: Name
+    task_id: Id
+    protocol: Protocol
+    round_budget: int = Field(ge=1, le=MAX_INT32, description="Frames each round may charge (B)")
+    num_rounds: int = Field(ge=1, le=10_000, description="Intervention rounds after round 0 (K)")
+    config: JsonObject = Field(default_factory=dict)
+
+
+class ExperimentUpdate(BaseModel):
+    """Changes to an experiment."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"status": "finished"}]})
+    name: Name | None = None
+    status: ExperimentStatus | None = None
+    config: JsonObject | None = None
+
+
+class ExperimentPublic(PublicModel):
+    """An experiment as the API returns it."""
+
+    id: int
+    name: str
+    task_id: int
+    protocol: Protocol
+    round_budget: int
+    num_rounds: int
+    config: dict[str, Any]
+    status: ExperimentStatus
+    created_at: dt.datetime

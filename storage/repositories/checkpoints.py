@@ -1,0 +1,89 @@
+"""Checkpoints: trained policy artifacts and where they came from."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from rac_core.errors import Conflict, InvalidInput, NotFound
+from storage.models import Checkpoint, DatasetSnapshot, Round
+from storage.repositories.common import Page, flush, paginate
+from storage.repositories.experiments import get_experiment
+
+
+def check_round_of_experiment(session: Session, experiment_id: int, round_id: int | None) -> None:
+    """NotFound for an unknown round, Conflict when it belongs to another experiment."""
+    if round_id is None:
+        return
+    rnd = session.get(Round, round_id)
+    if rnd is None:
+        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+    if rnd.experiment_id != experiment_id:
+        raise Conflict(
+            f"round {round_id} belongs to experiment {rnd.experiment_id}, not {experiment_id}", round_id=round_id
+        )
+
+
+def create_checkpoint(
+    session: Session,
+    *,
+    experiment_id: int,
+    path: str,
+    round_id: int | None = None,
+    snapshot_id: int | None = None,
+    config: dict[str, Any] | None = None,
+    metrics: dict[str, Any] | None = None,
+) -> Checkpoint:
+    """Register a checkpoint artifact of an experiment (optionally of a round and dataset snapshot)."""
+    get_experiment(session, experiment_id)
+    check_round_of_experiment(session, experiment_id, round_id)
+    if not path.strip():
+        raise InvalidInput("path must name the checkpoint artifact", field="path")
+    if snapshot_id is not None and session.get(DatasetSnapshot, snapshot_id) is None:
+        raise NotFound(f"dataset snapshot {snapshot_id} does not exist", snapshot_id=snapshot_id)
+    ckpt = Checkpoint(
+        experiment_id=experiment_id,
+        round_id=round_id,
+        snapshot_id=snapshot_id,
+        path=path,
+        config=dict(config or {}),
+        metrics=dict(metrics or {}),
+    )
+    session.add(ckpt)
+    flush(session, "checkpoint")
+    return ckpt
+
+
+def get_checkpoint(session: Session, checkpoint_id: int) -> Checkpoint:
+    """The checkpoint with this id, or NotFound."""
+    ckpt = session.get(Checkpoint, checkpoint_id)
+    if ckpt is None:
+        raise NotFound(f"checkpoint {checkpoint_id} does not exist", checkpoint_id=checkpoint_id)
+    return ckpt
+
+
+def list_checkpoints(
+    session: Session,
+    *,
+    experiment_id: int | None = None,
+    round_id: int | None = None,
+    offset: int = 0,
+    limit: int = 50,
+) -> Page[Checkpoint]:
+    """Checkpoints by id, optionally of one experiment or round."""
+    stmt = select(Checkpoint).order_by(Checkpoint.id)
+    if experiment_id is not None:
+        stmt = stmt.where(Checkpoint.experiment_id == experiment_id)
+    if round_id is not None:
+        stmt = stmt.where(Checkpoint.round_id == round_id)
+    return paginate(session, stmt, offset=offset, limit=limit)
+
+
+def update_metrics(session: Session, checkpoint_id: int, metrics: dict[str, Any]) -> Checkpoint:
+    """Merge new figures into a checkpoint's metrics."""
+    ckpt = get_checkpoint(session, checkpoint_id)
+    ckpt.metrics = {**ckpt.metrics, **metrics}
+    flush(session, f"checkpoint {checkpoint_id}")
+    return ckpt
