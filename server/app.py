@@ -13,9 +13,10 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from server.errors import install_error_handlers
-from server.routes import api_router
+from server.routes import api_router, station_control
 from server.routes.health import VERSION
 from server.settings import Settings, get_settings
+from server.station.service import StationManager
 from storage.db import Database
 from storage.framestore import FrameStore
 
@@ -31,16 +32,26 @@ Errors carry a readable `message`: 401 no/unknown token, 403 wrong role, 404 unk
 """
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the API app for ``settings`` (default: from the environment)."""
+def create_app(settings: Settings | None = None, *, start_stations: bool = False) -> FastAPI:
+    """Build the API app for ``settings`` (default: from the environment).
+
+    ``start_stations``: bring up the simulated station (``sim-1``) when the app starts, as
+    ``rac serve`` does when ``RAC_SIM_STATION`` is on. Live stations stop with the app.
+    """
     settings = settings or get_settings()
     db = Database(settings.resolved_database_url)
+    stations = StationManager()
 
     @asynccontextmanager
-    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if start_stations:
+            from server.station.bootstrap import start_sim_station
+
+            start_sim_station(settings, db, app.state.frames, stations)
         try:
             yield
         finally:
+            stations.stop_all()
             db.dispose()
 
     app = FastAPI(
@@ -52,6 +63,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.settings = settings
     app.state.db = db
     app.state.frames = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
+    app.state.stations = stations
     install_error_handlers(app)
     app.include_router(api_router())
+    app.include_router(station_control.ws_router)
     return app

@@ -38,6 +38,8 @@ class Settings(BaseSettings):
     control_hz: float = Field(60.0, gt=0, le=1000, description="Control loop rate (Hz)")
     camera_width: int = Field(224, ge=16, le=1920, description="Camera image width (pixels)")
     camera_height: int = Field(224, ge=16, le=1080, description="Camera image height (pixels)")
+    sim_station: bool = Field(True, description="`rac serve` runs a simulated station (sim-1) with the API")
+    max_episode_s: float = Field(120.0, gt=0, le=3600, description="Episode time limit on a live station (s)")
     frame_chunk_size: int = Field(60, ge=1, le=10_000, description="Frames per fsync'd frame-store chunk")
     sam2_checkpoint: Path | None = Field(None, description="Local SAM2 checkpoint file (never downloaded)")
     sam2_config: str = Field("configs/sam2.1/sam2.1_hiera_t.yaml", description="SAM2 model config name")

@@ -83,4 +83,4 @@ def register(app: typer.Typer) -> None:
         prepare_database(settings)
         recover_crashed_episodes(settings)
         err.print(f"RaC API on http://{settings.host}:{settings.port}/api/v1 (docs: /docs), data in {settings.data_dir}")
-        uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+        uvicorn.run(create_app(settings, start_stations=settings.sim_station), host=settings.host, port=settings.port, log_level="info")

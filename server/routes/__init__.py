@@ -12,6 +12,7 @@ from server.routes import (
     health,
     rounds,
     segments,
+    station_control,
     stations,
     tasks,
     tokens,
@@ -32,6 +33,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     training_jobs.router,
     evaluations.router,
     stations.router,
+    station_control.router,
     users.router,
     tokens.router,
 )

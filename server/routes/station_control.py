@@ -13,6 +13,7 @@ import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.arbitration import Event
@@ -20,7 +21,7 @@ from rac_core.errors import Conflict, PermissionDenied, RacError
 from rac_core.teleop import teleop_message_schema
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
 from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
-from server.deps import AnyUser, PathId, SessionDep
+from server.deps import AnyUser, PathId, current_principal
 from server.errors import ERROR_RESPONSES
 from server.station.service import StationManager, StationService, validate_event_name
 from storage.repositories import stations as stations_repo
@@ -84,6 +85,29 @@ class StationStatePublic(BaseModel):
     last_episode: dict[str, Any] | None
 
 
+_bearer = HTTPBearer(auto_error=False)
+
+
+def _caller(
+    request: Request, credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)]
+) -> Principal:
+    """The caller, authenticated in a short transaction of its own.
+
+    These routes call into the station, which opens its own sessions (episode rows, budget);
+    holding a request-wide transaction open meanwhile would block them on SQLite's write lock.
+    """
+    with request.app.state.db.session() as session:
+        return current_principal(session, request.app.state.settings, credentials)
+
+
+Caller = Annotated[Principal, Depends(_caller)]
+
+
+def _check_drivable(request: Request, principal: Principal, station_id: int) -> None:
+    with request.app.state.db.session() as session:
+        _drivable(session, principal, station_id)
+
+
 def _manager(request: Request) -> StationManager:
     manager = getattr(request.app.state, "stations", None)
     if manager is None:
@@ -113,58 +137,56 @@ def _result(result) -> EventResult:
 
 
 @router.post("/{station_id}/episodes", response_model=EpisodeStarted, status_code=status.HTTP_201_CREATED)
-def start_episode(station_id: PathId, body: EpisodeStart, request: Request, session: SessionDep,
-                  principal: AnyUser) -> EpisodeStarted:
+def start_episode(station_id: PathId, body: EpisodeStart, request: Request, principal: Caller) -> EpisodeStarted:
     """Start an episode (409 if one is running, the round is closed or refuses the mode)."""
-    _drivable(session, principal, station_id)
+    _check_drivable(request, principal, station_id)
     service = _live(request, station_id)
     episode_id = service.start_episode(body.round_id, mode=body.mode, operator_id=principal.user_id, seed=body.seed)
     return EpisodeStarted(episode_id=episode_id, station_id=station_id, mode=body.mode)
 
 
 @router.post("/{station_id}/events", response_model=EventResult)
-def post_event(station_id: PathId, body: EventRequest, request: Request, session: SessionDep,
-               principal: AnyUser) -> EventResult:
+def post_event(station_id: PathId, body: EventRequest, request: Request, principal: Caller) -> EventResult:
     """Apply an operator event; 409 with the reason when the state machine refuses it."""
-    _drivable(session, principal, station_id)
+    _check_drivable(request, principal, station_id)
     event = validate_event_name(body.event)
     return _result(_live(request, station_id).request(event))
 
 
 @router.post("/{station_id}/mark", response_model=EventResult)
-def mark_correcting(station_id: PathId, request: Request, session: SessionDep, principal: AnyUser) -> EventResult:
+def mark_correcting(station_id: PathId, request: Request, principal: Caller) -> EventResult:
     """"Recovered, now correcting" (409 outside a recovery)."""
-    _drivable(session, principal, station_id)
+    _check_drivable(request, principal, station_id)
     return _result(_live(request, station_id).request(Event.MARK_CORRECTING))
 
 
 @router.post("/{station_id}/end-intervention", response_model=EventResult)
-def end_intervention(station_id: PathId, request: Request, session: SessionDep, principal: AnyUser) -> EventResult:
+def end_intervention(station_id: PathId, request: Request, principal: Caller) -> EventResult:
     """End the intervention (rac: ends the episode; hg_dagger: hands back to the policy)."""
-    _drivable(session, principal, station_id)
+    _check_drivable(request, principal, station_id)
     return _result(_live(request, station_id).request(Event.END_INTERVENTION))
 
 
 @router.post("/{station_id}/outcome", response_model=EventResult)
-def set_outcome(station_id: PathId, body: OutcomeRequest, request: Request, session: SessionDep,
-                principal: AnyUser) -> EventResult:
+def set_outcome(station_id: PathId, body: OutcomeRequest, request: Request, principal: Caller) -> EventResult:
     """End the episode with the operator's verdict."""
-    _drivable(session, principal, station_id)
+    _check_drivable(request, principal, station_id)
     event = Event.TASK_SUCCESS if body.outcome == Outcome.SUCCESS else Event.TASK_FAILURE
     return _result(_live(request, station_id).request(event))
 
 
 @router.post("/{station_id}/abort", response_model=EventResult)
-def abort(station_id: PathId, request: Request, session: SessionDep, principal: AnyUser) -> EventResult:
+def abort(station_id: PathId, request: Request, principal: Caller) -> EventResult:
     """Abort the running episode (it is filed as aborted)."""
-    _drivable(session, principal, station_id)
+    _check_drivable(request, principal, station_id)
     return _result(_live(request, station_id).request(Event.OPERATOR_ABORT))
 
 
 @router.get("/{station_id}/state", response_model=StationStatePublic)
-def get_state(station_id: PathId, request: Request, session: SessionDep, _: AnyUser) -> StationStatePublic:
+def get_state(station_id: PathId, request: Request, _: Caller) -> StationStatePublic:
     """Phase, clutch, sub-task, progress, budget and tick statistics of a live station."""
-    stations_repo.get_station(session, station_id)
+    with request.app.state.db.session() as session:
+        stations_repo.get_station(session, station_id)
     state = _live(request, station_id).state()
     return StationStatePublic(**state.__dict__)
 

@@ -87,3 +87,12 @@ def update_metrics(session: Session, checkpoint_id: int, metrics: dict[str, Any]
     ckpt.metrics = {**ckpt.metrics, **metrics}
     flush(session, f"checkpoint {checkpoint_id}")
     return ckpt
+
+
+def newest_checkpoint(session: Session, experiment_id: int) -> Checkpoint | None:
+    """The experiment's most recently registered checkpoint, or None."""
+    from sqlalchemy import select
+
+    return session.execute(
+        select(Checkpoint).where(Checkpoint.experiment_id == experiment_id).order_by(Checkpoint.id.desc()).limit(1)
+    ).scalar_one_or_none()

@@ -1,0 +1,81 @@
+"""Bring up the simulated station that ``rac serve`` runs, and the policy each episode deploys.
+
+The policy of an episode is the newest checkpoint registered for its experiment (hot-swapped in
+between episodes by the loop), or, before any training, the weak scripted baseline so that
+interventions happen for real.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+from rac_core.runtime import Policy
+from server.settings import Settings
+from server.station.service import StationManager, StationService
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories import checkpoints, stations
+
+log = logging.getLogger(__name__)
+
+SIM_STATION_NAME = "sim-1"  # the station row ``rac serve`` drives with the simulator
+
+
+class CheckpointPolicies:
+    """Experiment id -> policy: the newest checkpoint (loaded once, cached), else a fallback."""
+
+    def __init__(self, db: Database, artifacts_dir: Path, fallback, device: str = "cpu") -> None:
+        self.db = db
+        self.artifacts_dir = Path(artifacts_dir)
+        self.fallback = fallback  # () -> Policy used before any checkpoint exists
+        self.device = device
+        self._lock = threading.Lock()
+        self._cache: dict[int, Policy] = {}
+        self._fallback: Policy | None = None
+
+    def checkpoint_path(self, path: str) -> Path:
+        """Checkpoint paths are stored relative to the artifacts folder (absolute ones kept)."""
+        p = Path(path)
+        return p if p.is_absolute() else self.artifacts_dir / p
+
+    def __call__(self, experiment_id: int) -> Policy | None:
+        with self.db.session() as session:
+            ckpt = checkpoints.newest_checkpoint(session, experiment_id)
+            ckpt_id, ckpt_path = (ckpt.id, ckpt.path) if ckpt is not None else (None, None)
+        with self._lock:
+            if ckpt_id is None:
+                if self._fallback is None:
+                    self._fallback = self.fallback()
+                return self._fallback
+            if ckpt_id not in self._cache:
+                from rac_core.policy.inference import FlowPolicy
+
+                policy = FlowPolicy(self.checkpoint_path(ckpt_path), device=self.device)
+                policy.checkpoint_id = ckpt_id
+                self._cache = {ckpt_id: policy}
+            return self._cache[ckpt_id]
+
+
+def start_sim_station(settings: Settings, db: Database, store: FrameStore, manager: StationManager) -> StationService:
+    """Create (or reuse) the ``sim-1`` station row and start a live simulated station for it."""
+    from rac_core.policies import WeakExpertPolicy
+    from rac_core.sim.env import SimBackend, SimConfig
+
+    with db.session() as session:
+        existing = [s for s in stations.list_stations(session, offset=0, limit=500).items if s.name == SIM_STATION_NAME]
+        station = existing[0] if existing else stations.create_station(session, name=SIM_STATION_NAME, backend="sim")
+        station_id = station.id
+    backend = SimBackend(SimConfig(
+        control_hz=settings.control_hz,
+        cameras=("overhead", "left_wrist", "right_wrist"),
+        image_size=(settings.camera_height, settings.camera_width),
+        episode_seconds=settings.max_episode_s,
+    ))
+    policies = CheckpointPolicies(db, settings.artifacts_dir, fallback=lambda: WeakExpertPolicy(backend))
+    service = StationService(station_id, db, store, backend, policy_for=policies,
+                             max_episode_s=settings.max_episode_s)
+    manager.add(service)
+    log.info("simulated station %s (id %s) is live", SIM_STATION_NAME, station_id)
+    return service

@@ -1,0 +1,194 @@
+"""A live station behind the API: start episodes, mark, end interventions; the teleop and state websockets."""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from rac_core.policies import WeakExpertPolicy
+from rac_core.sim.env import SimBackend, SimConfig
+from rac_core.vocabulary import EpisodeStatus, LabeledBy, Protocol, Role
+from server.app import create_app
+from server.auth import hash_token, new_token
+from server.station.service import StationService
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.models import Episode, Segment
+from tests.server.conftest import ADMIN_TOKEN, make_settings
+from storage.repositories import budget, experiments, stations, tasks, users
+
+pytestmark = pytest.mark.slow
+
+
+def _token(db: Database, name: str, role: Role) -> tuple[int, str]:
+    token = new_token()
+    with db.session() as s:
+        user = users.create_user(s, name=name, role=role)
+        users.create_token(s, user.id, token_hash=hash_token(token))
+        return user.id, token
+
+
+@pytest.fixture
+def live(tmp_path, sqlite_url):
+    settings = make_settings(tmp_path, sqlite_url)
+    app = create_app(settings)
+    db = app.state.db
+    op_id, op_token = _token(db, "ana", Role.OPERATOR)
+    _, other_token = _token(db, "bob", Role.OPERATOR)
+    with db.session() as s:
+        station = stations.create_station(s, name="sim-test")
+        stations.assign_operator(s, station.id, op_id)
+        task = tasks.create_task(s, name="bimanual-assembly", subtasks=["insert", "seat", "place"])
+        exp = experiments.create_experiment(s, name="live", task_id=task.id, protocol=Protocol.RAC,
+                                            round_budget=100_000, num_rounds=2)
+        r0 = budget.open_round(s, exp.id)
+        budget.close_round(s, r0.id)
+        r1 = budget.open_round(s, exp.id)
+        station_id, round_id = station.id, r1.id
+    backend = SimBackend(SimConfig())
+    service = StationService(station_id, db, app.state.frames, backend,
+                             policy_for=lambda _exp: WeakExpertPolicy(backend, failure_rate=0.0), max_episode_s=30)
+    app.state.stations.add(service)
+    with TestClient(app) as client:
+        yield {"client": client, "station": station_id, "round": round_id, "op": op_token, "other": other_token,
+               "db": db, "service": service}
+    service.stop()
+
+
+def _auth(token):
+    return {"Authorization": f"Bearer {token}"}
+
+
+def _state(live):
+    r = live["client"].get(f"/api/v1/stations/{live['station']}/state", headers=_auth(live["op"]))
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def _wait(live, predicate, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        state = _state(live)
+        if predicate(state):
+            return state
+        time.sleep(0.02)
+    raise AssertionError(f"station never reached the expected state: {_state(live)}")
+
+
+def _controller(seq, *, grip, x=0.0, a=False, b=False, trigger=0.0):
+    pose = {"position": [x, 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}
+    buttons = {"grip": grip, "trigger": trigger, "a_x": a, "b_y": b}
+    return json.dumps({"seq": seq, "t_client": seq / 72.0, "right": {"pose": pose, "buttons": buttons}})
+
+
+class _Streamer(threading.Thread):
+    """Sends grip-held controller messages at 72 Hz until stopped."""
+
+    def __init__(self, ws, seq):
+        super().__init__(daemon=True)
+        self.ws, self.seq, self._stop_flag = ws, seq, threading.Event()
+
+    def run(self):
+        while not self._stop_flag.is_set():
+            self.ws.send_text(_controller(self.seq, grip=True))
+            self.ws.receive_json()
+            self.seq += 1
+            time.sleep(1 / 72)
+
+    def stop(self):
+        self._stop_flag.set()
+        self.join(5)
+
+
+def test_operator_drives_an_intervention_over_rest_and_teleop(live):
+    c, sid = live["client"], live["station"]
+    r = c.post(f"/api/v1/stations/{sid}/episodes", json={"round_id": live["round"], "mode": "intervention", "seed": 3},
+               headers=_auth(live["op"]))
+    assert r.status_code == 201, r.text
+    episode_id = r.json()["episode_id"]
+    _wait(live, lambda s: s["snapshot"]["running"] and s["snapshot"]["frame"] > 5)
+    # a second start while running is a conflict; marking without an intervention is refused with the reason
+    again = c.post(f"/api/v1/stations/{sid}/episodes", json={"round_id": live["round"]}, headers=_auth(live["op"]))
+    assert again.status_code == 409
+    refused = c.post(f"/api/v1/stations/{sid}/mark", headers=_auth(live["op"]))
+    assert refused.status_code == 409 and "engage the clutch" in refused.json()["message"]
+
+    with c.websocket_connect(f"/ws/teleop/{sid}?token={live['op']}") as ws:
+        seq = 1
+        ws.send_text(_controller(seq, grip=False))
+        assert ws.receive_json()["type"] == "ack"
+        # malformed and non-finite messages: an error frame each, nothing changes
+        accepted_before = _state(live)["teleop"]["accepted"]
+        ws.send_text("{not json")
+        assert ws.receive_json()["type"] == "error"
+        ws.send_text(_controller(seq + 1, grip=True).replace("0.0, 0.0, 0.0, 1.0", "NaN, 0.0, 0.0, 1.0"))
+        assert ws.receive_json()["type"] == "error"
+        assert _state(live)["teleop"]["accepted"] == accepted_before
+        assert _state(live)["snapshot"]["phase"] == "policy"
+        # grip held: the human takes over, in recovery (rule 1)
+        for k in range(20):
+            seq += 1
+            ws.send_text(_controller(seq, grip=True, x=0.002 * k))
+            ws.receive_json()
+            time.sleep(1 / 72)
+        state = _wait(live, lambda s: s["snapshot"]["phase"] == "recovery")
+        assert state["snapshot"]["clutch"] is True
+        # silence while engaged: after 100 ms the robot holds and the clutch must be re-engaged
+        time.sleep(0.4)
+        state = _wait(live, lambda s: s["teleop"]["stale_trips"] >= 1)
+        assert state["snapshot"]["clutch"] is False and state["snapshot"]["phase"] == "recovery"
+        # release and re-engage (streaming at the headset's rate), then mark correcting over REST
+        for _ in range(15):  # a real release lasts longer than a tick or two
+            seq += 1
+            ws.send_text(_controller(seq, grip=False))
+            ws.receive_json()
+            time.sleep(1 / 72)
+        streamer = _Streamer(ws, seq + 1)
+        streamer.start()
+        try:
+            _wait(live, lambda s: s["snapshot"]["clutch"])
+            marked = c.post(f"/api/v1/stations/{sid}/mark", headers=_auth(live["op"]))
+            assert marked.status_code == 200 and marked.json()["phase_after"] == "correction"
+            time.sleep(0.2)
+        finally:
+            streamer.stop()
+        ended = c.post(f"/api/v1/stations/{sid}/end-intervention", headers=_auth(live["op"]))
+        assert ended.status_code == 200 and ended.json()["phase_after"] == "ended"
+    state = _wait(live, lambda s: s["last_episode"] is not None and s["last_episode"]["episode_id"] == episode_id)
+    assert state["last_episode"]["charged"] == state["last_episode"]["length"] > 0
+    with live["db"].session() as s:
+        ep = s.get(Episode, episode_id)
+        assert ep.status == EpisodeStatus.COMPLETE and ep.intervened
+        kinds = [seg.kind.value for seg in s.query(Segment).filter_by(episode_id=episode_id, labeled_by=LabeledBy.OPERATOR)
+                 .order_by(Segment.first_frame)]
+        assert kinds == ["policy", "recovery", "correction"]
+
+
+def test_operators_drive_only_their_own_station(live):
+    c, sid = live["client"], live["station"]
+    r = c.post(f"/api/v1/stations/{sid}/episodes", json={"round_id": live["round"]}, headers=_auth(live["other"]))
+    assert r.status_code == 403 and "own station" in r.json()["message"]
+    with c.websocket_connect(f"/ws/teleop/{sid}?token={live['other']}") as ws:
+        frame = ws.receive_json()
+        assert frame["type"] == "error" and frame["status"] == 403
+    with c.websocket_connect(f"/ws/teleop/{sid}") as ws:
+        assert ws.receive_json()["status"] == 401
+    assert _state(live)["teleop"]["accepted"] == 0
+
+
+def test_state_stream_reports_phase_and_budget(live):
+    c, sid = live["client"], live["station"]
+    c.post(f"/api/v1/stations/{sid}/episodes", json={"round_id": live["round"], "mode": "intervention"},
+           headers=_auth(ADMIN_TOKEN))
+    with c.websocket_connect(f"/ws/station/{sid}?token={live['op']}") as ws:
+        frames = [ws.receive_json() for _ in range(3)]
+    assert all(f["type"] == "state" for f in frames)
+    assert frames[-1]["snapshot"]["phase"] in ("policy", "ended")
+    assert frames[-1]["budget"]["budget"] == 100_000
+    aborted = c.post(f"/api/v1/stations/{sid}/abort", headers=_auth(live["op"]))
+    assert aborted.status_code in (200, 409)
