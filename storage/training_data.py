@@ -95,7 +95,14 @@ class SnapshotWindows:
             self._columns[episode_id] = columns
         return reader, self._columns[episode_id]
 
+    def lowdim(self, i: int) -> dict[str, Any]:
+        """Sample ``i`` without camera images (read by normalisation statistics: no JPEG decoding)."""
+        return self._sample(i, images=False)
+
     def __getitem__(self, i: int) -> dict[str, Any]:
+        return self._sample(i, images=True)
+
+    def _sample(self, i: int, *, images: bool) -> dict[str, Any]:
         where = self.index[i]
         reader, cols = self._episode(where.episode_id)
         steps = np.arange(where.t, where.t + self.horizon)
@@ -108,7 +115,7 @@ class SnapshotWindows:
         }
         if self.with_privileged:
             sample["privileged"] = cols["privileged"][where.t].astype(np.float32)
-        if self.cameras:
+        if self.cameras and images:
             images = {}
             for cam in self.cameras:
                 j = int(cols[f"latest.{cam}"][where.t])

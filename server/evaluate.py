@@ -1,0 +1,109 @@
+"""Seeded policy evaluation in the simulator (``rac eval``), written to the DB with its trials.
+
+Each trial resets the sim from seed ``seed + i`` and runs the policy alone (``eval`` mode: no
+human) on the station loop's virtual clock, faster than real time. Per trial it records
+progress, success, rollout length and the policy's own recoveries (see
+``rac_core.evaluation.RecoveryCounter``); the evaluation row gets the summary with a 95% Wilson
+interval for success and a 95% interval for mean progress.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from rac_core.arbitration import ArbitrationMode
+from rac_core.evaluation import EvaluationSummary, RecoveryCounter, summarize
+from rac_core.runtime import Policy
+from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
+from rac_core.vocabulary import EvaluationStatus, Outcome
+from storage.db import Database
+from storage.repositories import checkpoints, evaluations
+
+
+@dataclass(frozen=True)
+class TrialResult:
+    """One evaluation rollout."""
+
+    seed: int
+    success: bool
+    progress: int
+    length: int
+    recoveries: int
+    failure_reason: str | None
+
+
+class _Recoveries(Subscriber):
+    def __init__(self, counter: RecoveryCounter) -> None:
+        self.counter = counter
+
+    def on_episode_start(self, spec, first) -> None:
+        self.counter.reset()
+
+    def on_step(self, record) -> None:
+        self.counter.update(record.subtask, record.progress, record.observation)
+
+
+def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: float = 60.0, backend=None,
+               on_trial: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
+    """Roll ``policy`` out ``trials`` times in the sim from seeds ``seed .. seed + trials - 1``."""
+    from rac_core.sim.env import SimBackend, SimConfig
+    from rac_core.sim.expert import ScriptedExpert
+
+    own = backend is None
+    backend = backend or SimBackend(SimConfig(episode_seconds=max_episode_s))
+    if not backend.is_connected:
+        backend.connect()
+    judge = ScriptedExpert(backend)  # only its start-region test is used, never its actions
+    counter = RecoveryCounter(lambda k, obs: judge.in_start_region(min(k, 2), obs))
+    loop = StationLoop(backend, policy=policy, config=StationConfig(control_hz=backend.control_hz, realtime=False,
+                                                                    max_episode_s=max_episode_s),
+                       subscribers=[_Recoveries(counter)])
+    results = []
+    try:
+        for i in range(trials):
+            summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=seed + i))
+            result = TrialResult(seed + i, summary.outcome == Outcome.SUCCESS, summary.progress, summary.length,
+                                 counter.recoveries, summary.failure_reason)
+            results.append(result)
+            if on_trial is not None:
+                on_trial(result)
+    finally:
+        loop.stop()
+        if own:
+            backend.close()
+    return results
+
+
+def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *, trials: int, seed: int = 0,
+                        max_episode_s: float = 60.0, device: str = "cpu",
+                        on_trial: Callable[[TrialResult], None] | None = None) -> tuple[int, EvaluationSummary]:
+    """Evaluate a registered checkpoint; returns the evaluation id and its summary."""
+    from rac_core.policy.inference import FlowPolicy
+
+    with db.session() as session:
+        ckpt = checkpoints.get_checkpoint(session, checkpoint_id)
+        path = Path(ckpt.path)
+        evaluation_id = evaluations.create_evaluation(session, num_trials=trials, checkpoint_id=checkpoint_id,
+                                                      seed=seed).id
+    policy = FlowPolicy(path if path.is_absolute() else Path(artifacts_dir) / path, device=device, seed=seed)
+    try:
+        def record(result: TrialResult) -> None:
+            with db.session() as session:
+                evaluations.add_trial(session, evaluation_id, seed=result.seed, progress=result.progress,
+                                      success=result.success, length=result.length, recoveries=result.recoveries)
+            if on_trial is not None:
+                on_trial(result)
+
+        results = run_trials(policy, trials=trials, seed=seed, max_episode_s=max_episode_s, on_trial=record)
+    except BaseException:
+        with db.session() as session:
+            evaluations.finish_evaluation(session, evaluation_id, summary={"error": "interrupted"},
+                                          status=EvaluationStatus.FAILED)
+        raise
+    summary = summarize([r.success for r in results], [r.progress for r in results],
+                        [r.recoveries for r in results], [r.length for r in results])
+    with db.session() as session:
+        evaluations.finish_evaluation(session, evaluation_id, summary=summary.as_dict())
+    return evaluation_id, summary

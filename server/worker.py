@@ -1,0 +1,225 @@
+"""The background training worker: claim a queued job, train on its round's snapshot, register the checkpoint.
+
+One job, start to end:
+
+1. claim it atomically (``storage.repositories.job_queue``; stale jobs of dead workers are
+   re-queued first), mark its round ``training``;
+2. record the dataset snapshot D_0..k of the round (Algorithm 1) — or reuse the one an earlier,
+   interrupted attempt recorded — so the checkpoint can be traced to its exact frames;
+3. train the flow-matching policy on action-chunk windows of those frames, heartbeating with
+   progress (step, loss, samples/s, data-wait share) into the job row; checkpoints are written
+   atomically into a folder per job, so a re-queued job resumes where the dead worker stopped;
+4. register the checkpoint, mark the job ``succeeded`` and the round ``trained``. A failure is
+   written to the job (``failed`` with the error); losing the claim (the job was re-queued while
+   this worker stalled) stops training without registering anything.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import logging
+import os
+import socket
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rac_core.errors import Conflict, InvalidInput, RacError
+from rac_core.policy.config import named_config
+from rac_core.policy.trainer import Trainer, TrainConfig, TrainProgress
+from rac_core.vocabulary import RoundStatus
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.models import Round, TrainingJob
+from storage.repositories import budget, checkpoints, job_queue, snapshots
+from storage.training_data import SnapshotWindows
+
+log = logging.getLogger(__name__)
+
+DEFAULT_POLICY = "sim-small"  # policy preset when neither the job nor the experiment names one
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """How a worker polls, heartbeats and trains."""
+
+    worker_id: str = field(default_factory=lambda: f"{socket.gethostname()}:{os.getpid()}")
+    poll_s: float = 2.0  # wait between polls of an empty queue (s)
+    heartbeat_s: float = 5.0  # interval of liveness heartbeats while training (s)
+    stale_after_s: float = 120.0  # a running job whose heartbeat is older than this is re-queued (s)
+    default_steps: int = 2000  # optimizer steps when the job does not say
+    default_batch_size: int = 64  # samples per step when the job does not say
+    device: str = "auto"  # torch device for training
+
+
+@dataclass
+class JobOutcome:
+    """What one processed job ended as."""
+
+    job_id: int
+    status: str  # succeeded | failed | lost
+    checkpoint_id: int | None = None
+    error: str | None = None
+    steps: int = 0
+    loss: float | None = None
+    wall_s: float = 0.0
+
+
+class TrainingWorker:
+    """Claims and runs training jobs against one database and frame store."""
+
+    def __init__(self, db: Database, store: FrameStore, artifacts_dir: Path, config: WorkerConfig | None = None) -> None:
+        self.db = db
+        self.store = store
+        self.artifacts_dir = Path(artifacts_dir)
+        self.config = config or WorkerConfig()
+        self._stop = threading.Event()
+
+    def stop(self) -> None:
+        """Ask ``run_forever`` to return after the current job."""
+        self._stop.set()
+
+    # -- queue -------------------------------------------------------------------------------------
+    def claim(self) -> TrainingJob | None:
+        """Re-queue stale jobs, then claim the oldest queued one (or None)."""
+        with self.db.session() as session:
+            requeued = job_queue.requeue_stale(session, stale_after=dt.timedelta(seconds=self.config.stale_after_s))
+            for job_id in requeued:
+                log.warning("re-queued training job %s: its worker's heartbeat went stale", job_id)
+        with self.db.session() as session:
+            return job_queue.claim_next(session, self.config.worker_id)
+
+    def run_once(self) -> JobOutcome | None:
+        """Claim and run one job; None when the queue is empty."""
+        job = self.claim()
+        if job is None:
+            return None
+        return self.process(job)
+
+    def run_forever(self, *, max_jobs: int | None = None) -> list[JobOutcome]:
+        """Serve the queue until ``stop()`` (or ``max_jobs`` jobs ran)."""
+        outcomes: list[JobOutcome] = []
+        while not self._stop.is_set() and (max_jobs is None or len(outcomes) < max_jobs):
+            outcome = self.run_once()
+            if outcome is None:
+                self._stop.wait(self.config.poll_s)
+                continue
+            outcomes.append(outcome)
+        return outcomes
+
+    # -- one job -----------------------------------------------------------------------------------
+    def _job_settings(self, job: TrainingJob) -> tuple[Any, TrainConfig, str]:
+        with self.db.session() as session:
+            from storage.repositories.experiments import get_experiment
+
+            exp_config = dict(get_experiment(session, job.experiment_id).config or {})
+        cfg = {**exp_config.get("training", {}), **(job.config or {})}
+        preset = cfg.get("policy", exp_config.get("policy", DEFAULT_POLICY))
+        policy_config = named_config(preset, **cfg.get("policy_overrides", {}))
+        train = TrainConfig(
+            steps=int(cfg.get("steps", self.config.default_steps)),
+            batch_size=int(cfg.get("batch_size", self.config.default_batch_size)),
+            lr=float(cfg.get("lr", 1e-4)),
+            seed=int(cfg.get("seed", 0)),
+            checkpoint_every=int(cfg.get("checkpoint_every", 200)),
+            log_every=int(cfg.get("log_every", 10)),
+            num_workers=int(cfg.get("num_workers", 0)),
+            device=str(cfg.get("device", self.config.device)),
+        )
+        return policy_config, train, preset
+
+    def _snapshot(self, job: TrainingJob) -> tuple[int, list[dict[str, Any]], int]:
+        if job.round_id is None:
+            raise InvalidInput(f"training job {job.id} names no round: nothing to train on")
+        with self.db.session() as session:
+            snap_id = (job.progress or {}).get("snapshot_id")
+            snap = snapshots.get_snapshot(session, snap_id) if snap_id else snapshots.create_snapshot(session, job.round_id)
+            rnd = session.get(Round, job.round_id)
+            if rnd is not None and rnd.status == RoundStatus.CLOSED:
+                rnd.status = RoundStatus.TRAINING
+            job_queue.heartbeat(session, job.id, self.config.worker_id,
+                                {**(job.progress or {}), "snapshot_id": snap.id, "snapshot_frames": snap.num_frames})
+            return snap.id, list(snap.episodes), snap.num_frames
+
+    def process(self, job: TrainingJob) -> JobOutcome:
+        """Run a claimed job to its end (see the module docstring)."""
+        started = time.perf_counter()
+        worker_id = self.config.worker_id
+        lost = threading.Event()
+        progress: dict[str, Any] = dict(job.progress or {})
+        progress_lock = threading.Lock()
+
+        def beat(update: dict[str, Any] | None = None) -> None:
+            with progress_lock:
+                if update:
+                    progress.update(update)
+                current = dict(progress)
+            try:
+                with self.db.session() as session:
+                    job_queue.heartbeat(session, job.id, worker_id, current)
+            except Conflict:
+                lost.set()
+
+        heartbeat_stop = threading.Event()
+
+        def heartbeat_loop() -> None:
+            while not heartbeat_stop.wait(self.config.heartbeat_s):
+                beat()
+
+        try:
+            policy_config, train_config, preset = self._job_settings(job)
+            snap_id, episodes, frames = self._snapshot(job)
+            progress.update({"snapshot_id": snap_id, "snapshot_frames": frames, "policy": preset,
+                             "steps": train_config.steps})
+            if frames == 0:
+                raise InvalidInput(f"the snapshot of round {job.round_id} holds no frames to train on")
+            dataset = SnapshotWindows(self.store, episodes, horizon=policy_config.chunk,
+                                      cameras=policy_config.cameras, with_privileged=policy_config.privileged_dim > 0)
+            ckpt_dir = self.artifacts_dir / "checkpoints" / f"job-{job.id:06d}"
+            history: list[list[float]] = list(progress.get("loss_curve", []))
+
+            def on_progress(p: TrainProgress) -> None:
+                history.append([p.step, round(p.loss, 6)])
+                beat({"step": p.step, "steps": p.steps, "loss": p.loss, "samples_per_s": p.samples_per_s,
+                      "data_wait_share": p.data_wait_share, "epoch": p.epoch, "loss_curve": history[-500:]})
+
+            threading.Thread(target=heartbeat_loop, name=f"heartbeat-{job.id}", daemon=True).start()
+            trainer = Trainer(policy_config, train_config, dataset, ckpt_dir, progress=on_progress,
+                              should_stop=lost.is_set, resume=True)
+            result = trainer.fit()
+            if lost.is_set():
+                return JobOutcome(job.id, "lost", error="the job was re-queued while this worker ran it",
+                                  steps=result.step, wall_s=time.perf_counter() - started)
+            with self.db.session() as session:
+                ckpt = checkpoints.create_checkpoint(
+                    session,
+                    experiment_id=job.experiment_id,
+                    round_id=job.round_id,
+                    snapshot_id=snap_id,
+                    path=str(result.checkpoint.relative_to(self.artifacts_dir)),
+                    config={"policy": policy_config.to_dict(), "train": train_config.to_dict()},
+                    metrics={"final_loss": result.loss, "steps": result.step, "wall_s": result.wall_s,
+                             "snapshot_frames": frames, "resumed_from": result.resumed_from},
+                )
+                job_queue.succeed(session, job.id, worker_id, checkpoint_id=ckpt.id)
+                if job.round_id is not None:
+                    rnd = session.get(Round, job.round_id)
+                    if rnd is not None and rnd.status in (RoundStatus.CLOSED, RoundStatus.TRAINING):
+                        rnd.status = RoundStatus.TRAINED
+                ckpt_id = ckpt.id
+            return JobOutcome(job.id, "succeeded", checkpoint_id=ckpt_id, steps=result.step, loss=result.loss,
+                              wall_s=time.perf_counter() - started)
+        except Exception as exc:
+            message = str(exc) if isinstance(exc, RacError) else f"{type(exc).__name__}: {exc}"
+            log.error("training job %s failed: %s\n%s", job.id, message, traceback.format_exc())
+            try:
+                with self.db.session() as session:
+                    job_queue.fail(session, job.id, worker_id, error=message)
+            except Conflict:
+                return JobOutcome(job.id, "lost", error=message, wall_s=time.perf_counter() - started)
+            return JobOutcome(job.id, "failed", error=message, wall_s=time.perf_counter() - started)
+        finally:
+            heartbeat_stop.set()

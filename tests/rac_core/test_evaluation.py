@@ -1,0 +1,41 @@
+"""Evaluation statistics: Wilson and t intervals, and the self-recovery counter."""
+
+from __future__ import annotations
+
+import pytest
+
+from rac_core.errors import InvalidInput
+from rac_core.evaluation import RecoveryCounter, mean_interval, summarize, wilson_interval
+
+
+def test_wilson_interval_matches_known_values():
+    # 8 successes out of 10: Wilson 95% interval (0.490, 0.943)
+    iv = wilson_interval(8, 10)
+    assert iv.estimate == 0.8
+    assert iv.low == pytest.approx(0.4902, abs=1e-4) and iv.high == pytest.approx(0.9433, abs=1e-4)
+    zero = wilson_interval(0, 50)
+    assert zero.low == 0.0 and 0.0 < zero.high < 0.08  # never a degenerate [0, 0] at p = 0
+    with pytest.raises(InvalidInput):
+        wilson_interval(3, 2)
+
+
+def test_mean_interval_uses_student_t():
+    iv = mean_interval([1.0, 2.0, 3.0, 4.0])
+    assert iv.estimate == 2.5
+    # t(0.975, 3) = 3.1824, s = 1.291, s/sqrt(4) = 0.6455
+    assert iv.high - iv.estimate == pytest.approx(3.1824 * 0.6455, rel=1e-3)
+    s = summarize([True, False, True], [3, 1, 3], [1, 0, 2], [100, 200, 300])
+    assert s.success.estimate == pytest.approx(2 / 3) and s.recoveries_mean == 1 and s.length_mean == 200
+
+
+def test_recovery_counter_counts_returns_to_the_start_region_not_the_first_approach():
+    inside_trace = [True] * 10 + [False] * 50 + [True] * 5 + [False] * 10 + [True] * 5 + [False] * 60 + [True] * 3
+    counter = RecoveryCounter(lambda k, obs: obs, min_outside_ticks=45)
+    for obs in inside_trace:
+        counter.update(0, 0, obs)
+    # leaving for 50 ticks then returning counts; a 10-tick excursion does not; 60 ticks out counts
+    assert counter.recoveries == 2
+    counter.reset()
+    for i, obs in enumerate([True] * 5 + [False] * 50 + [True] * 5):
+        counter.update(0, 1 if i >= 30 else 0, obs)  # progress in between: a new sub-task, no recovery
+    assert counter.recoveries == 0

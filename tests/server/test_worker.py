@@ -1,0 +1,157 @@
+"""The training worker end to end: snapshot -> train -> checkpoint; crashes; two workers; hot swap; eval."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from rac_core.vocabulary import Actor, EpisodeMode, JobStatus, Outcome, Protocol, RoundStatus, SegmentKind
+from server.worker import TrainingWorker, WorkerConfig
+from storage.db import Database
+from storage.framestore import Frame, FrameStore
+from storage.models import Checkpoint, DatasetSnapshot, Round, TrainingJob
+from storage.repositories import budget, experiments, job_queue, tasks
+
+TINY = {"policy": "tiny", "batch_size": 8, "log_every": 2, "checkpoint_every": 2}
+
+
+def _demo_round(db: Database, store: FrameStore, *, steps: int, episodes: int = 3, length: int = 40) -> tuple[int, int]:
+    """An experiment whose round 0 holds recorded demos (tiny dims: state 6, privileged 4) and is closed."""
+    rng = np.random.default_rng(0)
+    with db.session() as s:
+        task = tasks.create_task(s, name=f"t{time.time_ns()}", subtasks=["a", "b"])
+        exp = experiments.create_experiment(s, name=f"e{time.time_ns()}", task_id=task.id, protocol=Protocol.RAC,
+                                            round_budget=10**6, num_rounds=1,
+                                            config={"training": {**TINY, "steps": steps}})
+        rnd = budget.open_round(s, exp.id)
+        ids = [budget.start_episode(s, rnd.id, mode=EpisodeMode.DEMO).id for _ in range(episodes)]
+        exp_id, round_id = exp.id, rnd.id
+    for ep in ids:
+        with store.open_writer(ep) as w:
+            for i in range(length):
+                x = np.float32(i / length)
+                w.append(Frame(frame_index=i, t_wall=float(i), t_sim=i / 60, state=rng.normal(size=6).astype(np.float32),
+                               privileged=np.full(4, x, np.float32), action=np.full(14, x, np.float32),
+                               actor=Actor.HUMAN, segment=SegmentKind.DEMO))
+        with db.session() as s:
+            budget.finish_episode(s, ep, outcome=Outcome.SUCCESS, progress=2, length=length, human_frames=length,
+                                  intervened=False)
+    with db.session() as s:
+        budget.close_round(s, round_id)  # queues the round's training job
+    return exp_id, round_id
+
+
+def test_worker_trains_a_closed_round_and_registers_a_traceable_checkpoint(tmp_path, sqlite_url):
+    from rac_core.policy.inference import FlowPolicy
+
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    exp_id, round_id = _demo_round(db, store, steps=6)
+    outcome = TrainingWorker(db, store, tmp_path / "artifacts", WorkerConfig(heartbeat_s=0.5)).run_once()
+    assert outcome is not None and outcome.status == "succeeded", outcome
+    with db.session() as s:
+        job = s.query(TrainingJob).one()
+        assert job.status == JobStatus.SUCCEEDED and job.checkpoint_id == outcome.checkpoint_id
+        assert job.progress["step"] == 6 and len(job.progress["loss_curve"]) >= 3
+        ckpt = s.get(Checkpoint, outcome.checkpoint_id)
+        snap = s.get(DatasetSnapshot, ckpt.snapshot_id)
+        assert snap.round_id == round_id and snap.num_frames == 3 * 40
+        assert s.get(Round, round_id).status == RoundStatus.TRAINED
+        path = tmp_path / "artifacts" / ckpt.path
+    policy = FlowPolicy(path)
+    chunk = policy.infer({"state": np.zeros(6, np.float32), "privileged": np.zeros(4, np.float32)})
+    assert chunk.shape == (8, 14) and np.isfinite(chunk).all()
+    # an empty queue: nothing to do
+    assert TrainingWorker(db, store, tmp_path / "artifacts").run_once() is None
+
+
+def test_a_round_without_frames_fails_the_job_with_a_reason(tmp_path, sqlite_url):
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    with db.session() as s:
+        task = tasks.create_task(s, name="t", subtasks=["a"])
+        exp = experiments.create_experiment(s, name="e", task_id=task.id, protocol=Protocol.RAC, round_budget=10,
+                                            num_rounds=1, config={"training": TINY})
+        budget.close_round(s, budget.open_round(s, exp.id).id)
+    outcome = TrainingWorker(db, store, tmp_path / "artifacts").run_once()
+    assert outcome.status == "failed" and "no frames" in outcome.error
+    with db.session() as s:
+        assert s.query(TrainingJob).one().status == JobStatus.FAILED
+
+
+def _worker_cmd(env, *args):
+    return subprocess.Popen([sys.executable, "-m", "server.cli", "worker", *args], env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+@pytest.mark.slow
+def test_killed_worker_job_is_requeued_and_resumes_from_its_checkpoint(tmp_path, postgres_url):
+    db = Database(postgres_url)
+    store = FrameStore(tmp_path / "data" / "frames")
+    _demo_round(db, store, steps=400)
+    env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_DATABASE_URL": postgres_url}
+    proc = _worker_cmd(env, "--once", "--heartbeat", "0.5", "--id", "doomed", "--device", "cpu")
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            with db.session() as s:
+                job = s.query(TrainingJob).one()
+                if (job.progress or {}).get("step", 0) >= 6:
+                    break
+            time.sleep(0.2)
+        else:
+            raise AssertionError("the worker never reported progress")
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    with db.session() as s:
+        job = s.query(TrainingJob).one()
+        assert job.status == JobStatus.RUNNING and job.claimed_by == "doomed"
+        job.config = {**TINY, "steps": 12}  # finish quickly once resumed
+    time.sleep(1.5)
+    survivor = TrainingWorker(db, store, tmp_path / "data" / "artifacts",
+                              WorkerConfig(worker_id="survivor", stale_after_s=1.0, heartbeat_s=0.5))
+    outcome = survivor.run_once()
+    assert outcome is not None and outcome.status == "succeeded", outcome
+    with db.session() as s:
+        job = s.query(TrainingJob).one()
+        assert job.attempts == 2 and job.claimed_by == "survivor"
+        ckpt = s.get(Checkpoint, job.checkpoint_id)
+        assert ckpt.metrics["resumed_from"] >= 2, "the re-queued job resumed from the dead worker's checkpoint"
+
+
+@pytest.mark.slow
+def test_two_workers_on_postgres_never_run_the_same_job(tmp_path, postgres_url):
+    db = Database(postgres_url)
+    store = FrameStore(tmp_path / "data" / "frames")
+    exp_id, round_id = _demo_round(db, store, steps=4)
+    with db.session() as s:
+        for _ in range(3):
+            job_queue.enqueue(s, exp_id, round_id=None, config={**TINY, "steps": 4})
+        # the extra jobs train on round 0's data too
+        for job in s.query(TrainingJob).filter(TrainingJob.round_id.is_(None)):
+            job.round_id = round_id
+    env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_DATABASE_URL": postgres_url}
+    procs = [_worker_cmd(env, "--max-jobs", "4", "--poll", "0.2", "--id", f"w{i}", "--device", "cpu") for i in range(2)]
+    deadline = time.monotonic() + 240
+    while time.monotonic() < deadline:
+        with db.session() as s:
+            if all(j.status == JobStatus.SUCCEEDED for j in s.query(TrainingJob)):
+                break
+        time.sleep(0.5)
+    for p in procs:
+        p.terminate()
+        p.wait(30)
+    with db.session() as s:
+        jobs = s.query(TrainingJob).all()
+        assert len(jobs) == 4
+        assert all(j.status == JobStatus.SUCCEEDED and j.attempts == 1 for j in jobs), [(j.id, j.status, j.attempts) for j in jobs]
+        assert len({j.checkpoint_id for j in jobs}) == 4
