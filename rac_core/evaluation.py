@@ -37,7 +37,9 @@ def wilson_interval(successes: int, trials: int, z: float = Z95) -> Interval:
     denom = 1 + z * z / trials
     center = (p + z * z / (2 * trials)) / denom
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    return Interval(p, max(0.0, center - half), min(1.0, center + half))
+    low = 0.0 if successes == 0 else max(0.0, center - half)  # exact bounds at the extremes (no rounding dust)
+    high = 1.0 if successes == trials else min(1.0, center + half)
+    return Interval(p, low, high)
 
 
 def mean_interval(values: Sequence[float], confidence: float = 0.95) -> Interval:

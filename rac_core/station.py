@@ -34,7 +34,7 @@ from rac_core.clutch import BimanualClutch, ClutchConfig
 from rac_core.errors import Conflict, RacError
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
 from rac_core.safety import SafetyConfig, SafetyFilter
-from rac_core.teleop import Hand, StaleInputGuard, TeleopDevice, TeleopSample
+from rac_core.teleop import StaleInputGuard, TeleopDevice, TeleopSample
 from rac_core.vocabulary import Actor, Outcome, SegmentKind
 
 

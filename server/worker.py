@@ -29,12 +29,12 @@ from typing import Any
 
 from rac_core.errors import Conflict, InvalidInput, RacError
 from rac_core.policy.config import named_config
-from rac_core.policy.trainer import Trainer, TrainConfig, TrainProgress
+from rac_core.policy.trainer import TrainConfig, Trainer, TrainProgress
 from rac_core.vocabulary import RoundStatus
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Round, TrainingJob
-from storage.repositories import budget, checkpoints, job_queue, snapshots
+from storage.repositories import checkpoints, job_queue, snapshots
 from storage.training_data import SnapshotWindows
 
 log = logging.getLogger(__name__)

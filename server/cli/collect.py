@@ -59,7 +59,7 @@ def register(app: typer.Typer) -> None:
             raise typer.Exit(1) from None
         finally:
             db.dispose()
-        for r, ivs in zip(report.episodes, report.interventions):
+        for r, ivs in zip(report.episodes, report.interventions, strict=False):
             s = r.summary
             rows.append({
                 "episode_id": r.episode_id, "outcome": s.outcome.value, "progress": s.progress,

@@ -19,10 +19,10 @@ from itertools import groupby
 
 import numpy as np
 
+from rac_core.backend import Observation
 from rac_core.labeller import InterventionProposal, SegmentLabeller
 from rac_core.station import EpisodeSpec, EpisodeSummary, Subscriber, TickRecord
 from rac_core.vocabulary import EpisodeStatus, LabeledBy, Outcome, SegmentKind
-from rac_core.backend import Observation
 from storage.db import Database
 from storage.framestore import CAMERA_NAMES, Frame, FrameStore, FrameWriter
 from storage.repositories import budget, segments

@@ -19,7 +19,15 @@ from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
 from rac_core.backend import Backend, Observation
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.runtime import Policy
-from rac_core.station import EpisodeSpec, StationConfig, StationLoop, StationSnapshot, Subscriber, TeleopInput, TickRecord
+from rac_core.station import (
+    EpisodeSpec,
+    StationConfig,
+    StationLoop,
+    StationSnapshot,
+    Subscriber,
+    TeleopInput,
+    TickRecord,
+)
 from rac_core.teleop import TeleopDevice, WebXRTeleopDevice
 from rac_core.vocabulary import EpisodeMode, Protocol
 from server.station.recorder import EpisodeRecorder, FinishedEpisode

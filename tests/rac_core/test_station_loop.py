@@ -96,7 +96,7 @@ def test_eval_has_no_human_and_same_seed_repeats_exactly(backend):
         summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=8))
         return summary, np.stack([r.action for r in sub.records])
 
-    (a, actions_a), (b, actions_b) = run(), run()
+    (a, actions_a), (_b, actions_b) = run(), run()
     assert a.human_frames == 0 and not a.intervened
     assert a.length == 8 * 60 and a.failure_reason == "time limit"
     np.testing.assert_array_equal(actions_a, actions_b)

@@ -12,7 +12,7 @@ import pytest
 
 from rac_core.labeller import DemoTrajectory, SegmentLabeller, feature_indices
 from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES
-from rac_core.vocabulary import EpisodeStatus, LabeledBy, Protocol, SegmentKind
+from rac_core.vocabulary import EpisodeStatus, LabeledBy, Protocol
 from server.station.collect import CollectPlan, run_collection
 from server.station.recorder import EpisodeRecorder
 from storage.db import Database
@@ -140,7 +140,7 @@ def test_labeller_agrees_with_the_scripted_operators_split(tmp_path, sqlite_url)
     report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=1, episodes=6, failure_rate=1.0,
                                                    seed=300, max_episode_s=40), recorder=recorder)
     errors = []
-    for result, ivs in zip(report.episodes, report.interventions):
+    for result, ivs in zip(report.episodes, report.interventions, strict=False):
         if not ivs or ivs[0]["mark"] is None:
             continue
         auto = _segments(db, result.episode_id, LabeledBy.AUTO)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import socket
 import time
 import urllib.request
@@ -13,12 +12,12 @@ import torch
 
 from rac_core.arbitration import ArbitrationMode
 from rac_core.evaluation import wilson_interval
+from rac_core.policies import WeakExpertPolicy
 from rac_core.policy.config import named_config
 from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.model import FlowMMDiT
 from rac_core.policy.normalize import compute_stats
 from rac_core.policy.trainer import save_checkpoint
-from rac_core.policies import WeakExpertPolicy
 from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES, SimBackend, SimConfig
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EpisodeMode, EvaluationStatus, Protocol

@@ -6,7 +6,6 @@ import json
 import threading
 import time
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -17,10 +16,9 @@ from server.app import create_app
 from server.auth import hash_token, new_token
 from server.station.service import StationService
 from storage.db import Database
-from storage.framestore import FrameStore
 from storage.models import Episode, Segment
-from tests.server.conftest import ADMIN_TOKEN, make_settings
 from storage.repositories import budget, experiments, stations, tasks, users
+from tests.server.conftest import ADMIN_TOKEN, make_settings
 
 pytestmark = pytest.mark.slow
 
