@@ -103,3 +103,10 @@ class EvaluationStatus(StrEnum):
     RUNNING = "running"
     COMPLETE = "complete"
     FAILED = "failed"
+
+
+class HeatmapTracker(StrEnum):
+    """Which tracker found the gripper positions a heatmap is built from."""
+
+    SIM = "sim"  # exact projection of the recorded tool positions through the sim camera
+    SAM2 = "sam2"  # SAM2 video tracking on the stored overhead images

@@ -28,6 +28,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from rac_core.vocabulary import (
+    HeatmapTracker,
     EpisodeMode,
     EpisodeStatus,
     EvaluationStatus,
@@ -323,3 +324,24 @@ class EvaluationTrial(Base):
     length: Mapped[int] = mapped_column(Integer)  # frames
 
     evaluation: Mapped[Evaluation] = relationship(back_populates="trials")
+
+
+class HeatmapArtifact(Base):
+    """A guidance heatmap built from a round's episodes; its counts live in an artifact file."""
+
+    __tablename__ = "heatmap_artifacts"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"), index=True)
+    round_id: Mapped[int] = mapped_column(ForeignKey("rounds.id", ondelete="CASCADE"), index=True)
+    tracker: Mapped[HeatmapTracker] = mapped_column(str_enum(HeatmapTracker, "heatmap_tracker"))
+    # how it was built: stride, sigma_px, checkpoint name, episode ids, frames, image size ...
+    params: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    path: Mapped[str] = mapped_column(Text)  # artifact file, relative to Settings.artifacts_dir
+    created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+
+    round: Mapped[Round] = relationship()
+
+    @property
+    def round_index(self) -> int:
+        """Index k of the round the heatmap was built from."""
+        return self.round.index

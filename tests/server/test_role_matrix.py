@@ -13,6 +13,7 @@ from fastapi.routing import APIRoute
 
 from rac_core.vocabulary import ROLE_RANK, Role
 from server.routes import ROUTERS as ROUTERS_OF_THE_API
+from server.routes import station_control
 from tests.server.conftest import API, World
 
 RANK = {"operator": 0, "supervisor": 1, "admin": 2, "bootstrap": 2}
@@ -49,7 +50,27 @@ def _excluded_episode(w: World, app: Any) -> dict[str, Any]:
     return {"id": episode_id}
 
 
+def _heatmap_experiment(w: World, app: Any, *, built: bool = True) -> dict[str, Any]:
+    from server.heatmaps import HeatmapService
+    from tests.server.test_heatmaps import record_demo
+
+    exp_id = w.experiment(round_budget=1_000_000)
+    record_demo(w.db, app.state.frames, w.collecting_round(exp_id, index=0), seed=0)
+    if built:
+        HeatmapService.from_settings(app.state.settings, db=app.state.db, store=app.state.frames).build(exp_id)
+    return {"id": exp_id}
+
+
+# Routers whose role rules depend on live state, with the test that covers them instead.
+COVERED_ELSEWHERE = {
+    id(station_control.router): "tests/server/test_station_live.py (operators drive only their own station)",
+}
+
 ROUTES: list[Route] = [
+    Route("GET", "/experiments/{id}/heatmap.png", "operator", 200, _heatmap_experiment),
+    Route("GET", "/experiments/{id}/heatmaps", "operator", 200, lambda w, a: {"id": w.experiment()}),
+    Route("POST", "/experiments/{id}/heatmaps", "supervisor", 201,
+          lambda w, a: {**_heatmap_experiment(w, a, built=False), "json": {}}),
     Route("GET", "/health", None, 200),
     Route("GET", "/tasks", "operator", 200),
     Route("POST", "/tasks", "supervisor", 201, lambda w, a: {"json": {"name": _uniq(w, "t"), "subtasks": ["a", "b"]}}),
@@ -131,6 +152,7 @@ def test_the_matrix_covers_every_route(app):
     declared = {
         (method, _normalise(route.path))
         for router in ROUTERS_OF_THE_API
+        if id(router) not in COVERED_ELSEWHERE
         for route in router.routes
         if isinstance(route, APIRoute)
         for method in route.methods
