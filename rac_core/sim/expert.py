@@ -1,0 +1,509 @@
+"""Scripted expert for ``bimanual-assembly``: a reactive waypoint planner over the privileged state.
+
+Each call reads the tool poses and gripper openings (``Observation.state``) and the object
+poses (``Observation.privileged``), decides per arm which step of the current sub-task it is in
+(approach, descend, grasp, carry, align, insert/seat/place, release, retract) from geometric
+tests on that state, and moves a commanded tool target towards that step's goal with speed and
+acceleration limits. Because the step is re-derived every call, the expert can take over from
+any reasonable state of a sub-task ("correct from here"). ``recover_action`` drives the arms back
+to the start poses of the current sub-task (the in-distribution region demos start it from).
+
+``noise`` (0 = none, 1 = the default for diverse demonstrations) perturbs grasp points, heights,
+speeds and adds jitter to the commanded targets, drawn from ``seed``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from rac_core.backend import ARMS, Observation, TaskState
+from rac_core.sim import scene
+from rac_core.sim.env import STATE_NAMES, SimBackend, mat_to_rotvec, rotvec_to_mat
+from rac_core.sim.physics import OBJECTS, quat_to_mat, yaw_of
+from rac_core.sim.task import PLATFORM_TOP
+
+S = {n: i for i, n in enumerate(STATE_NAMES)}
+HOME_TCP = scene.tcp_forward_kinematics(scene.HOME_Q)[0]  # home tool position in each base frame (m)
+HANDLE_OFFSET = np.array([0.0, scene.SOCKET_INNER + scene.WALL + scene.HANDLE_HALF[1] + 0.01, scene.HANDLE_HALF[2] + 0.004])
+# (grasp point on the handle: 1 cm beyond its middle, away from the socket, to keep the wrists apart)
+ASSEMBLY_XY = np.array([0.42, 0.0])  # where the left arm holds the socket for assembly (m, world)
+CARRY_Z = 0.21  # tool height while carrying parts over the table (m)
+SAFE_Z = 0.17  # tool height recovery rises to before moving sideways (m)
+
+
+def _wrap(a: float) -> float:
+    return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _nearest_equiv(a: float, ref: float, period: float) -> float:
+    """The angle equivalent to ``a`` modulo ``period`` that is nearest to ``ref``."""
+    return float(ref + ((a - ref + period / 2) % period) - period / 2)
+
+
+@dataclass
+class _Arm:
+    """Commanded target of one arm."""
+
+    pos: np.ndarray | None = None  # world position (m)
+    rot: np.ndarray | None = None  # world rotation matrix
+    vel: np.ndarray = field(default_factory=lambda: np.zeros(3))  # commanded velocity (m/s)
+    grip: float = 0.0  # gripper command
+    step: str = "idle"  # current step, for display and hysteresis
+
+
+@dataclass(frozen=True)
+class Goal:
+    """Where one arm should go next: world position, yaw of the tool-down orientation, gripper, speed."""
+
+    pos: np.ndarray
+    yaw: float
+    grip: float
+    speed: float = 0.25  # m/s
+    step: str = ""
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one headless expert episode."""
+
+    seed: int
+    success: bool
+    progress: int
+    ticks: int
+    seconds: float  # simulated seconds
+    failure_reason: str | None
+    subtask_ticks: tuple[int, ...]  # tick at which each completed sub-task finished
+
+
+class WorldView:
+    """Tool and object poses in the world frame, parsed from an observation's state and privileged vectors."""
+
+    def __init__(self, obs: Observation) -> None:
+        st, pv = np.asarray(obs.state, dtype=float), np.asarray(obs.privileged, dtype=float)
+        self.tcp_pos, self.tcp_rot, self.opening = {}, {}, {}
+        for arm in ARMS:
+            i = S[f"{arm}.ee_pos.x"]
+            self.tcp_pos[arm] = st[i : i + 3] + scene.ARM_BASES[arm]
+            self.tcp_rot[arm] = rotvec_to_mat(st[i + 3 : i + 6])
+            self.opening[arm] = float(st[S[f"{arm}.gripper_opening"]])
+        self.obj_pos, self.obj_rot = {}, {}
+        for k, name in enumerate(OBJECTS):
+            b = 10 * k
+            self.obj_pos[name] = pv[b : b + 3]
+            self.obj_rot[name] = quat_to_mat(pv[b + 3 : b + 7])
+
+    def yaw(self, name: str) -> float:
+        """Heading of an object's x axis (rad)."""
+        return yaw_of(self.obj_rot[name])
+
+    def tcp_yaw(self, arm: str) -> float:
+        """Yaw of a tool relative to the tool-down reference (rad)."""
+        return float(mat_to_rotvec(self.tcp_rot[arm])[2])
+
+    def handle(self) -> np.ndarray:
+        """World position of the middle of the blue socket's handle."""
+        return self.obj_pos["blue_socket"] + self.obj_rot["blue_socket"] @ HANDLE_OFFSET
+
+    def in_gripper(self, arm: str, point: np.ndarray, width: float, tol_xy: float = 0.015, tol_z: float = 0.02) -> bool:
+        """``point`` lies between the pads of ``arm`` and the pads are closed on something ``width`` wide."""
+        local = self.tcp_rot[arm].T @ (point - self.tcp_pos[arm])
+        return bool(
+            abs(local[0]) < tol_xy
+            and abs(local[1]) < tol_xy
+            and abs(local[2]) < tol_z
+            and width - 0.012 < self.opening[arm] < width + 0.004
+        )
+
+
+class ScriptedExpert:
+    """Completes the current sub-task from the current state; can also recover to its start region.
+
+    ``backend`` is the ``SimBackend`` whose task state tells the current sub-task (``act`` also
+    accepts an explicit ``subtask``). ``act(obs)`` returns the 14-D action for one control period.
+    """
+
+    def __init__(self, backend: SimBackend, noise: float = 0.0, seed: int | None = None) -> None:
+        self.backend = backend
+        self.noise = float(noise)
+        self.rng = np.random.default_rng(seed)
+        self.arms = {arm: _Arm() for arm in ARMS}
+        self.dt = 1.0 / backend.control_hz
+        self.max_accel = 1.2  # m/s^2 of the commanded target
+        self.max_rot_speed = 1.5  # rad/s of the commanded target
+        self._draw_episode_noise()
+
+    # --- noise ---------------------------------------------------------------------------------
+    def _draw_episode_noise(self) -> None:
+        n, r = self.noise, self.rng
+        self.grasp_offset = {k: r.uniform(-1, 1, 2) * 0.004 * n for k in ("block", "cap", "handle")}
+        self.approach_dz = r.uniform(0.06, 0.06 + 0.05 * n)
+        self.speed_scale = float(np.clip(1.0 + r.uniform(-0.3, 0.3) * n, 0.5, 1.5))
+        self.hover = r.uniform(-1, 1, 2) * 0.03 * n
+        self.jitter = 0.001 * n
+
+    def reset(self, seed: int | None = None) -> None:
+        """Forget the commanded targets (new episode); redraw the noise from ``seed`` if given."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.arms = {arm: _Arm() for arm in ARMS}
+        self._draw_episode_noise()
+
+    def correct_from_here(self) -> None:
+        """Take over from whatever state the arms are in: the next ``act`` starts at the actual poses."""
+        self.arms = {arm: _Arm() for arm in ARMS}
+
+    # --- public API ----------------------------------------------------------------------------
+    def act(self, obs: Observation | None = None, subtask: int | None = None) -> np.ndarray:
+        """Action (14-D) that advances the current sub-task from ``obs`` (default: observe the backend)."""
+        obs = obs if obs is not None else self.backend.observe()
+        k = self._subtask(subtask)
+        w = WorldView(obs)
+        goals = self.plan(w, k)
+        return self._track(w, goals)
+
+    def recover_action(self, obs: Observation | None = None, subtask: int | None = None) -> np.ndarray:
+        """Action (14-D) driving the arms back towards the start region of the current sub-task."""
+        obs = obs if obs is not None else self.backend.observe()
+        k = self._subtask(subtask)
+        w = WorldView(obs)
+        goals = {}
+        for arm, (pos, yaw) in self.start_poses(w, k).items():
+            here = w.tcp_pos[arm]
+            grip = self.arms[arm].grip if self.arms[arm].pos is not None else float(w.opening[arm] < 0.06)
+            if np.linalg.norm(here[:2] - pos[:2]) > 0.03 and here[2] < SAFE_Z - 0.01 and pos[2] >= SAFE_Z - 0.05:
+                goals[arm] = Goal(np.array([here[0], here[1], SAFE_Z]), yaw, grip, 0.2, "recover_rise")
+            else:
+                goals[arm] = Goal(pos, yaw, grip, 0.25, "recover_move")
+        return self._track(w, goals)
+
+    def in_start_region(self, subtask: int | None = None, obs: Observation | None = None,
+                        pos_tol: float = 0.05, yaw_tol: float = np.radians(15)) -> bool:
+        """Both tools within ``pos_tol`` (m) and ``yaw_tol`` (rad) of the sub-task's start poses, tool down."""
+        obs = obs if obs is not None else self.backend.observe()
+        k = self._subtask(subtask)
+        w = WorldView(obs)
+        for arm, (pos, yaw) in self.start_poses(w, k).items():
+            r = w.tcp_rot[arm]
+            if np.linalg.norm(w.tcp_pos[arm] - pos) > pos_tol:
+                return False
+            if abs(_wrap(w.tcp_yaw(arm) - yaw)) > yaw_tol or r[2, 2] > -np.cos(yaw_tol):
+                return False
+        return True
+
+    def start_poses(self, w: WorldView, k: int) -> dict[str, tuple[np.ndarray, float]]:
+        """Tool (world position, yaw) of each arm at the start of sub-task ``k``.
+
+        Sub-task 0 starts with both arms at home. Later sub-tasks start with the left arm holding
+        the socket's handle where it is (or above the handle if it is not holding it) and the
+        right arm at home.
+        """
+        home = {arm: HOME_TCP + scene.ARM_BASES[arm] for arm in ARMS}
+        out = {"left": (home["left"], 0.0), "right": (home["right"], 0.0)}
+        if k >= 1:
+            handle = w.handle()
+            yaw = self._handle_yaw(w, w.tcp_yaw("left"))
+            if w.in_gripper("left", handle, 2 * scene.HANDLE_HALF[0]):
+                out["left"] = (w.tcp_pos["left"].copy(), w.tcp_yaw("left"))
+            else:
+                out["left"] = (handle + np.array([0, 0, 0.006 + 0.08]), yaw)
+        return out
+
+    # --- planning --------------------------------------------------------------------------------
+    def _subtask(self, subtask: int | None) -> int:
+        if subtask is not None:
+            return int(subtask)
+        st: TaskState = self.backend.task_state()
+        return min(st.subtask, st.n_subtasks - 1)
+
+    def plan(self, w: WorldView, k: int) -> dict[str, Goal]:
+        """Goals of both arms for sub-task ``k`` in world ``w``."""
+        if k == 0:
+            left = self._left_hold_socket(w)
+            right = self._right_insert(w, socket_ready=left.step == "hold")
+        elif k == 1:
+            left = self._left_hold_socket(w)
+            right = self._right_seat(w, socket_ready=left.step == "hold")
+        else:
+            right = self._go_home(w, "right")
+            right_clear = np.linalg.norm(w.tcp_pos["right"] - (HOME_TCP + scene.ARM_BASES["right"])) < 0.08
+            left = self._left_place(w, right_clear)
+        return {"left": left, "right": right}
+
+    def _handle_yaw(self, w: WorldView, ref: float) -> float:
+        # Pads close across the handle, i.e. along the socket's x axis.
+        return _nearest_equiv(w.yaw("blue_socket") + np.pi / 2, ref, np.pi)
+
+    def _grasp_goals(self, w: WorldView, arm: str, point: np.ndarray, yaw: float, width: float,
+                     name: str) -> Goal | None:
+        """Approach, descend and close on ``point``; ``None`` once the part is held."""
+        here = w.tcp_pos[arm]
+        if w.in_gripper(arm, point, width):
+            return None
+        cmd = self.arms[arm]
+        above = point + np.array([0.0, 0.0, self.approach_dz])
+        xy_err = np.linalg.norm(here[:2] - point[:2])
+        yaw_err = abs(_wrap(w.tcp_yaw(arm) - yaw))
+        if cmd.step == f"close_{name}" and xy_err < 0.01 and abs(here[2] - point[2]) < 0.01:
+            return Goal(point, yaw, 1.0, 0.05, f"close_{name}")
+        if xy_err < 0.006 and yaw_err < 0.06 and here[2] < above[2] + 0.02:
+            if abs(here[2] - point[2]) < 0.004:
+                return Goal(point, yaw, 1.0, 0.05, f"close_{name}")
+            return Goal(point, yaw, 0.0, 0.12, f"descend_{name}")
+        if here[2] < point[2] + 0.03 and xy_err > 0.012:
+            # Low and off to the side: rise before moving across, so as not to push the part.
+            return Goal(np.array([here[0], here[1], above[2]]), yaw, 0.0, 0.2, f"rise_{name}")
+        return Goal(above, yaw, 0.0, 0.3, f"approach_{name}")
+
+    def _left_hold_socket(self, w: WorldView) -> Goal:
+        """Grasp the handle, bring the socket to the assembly point with yaw 0, and hold it on the table."""
+        handle = w.handle()
+        yaw = self._handle_yaw(w, w.tcp_yaw("left") if self.arms["left"].pos is not None else np.pi / 2)
+        grasp_pt = handle + np.array([0.0, 0.0, 0.006])
+        off = w.obj_rot["blue_socket"] @ np.array([self.grasp_offset["handle"][0], 0.0, 0.0])
+        g = self._grasp_goals(w, "left", grasp_pt + off, yaw, 2 * scene.HANDLE_HALF[0], "handle")
+        if g is not None:
+            return g
+        sp = w.obj_pos["blue_socket"]
+        s_yaw = w.yaw("blue_socket")
+        err_xy = np.linalg.norm(sp[:2] - ASSEMBLY_XY)
+        err_yaw = abs(_wrap(s_yaw))
+        tcp = w.tcp_pos["left"]
+        # Rigid transport: move the tool so that the socket lands at the assembly pose.
+        rel = tcp - sp
+        rot = pin.exp3(np.array([0.0, 0.0, -s_yaw]))
+        goal_xy = ASSEMBLY_XY + (rot @ rel)[:2]
+        goal_yaw = w.tcp_yaw("left") - s_yaw
+        rest_z = tcp[2] - sp[2]  # tool height when the socket stands on the table
+        if err_xy < 0.004 and err_yaw < 0.03:
+            return Goal(np.array([goal_xy[0], goal_xy[1], rest_z]), goal_yaw, 1.0, 0.05,
+                        "hold" if sp[2] < 0.004 else "lower_socket")
+        lift_z = rest_z + 0.015
+        if sp[2] < 0.008 and err_xy > 0.01:
+            return Goal(np.array([tcp[0], tcp[1], tcp[2] + 0.015]), w.tcp_yaw("left"), 1.0, 0.1, "lift_socket")
+        z = lift_z if err_xy > 0.01 else rest_z
+        return Goal(np.array([goal_xy[0], goal_xy[1], z]), goal_yaw, 1.0, 0.15, "bring_socket")
+
+    def _aligned_yaw(self, w: WorldView, arm: str, part: str, target_yaw: float) -> float:
+        """Tool yaw that turns ``part`` (held by ``arm``) square to ``target_yaw``, pads along the socket's x."""
+        tool = w.tcp_yaw(arm)
+        offset = tool - w.yaw(part)  # part's heading in the tool, fixed while held
+        best = None
+        for n in range(4):
+            cand = target_yaw + n * np.pi / 2 + offset
+            # Prefer the pads closing along the target's x axis (away from the left gripper).
+            score = abs(_wrap(2 * (cand - (w.yaw("blue_socket") + np.pi / 2)))) * 10 + abs(_wrap(cand - tool))
+            if best is None or score < best[0]:
+                best = (score, cand)
+        return _nearest_equiv(best[1], tool, 2 * np.pi)
+
+    def _part_grasp_yaw(self, w: WorldView, part: str) -> float:
+        # Any face-aligned yaw; take the one that needs least turning later.
+        cands = [w.yaw(part) + n * np.pi / 2 for n in range(4)]
+        want = w.yaw("blue_socket") + np.pi / 2
+        c = min(cands, key=lambda a: abs(_wrap(2 * (a - want))) * 10 + abs(_wrap(a - 0.0)))
+        return _nearest_equiv(c, 0.0, np.pi)
+
+    def _right_insert(self, w: WorldView, socket_ready: bool) -> Goal:
+        """Pick the white block and insert it into the socket held by the left arm."""
+        bp = w.obj_pos["white_block"]
+        sp = w.obj_pos["blue_socket"]
+        rs = w.obj_rot["blue_socket"]
+        rel = rs.T @ (bp - sp)
+        inserted = abs(rel[0]) < 0.006 and abs(rel[1]) < 0.006 and rel[2] < scene.SOCKET_FLOOR + scene.BLOCK_HALF[2] + 0.006
+        if inserted:
+            return self._release_and_retract(w, "right", "release_block")
+        top = bp + w.obj_rot["white_block"] @ np.array([0.0, 0.0, scene.BLOCK_HALF[2] - 0.014])
+        off = w.obj_rot["white_block"] @ np.array([self.grasp_offset["block"][0], 0.0, 0.0])
+        yaw = self._part_grasp_yaw(w, "white_block")
+        g = self._grasp_goals(w, "right", top + off, yaw, 2 * scene.BLOCK_HALF[0], "block")
+        if g is not None:
+            return g
+        return self._carry_and_lower(
+            w, "right", "white_block", target_xy=sp[:2], target_yaw=w.yaw("blue_socket"),
+            bottom_offset=-scene.BLOCK_HALF[2], ready=socket_ready,
+            final_bottom_z=sp[2] + scene.SOCKET_FLOOR, entry_z=sp[2] + scene.SOCKET_FLOOR + scene.SOCKET_DEPTH,
+            name="block",
+        )
+
+    def _right_seat(self, w: WorldView, socket_ready: bool) -> Goal:
+        """Pick the pink cap and seat it over the top of the inserted block."""
+        cp = w.obj_pos["pink_cap"]
+        bp = w.obj_pos["white_block"]
+        rb = w.obj_rot["white_block"]
+        rel = rb.T @ (cp - bp)
+        if abs(rel[0]) < 0.006 and abs(rel[1]) < 0.006 and rel[2] < scene.BLOCK_HALF[2] - scene.CAP_DEPTH + 0.005:
+            return self._release_and_retract(w, "right", "release_cap")
+        grip_pt = cp + w.obj_rot["pink_cap"] @ np.array([0.0, 0.0, 0.026])
+        off = w.obj_rot["pink_cap"] @ np.array([self.grasp_offset["cap"][0], 0.0, 0.0])
+        yaw = self._part_grasp_yaw(w, "pink_cap")
+        g = self._grasp_goals(w, "right", grip_pt + off, yaw, 2 * (scene.SOCKET_INNER + scene.WALL), "cap")
+        if g is not None:
+            return g
+        block_top = bp[2] + scene.BLOCK_HALF[2]
+        return self._carry_and_lower(
+            w, "right", "pink_cap", target_xy=bp[:2], target_yaw=w.yaw("white_block"),
+            bottom_offset=0.0, ready=socket_ready,
+            final_bottom_z=block_top - scene.CAP_DEPTH, entry_z=block_top, name="cap",
+        )
+
+    def _carry_and_lower(self, w: WorldView, arm: str, part: str, target_xy: np.ndarray, target_yaw: float,
+                         bottom_offset: float, ready: bool, final_bottom_z: float, entry_z: float,
+                         name: str) -> Goal:
+        """Carry a held part over ``target_xy``, square it to ``target_yaw`` and lower it until seated."""
+        tcp = w.tcp_pos[arm]
+        pp = w.obj_pos[part]
+        bottom = pp[2] + bottom_offset  # height of the part's lowest face
+        tool_minus_bottom = tcp[2] - bottom
+        yaw = self._aligned_yaw(w, arm, part, target_yaw)
+        goal_xy = tcp[:2] + (target_xy - pp[:2])
+        xy_err = float(np.linalg.norm(pp[:2] - target_xy))
+        yaw_err = abs(_wrap(w.tcp_yaw(arm) - yaw))
+        hover_z = entry_z + 0.02 + tool_minus_bottom
+        if not ready:
+            wait = np.array([tcp[0], tcp[1], CARRY_Z])
+            if tcp[2] > CARRY_Z - 0.02:
+                wait[:2] = ASSEMBLY_XY + np.array([-0.03, -0.13]) + self.hover
+            return Goal(wait, yaw, 1.0, 0.25, f"wait_{name}")
+        if bottom < entry_z + 0.004 and xy_err < 0.004:
+            # Inside the cavity: keep lowering, re-centring as it goes.
+            z = final_bottom_z + tool_minus_bottom - 0.004
+            return Goal(np.array([goal_xy[0], goal_xy[1], z]), yaw, 1.0, 0.04, f"lower_{name}")
+        if xy_err < 0.0015 and yaw_err < 0.02 and bottom < entry_z + 0.03:
+            z = final_bottom_z + tool_minus_bottom - 0.004
+            return Goal(np.array([goal_xy[0], goal_xy[1], z]), yaw, 1.0, 0.04, f"lower_{name}")
+        if bottom < entry_z + 0.01:
+            # Below the rim but not centred: back up.
+            return Goal(np.array([tcp[0], tcp[1], hover_z]), yaw, 1.0, 0.08, f"backup_{name}")
+        far = np.linalg.norm(tcp[:2] - goal_xy) > 0.03
+        z = max(CARRY_Z, hover_z) if far else hover_z
+        if far and tcp[2] < z - 0.03:
+            return Goal(np.array([tcp[0], tcp[1], z]), yaw, 1.0, 0.2, f"lift_{name}")
+        return Goal(np.array([goal_xy[0], goal_xy[1], z]), yaw, 1.0, 0.25 if far else 0.06, f"align_{name}")
+
+    def _release_and_retract(self, w: WorldView, arm: str, name: str) -> Goal:
+        """Open in place, then lift straight up to the carry height."""
+        tcp = w.tcp_pos[arm]
+        yaw = w.tcp_yaw(arm)
+        if w.opening[arm] < 0.075:
+            return Goal(tcp.copy(), yaw, 0.0, 0.02, name)
+        return Goal(np.array([tcp[0], tcp[1], CARRY_Z]), yaw, 0.0, 0.15, f"retract_{name}")
+
+    def _go_home(self, w: WorldView, arm: str) -> Goal:
+        tcp = w.tcp_pos[arm]
+        home = HOME_TCP + scene.ARM_BASES[arm]
+        if w.opening[arm] < 0.075:
+            return Goal(tcp.copy(), w.tcp_yaw(arm), 0.0, 0.02, "open")
+        if tcp[2] < SAFE_Z - 0.01 and np.linalg.norm(tcp[:2] - home[:2]) > 0.03:
+            return Goal(np.array([tcp[0], tcp[1], SAFE_Z + 0.02]), w.tcp_yaw(arm), 0.0, 0.15, "rise_home")
+        return Goal(home, 0.0, 0.0, 0.3, "home")
+
+    def _left_place(self, w: WorldView, right_clear: bool) -> Goal:
+        """Carry the workpiece by the handle onto the platform, release and retract."""
+        sp = w.obj_pos["blue_socket"]
+        tcp = w.tcp_pos["left"]
+        d = np.abs(sp[:2] - scene.PLATFORM_POS)
+        on_platform = d.max() < 0.02 and sp[2] < PLATFORM_TOP + 0.004 and sp[2] > PLATFORM_TOP - 0.01
+        handle = w.handle()
+        holding = w.in_gripper("left", handle + np.array([0, 0, 0.006]), 2 * scene.HANDLE_HALF[0])
+        if on_platform:
+            if holding or (self.arms["left"].step == "release_socket" and w.opening["left"] < 0.075):
+                return Goal(tcp.copy(), w.tcp_yaw("left"), 0.0, 0.02, "release_socket")
+            z = tcp[2] if tcp[2] >= CARRY_Z - 0.01 else CARRY_Z
+            return Goal(np.array([tcp[0], tcp[1], z]), w.tcp_yaw("left"), 0.0, 0.15, "retract_socket")
+        if not holding:
+            yaw = self._handle_yaw(w, w.tcp_yaw("left"))
+            g = self._grasp_goals(w, "left", handle + np.array([0, 0, 0.006]), yaw, 2 * scene.HANDLE_HALF[0], "handle")
+            return g if g is not None else Goal(tcp.copy(), yaw, 1.0, 0.05, "grasp_handle")
+        if not right_clear:
+            return Goal(tcp.copy(), w.tcp_yaw("left"), 1.0, 0.02, "hold")
+        rel = tcp - sp
+        s_yaw = w.yaw("blue_socket")
+        rot = pin.exp3(np.array([0.0, 0.0, -s_yaw]))
+        goal_xy = scene.PLATFORM_POS + (rot @ rel)[:2]
+        goal_yaw = w.tcp_yaw("left") - s_yaw
+        rel_z = tcp[2] - sp[2]
+        err_xy = float(np.linalg.norm(sp[:2] - scene.PLATFORM_POS))
+        carry_z = PLATFORM_TOP + 0.05 + rel_z
+        if err_xy < 0.004:
+            return Goal(np.array([goal_xy[0], goal_xy[1], PLATFORM_TOP + rel_z - 0.003]), goal_yaw, 1.0, 0.04,
+                        "lower_workpiece")
+        if tcp[2] < carry_z - 0.01 and err_xy > 0.01:
+            return Goal(np.array([tcp[0], tcp[1], carry_z]), w.tcp_yaw("left"), 1.0, 0.08, "lift_workpiece")
+        return Goal(np.array([goal_xy[0], goal_xy[1], carry_z]), goal_yaw, 1.0, 0.12 if err_xy > 0.03 else 0.05,
+                    "carry_workpiece")
+
+    # --- tracking --------------------------------------------------------------------------------
+    def _track(self, w: WorldView, goals: dict[str, Goal]) -> np.ndarray:
+        """Move each commanded target towards its goal (speed and acceleration limited) -> action."""
+        out = []
+        for arm in ARMS:
+            g = goals[arm]
+            c = self.arms[arm]
+            if c.pos is None or np.linalg.norm(c.pos - w.tcp_pos[arm]) > 0.05:
+                c.pos, c.rot, c.vel = w.tcp_pos[arm].copy(), w.tcp_rot[arm].copy(), np.zeros(3)
+            vmax = g.speed * self.speed_scale
+            err = g.pos - c.pos
+            v_des = err * 4.0
+            n = np.linalg.norm(v_des)
+            if n > vmax:
+                v_des *= vmax / n
+            dv = v_des - c.vel
+            dvn = np.linalg.norm(dv)
+            if dvn > self.max_accel * self.dt:
+                dv *= self.max_accel * self.dt / dvn
+            c.vel = c.vel + dv
+            step = c.vel * self.dt
+            if np.linalg.norm(step) > np.linalg.norm(err):
+                step = err
+            c.pos = c.pos + step
+            r_goal = rotvec_to_mat(np.array([0.0, 0.0, g.yaw]))
+            e = pin.log3(r_goal @ c.rot.T)
+            en = np.linalg.norm(e)
+            max_r = self.max_rot_speed * self.dt
+            if en > max_r:
+                e *= max_r / en
+            c.rot = pin.exp3(e) @ c.rot
+            c.grip = g.grip
+            c.step = g.step
+            pos = c.pos + (self.rng.normal(0.0, self.jitter, 3) if self.jitter > 0 else 0.0)
+            out += [pos - scene.ARM_BASES[arm], mat_to_rotvec(c.rot), [c.grip]]
+        return np.concatenate(out)
+
+    @property
+    def steps(self) -> dict[str, str]:
+        """Current step of each arm (for display and tests)."""
+        return {arm: self.arms[arm].step for arm in ARMS}
+
+
+def run_episode(backend: SimBackend, seed: int, noise: float = 0.0, max_seconds: float | None = None,
+                expert: ScriptedExpert | None = None, on_step=None) -> EpisodeResult:
+    """Run the expert headless from ``reset(seed)`` until success, failure or the time limit."""
+    obs = backend.reset(seed)
+    expert = expert or ScriptedExpert(backend, noise=noise, seed=seed + 1_000_003)
+    expert.reset(seed + 1_000_003)
+    limit = int(round((max_seconds or backend.config.episode_seconds) * backend.control_hz))
+    done_at: list[int] = []
+    ts = backend.task_state()
+    for t in range(limit):
+        action = expert.act(obs)
+        backend.act(action)
+        obs = backend.observe()
+        ts = backend.task_state()
+        while len(done_at) < ts.progress:
+            done_at.append(t + 1)
+        if on_step is not None:
+            on_step(t, obs, action, ts, expert)
+        if ts.done:
+            break
+    return EpisodeResult(
+        seed=seed,
+        success=ts.success,
+        progress=ts.progress,
+        ticks=backend.ticks,
+        seconds=backend.ticks / backend.control_hz,
+        failure_reason=ts.failure_reason,
+        subtask_ticks=tuple(done_at),
+    )

@@ -1,0 +1,277 @@
+"""Off-screen camera rendering in a separate process, exchanging snapshots and frames via shared memory.
+
+The control loop calls ``submit(qpos, t_sim)``, which copies the joint positions into a shared
+request buffer and returns at once; the render process always renders the newest request
+(older ones are skipped) and publishes the frames of every camera together with the sim time
+they show. ``latest()`` copies the newest published frames out. Both buffers are guarded by
+sequence locks (writer marks "in progress", reader retries a torn copy), so the control loop
+never waits on rendering: at most it repeats a memcpy.
+
+Rendering uses EGL (``MUJOCO_GL=egl``), with shadows, reflections and multisampling off.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from multiprocessing import shared_memory
+from pathlib import Path
+
+import numpy as np
+
+from rac_core.errors import RacError
+
+_HEADER = 2  # float64 slots before the payload: sequence number, sim time
+
+
+class RenderError(RacError):
+    """The render process failed to start or died."""
+
+
+def _configure_scene(renderer) -> None:
+    import mujoco
+
+    for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION, mujoco.mjtRndFlag.mjRND_SKYBOX):
+        renderer.scene.flags[flag] = False
+
+
+class InlineRenderer:
+    """Renders the given model's cameras in the calling process (the render process uses this too)."""
+
+    def __init__(self, xml: str, cameras: tuple[str, ...], height: int, width: int) -> None:
+        import mujoco
+
+        self._mujoco = mujoco
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self.cameras = cameras
+        self.renderer = mujoco.Renderer(self.model, height, width)
+        _configure_scene(self.renderer)
+
+    def render(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
+        """Images (uint8 HxWx3) of every camera for joint positions ``qpos``."""
+        mj = self._mujoco
+        self.data.qpos[:] = qpos
+        mj.mj_kinematics(self.model, self.data)
+        mj.mj_camlight(self.model, self.data)
+        out = {}
+        for cam in self.cameras:
+            self.renderer.update_scene(self.data, cam)
+            _configure_scene(self.renderer)
+            out[cam] = self.renderer.render().copy()
+        return out
+
+    def close(self) -> None:
+        """Free the GL context."""
+        self.renderer.close()
+
+
+_VERSION = 0  # output header slot: seqlock version (odd while the render process writes)
+_OUT_SEQ = 1  # output header slot: request number the frames show
+_OUT_T = 2  # output header slot: sim time the frames show
+_OUT_HEADER = 3
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """Attach to a segment the parent owns, without this process's resource tracker unlinking it at exit."""
+    from multiprocessing import resource_tracker
+
+    shm = shared_memory.SharedMemory(name=name)
+    try:
+        resource_tracker.unregister(shm._name, "shared_memory")  # Python < 3.13 has no track=False
+    except Exception:  # noqa: BLE001 - best effort, the parent unlinks anyway
+        pass
+    return shm
+
+
+def _child_main(argv: list[str]) -> int:
+    """Entry point of the render process: ``python -m rac_core.sim.renderer XML REQ OUT CAMS H W NQ``."""
+    import select
+
+    xml_path, req_name, out_name, cams, height, width, nq = argv
+    cameras = tuple(cams.split(","))
+    height, width, nq = int(height), int(width), int(nq)
+    with open(xml_path) as f:
+        xml = f.read()
+    req = _attach(req_name)
+    out = _attach(out_name)
+    req_arr = np.ndarray((_HEADER + nq,), dtype=np.float64, buffer=req.buf)
+    hdr = np.ndarray((_OUT_HEADER,), dtype=np.float64, buffer=out.buf)
+    frames = np.ndarray((len(cameras), height, width, 3), dtype=np.uint8, buffer=out.buf, offset=8 * _OUT_HEADER)
+    inline = InlineRenderer(xml, cameras, height, width)
+    print("ready", flush=True)
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # nobody reads stdout any more: never block on it
+    stdin = sys.stdin.fileno()
+    last = -1.0
+    try:
+        while True:
+            r, _, _ = select.select([stdin], [], [], 0.05)
+            if r:
+                chunk = os.read(stdin, 4096)
+                if not chunk:  # parent closed the pipe: shut down
+                    break
+            while True:  # seqlock read of the newest request
+                s1 = req_arr[0]
+                t_sim = float(req_arr[1])
+                qpos = req_arr[_HEADER:].copy()
+                if req_arr[0] == s1 and s1 >= 0:
+                    break
+                if s1 < 0:
+                    time.sleep(0.0002)
+            if s1 == last:
+                continue
+            images = inline.render(qpos)
+            hdr[_VERSION] += 1
+            for i, cam in enumerate(cameras):
+                frames[i] = images[cam]
+            hdr[_OUT_SEQ], hdr[_OUT_T] = s1, t_sim
+            hdr[_VERSION] += 1
+            last = s1
+    finally:
+        inline.close()
+        del req_arr, hdr, frames
+        req.close()
+        out.close()
+    return 0
+
+
+class RenderProcess:
+    """A child process rendering ``cameras`` of the scene ``xml`` at ``height`` x ``width``.
+
+    It is started as ``python -m rac_core.sim.renderer`` (so it never re-imports the caller's
+    script). Requests and frames live in two shared-memory segments guarded by sequence locks;
+    a pipe to the child's stdin only wakes it up.
+    """
+
+    def __init__(self, xml: str, cameras: tuple[str, ...], height: int, width: int, nq: int) -> None:
+        self.xml = xml
+        self.cameras = tuple(cameras)
+        self.height = height
+        self.width = width
+        self.nq = nq
+        self._proc: subprocess.Popen | None = None
+        self._seq = 0
+        self._req = self._out = None
+        self._last: tuple[dict[str, np.ndarray], float, int] = ({}, float("nan"), -1)
+
+    @property
+    def running(self) -> bool:
+        """True while the render process is alive."""
+        return self._proc is not None and self._proc.poll() is None
+
+    def start(self, timeout: float = 60.0) -> None:
+        """Start the process and wait until its GL context is ready."""
+        import select
+
+        n_img = len(self.cameras) * self.height * self.width * 3
+        self._req = shared_memory.SharedMemory(create=True, size=8 * (_HEADER + self.nq))
+        self._out = shared_memory.SharedMemory(create=True, size=8 * _OUT_HEADER + n_img)
+        self._req_arr = np.ndarray((_HEADER + self.nq,), dtype=np.float64, buffer=self._req.buf)
+        self._req_arr[:] = 0.0
+        self._req_arr[0] = -1.0
+        self._hdr = np.ndarray((_OUT_HEADER,), dtype=np.float64, buffer=self._out.buf)
+        self._hdr[:] = (0.0, -1.0, np.nan)
+        self._frames = np.ndarray(
+            (len(self.cameras), self.height, self.width, 3), dtype=np.uint8, buffer=self._out.buf,
+            offset=8 * _OUT_HEADER,
+        )
+        fd, self._xml_path = tempfile.mkstemp(suffix=".xml", prefix="rac_render_")
+        with os.fdopen(fd, "w") as f:
+            f.write(self.xml)
+        env = dict(os.environ)
+        env.setdefault("MUJOCO_GL", "egl")
+        env.setdefault("PYOPENGL_PLATFORM", env["MUJOCO_GL"])
+        root = str(Path(__file__).resolve().parents[2])
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        args = [self._xml_path, self._req.name, self._out.name, ",".join(self.cameras),
+                str(self.height), str(self.width), str(self.nq)]
+        self._stderr = tempfile.TemporaryFile()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", "rac_core.sim.renderer", *args],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, env=env,
+        )
+        os.set_blocking(self._proc.stdin.fileno(), False)
+        r, _, _ = select.select([self._proc.stdout], [], [], timeout)
+        line = self._proc.stdout.readline() if r else b""
+        if line.strip() != b"ready":
+            self._stderr.seek(0)
+            msg = self._stderr.read().decode(errors="replace").strip().splitlines()[-3:] or [f"not ready after {timeout} s"]
+            self.close()
+            raise RenderError(f"render process failed to start: {' | '.join(msg)}")
+
+    def submit(self, qpos: np.ndarray, t_sim: float) -> int:
+        """Ask for frames of joint positions ``qpos`` at sim time ``t_sim``; returns the request number."""
+        if not self.running:
+            raise RenderError("render process is not running")
+        self._seq += 1
+        self._req_arr[0] = -1.0  # writing
+        self._req_arr[_HEADER:] = qpos
+        self._req_arr[1] = t_sim
+        self._req_arr[0] = self._seq
+        try:
+            os.write(self._proc.stdin.fileno(), b"w")
+        except BlockingIOError:  # the child has unread wake-ups already
+            pass
+        return self._seq
+
+    def latest(self) -> tuple[dict[str, np.ndarray], float, int]:
+        """Copies of the newest frames, the sim time they show and their request number (-1: none yet)."""
+        for _ in range(50):
+            v1 = self._hdr[_VERSION]
+            if int(v1) % 2 == 0:
+                frames = self._frames.copy()
+                seq, t_sim = int(self._hdr[_OUT_SEQ]), float(self._hdr[_OUT_T])
+                if self._hdr[_VERSION] == v1:
+                    self._last = ({cam: frames[i] for i, cam in enumerate(self.cameras)}, t_sim, seq)
+                    break
+            time.sleep(0.0001)
+        # After 50 torn reads in a row, the previous consistent copy is returned.
+        return self._last
+
+    def wait_for(self, seq: int, timeout: float = 30.0) -> tuple[dict[str, np.ndarray], float, int]:
+        """Block until request ``seq`` (or a newer one) is rendered, then return ``latest()``."""
+        deadline = time.monotonic() + timeout
+        while True:
+            out = self.latest()
+            if out[2] >= seq:
+                return out
+            if not self.running:
+                raise RenderError("render process died")
+            if time.monotonic() > deadline:
+                raise RenderError(f"frame {seq} not rendered within {timeout} s")
+            time.sleep(0.0005)
+
+    def close(self) -> None:
+        """Stop the process and free the shared memory; safe to call twice."""
+        if self._proc is not None:
+            try:
+                self._proc.stdin.close()
+            except OSError:
+                pass
+            try:
+                self._proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                self._proc.terminate()
+                self._proc.wait(2.0)
+            self._proc.stdout.close()
+            self._stderr.close()
+            self._proc = None
+        path = getattr(self, "_xml_path", None)
+        if path and os.path.exists(path):
+            os.unlink(path)
+        for attr in ("_req_arr", "_hdr", "_frames"):
+            if hasattr(self, attr):
+                delattr(self, attr)
+        for attr in ("_req", "_out"):
+            shm = getattr(self, attr, None)
+            if shm is not None:
+                shm.close()
+                shm.unlink()
+                setattr(self, attr, None)
+
+
+if __name__ == "__main__":
+    sys.exit(_child_main(sys.argv[1:]))
