@@ -1,0 +1,221 @@
+"""Configuration of the flow-matching MM-DiT policy and its named presets.
+
+Three presets are named:
+
+- ``paper``: the paper's real-robot policy (Appendix A): hidden 768, depth 12, heads 12,
+  chunk H=60, three cameras with separate ResNet-50 encoders, state 40-D, action 14-D.
+- ``sim-small``: a low-dimensional policy for the simulator (proprio + privileged object
+  state, no cameras), small enough to train on a laptop CPU in minutes.
+- ``tiny``: about 0.25M parameters on low-dimensional input, for tests (add a camera with
+  ``named_config("tiny", cameras=("overhead",))``: a ResNet-18 on 32x32 images).
+
+``sim-small`` takes the simulator's observation sizes (39-D state, 33-D privileged state of
+``rac_core.sim``); another task overrides them (``named_config("sim-small", state_dim=...)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+from rac_core.errors import InvalidInput
+
+VISION_BACKBONES = ("resnet18", "resnet50")
+NORMALIZATIONS = ("mean_std", "min_max")
+MLP_KINDS = ("geglu", "gelu")
+
+
+class UnknownPolicyConfig(InvalidInput):
+    """A named policy configuration that does not exist."""
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Architecture and sampling settings of one flow-matching action-chunk policy.
+
+    Everything a checkpoint needs to rebuild the network lives here; the dataclass is
+    stored in every checkpoint as a plain dict (``to_dict`` / ``from_dict``).
+    """
+
+    name: str = "custom"  # preset this configuration came from (informational)
+    state_dim: int = 40  # proprioceptive state q_t, features per frame
+    privileged_dim: int = 0  # privileged object state (sim only), features per frame; 0 = no token
+    action_dim: int = 14  # action a_t, features per frame (per arm: target position 3, rotation vector 3, gripper 1)
+    chunk: int = 60  # H, action steps predicted per chunk (frames; 1 s at 60 Hz)
+    control_hz: float = 60.0  # rate of the frames the policy was trained on and its actions are for (Hz)
+    cameras: tuple[str, ...] = ()  # camera names, one observation token each, in this order
+    image_size: tuple[int, int] = (224, 224)  # (height, width) in pixels fed to the encoder; inputs are resized
+    vision_backbone: str = "resnet18"  # torchvision architecture of each camera's encoder
+    vision_weights: str | None = None  # local file with a torchvision ResNet state dict; None = random init
+    hidden: int = 768  # transformer width (features per token)
+    depth: int = 12  # number of joint MM-DiT blocks
+    heads: int = 12  # attention heads (hidden must be divisible by heads)
+    mlp_ratio: float = 4.0  # MLP inner width as a multiple of hidden
+    mlp: str = "geglu"  # MLP kind: gated GELU (as in pi0's action expert) or plain GELU
+    time_frequencies: int = 256  # sinusoidal features of the flow time tau before its MLP
+    flow_steps: int = 10  # Euler integration steps from noise (tau = 0) to actions (tau = 1)
+    normalization: str = "mean_std"  # per-feature normalisation of state, privileged and actions
+
+    def __post_init__(self) -> None:
+        if self.vision_backbone not in VISION_BACKBONES:
+            raise InvalidInput(
+                f"vision_backbone must be one of {VISION_BACKBONES}, got {self.vision_backbone!r}",
+                field="vision_backbone",
+            )
+        if self.normalization not in NORMALIZATIONS:
+            raise InvalidInput(
+                f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}",
+                field="normalization",
+            )
+        if self.mlp not in MLP_KINDS:
+            raise InvalidInput(f"mlp must be one of {MLP_KINDS}, got {self.mlp!r}", field="mlp")
+        if self.hidden % self.heads:
+            raise InvalidInput(
+                f"hidden ({self.hidden}) must be divisible by heads ({self.heads})", field="heads"
+            )
+        for name in ("state_dim", "action_dim", "chunk", "hidden", "depth", "heads", "flow_steps"):
+            if getattr(self, name) < 1:
+                raise InvalidInput(f"{name} must be at least 1, got {getattr(self, name)}", field=name)
+        if self.privileged_dim < 0:
+            raise InvalidInput("privileged_dim must be >= 0", field="privileged_dim")
+        if len(set(self.cameras)) != len(self.cameras):
+            raise InvalidInput(f"camera names must be unique, got {self.cameras}", field="cameras")
+        if self.state_dim == 0 and self.privileged_dim == 0 and not self.cameras:
+            raise InvalidInput("the policy needs at least one observation input", field="cameras")
+
+    @property
+    def observation_tokens(self) -> int:
+        """Tokens in the observation stream: one per camera, one proprio, one privileged if any."""
+        return len(self.cameras) + 1 + (1 if self.privileged_dim else 0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python form (lists instead of tuples) for checkpoints and JSON."""
+        out = dataclasses.asdict(self)
+        out["cameras"] = list(self.cameras)
+        out["image_size"] = list(self.image_size)
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
+        """Inverse of ``to_dict``; unknown keys are refused so a bad checkpoint fails loudly."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise InvalidInput(f"unknown policy config keys: {sorted(unknown)}", keys=sorted(unknown))
+        values = dict(data)
+        if "cameras" in values:
+            values["cameras"] = tuple(values["cameras"])
+        if "image_size" in values:
+            values["image_size"] = tuple(values["image_size"])
+        return cls(**values)
+
+    def replace(self, **changes: Any) -> PolicyConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+_PRESETS: dict[str, PolicyConfig] = {
+    "paper": PolicyConfig(
+        name="paper",
+        state_dim=40,
+        privileged_dim=0,
+        action_dim=14,
+        chunk=60,
+        cameras=("overhead", "left_wrist", "right_wrist"),
+        image_size=(224, 224),
+        vision_backbone="resnet50",
+        hidden=768,
+        depth=12,
+        heads=12,
+    ),
+    "sim-small": PolicyConfig(
+        name="sim-small",
+        state_dim=39,  # rac_core.sim STATE_NAMES
+        privileged_dim=33,  # rac_core.sim PRIVILEGED_NAMES
+        action_dim=14,
+        chunk=60,
+        cameras=(),
+        hidden=96,
+        depth=3,
+        heads=4,
+        mlp_ratio=2.0,
+        time_frequencies=64,
+    ),
+    "tiny": PolicyConfig(
+        name="tiny",
+        state_dim=6,
+        privileged_dim=4,
+        action_dim=14,
+        chunk=8,
+        cameras=(),
+        image_size=(32, 32),
+        vision_backbone="resnet18",
+        hidden=64,
+        depth=2,
+        heads=2,
+        mlp_ratio=2.0,
+        time_frequencies=32,
+    ),
+}
+
+PRESET_NAMES = tuple(_PRESETS)
+
+
+def named_config(name: str, **overrides: Any) -> PolicyConfig:
+    """The preset ``name`` (``paper``, ``sim-small``, ``tiny``) with optional field overrides."""
+    try:
+        base = _PRESETS[name]
+    except KeyError:
+        raise UnknownPolicyConfig(
+            f"unknown policy config {name!r}; expected one of {PRESET_NAMES}", name=name
+        ) from None
+    return base.replace(**overrides) if overrides else base
+
+
+# Parameter groups of ``FlowMMDiT``, by the leading part of the parameter name.
+_PARTS = (
+    ("encoders.", ".trunk.", "vision encoders (ResNet trunks)"),
+    ("encoders.", ".proj.", "camera token projections"),
+    ("proprio.", "", "proprio MLP"),
+    ("privileged.", "", "privileged-state MLP"),
+    ("time_embed.", "", "flow-time embedding MLP"),
+    ("action_in.", "", "action token embedding"),
+    ("obs_pos", "", "position embeddings"),
+    ("action_pos", "", "position embeddings"),
+    ("blocks.", ".obs.", "MM-DiT observation stream"),
+    ("blocks.", ".act.", "MM-DiT action stream"),
+    ("final.", "", "velocity head"),
+)
+
+
+def parameter_breakdown(model: Any, *, echo: bool = False) -> dict[str, int]:
+    """Parameter counts of a policy network per part, plus ``"total"``.
+
+    Works on a model built on the ``meta`` device (no memory is allocated for weights).
+    With ``echo=True`` the table is printed as well.
+    """
+    counts: dict[str, int] = {}
+    for name, param in model.named_parameters():
+        part = "other"
+        for prefix, infix, label in _PARTS:
+            if name.startswith(prefix) and (not infix or infix in name):
+                part = label
+                break
+        counts[part] = counts.get(part, 0) + param.numel()
+    order = [label for _, _, label in _PARTS] + ["other"]
+    counts = {label: counts[label] for label in dict.fromkeys(order) if label in counts}
+    counts["total"] = sum(counts.values())
+    if echo:
+        print(format_parameter_breakdown(counts))
+    return counts
+
+
+def format_parameter_breakdown(counts: dict[str, int]) -> str:
+    """The breakdown as an aligned text table, in millions."""
+    width = max(len(k) for k in counts)
+    total = counts.get("total", 0) or 1
+    lines = [
+        f"{part:<{width}}  {n / 1e6:10.3f}M  {100 * n / total:5.1f}%" for part, n in counts.items()
+    ]
+    return "\n".join(lines)

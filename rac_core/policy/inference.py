@@ -1,0 +1,165 @@
+"""``FlowPolicy``: a trained checkpoint behind the station's ``Policy`` interface.
+
+``infer(observation)`` normalises the observation with the checkpoint's statistics, samples
+one chunk with ``flow_steps`` Euler steps from seeded Gaussian noise, and returns it
+un-normalised as a float32 array ``(H, action_dim)``. The noise comes from the policy's own
+generator, so a policy created (or ``reset``) with the same seed returns the same sequence of
+chunks for the same observations, on any device.
+
+Observation keys: ``state`` ``(S,)``, ``privileged`` ``(P,)`` when the model uses it, and
+camera images ``uint8 (H, W, 3)`` under ``images`` (or ``cameras``, the frame record's name).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+from rac_core.policy.config import PolicyConfig
+from rac_core.policy.flow import sample_chunk
+from rac_core.policy.model import BadObservation, FlowMMDiT
+from rac_core.policy.normalize import Normalizer
+from rac_core.policy.trainer import load_checkpoint
+from rac_core.runtime import Policy, PolicyMetadata
+
+
+def _vector(observation: Mapping[str, Any], key: str, size: int) -> np.ndarray:
+    if key not in observation:
+        raise BadObservation(f"observation lacks {key!r}", key=key)
+    arr = np.asarray(observation[key], dtype=np.float32)
+    if arr.shape != (size,):
+        raise BadObservation(f"observation {key!r} must have shape ({size},), got {arr.shape}", key=key)
+    if not np.isfinite(arr).all():
+        raise BadObservation(f"observation {key!r} holds non-finite values", key=key)
+    return arr
+
+
+class FlowPolicy(Policy):
+    """A flow-matching MM-DiT checkpoint that returns one action chunk per observation."""
+
+    def __init__(
+        self,
+        checkpoint: str | os.PathLike[str],
+        *,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+        steps: int | None = None,
+    ):
+        payload = load_checkpoint(checkpoint, map_location="cpu")
+        # The encoder weights are in the checkpoint; the original weights file is not needed.
+        config = PolicyConfig.from_dict(payload["policy_config"]).replace(vision_weights=None)
+        model = FlowMMDiT(config)
+        model.load_state_dict(payload["model"])
+        self._setup(
+            model,
+            Normalizer.from_dict(payload["normalizer"]),
+            device=device,
+            seed=seed,
+            steps=steps,
+            provenance={"checkpoint": os.fspath(checkpoint), "train_step": int(payload["step"])},
+        )
+
+    @classmethod
+    def from_model(
+        cls,
+        model: FlowMMDiT,
+        normalizer: Normalizer,
+        *,
+        device: str | torch.device = "cpu",
+        seed: int = 0,
+        steps: int | None = None,
+    ) -> FlowPolicy:
+        """A policy around a network already in memory (e.g. straight after training)."""
+        policy = cls.__new__(cls)
+        policy._setup(model, normalizer, device=device, seed=seed, steps=steps, provenance={"checkpoint": None})
+        return policy
+
+    def _setup(
+        self,
+        model: FlowMMDiT,
+        normalizer: Normalizer,
+        *,
+        device: str | torch.device,
+        seed: int,
+        steps: int | None,
+        provenance: dict[str, Any],
+    ) -> None:
+        self.config = model.config
+        self.normalizer = normalizer
+        self.device = torch.device(device)
+        self.steps = self.config.flow_steps if steps is None else steps
+        self.model = model.to(self.device).eval()
+        self.seed = seed
+        self._generator = torch.Generator().manual_seed(seed)
+        self._provenance = provenance
+        self._extra = {
+            "policy": "flow-mmdit",
+            **provenance,
+            "config_name": self.config.name,
+            "state_dim": self.config.state_dim,
+            "privileged_dim": self.config.privileged_dim,
+            "cameras": list(self.config.cameras),
+            "image_size": list(self.config.image_size),
+            "flow_steps": self.steps,
+            "device": str(self.device),
+        }
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        """Chunk size, action size, control rate; checkpoint, inputs and sampler in ``extra``."""
+        checkpoint = self._provenance.get("checkpoint")
+        step = self._provenance.get("train_step")
+        name = f"flow-mmdit[{self.config.name}]"
+        if checkpoint is not None:
+            name += f" {os.path.basename(checkpoint)}@{step}"
+        return PolicyMetadata(
+            name=name,
+            chunk_size=self.config.chunk,
+            action_dim=self.config.action_dim,
+            control_hz=self.config.control_hz,
+            extra={**self._extra, "seed": self.seed},
+        )
+
+    def reset(self, seed: int | None = None) -> None:
+        """Restart the noise sequence (from ``seed``, or the seed given at creation).
+
+        The runner calls this between episodes, so every episode of a seeded policy draws the
+        same noise sequence and is reproducible on its own, whatever ran before it.
+        """
+        self.seed = self.seed if seed is None else seed
+        self._generator = torch.Generator().manual_seed(self.seed)
+
+    def _batch(self, observation: Mapping[str, Any]) -> dict[str, Any]:
+        cfg, norm = self.config, self.normalizer
+        state = torch.from_numpy(_vector(observation, "state", cfg.state_dim))[None]
+        batch: dict[str, Any] = {"state": norm.normalize("state", state).to(self.device)}
+        if cfg.privileged_dim:
+            priv = torch.from_numpy(_vector(observation, "privileged", cfg.privileged_dim))[None]
+            batch["privileged"] = norm.normalize("privileged", priv).to(self.device)
+        if cfg.cameras:
+            images = observation.get("images", observation.get("cameras"))
+            if not isinstance(images, Mapping):
+                raise BadObservation(f"observation lacks camera images for {list(cfg.cameras)}")
+            batch["images"] = {}
+            for cam in cfg.cameras:
+                if cam not in images:
+                    raise BadObservation(f"observation lacks camera {cam!r}", camera=cam)
+                img = np.asarray(images[cam])
+                if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+                    raise BadObservation(
+                        f"camera {cam!r} must be uint8 (H, W, 3), got {img.dtype} {img.shape}", camera=cam
+                    )
+                batch["images"][cam] = torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
+        return batch
+
+    @torch.inference_mode()
+    def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
+        """One action chunk ``(H, action_dim)`` float32 in the robot's action units."""
+        batch = self._batch(observation)
+        chunk = sample_chunk(self.model, batch, steps=self.steps, generator=self._generator)
+        actions = self.normalizer.unnormalize("actions", chunk.float().cpu())
+        return actions[0].numpy().astype(np.float32, copy=False)

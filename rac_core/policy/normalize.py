@@ -1,0 +1,207 @@
+"""Per-feature normalisation of state, privileged state and actions.
+
+Statistics are computed once from the training snapshot and stored in the checkpoint, so
+inference applies exactly the transform training used. Two modes:
+
+- ``mean_std``: ``(x - mean) / std``;
+- ``min_max``: maps [min, max] to [-1, 1].
+
+Both are ``(x - offset) / scale``. A feature that never varies in the data (a gripper that is
+never used, a rotation axis that stays fixed) gets scale 1, so it normalises to a constant
+(0 for ``mean_std`` and ``min_max`` alike) instead of dividing by zero, and un-normalises
+to exactly its constant value.
+
+Action statistics count only real chunk steps (``action_mask``); padded steps are ignored.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from rac_core.errors import InvalidInput
+from rac_core.policy.config import NORMALIZATIONS
+
+NORMALIZED_KEYS = ("state", "privileged", "actions")
+_ZERO_SCALE = 1e-6  # a spread below this (in the feature's unit) counts as constant
+
+
+@dataclass(frozen=True)
+class FeatureStats:
+    """Statistics of one feature vector over the training data (each field shape ``(D,)``)."""
+
+    mean: np.ndarray
+    std: np.ndarray
+    min: np.ndarray
+    max: np.ndarray
+    count: int  # frames (or real chunk steps for actions) the statistics were computed from
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "mean": self.mean.tolist(),
+            "std": self.std.tolist(),
+            "min": self.min.tolist(),
+            "max": self.max.tolist(),
+            "count": int(self.count),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> FeatureStats:
+        arrays = {k: np.asarray(data[k], dtype=np.float64) for k in ("mean", "std", "min", "max")}
+        return cls(count=int(data["count"]), **arrays)
+
+
+class _Accumulator:
+    """Streaming mean/variance (Chan et al. merge of per-batch moments), min and max."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self.mean: np.ndarray | None = None
+        self.m2: np.ndarray | None = None
+        self.min: np.ndarray | None = None
+        self.max: np.ndarray | None = None
+
+    def add(self, rows: np.ndarray, key: str) -> None:
+        rows = np.asarray(rows, dtype=np.float64)
+        if rows.ndim != 2:
+            raise InvalidInput(f"{key}: expected rows (N, D), got shape {rows.shape}", key=key)
+        if rows.shape[0] == 0:
+            return
+        if not np.isfinite(rows).all():
+            raise InvalidInput(f"{key}: non-finite values in the training data", key=key)
+        if self.mean is not None and rows.shape[1] != self.mean.shape[0]:
+            raise InvalidInput(
+                f"{key}: feature size changed from {self.mean.shape[0]} to {rows.shape[1]}", key=key
+            )
+        n = rows.shape[0]
+        mean = rows.mean(axis=0)
+        m2 = ((rows - mean) ** 2).sum(axis=0)
+        if self.mean is None:
+            self.count, self.mean, self.m2 = n, mean, m2
+            self.min, self.max = rows.min(axis=0), rows.max(axis=0)
+            return
+        total = self.count + n
+        delta = mean - self.mean
+        self.mean = self.mean + delta * (n / total)
+        self.m2 = self.m2 + m2 + delta**2 * (self.count * n / total)
+        self.count = total
+        self.min = np.minimum(self.min, rows.min(axis=0))
+        self.max = np.maximum(self.max, rows.max(axis=0))
+
+    def result(self, key: str) -> FeatureStats:
+        if self.mean is None:
+            raise InvalidInput(f"{key}: no data to compute normalisation statistics from", key=key)
+        return FeatureStats(
+            mean=self.mean,
+            std=np.sqrt(self.m2 / self.count),
+            min=self.min,
+            max=self.max,
+            count=self.count,
+        )
+
+
+class Normalizer:
+    """Applies and inverts the per-feature transform of each key (``state``, ``privileged``, ``actions``)."""
+
+    def __init__(self, stats: Mapping[str, FeatureStats], mode: str = "mean_std"):
+        if mode not in NORMALIZATIONS:
+            raise InvalidInput(f"normalisation mode must be one of {NORMALIZATIONS}, got {mode!r}")
+        self.mode = mode
+        self.stats = dict(stats)
+        self._offset: dict[str, np.ndarray] = {}
+        self._scale: dict[str, np.ndarray] = {}
+        self._constant: dict[str, np.ndarray] = {}  # features that never varied in the training data
+        for key, st in self.stats.items():
+            if mode == "mean_std":
+                offset, spread = st.mean, st.std
+            else:
+                offset, spread = (st.max + st.min) / 2.0, (st.max - st.min) / 2.0
+            self._offset[key] = offset.astype(np.float32)
+            self._scale[key] = np.where(spread < _ZERO_SCALE, 1.0, spread).astype(np.float32)
+            self._constant[key] = spread < _ZERO_SCALE
+
+    def keys(self) -> Sequence[str]:
+        return tuple(self.stats)
+
+    def _params(self, key: str, like: Any) -> tuple[Any, Any]:
+        if key not in self.stats:
+            raise InvalidInput(f"no normalisation statistics for {key!r}; have {sorted(self.stats)}", key=key)
+        offset, scale = self._offset[key], self._scale[key]
+        if isinstance(like, torch.Tensor):
+            return (
+                torch.as_tensor(offset, device=like.device, dtype=like.dtype),
+                torch.as_tensor(scale, device=like.device, dtype=like.dtype),
+            )
+        return offset, scale
+
+    def normalize(self, key: str, x: Any) -> Any:
+        """Normalised ``x`` (tensor or array, last axis = features)."""
+        offset, scale = self._params(key, x)
+        return (x - offset) / scale
+
+    def unnormalize(self, key: str, x: Any) -> Any:
+        """Inverse of ``normalize``, back in the feature's own unit.
+
+        A feature that was constant in the training data comes back as exactly that constant
+        (the network's output for it carries no information, only sampling noise).
+        """
+        offset, scale = self._params(key, x)
+        out = x * scale + offset
+        constant = self._constant[key]
+        if not constant.any():
+            return out
+        if isinstance(x, torch.Tensor):
+            return torch.where(torch.as_tensor(constant, device=x.device), offset, out)
+        return np.where(constant, offset, out).astype(out.dtype, copy=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python form stored in checkpoints."""
+        return {"mode": self.mode, "stats": {k: v.to_dict() for k, v in self.stats.items()}}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Normalizer:
+        return cls({k: FeatureStats.from_dict(v) for k, v in data["stats"].items()}, mode=data["mode"])
+
+
+def compute_stats(samples: Iterable[Mapping[str, Any]], mode: str = "mean_std") -> Normalizer:
+    """Statistics over training samples (``{"state": (S,), "privileged": (P,), "actions": (H, A),
+    "action_mask": (H,)}``; leading batch axes are allowed). Images are ignored."""
+    accs: dict[str, _Accumulator] = {}
+    for sample in samples:
+        for key in NORMALIZED_KEYS:
+            value = sample.get(key)
+            if value is None:
+                continue
+            arr = np.asarray(value.numpy() if isinstance(value, torch.Tensor) else value, dtype=np.float64)
+            if arr.size == 0:
+                continue
+            if key == "actions":
+                mask = sample.get("action_mask")
+                rows = arr.reshape(-1, arr.shape[-1])
+                if mask is not None:
+                    m = np.asarray(mask.numpy() if isinstance(mask, torch.Tensor) else mask, dtype=bool)
+                    rows = rows[m.reshape(-1)]
+            else:
+                rows = arr.reshape(-1, arr.shape[-1])
+            accs.setdefault(key, _Accumulator()).add(rows, key)
+    if "actions" not in accs or "state" not in accs:
+        raise InvalidInput("training samples must contain 'state' and 'actions'")
+    return Normalizer({k: acc.result(k) for k, acc in accs.items()}, mode=mode)
+
+
+def compute_stats_from_dataset(dataset: Any, mode: str = "mean_std", max_samples: int = 50_000) -> Normalizer:
+    """Statistics over a map-style dataset, reading at most ``max_samples`` evenly spaced samples.
+
+    A dataset may provide ``lowdim(index)`` returning the sample without images; it is used
+    when present so that no image is decoded for the statistics.
+    """
+    n = len(dataset)
+    if n == 0:
+        raise InvalidInput("cannot compute normalisation statistics of an empty dataset")
+    indices = np.unique(np.linspace(0, n - 1, num=min(n, max_samples)).round().astype(int))
+    getter = getattr(dataset, "lowdim", None) or dataset.__getitem__
+    return compute_stats((getter(int(i)) for i in indices), mode=mode)

@@ -1,0 +1,173 @@
+"""The training loop: checkpoints (atomic, complete), crash and resume, masking, progress figures."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+import torch
+from _policy_data import SyntheticChunks
+from torch.utils.data import DataLoader
+
+from rac_core.errors import Conflict, InvalidInput
+from rac_core.policy import trainer as trainer_module
+from rac_core.policy.config import named_config
+from rac_core.policy.trainer import (
+    CHECKPOINT_FORMAT,
+    BadCheckpoint,
+    StepBatchSampler,
+    TrainConfig,
+    Trainer,
+    load_checkpoint,
+    save_checkpoint,
+)
+
+
+@pytest.fixture(autouse=True)
+def _few_threads():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+CFG = named_config("tiny")
+
+
+def _train(tmp_path, name, steps, *, dataset=None, progress=None, policy_config=CFG, batch_size=4, log_every=1, **kw):
+    tc = TrainConfig(steps=steps, batch_size=batch_size, log_every=log_every, **kw)
+    data = dataset if dataset is not None else SyntheticChunks(policy_config, 10)
+    return Trainer(policy_config, tc, data, tmp_path / name, progress=progress).fit()
+
+
+def test_checkpoint_holds_config_statistics_optimizer_and_step(tmp_path):
+    result = _train(tmp_path, "run", 4, checkpoint_every=100)
+    assert result.step == 4 and result.resumed_from == 0 and result.loss is not None
+    payload = load_checkpoint(result.checkpoint)
+    assert payload["format"] == CHECKPOINT_FORMAT
+    assert payload["step"] == 4
+    assert payload["policy_config"] == CFG.to_dict()
+    assert payload["train_config"]["steps"] == 4
+    assert set(payload["normalizer"]["stats"]) == {"state", "privileged", "actions"}
+    assert len(payload["optimizer"]["state"]) == len(list(payload["model"]))  # AdamW moments per tensor
+    assert [p.name for p in (tmp_path / "run").iterdir()] == ["last.pt"]  # no temporary files left
+
+
+def test_checkpoint_replacement_is_atomic(tmp_path, monkeypatch):
+    path = tmp_path / "ckpt" / "last.pt"
+    save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "step": 1})
+
+    def torn_save(obj, f):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(trainer_module.torch, "save", torn_save)
+    with pytest.raises(OSError, match="disk full"):
+        save_checkpoint(path, {"format": CHECKPOINT_FORMAT, "step": 2})
+    monkeypatch.undo()
+    assert load_checkpoint(path)["step"] == 1  # the previous checkpoint is intact
+    assert [p.name for p in path.parent.iterdir()] == ["last.pt"]
+    (tmp_path / "foreign.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(BadCheckpoint):
+        load_checkpoint(tmp_path / "foreign.pt")
+
+
+def test_crash_then_resume_matches_uninterrupted_training(tmp_path):
+    whole = _train(tmp_path, "whole", 6, checkpoint_every=3)
+
+    class Crash(RuntimeError):
+        pass
+
+    def crash_at_step_5(p):
+        if p.step == 5:
+            raise Crash
+
+    with pytest.raises(Crash):
+        _train(tmp_path, "crashed", 6, checkpoint_every=3, progress=crash_at_step_5)
+    assert load_checkpoint(tmp_path / "crashed" / "last.pt")["step"] == 3
+
+    reported = []
+    resumed = _train(tmp_path, "crashed", 6, checkpoint_every=3, progress=lambda p: reported.append(p.step))
+    assert resumed.resumed_from == 3 and resumed.step == 6
+    assert reported == [4, 5, 6]  # the step count continues
+    a = load_checkpoint(whole.checkpoint)["model"]
+    b = load_checkpoint(resumed.checkpoint)["model"]
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+    assert resumed.loss == pytest.approx(whole.loss, rel=1e-6)
+    # Training a finished run again does nothing.
+    again = _train(tmp_path, "crashed", 6)
+    assert again.step == 6 and again.resumed_from == 6
+
+
+def test_stop_request_checkpoints_and_a_later_run_resumes(tmp_path):
+    tc = TrainConfig(steps=8, batch_size=4, log_every=100, checkpoint_every=100)
+    dataset = SyntheticChunks(CFG, 10)
+    done = []
+    stopper = Trainer(
+        CFG, tc, dataset, tmp_path / "r", progress=lambda p: done.append(p.step), should_stop=lambda: True
+    )
+    stopped = stopper.fit()
+    assert stopped.step == 1 and done == [1]
+    assert load_checkpoint(stopped.checkpoint)["step"] == 1
+    assert Trainer(CFG, tc, dataset, tmp_path / "r").fit().resumed_from == 1
+
+
+def test_a_data_loader_is_refused_with_the_reason(tmp_path):
+    with pytest.raises(InvalidInput, match="map-style Dataset"):
+        Trainer(CFG, TrainConfig(steps=1), DataLoader(SyntheticChunks(CFG, 4)), tmp_path)
+
+
+def test_resume_refuses_a_checkpoint_of_another_architecture(tmp_path):
+    _train(tmp_path, "run", 2)
+    other = CFG.replace(depth=3)
+    with pytest.raises(Conflict, match="different policy config"):
+        Trainer(other, TrainConfig(steps=4, batch_size=4), SyntheticChunks(other, 10), tmp_path / "run").fit()
+
+
+def test_padded_steps_stay_out_of_statistics_and_loss(tmp_path):
+    padded = SyntheticChunks(CFG, 12, pad=3, pad_value=1000.0)
+    result = _train(tmp_path, "pad", 3, dataset=padded)
+    stats = load_checkpoint(result.checkpoint)["normalizer"]["stats"]["actions"]
+    assert max(stats["max"]) < 100.0
+    assert stats["count"] == int(padded.mask.sum())
+    assert result.loss < 10.0  # normalised 1000s in the loss would give values around 1e5
+
+
+def test_progress_reports_throughput_and_time_waiting_on_data(tmp_path):
+    class Slow(SyntheticChunks):
+        def __getitem__(self, i):
+            time.sleep(0.01)
+            return super().__getitem__(i)
+
+    fast, slow = [], []
+    _train(tmp_path, "fast", 4, batch_size=8, progress=fast.append, dataset=SyntheticChunks(CFG, 16))
+    _train(tmp_path, "slow", 4, batch_size=8, progress=slow.append, dataset=Slow(CFG, 16))
+    for reports in (fast, slow):
+        assert [p.step for p in reports] == [1, 2, 3, 4]
+        assert all(p.samples_per_s > 0 and 0.0 <= p.data_wait_share <= 1.0 for p in reports)
+        assert all(p.loss == p.loss for p in reports)  # finite, not NaN
+    assert reports[-1].epoch == pytest.approx(4 * 8 / 16)
+    assert sum(p.data_wait_share for p in slow) / 4 > 0.5  # 80 ms of loading per ~10 ms step
+    assert sum(p.data_wait_share for p in fast) / 4 < sum(p.data_wait_share for p in slow) / 4
+    assert fast[-1].samples_per_s > slow[-1].samples_per_s
+
+
+def test_batches_cover_every_sample_once_per_epoch_and_split_across_ranks():
+    size, batch = 10, 4
+    single = list(StepBatchSampler(size, batch, world=1, rank=0, seed=3, start_step=0, steps=5))
+    flat = [i for b in single for i in b]
+    assert sorted(flat[:10]) == list(range(10)) and sorted(flat[10:20]) == list(range(10))
+    ranks = [list(StepBatchSampler(size, batch, world=2, rank=r, seed=3, start_step=0, steps=5)) for r in (0, 1)]
+    for step in range(5):
+        assert sorted(ranks[0][step] + ranks[1][step]) == sorted(single[step])
+    tail = list(StepBatchSampler(size, batch, world=1, rank=0, seed=3, start_step=2, steps=5))
+    assert tail == single[2:]
+
+
+def test_camera_policy_trains_with_loader_workers(tmp_path):
+    cfg = named_config("tiny", cameras=("overhead",))
+    result = _train(tmp_path, "cam", 2, policy_config=cfg, dataset=SyntheticChunks(cfg, 6), num_workers=2)
+    payload = load_checkpoint(result.checkpoint)
+    assert payload["policy_config"]["cameras"] == ["overhead"]
+    assert any(k.startswith("encoders.overhead.trunk.") for k in payload["model"])
