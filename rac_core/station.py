@@ -356,7 +356,11 @@ class StationLoop:
         self._thread: threading.Thread | None = None
         self._stop = False
         self.stats = LoopStats()
-        self._snapshot = self._idle_snapshot(None, None)
+        try:  # show the task's sub-tasks before the first episode
+            initial_task = backend.task_state()
+        except RacError:
+            initial_task = None
+        self._snapshot = self._idle_snapshot(None, initial_task)
         self.on_policy_swap: list[Callable[[str], None]] = []  # told the new policy's name at each swap
 
     # -- policy --------------------------------------------------------------------------------
