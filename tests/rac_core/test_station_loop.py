@@ -119,8 +119,10 @@ def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
             time.sleep(0.05)
         assert sub.summary is not None and sub.summary.length == 60
         times = np.array([r.t_wall for r in sub.records])
-        # real time: 60 ticks span about one second of wall time
-        assert 0.9 < times[-1] - times[0] < 1.5
+        # real time: the loop sleeps to nominal tick times, so 60 ticks never take less than a second
+        # (a loaded machine may take longer: late slots are dropped and counted, not burst)
+        assert times[-1] - times[0] >= 59 / 60 - 0.02
+        assert np.all(np.diff(times) > 0)
         snap = loop.snapshot()
         assert not snap.running and snap.frame == 60
     finally:
