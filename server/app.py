@@ -17,6 +17,7 @@ from server.routes import api_router, station_control
 from server.routes.health import VERSION
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
+from webui.vr import router as vr_router
 from storage.db import Database
 from storage.framestore import FrameStore
 
@@ -44,13 +45,21 @@ def create_app(settings: Settings | None = None, *, start_stations: bool = False
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        console = None
         if start_stations:
-            from server.station.bootstrap import start_sim_station
+            from server.station.bootstrap import start_console, start_sim_station
+            from webui.gizmo import GizmoTeleopDevice
+            from server.station.bootstrap import WEBXR_TO_BASE
+            from rac_core.se3 import SO3
 
-            start_sim_station(settings, db, app.state.frames, stations)
+            gizmo = GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
+            start_sim_station(settings, db, app.state.frames, stations, gizmo=gizmo)
+            console = start_console(settings, db, app.state.frames, stations, gizmo)
         try:
             yield
         finally:
+            if console is not None:
+                console.stop()
             stations.stop_all()
             db.dispose()
 
@@ -67,4 +76,5 @@ def create_app(settings: Settings | None = None, *, start_stations: bool = False
     install_error_handlers(app)
     app.include_router(api_router())
     app.include_router(station_control.ws_router)
+    app.include_router(vr_router)
     return app

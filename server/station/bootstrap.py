@@ -10,6 +10,9 @@ from __future__ import annotations
 import logging
 import threading
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from rac_core.runtime import Policy
 from server.settings import Settings
@@ -21,6 +24,8 @@ from storage.repositories import checkpoints, stations
 log = logging.getLogger(__name__)
 
 SIM_STATION_NAME = "sim-1"  # the station row ``rac serve`` drives with the simulator
+# WebXR ``local-floor`` axes (x right, y up, z back) in the robot base frame (x forward, y left, z up)
+WEBXR_TO_BASE = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
 class CheckpointPolicies:
@@ -58,9 +63,16 @@ class CheckpointPolicies:
             return self._cache[ckpt_id]
 
 
-def start_sim_station(settings: Settings, db: Database, store: FrameStore, manager: StationManager) -> StationService:
-    """Create (or reuse) the ``sim-1`` station row and start a live simulated station for it."""
+def start_sim_station(
+    settings: Settings, db: Database, store: FrameStore, manager: StationManager, *, gizmo: Any = None
+) -> StationService:
+    """Create (or reuse) the ``sim-1`` station row and start a live simulated station for it.
+
+    ``gizmo``: the console's desktop teleop device, added beside the WebXR device.
+    """
+    from rac_core.clutch import ClutchConfig
     from rac_core.policies import WeakExpertPolicy
+    from rac_core.se3 import SO3
     from rac_core.sim.env import SimBackend, SimConfig
 
     with db.session() as session:
@@ -75,7 +87,33 @@ def start_sim_station(settings: Settings, db: Database, store: FrameStore, manag
     ))
     policies = CheckpointPolicies(db, settings.artifacts_dir, fallback=lambda: WeakExpertPolicy(backend))
     service = StationService(station_id, db, store, backend, policy_for=policies,
-                             max_episode_s=settings.max_episode_s)
+                             max_episode_s=settings.max_episode_s,
+                             extra_devices={"gizmo": gizmo} if gizmo is not None else None,
+                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)))
     manager.add(service)
     log.info("simulated station %s (id %s) is live", SIM_STATION_NAME, station_id)
     return service
+
+
+def start_console(settings: Settings, db: Database, store: FrameStore, manager: StationManager, gizmo: Any):
+    """Start the viser operator console and dashboard on ``settings.viser_port``.
+
+    The overhead overlay shows the newest heatmap built for any experiment (``rac heatmap build``).
+    """
+    from rac_core.heatmap import Heatmap
+    from storage.repositories import heatmaps
+    from webui.console import OperatorConsole
+
+    heatmap = None
+    with db.session() as session:
+        row = heatmaps.newest_of_any_experiment(session)
+        path = settings.artifacts_dir / row.path if row is not None else None
+    if path is not None and path.is_file():
+        try:
+            heatmap = Heatmap.load(path)
+        except Exception:  # a broken artifact must not keep the console from starting
+            log.exception("could not load heatmap %s", path)
+    console = OperatorConsole(manager, db, store, settings, heatmap=heatmap)
+    console.start()
+    log.info("operator console on http://%s:%s", settings.host, settings.viser_port)
+    return console

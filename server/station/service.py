@@ -17,6 +17,7 @@ import numpy as np
 
 from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
 from rac_core.backend import Backend, Observation
+from rac_core.clutch import ClutchConfig
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.runtime import Policy
 from rac_core.station import (
@@ -91,6 +92,7 @@ class StationService:
         control_hz: float | None = None,
         max_episode_s: float = 120.0,
         extra_devices: dict[str, TeleopDevice] | None = None,
+        clutch: ClutchConfig | None = None,
     ) -> None:
         self.station_id = station_id
         self.db = db
@@ -100,7 +102,7 @@ class StationService:
         self.teleop = WebXRTeleopDevice()
         self.teleop.connect()
         self.devices: dict[str, TeleopDevice] = {"webxr": self.teleop, **(extra_devices or {})}
-        self.human = TeleopInput(_AnyDevice(self.devices))
+        self.human = TeleopInput(_AnyDevice(self.devices), clutch)
         self.recorder = EpisodeRecorder(db, store)
         self.latest = LatestFrame()
         hz = control_hz or backend.control_hz
@@ -130,6 +132,11 @@ class StationService:
         self.loop.stop()
         self.recorder.wait_idle(30)
         self.backend.close()
+
+    @property
+    def round_id(self) -> int | None:
+        """The round the station's current (or last) episode records into."""
+        return self._round_id
 
     def _on_finished(self, finished: FinishedEpisode) -> None:
         self.last_finished = finished

@@ -127,3 +127,8 @@ def heatmap_episode_ids(
         .order_by(Episode.id)
     )
     return list(session.scalars(stmt))
+
+
+def newest_of_any_experiment(session: Session) -> HeatmapArtifact | None:
+    """The most recently built heatmap of any experiment (what a fresh console shows), or None."""
+    return session.execute(select(HeatmapArtifact).order_by(HeatmapArtifact.id.desc()).limit(1)).scalar_one_or_none()

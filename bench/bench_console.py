@@ -1,0 +1,204 @@
+"""Console benchmark: camera-to-browser latency, delivered fps per camera, control-loop lateness.
+
+Runs the API, a sim station (three cameras) and the viser console in this process (the same
+``webui.live.LiveStack`` the browser tests use), and a headless Debian Chromium signed in to the
+console. Every published camera frame carries a 12-bit id painted into its top row; the page
+decodes the id of each image it displays and notes the time, so the latency is measured from the
+control tick that produced the frame (``TickRecord.t_wall``) to the image decoded in the browser,
+on one machine's clock (loopback).
+
+The control loop's lateness is measured over the same kind of episode three times: with no
+browser, with the browser connected and receiving, and after it disconnected.
+
+Usage: ``MUJOCO_GL=egl python bench/bench_console.py [--seconds 8]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rac_core.arbitration import Event  # noqa: E402
+from rac_core.vocabulary import EpisodeMode  # noqa: E402
+from webui.console import CAMERAS, ConsoleConfig  # noqa: E402
+from webui.live import LiveStack  # noqa: E402
+
+BITS = 12  # frame-id bits painted per image
+BLOCK = 8  # pixels per bit block
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+
+PAGE_PROBE = """() => {
+  window.__stamps = [];
+  const canvas = document.createElement("canvas");
+  const ctx = canvas.getContext("2d", {willReadFrequently: true});
+  const decode = (img) => {
+    canvas.width = img.naturalWidth; canvas.height = img.naturalHeight;
+    ctx.drawImage(img, 0, 0);
+    let id = 0;
+    for (let b = 0; b < %(bits)d; b++) {
+      const p = ctx.getImageData(b * %(block)d + %(half)d, %(half)d, 1, 1).data;
+      if (p[0] > 128) id |= (1 << b);
+    }
+    return id;
+  };
+  // poll: whichever element shows a camera now, note each new image once it has decoded
+  const last = ["", "", ""];
+  setInterval(() => {
+    const imgs = Array.from(document.querySelectorAll("img[src^='blob:']")).slice(0, 3);
+    imgs.forEach((img, cam) => {
+      if (img.src === last[cam] || !img.complete || img.naturalWidth === 0) return;
+      last[cam] = img.src;
+      try { window.__stamps.push([cam, decode(img), Date.now()]); } catch (e) { window.__stamps.push([cam, -1, Date.now()]); }
+    });
+  }, 4);
+}""" % {"bits": BITS, "block": BLOCK, "half": BLOCK // 2}
+
+
+class Stamper:
+    """Paints the frame id into each published image and remembers when its tick ran."""
+
+    def __init__(self) -> None:
+        self.tick_time: dict[int, float] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, camera: str, image: np.ndarray, record) -> np.ndarray:
+        if record is None:
+            return image
+        fid = record.frame_index % (1 << BITS)
+        with self._lock:
+            self.tick_time[fid] = record.t_wall
+        out = np.array(image, copy=True)
+        for b in range(BITS):
+            out[0:BLOCK, b * BLOCK:(b + 1) * BLOCK] = 255 if (fid >> b) & 1 else 0
+        return out
+
+
+def percentile(values, q):
+    return float(np.percentile(np.asarray(values), q)) if len(values) else float("nan")
+
+
+def run_episode_window(stack: LiveStack, seconds: float) -> list[float]:
+    """Start an episode, return the lateness (ms) of its ticks during ``seconds``, then abort it."""
+    service = stack.service
+    while service.loop.snapshot().running:
+        time.sleep(0.05)
+    service.start_episode(stack.world.round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
+    while service.loop.snapshot().phase != "policy":
+        time.sleep(0.02)
+    time.sleep(0.5)  # skip the episode's start (reset, first chunk)
+    start = len(service.loop.stats.late_ms)
+    time.sleep(seconds)
+    late = list(service.loop.stats.late_ms[start:])
+    try:
+        service.request(Event.OPERATOR_ABORT)
+    except Exception:  # it may have ended on its own
+        pass
+    return late
+
+
+def describe(name: str, late: list[float], base_p99: float | None = None) -> str:
+    p50, p99 = percentile(late, 50), percentile(late, 99)
+    over = sum(x > 2.0 for x in late)
+    ratio = f"  ({p99 / base_p99:.2f}x the no-browser p99)" if base_p99 else ""
+    return (f"{name:<28} ticks {len(late):5d}  late>2ms {over:5d}  p50 {p50:6.2f} ms  p99 {p99:7.2f} ms"
+            f"  max {max(late) if late else float('nan'):7.2f} ms{ratio}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=8.0, help="length of each measurement window (s)")
+    parser.add_argument("--camera-size", type=int, default=224, help="camera image side (pixels)")
+    parser.add_argument("--camera-hz", type=float, default=ConsoleConfig.camera_hz, help="console camera rate (Hz)")
+    parser.add_argument("--status-hz", type=float, default=ConsoleConfig.status_hz, help="console status/3D rate (Hz)")
+    parser.add_argument("--no-sign-in", action="store_true",
+                        help="leave the browser on the sign-in form (isolates the browser's own CPU use)")
+    parser.add_argument("--width", type=int, default=1200, help="browser viewport width (pixels)")
+    parser.add_argument("--height", type=int, default=800, help="browser viewport height (pixels)")
+    parser.add_argument("--browser-nice", type=int, default=19,
+                        help="nice level of Chromium: on loopback the browser stands in for the operator's own "
+                             "machine, so by default it only gets CPU the station does not need (0: compete)")
+    parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
+    args = parser.parse_args()
+
+    from playwright.sync_api import sync_playwright
+
+    stamper = Stamper()
+    tmp = Path(tempfile.mkdtemp(prefix="bench-console-"))
+    chromium = args.chromium
+    if args.browser_nice:
+        chromium = str(tmp / "chromium-niced")
+        Path(chromium).write_text(f'#!/bin/sh\nexec nice -n {args.browser_nice} {args.chromium} "$@"\n')
+        os.chmod(chromium, 0o755)
+    stack = LiveStack(tmp / "data", camera_size=args.camera_size, console_kwargs={"frame_hook": stamper, "config": ConsoleConfig(camera_hz=args.camera_hz, status_hz=args.status_hz)})
+    stack.start()
+    try:
+        print(f"browser nice {args.browser_nice}, viewport {args.width}x{args.height}; "
+              f"cameras {len(CAMERAS)} x {args.camera_size}x{args.camera_size}, control {stack.service.loop.config.control_hz:g} Hz, "
+              f"console camera rate {stack.console.config.camera_hz:g} Hz, CPUs {os.cpu_count()}")
+        no_browser = run_episode_window(stack, args.seconds)
+
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
+            page = browser.new_page(viewport={"width": args.width, "height": args.height})
+            page.goto(stack.console_url)
+            field = page.locator("xpath=//label[normalize-space()='Token']/ancestor::*[.//input][1]//input").first
+            field.wait_for(timeout=60_000)
+            if not args.no_sign_in:
+                field.fill(stack.world.operator_token)
+                field.press("Enter")
+                page.wait_for_timeout(300)
+                page.get_by_role("button", name="Sign in").click(force=True)
+                page.get_by_text("CLUTCH RELEASED").wait_for(timeout=60_000)
+                page.wait_for_selector("img[src^='blob:']", timeout=60_000)
+            page.evaluate(PAGE_PROBE)
+            busy0 = dict(stack.console.busy_s)
+            t0 = time.time()
+            with_browser = run_episode_window(stack, args.seconds)
+            t1 = time.time()
+            busy = {k: stack.console.busy_s[k] - busy0[k] for k in busy0}
+            stamps = page.evaluate("window.__stamps")
+            browser.close()
+        after = run_episode_window(stack, args.seconds)
+    finally:
+        stack.stop()
+        shutil.rmtree(tmp, ignore_errors=True)
+
+    base = percentile(no_browser, 99)
+    print()
+    print("control loop lateness")
+    print(describe("no browser", no_browser))
+    print(describe("browser connected", with_browser, base))
+    print(describe("after the browser left", after, base))
+
+    print("console threads busy while the browser was connected: " + ", ".join(
+        f"{k} {1000 * v / (t1 - t0):.0f} ms/s" for k, v in busy.items()))
+    print()
+    print("camera -> browser (tick that produced the frame -> image decoded in the page)")
+    window = [s for s in stamps if t0 * 1000 <= s[2] <= t1 * 1000]
+    duration = t1 - t0
+    for cam_index, cam in enumerate(CAMERAS):
+        mine = [s for s in window if s[0] == cam_index]
+        latencies = []
+        for _, fid, t_ms in mine:
+            t_tick = stamper.tick_time.get(fid)
+            if t_tick is not None and 0 <= t_ms / 1000 - t_tick < 5:
+                latencies.append(t_ms - t_tick * 1000)
+        fps = len({fid for _, fid, _ in mine}) / duration
+        print(f"{cam:<12} delivered {fps:5.1f} fps  latency p50 {percentile(latencies, 50):6.1f} ms  "
+              f"p95 {percentile(latencies, 95):6.1f} ms  max {max(latencies) if latencies else float('nan'):6.1f} ms  "
+              f"(target < 100 ms, >= 15 fps)")
+
+
+if __name__ == "__main__":
+    main()

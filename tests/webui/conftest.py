@@ -1,0 +1,119 @@
+"""Fixtures of the browser tests: Debian Chromium through Playwright, and a live stack to drive.
+
+Chromium comes from the system package (``apt-get install chromium``); Playwright's own browser
+download is never used. Without it the browser tests skip, saying so.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rac_core.runtime import Policy, PolicyMetadata
+
+CHROMIUM = os.environ.get("RAC_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
+ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"  # screenshots (gitignored)
+
+
+def chromium_available() -> bool:
+    return Path(CHROMIUM).exists() or shutil.which("chromium") is not None
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[object]:
+    """A headless Debian Chromium (skips when it is not installed)."""
+    if not chromium_available():
+        pytest.skip(f"Chromium is not installed at {CHROMIUM} (apt-get install chromium)")
+    from playwright.sync_api import sync_playwright
+
+    path = CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=path, args=CHROMIUM_ARGS)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@pytest.fixture(scope="module")
+def stack_policy():
+    """backend -> the policy of the live station (None: the stack's scripted weak expert)."""
+    return None
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory, stack_policy) -> Iterator[object]:
+    """API + sim station (three cameras) + console on free loopback ports, data in a tmp dir."""
+    from webui.live import LiveStack
+
+    data = tmp_path_factory.mktemp("live") / "data"
+    live = LiveStack(data, policy_factory=stack_policy)
+    live.start()
+    try:
+        yield live
+    finally:
+        live.stop()
+
+
+class SwayPolicy(Policy):
+    """A policy that sways both tools sideways around where they started, forever.
+
+    It keeps the cameras' view changing and never finishes (or fails) the task, so a test can take
+    its time before the operator takes over.
+    """
+
+    def __init__(self, amplitude: float = 0.04, period_s: float = 3.0, chunk: int = 8) -> None:
+        self.amplitude = amplitude  # sideways sway (m)
+        self.period_s = period_s  # one sway (s)
+        self.chunk = chunk
+        self._meta = PolicyMetadata(name="sway", chunk_size=chunk)
+        self._origin = None
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return self._meta
+
+    def reset(self) -> None:
+        self._origin = None
+
+    def infer(self, observation) -> np.ndarray:
+        state = np.asarray(observation["state"], dtype=float)
+        if self._origin is None:
+            # per arm 16 state entries: ee_pos 3, ee_rotvec 3, velocities 6, gripper 4 (command last)
+            self._origin = np.concatenate([np.r_[state[16 * a: 16 * a + 6], state[16 * a + 15]] for a in (0, 1)])
+        t = time.monotonic() + np.arange(self.chunk) / 60.0  # the live station runs in real time
+        out = np.tile(self._origin, (self.chunk, 1))
+        sway = self.amplitude * np.sin(2 * np.pi * t / self.period_s)
+        out[:, 1] += sway
+        out[:, 8] += sway
+        return out
+
+
+@pytest.fixture
+def artifacts() -> Path:
+    ARTIFACTS.mkdir(exist_ok=True)
+    return ARTIFACTS
+
+
+def gui_input(page, label: str):
+    """The input of the viser GUI control labelled ``label``."""
+    return page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::*[.//input][1]//input").first
+
+
+def sign_in(page, url: str, token: str) -> None:
+    """Open the console and sign in with ``token``."""
+    page.goto(url)
+    field = gui_input(page, "Token")
+    field.wait_for(timeout=30_000)
+    field.fill(token)
+    field.press("Enter")
+    field.blur()
+    page.wait_for_timeout(300)  # the value reaches the server on change; then click
+    page.get_by_role("button", name="Sign in").click(force=True)

@@ -1,0 +1,240 @@
+"""The operator console in headless Chromium against a live API + sim station + console.
+
+Screenshots land in ``test-artifacts/`` (gitignored).
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from tests.webui.conftest import SwayPolicy, sign_in
+
+pytestmark = [pytest.mark.slow, pytest.mark.browser]
+
+
+@pytest.fixture(autouse=True)
+def no_episode_left(stack):
+    """Each test starts and leaves the station idle (the swaying policy never ends an episode)."""
+    _abort(stack)
+    yield
+    _abort(stack)
+
+
+def _abort(stack) -> None:
+    from rac_core.arbitration import Event
+
+    service = stack.service
+    if service.loop.snapshot().running:
+        try:
+            service.request(Event.OPERATOR_ABORT)
+        except Exception:  # it ended meanwhile
+            pass
+    deadline = time.monotonic() + 20
+    while service.loop.snapshot().running and time.monotonic() < deadline:
+        time.sleep(0.1)
+    stack.gizmo.set_clutch(False)
+
+
+@pytest.fixture(scope="module")
+def stack_policy():
+    # a policy that keeps the arms moving and never ends the episode: the browser may be slow here
+    return lambda backend: SwayPolicy()
+
+
+def press(page, name: str) -> None:
+    """Click a console button; force: the panel re-renders at 10 Hz, so it is never "stable"."""
+    button = page.get_by_role("button", name=name)
+    button.wait_for(timeout=30_000)
+    button.click(force=True)
+
+
+def station_state(stack, token: str) -> dict:
+    """The station's state through the REST API (``GET /api/v1/stations/{id}/state``)."""
+    import httpx
+
+    response = httpx.get(f"{stack.api_url}/api/v1/stations/{stack.world.station_id}/state",
+                         headers={"Authorization": f"Bearer {token}"}, timeout=30)
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def wait_for_phase(stack, token: str, phase: str, timeout: float = 20.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        state = station_state(stack, token)
+        if state["snapshot"]["phase"] == phase:
+            return state
+        assert time.monotonic() < deadline, f"phase stayed {state['snapshot']['phase']!r}, wanted {phase!r}: {state}"
+        time.sleep(0.2)
+
+
+OVERHEAD_DIGEST = """async () => {
+  // the overhead view is the first camera image of the Cameras panel; digest the JPEG it shows
+  const img = document.querySelector("img[src^='blob:']");
+  if (!img) return null;
+  const bytes = new Uint8Array(await (await fetch(img.src)).arrayBuffer());
+  let h = 0;
+  for (const x of bytes) h = (h * 31 + x) >>> 0;
+  return [bytes.length, h];
+}"""
+
+
+def overhead_digest(page, timeout: float = 20.0):
+    deadline = time.monotonic() + timeout
+    while True:
+        try:
+            digest = page.evaluate(OVERHEAD_DIGEST)
+        except Exception:  # the blob was replaced while being read: read the new one
+            digest = None
+        if digest is not None:
+            return digest
+        assert time.monotonic() < deadline, "no camera image arrived"
+        time.sleep(0.1)
+
+
+def test_operator_drives_the_station_from_the_console(stack, browser, artifacts):
+    token = stack.world.operator_token
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        page.goto(stack.console_url)
+        page.get_by_role("button", name="Sign in").wait_for(timeout=30_000)
+        page.screenshot(path=str(artifacts / "console_login.png"))
+        assert page.get_by_text("CLUTCH RELEASED").count() == 0  # nothing shown before sign-in
+
+        sign_in(page, stack.console_url, token)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        assert page.get_by_text("Signed in as op (operator)").count() == 1
+        assert page.get_by_role("tab", name="Dashboard").count() == 0  # operators see no dashboard
+
+        press(page, "Start episode")
+        state = wait_for_phase(stack, token, "policy")
+        assert state["snapshot"]["running"] and state["snapshot"]["mode"] == "rac"
+        page.get_by_text("PHASE: POLICY").wait_for(timeout=10_000)
+
+        first = overhead_digest(page)
+        page.wait_for_timeout(1500)
+        second = overhead_digest(page)
+        assert first != second, "the overhead view did not change while the policy ran"
+        press(page, "Abort")
+        state = wait_for_phase(stack, token, "ended")
+        assert state["snapshot"]["last_outcome"] == "aborted"
+
+        # a second episode: the operator takes over at once with the desktop gizmo
+        press(page, "Start episode")
+        wait_for_phase(stack, token, "policy")
+        page.screenshot(path=str(artifacts / "console_policy.png"))
+        press(page, "Engage gizmo clutch")
+        state = wait_for_phase(stack, token, "recovery")
+        assert state["snapshot"]["clutch"] is True
+        page.get_by_text("CLUTCH ENGAGED: HUMAN DRIVES").wait_for(timeout=10_000)
+        page.get_by_text("PHASE: RECOVERY").wait_for(timeout=10_000)
+        page.screenshot(path=str(artifacts / "console_recovery.png"))
+
+        press(page, "Recovered, now correcting")
+        wait_for_phase(stack, token, "correction")
+        page.get_by_text("PHASE: CORRECTION").wait_for(timeout=10_000)
+        page.screenshot(path=str(artifacts / "console_correction.png"))
+
+        press(page, "End intervention")
+        state = wait_for_phase(stack, token, "ended")
+        assert not state["snapshot"]["running"]
+        page.get_by_text("PHASE: ENDED").first.wait_for(timeout=10_000)
+        # the episode ended while the gizmo clutch was held: the console lets go of it by itself
+        page.get_by_role("button", name="Engage gizmo clutch").wait_for(timeout=20_000)
+        assert not stack.gizmo.engaged
+        page.screenshot(path=str(artifacts / "console_ended.png"))
+        assert errors == []
+    finally:
+        page.close()
+
+
+def test_a_wrong_token_is_refused_and_shows_nothing(stack, browser):
+    page = browser.new_page()
+    try:
+        sign_in(page, stack.console_url, "rac_not-a-token")
+        page.get_by_text("Unknown or revoked token.").wait_for(timeout=15_000)
+        assert page.get_by_text("CLUTCH RELEASED").count() == 0
+        assert page.locator("img[src^='blob:']").count() == 0
+    finally:
+        page.close()
+
+
+def test_an_operator_without_a_station_cannot_drive(stack, browser, artifacts):
+    page = browser.new_page()
+    try:
+        sign_in(page, stack.console_url, stack.world.other_operator_token)
+        page.get_by_text("No live station is assigned to you").wait_for(timeout=30_000)
+        assert page.get_by_role("button", name="Start episode").count() == 0
+        assert page.get_by_role("button", name="Engage gizmo clutch").count() == 0
+        page.screenshot(path=str(artifacts / "console_unassigned_operator.png"))
+    finally:
+        page.close()
+
+
+OVERHEAD_JPEG = """async () => {
+  const img = document.querySelector("img[src^='blob:']");
+  const bytes = new Uint8Array(await (await fetch(img.src)).arrayBuffer());
+  let s = "";
+  for (const b of bytes) s += String.fromCharCode(b);
+  return btoa(s);
+}"""
+
+
+def overhead_image(page):
+    import base64
+
+    import cv2
+    import numpy as np
+
+    for _ in range(50):
+        try:
+            data = base64.b64decode(page.evaluate(OVERHEAD_JPEG))
+            return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        except Exception:  # the blob was replaced while being read
+            time.sleep(0.1)
+    raise AssertionError("could not read the overhead image")
+
+
+def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifacts):
+    import numpy as np
+
+    from rac_core.heatmap import Heatmap
+    from rac_core.vocabulary import EpisodeMode
+
+    size = stack.camera_size
+    counts = np.zeros((3, 2, size, size), np.float32)
+    counts[:, :, size // 4: 3 * size // 4, size // 4: 3 * size // 4] = 50.0  # demos went to the centre
+    stack.console.heatmap = Heatmap(grippers=("left", "right"), subtasks=(0, 1, 2), counts=counts,
+                                    start_boxes=-np.ones((3, 2, 4), np.int32))
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    try:
+        sign_in(page, stack.console_url, stack.world.supervisor_token)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        stack.service.start_episode(stack.world.round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
+        press(page, "Engage gizmo clutch")  # the arms hold: frames with and without the overlay compare
+        wait_for_phase(stack, stack.world.supervisor_token, "recovery")
+        page.wait_for_timeout(1000)
+        plain = overhead_image(page).astype(int)
+        checkbox = page.locator(
+            "xpath=//label[normalize-space()='Heatmap overlay']/ancestor::*[.//input][1]//input").first
+        checkbox.click(force=True)
+        deadline = time.monotonic() + 20
+        c = slice(size // 3, 2 * size // 3)
+        while True:
+            shown = overhead_image(page).astype(int)
+            centre = np.abs(shown[c, c] - plain[c, c]).mean()
+            if centre > 25:
+                break
+            assert time.monotonic() < deadline, f"the overlay did not show (centre changed by {centre:.1f})"
+            time.sleep(0.3)
+        corner = np.abs(shown[:size // 8, :size // 8] - plain[:size // 8, :size // 8]).mean()
+        assert corner < 10, "the overlay coloured places the demos never went"
+        page.screenshot(path=str(artifacts / "console_heatmap_overlay.png"))
+        press(page, "Abort")
+    finally:
+        stack.console.heatmap = None
+        page.close()

@@ -1,0 +1,106 @@
+"""Console pieces without a browser: sign-in, who drives what, the banners, the 3D model view."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rac_core.vocabulary import EpisodeMode, Protocol, Role
+from server.auth import hash_token, new_token
+from storage.repositories import stations, users
+from webui.console import authenticate, clutch_html, drivable_stations, episode_mode_for, phase_html
+from webui.live import free_port
+from webui.scene3d import RobotScene, capsule_mesh, cylinder_mesh
+
+ADMIN = "console-test-admin-token"
+
+
+def make_user(db, name: str, role: Role) -> tuple[int, str]:
+    token = new_token()
+    with db.session() as s:
+        user = users.create_user(s, name=name, role=role)
+        users.create_token(s, user.id, token_hash=hash_token(token), name="t")
+        return user.id, token
+
+
+def test_sign_in_uses_the_api_tokens(sqlite_db):
+    uid, token = make_user(sqlite_db, "alice", Role.OPERATOR)
+    principal = authenticate(sqlite_db, ADMIN, token)
+    assert principal is not None and principal.user_id == uid and principal.role == Role.OPERATOR
+    assert authenticate(sqlite_db, ADMIN, ADMIN).role == Role.ADMIN  # the bootstrap token
+    assert authenticate(sqlite_db, ADMIN, "rac_unknown") is None
+    assert authenticate(sqlite_db, ADMIN, "   ") is None
+    with sqlite_db.session() as s:
+        users.update_user(s, uid, is_active=False)
+    assert authenticate(sqlite_db, ADMIN, token) is None  # a deactivated user cannot sign in
+
+
+def test_operators_drive_only_their_station(sqlite_db):
+    op, _ = make_user(sqlite_db, "op", Role.OPERATOR)
+    sup, _ = make_user(sqlite_db, "sup", Role.SUPERVISOR)
+    with sqlite_db.session() as s:
+        mine = stations.create_station(s, name="a").id
+        other = stations.create_station(s, name="b").id
+        stations.assign_operator(s, mine, op)
+    op_p = authenticate(sqlite_db, ADMIN, make_user(sqlite_db, "op-token-holder", Role.OPERATOR)[1])
+    assert drivable_stations(sqlite_db, op_p, [mine, other]) == []
+    from server.auth import Principal
+
+    assert drivable_stations(sqlite_db, Principal(op, "op", Role.OPERATOR), [mine, other]) == [mine]
+    assert drivable_stations(sqlite_db, Principal(sup, "sup", Role.SUPERVISOR), [mine, other]) == [mine, other]
+
+
+@pytest.mark.parametrize(
+    "protocol, index, mode",
+    [(Protocol.RAC, 0, EpisodeMode.DEMO), (Protocol.RAC, 1, EpisodeMode.INTERVENTION),
+     (Protocol.HG_DAGGER, 2, EpisodeMode.INTERVENTION), (Protocol.BATCHED_DEMOS, 1, EpisodeMode.DEMO)],
+)
+def test_the_round_decides_the_episode_mode(protocol, index, mode):
+    assert episode_mode_for(protocol, index) == mode
+
+
+def test_banners_say_what_is_going_on():
+    assert "CLUTCH ENGAGED" in clutch_html(True) and 'data-engaged="true"' in clutch_html(True)
+    assert "CLUTCH RELEASED" in clutch_html(False)
+    assert "PHASE: CORRECTION" in phase_html("correction", True, None)
+    assert "ENDED (aborted)" in phase_html("ended", False, "aborted")
+    assert "IDLE" in phase_html(None, False, None)
+    assert "<script>" not in phase_html("<script>", True, None)  # escaped
+
+
+def test_meshes_are_closed_and_sized():
+    for verts, faces, radius, top in (capsule_mesh(0.04, 0.1) + (0.04, 0.14), cylinder_mesh(0.03, 0.2) + (0.03, 0.2)):
+        assert faces.max() < len(verts) and faces.min() >= 0
+        assert np.isclose(np.abs(verts[:, 2]).max(), top)
+        assert np.isclose(np.linalg.norm(verts[:, :2], axis=1).max(), radius)
+        # closed surface: every edge is shared by exactly two faces
+        edges = {}
+        for f in faces:
+            for a, b in ((f[0], f[1]), (f[1], f[2]), (f[2], f[0])):
+                key = (min(a, b), max(a, b))
+                edges[key] = edges.get(key, 0) + 1
+        assert set(edges.values()) == {2}
+
+
+def test_the_3d_view_follows_the_sim_joints():
+    import viser
+
+    from rac_core.sim.physics import Physics
+
+    physics = Physics()
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        robot = RobotScene(server.scene, physics.model)
+        left_tcp_body = int(physics.model.site_bodyid[physics.tcp_site["left"]])
+        handle = robot.bodies[left_tcp_body]
+        before = np.array(handle.position)
+        q = physics.data.qpos.copy()
+        q[physics.arm_qpos["left"][0]] += 0.5  # turn the left shoulder
+        robot.update(q)
+        after = np.array(handle.position)
+        assert np.linalg.norm(after - before) > 0.05
+        physics.data.qpos[:] = q
+        physics.forward()
+        assert np.allclose(after, physics.data.xpos[left_tcp_body], atol=1e-9)
+    finally:
+        server.stop()

@@ -1,0 +1,91 @@
+"""The dashboard's figures and the numbers behind them, from rows built through the repositories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.webui.history import DEMO_FRAMES, HUMAN, SUCCESSES, TRIALS, build_history
+from webui.dashboard import (
+    learning_curve,
+    loss_points,
+    mean_interval,
+    plot_composition,
+    plot_learning_curve,
+    plot_losses,
+    plot_scatter,
+    png_to_rgb,
+    recovery_scatter,
+    segment_composition,
+    wilson_interval,
+)
+
+
+def test_wilson_interval_matches_the_textbook_values():
+    lo, hi = wilson_interval(5, 10)
+    assert (lo, hi) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)  # never a zero-width interval at 0/n
+    assert wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_mean_interval():
+    m, lo, hi = mean_interval([1.0, 2.0, 3.0])
+    assert m == 2.0 and (lo, hi) == pytest.approx((2 - 1.96 / np.sqrt(3), 2 + 1.96 / np.sqrt(3)), abs=1e-3)
+    assert mean_interval([2.0]) == (2.0, 2.0, 2.0)
+
+
+def test_learning_curve_counts_cumulative_human_frames_and_leaves_excluded_episodes_out(sqlite_db):
+    h = build_history(sqlite_db)
+    with sqlite_db.session() as s:
+        points = learning_curve(s, h.experiment_id)
+    assert [p.round_index for p in points] == [0, 1]
+    # round 0: two demos; round 1 adds three interventions' human frames, not the excluded one's 500
+    assert [p.human_frames for p in points] == [2 * DEMO_FRAMES, 2 * DEMO_FRAMES + 3 * sum(HUMAN)]
+    for p in points:
+        k = SUCCESSES[p.round_index]
+        assert p.trials == TRIALS and p.success_rate == k / TRIALS
+        assert (p.success_lo, p.success_hi) == pytest.approx(wilson_interval(k, TRIALS))
+        assert p.progress_lo <= p.mean_progress <= p.progress_hi
+
+
+def test_segment_composition_prefers_the_operators_labels(sqlite_db):
+    h = build_history(sqlite_db)
+    with sqlite_db.session() as s:
+        comp = segment_composition(s, h.experiment_id)
+    assert comp[0] == {"recovery": 0, "correction": 0, "demo": 2 * DEMO_FRAMES}
+    assert comp[1] == {"recovery": 3 * HUMAN[0], "correction": 3 * HUMAN[1], "demo": 0}
+
+
+def test_recovery_scatter_has_every_trial(sqlite_db):
+    h = build_history(sqlite_db)
+    with sqlite_db.session() as s:
+        trials = recovery_scatter(s, h.experiment_id)
+    assert len(trials) == 2 * TRIALS
+    assert sum(ok for _, ok, _ in trials) == sum(SUCCESSES.values())
+
+
+def test_loss_points_read_the_history_or_the_latest_values():
+    assert loss_points({"history": [{"step": 0, "loss": 1.0}, {"step": 10, "loss": float("nan")},
+                                    {"step": 20, "loss": 0.5}]}) == [(0.0, 1.0), (20.0, 0.5)]
+    assert loss_points({"step": 5, "loss": 0.25}) == [(5.0, 0.25)]
+    assert loss_points({"step": 5}) == []
+    assert loss_points({}) == []
+
+
+def test_figures_are_pngs_with_something_drawn(sqlite_db):
+    h = build_history(sqlite_db)
+    with sqlite_db.session() as s:
+        figures = {
+            "curve": plot_learning_curve(learning_curve(s, h.experiment_id), "t"),
+            "composition": plot_composition(segment_composition(s, h.experiment_id), "t"),
+            "scatter": plot_scatter(recovery_scatter(s, h.experiment_id), "t"),
+            "losses": plot_losses({1: [(0.0, 1.0), (10.0, 0.5), (20.0, 0.3)]}, "t"),
+        }
+    for name, png in figures.items():
+        assert png[:8] == b"\x89PNG\r\n\x1a\n", name
+        image = png_to_rgb(png)
+        assert image.shape == (360, 600, 3), name
+        coloured = np.abs(image.astype(int) - image.mean(axis=2, keepdims=True)).max(axis=2) > 40
+        assert coloured.sum() > 200, f"{name}: no coloured data drawn"

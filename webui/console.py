@@ -1,0 +1,667 @@
+"""The viser operator console: live station view, controls, desktop teleop, and the dashboard tab.
+
+``OperatorConsole(manager, db, store, settings).start()`` runs a ``viser.ViserServer`` on
+``settings.viser_port`` in the same process as the API and the stations. Every browser tab is a
+viser client with its own GUI: it first asks for a token (checked like the API's bearer tokens),
+then shows what the role allows: operators the station they are assigned to, supervisors and
+admins any live station plus the supervisor dashboard (``webui.dashboard``).
+
+Threading (DESIGN.md "UI threading"): nothing here runs on the control thread or makes it wait.
+A camera publisher thread reads the station's newest frame (``StationService.latest``) at camera
+rate, JPEG-encodes it and replaces the image of each signed-in client in place, so a slow browser
+only ever sees the newest frame (stale frames are dropped, never queued). A status thread reads
+``StationLoop.snapshot()`` and the 3D pose of the sim at a modest rate. Button callbacks only post
+commands (``StationService.request`` / ``start_episode``), on viser's callback threads.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from rac_core.arbitration import Event
+from rac_core.errors import RacError
+from rac_core.teleop import Hand
+from rac_core.vocabulary import EpisodeMode, Protocol, RoundStatus, Role
+from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
+from server.station.service import StationManager, StationService
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories import budget as budget_repo
+from storage.repositories import experiments as experiments_repo
+from storage.repositories import stations as stations_repo
+from storage.repositories import users as users_repo
+from webui.gizmo import GizmoTeleopDevice
+from webui.scene3d import RobotScene
+
+log = logging.getLogger(__name__)
+
+CAMERAS = ("overhead", "left_wrist", "right_wrist")  # the views, in display order
+BUDGET_REFRESH_S = 1.0  # how often the console re-reads a round's budget (s)
+GIZMO_GRACE_S = 1.0  # an engaged gizmo the station does not report as engaged after this long is released (s)
+PHASE_COLOURS = {  # banner background per arbitration phase
+    "policy": "#1f6feb",
+    "recovery": "#d29922",
+    "correction": "#a371f7",
+    "ended": "#57606a",
+    None: "#57606a",
+}
+
+
+@dataclass(frozen=True)
+class ConsoleConfig:
+    """Rates and quality of the console."""
+
+    camera_hz: float = 20.0  # camera views refreshed per second (Hz); frames in between are dropped
+    status_hz: float = 10.0  # status panel and 3D view refresh rate (Hz)
+    heartbeat_hz: float = 50.0  # gizmo heartbeats while its clutch is engaged (Hz); stale after 100 ms
+    jpeg_quality: int = 80  # JPEG quality of the camera views (0-100)
+    dashboard_refresh_s: float = 3.0  # how often the dashboard re-reads the database (s)
+
+
+def authenticate(db: Database, admin_token: str, token: str) -> Principal | None:
+    """The principal of a bearer token, exactly as the API checks it (None: unknown or revoked)."""
+    token = token.strip()
+    if not token:
+        return None
+    if is_bootstrap_token(token, admin_token):
+        return Principal(user_id=None, name=BOOTSTRAP_NAME, role=Role.ADMIN)
+    with db.session() as session:
+        row = users_repo.find_active_token(session, hash_token(token))
+        if row is None or not row.user.is_active:
+            return None
+        return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
+
+
+def drivable_stations(db: Database, principal: Principal, live: list[int]) -> list[int]:
+    """The live stations ``principal`` may drive: supervisors all, operators their own."""
+    if principal.has_role(Role.SUPERVISOR):
+        return list(live)
+    with db.session() as session:
+        return [sid for sid in live if stations_repo.is_station_operator(session, sid, principal.user_id)]
+
+
+def episode_mode_for(protocol: Protocol, round_index: int) -> EpisodeMode:
+    """The episode mode a round of an experiment collects (round 0 and batched demos: demos)."""
+    if round_index == 0 or protocol == Protocol.BATCHED_DEMOS:
+        return EpisodeMode.DEMO
+    return EpisodeMode.INTERVENTION
+
+
+def clutch_html(engaged: bool) -> str:
+    """The large clutch indicator."""
+    colour, text = ("#2da44e", "CLUTCH ENGAGED: HUMAN DRIVES") if engaged else ("#6e7781", "CLUTCH RELEASED")
+    return (
+        f'<div id="rac-clutch" data-engaged="{str(engaged).lower()}" style="background:{colour};color:#fff;'
+        f'font-size:1.5em;font-weight:700;text-align:center;padding:14px;border-radius:8px">{text}</div>'
+    )
+
+
+def phase_html(phase: str | None, running: bool, last_outcome: str | None) -> str:
+    """The phase banner (policy / recovery / correction / ended, or idle with the last outcome)."""
+    label = (phase or "idle").upper() if running else (f"ENDED ({last_outcome})" if last_outcome else "IDLE")
+    colour = PHASE_COLOURS.get(phase if running else "ended", "#57606a")
+    return (
+        f'<div id="rac-phase" data-phase="{html.escape(str(phase if running else "ended"))}" style="background:{colour};'
+        f'color:#fff;font-size:1.3em;font-weight:700;text-align:center;padding:10px;border-radius:8px">'
+        f"PHASE: {html.escape(label)}</div>"
+    )
+
+
+def status_markdown(snap: Any, budget: dict | None) -> str:
+    """Sub-task list, timer and counters of a snapshot."""
+    lines = []
+    names = snap.subtask_names or tuple(f"sub-task {i + 1}" for i in range(snap.n_subtasks))
+    for i, name in enumerate(names):
+        mark = "✓ done" if i < snap.progress else ("▶ now" if i == snap.subtask and snap.running else "○")
+        lines.append(f"{mark} {i + 1}. {name}")
+    minutes, seconds = divmod(int(snap.elapsed_s), 60)
+    lines.append("")
+    lines.append(f"**Episode** {snap.episode_id or '-'} ({snap.mode or '-'}) · **time** {minutes:02d}:{seconds:02d}"
+                 f" · **frames** {snap.frame}")
+    lines.append(f"**late ticks** {snap.late_ticks} · **dropped** {snap.dropped_ticks} · **stalls** {snap.stall_ticks}"
+                 f" · **interventions** {snap.interventions}")
+    if budget:
+        lines.append(f"**Budget** {budget.get('charged', 0)} / {budget.get('budget', 0)} frames")
+    if snap.last_error:
+        lines.append(f"**Error:** {snap.last_error}")
+    return "\n\n".join(lines)
+
+
+@dataclass
+class _ClientView:
+    """What one signed-in browser shows of one station."""
+
+    client: Any
+    principal: Principal
+    station_id: int | None = None
+    images: dict[str, Any] = field(default_factory=dict)
+    overlay_on: Any = None
+    overlay_opacity: Any = None
+    clutch: Any = None
+    phase: Any = None
+    status: Any = None
+    budget_bar: Any = None
+    gizmo_button: Any = None
+    grippers: dict[Hand, Any] = field(default_factory=dict)
+    gizmos: dict[Hand, Any] = field(default_factory=dict)
+    targets: dict[Hand, Any] = field(default_factory=dict)
+    robot: RobotScene | None = None
+    dashboard: Any = None
+    last_html: dict[str, str] = field(default_factory=dict)
+    overlays: dict[float, Any] = field(default_factory=dict)
+    images_sent: int = 0
+    engaged_at: float | None = None  # when this client's gizmo clutch was engaged (monotonic s)
+
+
+class OperatorConsole:
+    """The viser console of the stations in this process (see the module docstring)."""
+
+    def __init__(
+        self,
+        manager: StationManager,
+        db: Database,
+        store: FrameStore,
+        settings: Any,
+        *,
+        config: ConsoleConfig | None = None,
+        host: str | None = None,
+        port: int | None = None,
+        heatmap: Any = None,
+        frame_hook: Callable[[str, np.ndarray, Any], np.ndarray] | None = None,
+    ) -> None:
+        self.manager = manager
+        self.db = db
+        self.store = store
+        self.settings = settings
+        self.config = config or ConsoleConfig()
+        self.host = host or settings.host
+        self.port = port or settings.viser_port
+        self.heatmap = heatmap  # rac_core.heatmap.Heatmap shown on the overhead view, or None
+        self.frame_hook = frame_hook  # (camera, image, tick record) -> image shown; for the bench's stamps
+        self.server: Any = None
+        self._views: dict[int, _ClientView] = {}
+        self._budgets: dict[int, tuple[float, dict | None]] = {}  # round id -> (read at, summary)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.published = {cam: 0 for cam in CAMERAS}  # camera frames sent (all clients), per camera
+        self.busy_s = {"cameras": 0.0, "status": 0.0, "dashboard": 0.0}  # time spent per publisher thread (s)
+
+    # -- lifecycle -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start the viser server and the publisher threads."""
+        import viser
+
+        self.server = viser.ViserServer(host=self.host, port=self.port, label="RaC console", verbose=False)
+        self.server.scene.set_up_direction("+z")
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
+        self._stop.clear()
+        for name, target in (("console-cameras", self._camera_loop), ("console-status", self._status_loop),
+                             ("console-dashboard", self._dashboard_loop), ("console-gizmo", self._heartbeat_loop)):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+
+    def stop(self) -> None:
+        """Stop the threads and the viser server."""
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(5)
+        self._threads.clear()
+        if self.server is not None:
+            self.server.stop()
+            self.server = None
+
+    @property
+    def url(self) -> str:
+        """Where browsers open the console."""
+        return f"http://{self.host}:{self.port}"
+
+    def views(self) -> list[_ClientView]:
+        """The signed-in clients (a copy)."""
+        with self._lock:
+            return list(self._views.values())
+
+    def _service(self, station_id: int | None) -> StationService | None:
+        if station_id is None:
+            return None
+        try:
+            return self.manager.get(station_id)
+        except RacError:
+            return None
+
+    @staticmethod
+    def _gizmo_of(service: StationService | None) -> GizmoTeleopDevice | None:
+        if service is None:
+            return None
+        for device in service.devices.values():
+            if isinstance(device, GizmoTeleopDevice):
+                return device
+        return None
+
+    # -- sign in ---------------------------------------------------------------------------------
+    def _on_connect(self, client: Any) -> None:
+        client.gui.configure_theme(control_width="large", show_share_button=False, dark_mode=False)
+        folder = client.gui.add_folder("Sign in")
+        with folder:
+            client.gui.add_markdown("**RaC operator console.** Paste your API token to sign in.")
+            token = client.gui.add_text("Token", initial_value="", hint="rac_... (from `rac users token`)")
+            button = client.gui.add_button("Sign in", color="green")
+
+        @button.on_click
+        def _(_event: Any) -> None:
+            principal = authenticate(self.db, self.settings.admin_token, token.value)
+            if principal is None:
+                client.add_notification("Sign-in failed", "Unknown or revoked token.", color="red",
+                                        auto_close_seconds=5.0)
+                return
+            folder.remove()
+            self._build(client, principal)
+
+    def _on_disconnect(self, client: Any) -> None:
+        with self._lock:
+            view = self._views.pop(client.client_id, None)
+        if view is None:
+            return
+        gizmo = self._gizmo_of(self._service(view.station_id))
+        if gizmo is not None and gizmo.driver == client.client_id:
+            gizmo.set_clutch(False)  # the browser that drove the arms left: hand back at once
+            gizmo.driver = None
+
+    def _build(self, client: Any, principal: Principal) -> None:
+        view = _ClientView(client=client, principal=principal)
+        client.camera.position = (-0.6, 0.0, 1.2)  # behind the arms, as an operator stands
+        client.camera.look_at = (0.45, 0.0, 0.1)
+        stations = drivable_stations(self.db, principal, self.manager.ids())
+        view.station_id = stations[0] if stations else None
+        tabs = client.gui.add_tab_group()
+        with tabs.add_tab("Station"):
+            client.gui.add_markdown(f"Signed in as **{html.escape(principal.name)}** ({principal.role.value})")
+            if view.station_id is None:
+                client.gui.add_markdown("No live station is assigned to you. Ask a supervisor to assign one.")
+            else:
+                self._build_station(view, stations)
+        if principal.has_role(Role.SUPERVISOR):
+            from webui.dashboard import DashboardView
+
+            with tabs.add_tab("Dashboard"):
+                view.dashboard = DashboardView(client, self.db, self.store, refresh_s=self.config.dashboard_refresh_s)
+                view.dashboard.refresh()
+        with self._lock:
+            self._views[client.client_id] = view
+
+    # -- the station tab -------------------------------------------------------------------------
+    def _build_station(self, view: _ClientView, stations: list[int]) -> None:
+        client = view.client
+        gui = client.gui
+        if len(stations) > 1:
+            choice = gui.add_dropdown("Station", [str(s) for s in stations], initial_value=str(view.station_id))
+
+            @choice.on_update
+            def _(_e: Any) -> None:
+                view.station_id = int(choice.value)
+
+        # the clutch, the phase and the camera views live in their own panel, docked left, so
+        # they stay in sight while the control panel scrolls
+        panel = gui.add_panel()
+        with panel.add_tab("Cameras"):
+            view.clutch = gui.add_html(clutch_html(False))
+            view.phase = gui.add_html(phase_html(None, False, None))
+            for cam in CAMERAS:
+                view.images[cam] = gui.add_image(np.zeros((224, 224, 3), np.uint8), label=cam, format="jpeg",
+                                                 jpeg_quality=self.config.jpeg_quality)
+            view.overlay_on = gui.add_checkbox("Heatmap overlay", initial_value=False,
+                                               disabled=self.heatmap is None,
+                                               hint="Where round-0 demos went (needs a built heatmap)")
+            view.overlay_opacity = gui.add_slider("Overlay opacity", min=0.0, max=1.0, step=0.05, initial_value=0.5)
+        panel.dock_left()
+        panel.set_width(340)
+        view.status = gui.add_markdown("")
+        view.budget_bar = gui.add_progress_bar(0.0, color="teal")
+
+        with gui.add_folder("Episode"):
+            self._build_episode_controls(view)
+        with gui.add_folder("Intervention"):
+            mark = gui.add_button("Recovered, now correcting", color="violet")
+            end = gui.add_button("End intervention", color="orange")
+            mark.on_click(lambda e: self._post(view, Event.MARK_CORRECTING))
+            end.on_click(lambda e: self._post(view, Event.END_INTERVENTION))
+        with gui.add_folder("Outcome"):
+            ok = gui.add_button("Success", color="green")
+            fail = gui.add_button("Failure", color="red")
+            abort = gui.add_button("Abort", color="gray")
+            ok.on_click(lambda e: self._post(view, Event.TASK_SUCCESS))
+            fail.on_click(lambda e: self._post(view, Event.TASK_FAILURE))
+            abort.on_click(lambda e: self._post(view, Event.OPERATOR_ABORT))
+        service = self._service(view.station_id)
+        if service is not None and hasattr(service.backend, "physics"):
+            view.robot = RobotScene(client.scene, service.backend.physics.model)
+        gizmo = self._gizmo_of(service)
+        if gizmo is not None:
+            with gui.add_folder("Desktop teleop"):
+                gui.add_markdown("Drag the gizmos in the 3D view; the clutch makes the robot follow them.")
+                view.gizmo_button = gui.add_button("Engage gizmo clutch", color="green")
+                for hand in Hand:
+                    view.grippers[hand] = gui.add_slider(f"{hand.value} gripper", min=0.0, max=1.0, step=0.05,
+                                                         initial_value=0.0)
+            self._build_gizmos(view, gizmo)
+
+    def _build_episode_controls(self, view: _ClientView) -> None:
+        gui = view.client.gui
+        rounds = self._collecting_rounds()
+        labels = [label for label, _ in rounds] or ["(no collecting round)"]
+        choice = gui.add_dropdown("Round", labels, initial_value=labels[0])
+        seed = gui.add_number("Seed (-1 random)", initial_value=-1, min=-1, max=2**31 - 1, step=1)
+        start = gui.add_button("Start episode", color="blue")
+
+        @start.on_click
+        def _(_e: Any) -> None:
+            current = dict(self._collecting_rounds())
+            picked = current.get(choice.value)
+            if picked is None:
+                self._notify(view, "No round", "Pick a collecting round (a supervisor opens rounds).", error=True)
+                return
+            service = self._service(view.station_id)
+            if service is None:
+                self._notify(view, "Station offline", f"station {view.station_id} is not live", error=True)
+                return
+            round_id, mode = picked
+            try:
+                s = int(seed.value)
+                episode_id = service.start_episode(round_id, mode=mode, operator_id=view.principal.user_id,
+                                                   seed=None if s < 0 else s)
+            except RacError as exc:
+                self._notify(view, "Cannot start", str(exc), error=True)
+                return
+            self._notify(view, "Episode started", f"episode {episode_id} ({mode.value})")
+
+    def _collecting_rounds(self) -> list[tuple[str, tuple[int, EpisodeMode]]]:
+        out = []
+        with self.db.session() as session:
+            for exp in experiments_repo.list_experiments(session, limit=500).items:
+                for rnd in exp.rounds:
+                    if rnd.status == RoundStatus.COLLECTING:
+                        mode = episode_mode_for(exp.protocol, rnd.index)
+                        label = f"{exp.name} · round {rnd.index} · {mode.value}"
+                        out.append((label, (rnd.id, mode)))
+        return out
+
+    def _post(self, view: _ClientView, event: Event) -> None:
+        service = self._service(view.station_id)
+        if service is None:
+            self._notify(view, "Station offline", f"station {view.station_id} is not live", error=True)
+            return
+        try:
+            result = service.request(event)
+        except RacError as exc:
+            self._notify(view, "Refused", str(exc), error=True)
+            return
+        if not result.accepted:
+            self._notify(view, "Refused", f"{event.value}: {result.reason}", error=True)
+
+    @staticmethod
+    def _notify(view: _ClientView, title: str, body: str, *, error: bool = False) -> None:
+        view.client.add_notification(title, body, color="red" if error else "green", auto_close_seconds=4.0)
+
+    # -- the desktop gizmo -----------------------------------------------------------------------
+    def _build_gizmos(self, view: _ClientView, gizmo: GizmoTeleopDevice) -> None:
+        scene = view.client.scene
+        gizmo.connect()
+        for hand in Hand:
+            handle = scene.add_transform_controls(f"/teleop/{hand.value}", scale=0.15, depth_test=False)
+            view.gizmos[hand] = handle
+            view.targets[hand] = scene.add_frame(f"/targets/{hand.value}", axes_length=0.06, axes_radius=0.005)
+
+            def moved(event: Any, hand: Hand = hand) -> None:
+                if gizmo.driver not in (None, view.client.client_id):
+                    return  # another browser drives the arms
+                target = event.target
+                gizmo.set_pose(hand, target.position, target.wxyz)
+
+            handle.on_update(moved)
+
+        for hand, slider in view.grippers.items():
+            slider.on_update(lambda e, hand=hand, slider=slider: gizmo.set_gripper(hand, slider.value))
+
+        @view.gizmo_button.on_click
+        def _(_e: Any) -> None:
+            self.toggle_gizmo_clutch(view)
+
+    def toggle_gizmo_clutch(self, view: _ClientView) -> None:
+        """Engage the desktop clutch (latching at the gizmos' poses) or release it."""
+        gizmo = self._gizmo_of(self._service(view.station_id))
+        if gizmo is None:
+            return
+        if gizmo.engaged:
+            gizmo.set_clutch(False)
+            gizmo.driver = None
+            view.gizmo_button.label = "Engage gizmo clutch"
+            view.gizmo_button.color = "green"
+            return
+        if gizmo.driver not in (None, view.client.client_id):
+            self._notify(view, "Busy", "another browser drives the gizmos", error=True)
+            return
+        gizmo.driver = view.client.client_id
+        for hand, handle in view.gizmos.items():
+            gizmo.set_pose(hand, handle.position, handle.wxyz)
+        self._sync_grippers(view, gizmo)
+        gizmo.set_clutch(True)
+        view.gizmo_button.label = "Release gizmo clutch"
+        view.gizmo_button.color = "red"
+
+    def _sync_grippers(self, view: _ClientView, gizmo: GizmoTeleopDevice) -> None:
+        service = self._service(view.station_id)
+        record = service.latest.record if service is not None else None
+        for i, hand in enumerate(Hand):
+            value = float(record.action[7 * i + 6]) if record is not None else 0.0
+            view.grippers[hand].value = round(value, 2)
+            gizmo.set_gripper(hand, min(1.0, max(0.0, value)))
+
+    # -- publisher threads -----------------------------------------------------------------------
+    def _camera_loop(self) -> None:
+        period = 1.0 / self.config.camera_hz
+        last_seq: dict[int, int] = {}
+        next_t = time.monotonic()
+        while not self._stop.is_set():
+            next_t += period
+            t0 = time.perf_counter()
+            try:
+                self.publish_cameras(last_seq)
+            except Exception:  # a browser that vanished mid-update must not stop the publisher
+                log.exception("camera publisher")
+            self.busy_s["cameras"] += time.perf_counter() - t0
+            delay = next_t - time.monotonic()
+            if delay > 0:
+                self._stop.wait(delay)
+            else:
+                next_t = time.monotonic()  # fell behind: skip, never queue
+
+    def publish_cameras(self, last_seq: dict[int, int] | None = None) -> int:
+        """Send the newest camera frames to every signed-in client; returns images sent."""
+        last_seq = last_seq if last_seq is not None else {}
+        sent = 0
+        encoded: dict[tuple[int, str, Any], np.ndarray] = {}
+        for view in self.views():
+            service = self._service(view.station_id)
+            if service is None or not view.images:
+                continue
+            latest = service.latest
+            seq, obs, record = latest.seq, latest.observation, latest.record
+            key = view.client.client_id
+            if obs is None or last_seq.get(key) == seq:
+                continue
+            last_seq[key] = seq
+            subtask = record.subtask if record is not None else 0
+            for cam in CAMERAS:
+                image = obs.images.get(cam)
+                if image is None:
+                    continue
+                overlay = None
+                if cam == "overhead" and self.heatmap is not None and view.overlay_on.value:
+                    overlay = round(float(view.overlay_opacity.value), 2)
+                cache_key = (seq, cam, overlay)
+                shown = encoded.get(cache_key)
+                if shown is None:
+                    shown = image
+                    if overlay is not None:
+                        shown = self._overlay(view, overlay).render(np.asarray(image), subtask)
+                    if self.frame_hook is not None:
+                        shown = self.frame_hook(cam, shown, record)
+                    encoded[cache_key] = shown
+                view.images[cam].image = shown
+                self.published[cam] += 1
+                sent += 1
+            view.images_sent += 1
+        return sent
+
+    def _overlay(self, view: _ClientView, opacity: float) -> Any:
+        from rac_core.heatmap import HeatmapOverlay
+
+        if opacity not in view.overlays:
+            view.overlays = {opacity: HeatmapOverlay(self.heatmap, opacity=opacity)}
+        return view.overlays[opacity]
+
+    def _status_loop(self) -> None:
+        period = 1.0 / self.config.status_hz
+        while not self._stop.wait(period):
+            t0 = time.perf_counter()
+            for view in self.views():
+                try:
+                    self.refresh_status(view)
+                except Exception:  # a client that disconnected mid-update
+                    log.exception("status refresh of client %s", view.client.client_id)
+            self.busy_s["status"] += time.perf_counter() - t0
+
+    def _heartbeat_loop(self) -> None:
+        # the gizmo's "still here" while a connected browser holds its clutch (see webui.gizmo)
+        period = 1.0 / self.config.heartbeat_hz
+        while not self._stop.wait(period):
+            for view in self.views():
+                gizmo = self._gizmo_of(self._service(view.station_id))
+                if gizmo is not None and gizmo.driver == view.client.client_id:
+                    gizmo.heartbeat()
+
+    def _dashboard_loop(self) -> None:
+        # its own thread: database reads and figure rendering must not delay the live views
+        while not self._stop.wait(self.config.dashboard_refresh_s):
+            t0 = time.perf_counter()
+            for view in self.views():
+                if view.dashboard is None:
+                    continue
+                try:
+                    view.dashboard.refresh()
+                except Exception:  # a client that disconnected mid-update
+                    log.exception("dashboard refresh of client %s", view.client.client_id)
+            self.busy_s["dashboard"] += time.perf_counter() - t0
+
+    def refresh_status(self, view: _ClientView) -> None:
+        """Update one client's clutch indicator, banner, counters, budget, 3D view and gizmo."""
+        service = self._service(view.station_id)
+        if service is None or view.clutch is None:
+            return
+        snap = service.loop.snapshot()
+        budget = self._budget(service)
+        self._set_html(view, "clutch", view.clutch, clutch_html(snap.running and snap.clutch))
+        self._set_html(view, "phase", view.phase, phase_html(snap.phase, snap.running, snap.last_outcome))
+        text = status_markdown(snap, budget)
+        if view.last_html.get("status") != text:
+            view.status.content = text
+            view.last_html["status"] = text
+        if budget and budget["budget"]:
+            view.budget_bar.value = float(min(100.0, 100.0 * budget["charged"] / budget["budget"]))
+        gizmo = self._gizmo_of(service)
+        self._check_gizmo_held(view, gizmo, snap)
+        record = service.latest.record
+        if view.robot is not None:
+            view.robot.update(service.backend.physics.data.qpos)
+        if record is not None and view.targets:
+            self._update_targets(view, service, record, gizmo)
+
+    def _update_targets(self, view: _ClientView, service: StationService, record: Any, gizmo: Any) -> None:
+        from rac_core.se3 import SE3
+
+        bases = _arm_bases(service)
+        for i, hand in enumerate(Hand):
+            target = SE3.from_pos_rotvec(np.asarray(record.action[7 * i: 7 * i + 6], dtype=np.float64))
+            rot = _tool_rotation(target)
+            pos = target.translation + bases[i]
+            view.targets[hand].position = pos
+            view.targets[hand].wxyz = rot
+            # a released gizmo sits on its end effector, ready to be grabbed
+            if gizmo is None or not gizmo.engaged or gizmo.driver != view.client.client_id:
+                view.gizmos[hand].position = pos
+                view.gizmos[hand].wxyz = rot
+        if view.gizmo_button is not None and gizmo is not None:
+            engaged_here = gizmo.engaged and gizmo.driver == view.client.client_id
+            label = "Release gizmo clutch" if engaged_here else "Engage gizmo clutch"
+            if view.gizmo_button.label != label:
+                view.gizmo_button.label = label
+                view.gizmo_button.color = "red" if engaged_here else "green"
+
+    def _budget(self, service: StationService) -> dict | None:
+        """The round's charged / budget frames, read at most every BUDGET_REFRESH_S (it changes per episode)."""
+        round_id = service.round_id  # the round the station records into
+        if round_id is None:
+            return None
+        now = time.monotonic()
+        cached = self._budgets.get(round_id)
+        if cached is not None and now - cached[0] < BUDGET_REFRESH_S:
+            return cached[1]
+        try:
+            with self.db.session() as session:
+                summary = budget_repo.budget_summary(session, round_id)
+            value = {"charged": summary.charged, "budget": summary.budget}
+        except RacError:
+            value = None
+        self._budgets[round_id] = (now, value)
+        return value
+
+    def _check_gizmo_held(self, view: _ClientView, gizmo: GizmoTeleopDevice | None, snap: Any) -> None:
+        """Release a gizmo clutch the station no longer honours (input went stale, episode ended)."""
+        if gizmo is None or not gizmo.engaged or gizmo.driver != view.client.client_id:
+            view.engaged_at = None
+            return
+        now = time.monotonic()
+        if view.engaged_at is None:
+            view.engaged_at = now
+        if snap.clutch or now - view.engaged_at < GIZMO_GRACE_S:
+            return
+        gizmo.set_clutch(False)
+        gizmo.driver = None
+        view.engaged_at = None
+        reason = "the input went stale, so the station holds the arms" if snap.running else "the episode ended"
+        self._notify(view, "Gizmo clutch released", f"{reason}; engage again to drive.", error=snap.running)
+
+    @staticmethod
+    def _set_html(view: _ClientView, key: str, handle: Any, content: str) -> None:
+        if view.last_html.get(key) != content:
+            handle.content = content
+            view.last_html[key] = content
+
+
+def _arm_bases(service: StationService) -> list[np.ndarray]:
+    """World positions of the arm bases (the sim's; zero for a backend that does not say)."""
+    try:
+        from rac_core.sim import scene
+
+        return [np.asarray(scene.ARM_BASES[arm], dtype=np.float64) for arm in ("left", "right")]
+    except ImportError:  # pragma: no cover - the sim is part of rac_core
+        return [np.zeros(3), np.zeros(3)]
+
+
+def _tool_rotation(target: Any) -> np.ndarray:
+    """wxyz of the tool frame of an action target (``R = exp(r) @ R_DOWN``, see rac_core.sim.env)."""
+    from rac_core.se3 import SO3
+    from rac_core.sim.env import R_DOWN
+
+    rot = target.rotation.as_matrix() @ R_DOWN
+    return SO3.from_matrix(rot).wxyz

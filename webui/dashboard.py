@@ -1,0 +1,494 @@
+"""The supervisor dashboard: rounds and budgets, training losses, learning curves, curation.
+
+The figures follow the paper's analyses: per round, the success rate (95% Wilson interval) and the
+mean progress (95% normal interval) of the round's evaluated policy against the cumulative human
+frames collected up to that round; the recovery / correction composition of each round's
+intervention data; and the scatter of self-recoveries per rollout against success (test-time
+scaling). Figures are rendered with matplotlib to PNG, shown as images and downloadable as PNG.
+
+The data functions (``learning_curve``, ``segment_composition`` ...) take a SQLAlchemy session
+from ``Database.session()`` and read through the repositories only.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import threading
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rac_core.errors import RacError
+from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, LabeledBy, SegmentKind
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories import budget as budget_repo
+from storage.repositories import checkpoints as checkpoints_repo
+from storage.repositories import episodes as episodes_repo
+from storage.repositories import evaluations as evaluations_repo
+from storage.repositories import experiments as experiments_repo
+from storage.repositories import jobs as jobs_repo
+from storage.repositories import segments as segments_repo
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+MAX_ROWS = 500  # largest page read from a repository list
+
+
+def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (``(0, 1)`` when ``n`` is 0)."""
+    if n <= 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mean_interval(values: list[float], z: float = Z95) -> tuple[float, float, float]:
+    """Mean and its 95% normal interval (``mean +- z * sd / sqrt(n)``); a single value has width 0."""
+    if not values:
+        return float("nan"), float("nan"), float("nan")
+    a = np.asarray(values, dtype=np.float64)
+    m = float(a.mean())
+    if len(a) < 2:
+        return m, m, m
+    half = z * float(a.std(ddof=1)) / math.sqrt(len(a))
+    return m, m - half, m + half
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    """One round's evaluated policy on the learning curve."""
+
+    round_index: int
+    human_frames: int  # cumulative human frames of rounds 0..round_index (excluded episodes left out)
+    trials: int
+    success_rate: float
+    success_lo: float
+    success_hi: float
+    mean_progress: float
+    progress_lo: float
+    progress_hi: float
+
+
+def _page(fn, session, **kw):
+    return fn(session, offset=0, limit=MAX_ROWS, **kw).items
+
+
+def cumulative_human_frames(session, experiment_id: int) -> dict[int, int]:
+    """Round index -> human frames collected in rounds 0..index (finished, not excluded)."""
+    per_round: dict[int, int] = {}
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    for rnd in exp.rounds:
+        eps = _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False)
+        per_round[rnd.index] = sum(e.human_frames for e in eps if e.status != EpisodeStatus.RECORDING)
+    out, total = {}, 0
+    for index in sorted(per_round):
+        total += per_round[index]
+        out[index] = total
+    return out
+
+
+def learning_curve(session, experiment_id: int) -> list[CurvePoint]:
+    """Success rate and mean progress per round against cumulative human frames.
+
+    A round's point is the newest complete evaluation of a checkpoint trained on that round.
+    """
+    frames = cumulative_human_frames(session, experiment_id)
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    index_of_round = {r.id: r.index for r in exp.rounds}
+    newest: dict[int, Any] = {}
+    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id,
+                    status=EvaluationStatus.COMPLETE):
+        if ev.checkpoint_id is None:
+            continue
+        ckpt = checkpoints_repo.get_checkpoint(session, ev.checkpoint_id)
+        if ckpt.round_id not in index_of_round:
+            continue
+        newest[index_of_round[ckpt.round_id]] = ev
+    points = []
+    for index in sorted(newest):
+        ev = evaluations_repo.get_evaluation(session, newest[index].id)
+        trials = list(ev.trials)
+        if not trials:
+            continue
+        k = sum(bool(t.success) for t in trials)
+        lo, hi = wilson_interval(k, len(trials))
+        m, plo, phi = mean_interval([float(t.progress) for t in trials])
+        points.append(CurvePoint(index, frames.get(index, 0), len(trials), k / len(trials), lo, hi, m, plo, phi))
+    return points
+
+
+def segment_composition(session, experiment_id: int) -> dict[int, dict[str, int]]:
+    """Round index -> frames labelled recovery / correction / demo (the operator's labels win)."""
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    out: dict[int, dict[str, int]] = {}
+    for rnd in exp.rounds:
+        counts = {SegmentKind.RECOVERY.value: 0, SegmentKind.CORRECTION.value: 0, SegmentKind.DEMO.value: 0}
+        for ep in _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False):
+            segs = _page(segments_repo.list_segments, session, episode_id=ep.id)
+            if any(s.labeled_by == LabeledBy.OPERATOR for s in segs):
+                segs = [s for s in segs if s.labeled_by == LabeledBy.OPERATOR]
+            for s in segs:
+                if s.kind.value in counts:
+                    counts[s.kind.value] += s.last_frame - s.first_frame + 1
+        out[rnd.index] = counts
+    return out
+
+
+def recovery_scatter(session, experiment_id: int) -> list[tuple[int, bool, int]]:
+    """``(self-recoveries, success, length)`` of every trial of the experiment's complete evaluations."""
+    out = []
+    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id,
+                    status=EvaluationStatus.COMPLETE):
+        for t in evaluations_repo.get_evaluation(session, ev.id).trials:
+            out.append((int(t.recoveries), bool(t.success), int(t.length)))
+    return out
+
+
+def loss_points(progress: dict[str, Any]) -> list[tuple[float, float]]:
+    """``(step, loss)`` pairs a job reported: its ``history`` list if any, else its latest values."""
+    history = progress.get("history") if isinstance(progress, dict) else None
+    pts = []
+    if isinstance(history, list):
+        for item in history:
+            if isinstance(item, dict) and _finite(item.get("step")) and _finite(item.get("loss")):
+                pts.append((float(item["step"]), float(item["loss"])))
+    elif isinstance(progress, dict) and _finite(progress.get("step")) and _finite(progress.get("loss")):
+        pts.append((float(progress["step"]), float(progress["loss"])))
+    return pts
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+# -- figures -------------------------------------------------------------------------------------
+
+
+def _figure(width: float = 6.0, height: float = 3.6):
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    return Figure(figsize=(width, height), dpi=100)
+
+
+def _png(fig) -> bytes:
+    buf = io.BytesIO()
+    fig.tight_layout()
+    fig.savefig(buf, format="png")
+    return buf.getvalue()
+
+
+def png_to_rgb(png: bytes) -> np.ndarray:
+    """Decode PNG bytes to an RGB uint8 image."""
+    import cv2
+
+    bgr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def plot_learning_curve(points: list[CurvePoint], title: str) -> bytes:
+    """PNG: success rate and mean progress vs cumulative human frames, with 95% bands."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    if points:
+        x = np.array([p.human_frames for p in points], dtype=float)
+        s = np.array([p.success_rate for p in points])
+        ax.fill_between(x, [p.success_lo for p in points], [p.success_hi for p in points], alpha=0.25,
+                        color="tab:blue", label="95% Wilson")
+        ax.plot(x, s, "o-", color="tab:blue", label="success rate")
+        ax2 = ax.twinx()
+        ax2.fill_between(x, [p.progress_lo for p in points], [p.progress_hi for p in points], alpha=0.2,
+                         color="tab:orange")
+        ax2.plot(x, [p.mean_progress for p in points], "s--", color="tab:orange", label="mean progress")
+        ax2.set_ylabel("mean progress (sub-tasks)")
+        for p in points:
+            ax.annotate(f"r{p.round_index}", (p.human_frames, p.success_rate), textcoords="offset points",
+                        xytext=(4, 4), fontsize=8)
+        ax.legend(loc="upper left", fontsize=8)
+        ax2.legend(loc="lower right", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no complete evaluation yet", ha="center", va="center", transform=ax.transAxes)
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("cumulative human frames")
+    ax.set_ylabel("success rate")
+    ax.set_title(title)
+    return _png(fig)
+
+
+def plot_composition(composition: dict[int, dict[str, int]], title: str) -> bytes:
+    """PNG: stacked bars of recovery / correction / demo frames per round."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    rounds = sorted(composition)
+    bottom = np.zeros(len(rounds))
+    for kind, colour in (("demo", "tab:gray"), ("recovery", "tab:red"), ("correction", "tab:green")):
+        values = np.array([composition[r][kind] for r in rounds], dtype=float)
+        ax.bar([str(r) for r in rounds], values, bottom=bottom, color=colour, label=kind)
+        bottom += values
+    ax.set_xlabel("round")
+    ax.set_ylabel("frames")
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def plot_scatter(trials: list[tuple[int, bool, int]], title: str) -> bytes:
+    """PNG: self-recoveries per rollout vs success, with the success rate per recovery count."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    if trials:
+        rng = np.random.default_rng(0)
+        rec = np.array([t[0] for t in trials], dtype=float)
+        ok = np.array([t[1] for t in trials], dtype=float)
+        ax.scatter(rec + rng.uniform(-0.1, 0.1, len(rec)), ok + rng.uniform(-0.04, 0.04, len(ok)), alpha=0.5,
+                   label="trials")
+        levels = sorted(set(rec.tolist()))
+        ax.plot(levels, [ok[rec == v].mean() for v in levels], "k-o", label="success rate")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no evaluation trials yet", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("self-recoveries per rollout")
+    ax.set_ylabel("success")
+    ax.set_ylim(-0.15, 1.15)
+    ax.set_title(title)
+    return _png(fig)
+
+
+def plot_losses(curves: dict[int, list[tuple[float, float]]], title: str) -> bytes:
+    """PNG: training loss against step, one line per job."""
+    fig = _figure()
+    ax = fig.add_subplot(1, 1, 1)
+    drawn = False
+    for job_id, pts in sorted(curves.items()):
+        if pts:
+            pts = sorted(pts)
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], ".-", label=f"job {job_id}")
+            drawn = True
+    if drawn:
+        ax.legend(fontsize=8)
+        ax.set_yscale("log")
+    else:
+        ax.text(0.5, 0.5, "no training progress yet", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_title(title)
+    return _png(fig)
+
+
+# -- the viser tab ---------------------------------------------------------------------------------
+
+
+class DashboardView:
+    """One supervisor's dashboard tab (viser GUI of one client); :meth:`refresh` re-reads the DB."""
+
+    PLOTS = ("learning_curve", "composition", "recoveries", "losses")
+
+    def __init__(self, client: Any, db: Database, store: FrameStore, *, refresh_s: float = 3.0) -> None:
+        self.client = client
+        self.db = db
+        self.store = store
+        self.refresh_s = refresh_s  # seconds between database reads
+        self._lock = threading.Lock()
+        self._losses: dict[int, dict[float, float]] = {}  # job id -> step -> loss, polled live
+        self._pngs: dict[str, bytes] = {}
+        self._keys: dict[str, Any] = {}
+        self.renders = 0  # figures rendered (for tests and the bench)
+        gui = client.gui
+        names = list(self._experiment_names()) or ["(none)"]
+        # the newest experiment first: that is the one a supervisor is following
+        self.experiment = gui.add_dropdown("Experiment", names, initial_value=names[-1])
+        self.overview = gui.add_markdown("")
+        self.bars = gui.add_markdown("")
+        self.images: dict[str, Any] = {}
+        blank = np.full((36, 60, 3), 255, np.uint8)
+        for plot, label in zip(self.PLOTS, ("Success / progress vs human frames", "Segment composition",
+                                            "Recoveries vs success", "Training loss"), strict=True):
+            with gui.add_folder(label):
+                self.images[plot] = gui.add_image(blank, label=label, format="png")
+                button = gui.add_button(f"Download {plot}.png")
+                button.on_click(lambda e, plot=plot: self.download(plot))
+        with gui.add_folder("Episodes"):
+            self.episode = gui.add_dropdown("Episode", ["(none)"])
+            self.episode_info = gui.add_markdown("")
+            self.frame = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
+            self.replay = gui.add_image(blank, label="overhead (recorded)", format="jpeg")
+            self.reason = gui.add_text("Exclude reason", initial_value="")
+            self.exclude = gui.add_button("Exclude episode", color="red")
+            self.include = gui.add_button("Include episode again")
+        self.experiment.on_update(lambda e: self.refresh(force=True))
+        self.episode.on_update(lambda e: self.show_episode())
+        self.frame.on_update(lambda e: self.show_frame())
+        self.exclude.on_click(lambda e: self._curate(exclude=True))
+        self.include.on_click(lambda e: self._curate(exclude=False))
+
+    def _experiment_names(self) -> dict[str, int]:
+        with self.db.session() as session:
+            return {f"{e.id}: {e.name}": e.id for e in _page(experiments_repo.list_experiments, session)}
+
+    def _experiment_id(self) -> int | None:
+        value = self.experiment.value
+        try:
+            return int(str(value).split(":", 1)[0])
+        except ValueError:
+            return None
+
+    def download(self, plot: str) -> None:
+        """Send the current figure to the browser as a PNG file."""
+        png = self._pngs.get(plot)
+        if png is not None:
+            self.client.send_file_download(f"{plot}.png", png)
+
+    def png(self, plot: str) -> bytes | None:
+        """The PNG of a figure as last rendered."""
+        return self._pngs.get(plot)
+
+    def refresh(self, force: bool = False) -> None:
+        """Re-read the database; re-render a figure only when its data changed."""
+        with self._lock:
+            names = self._experiment_names()
+            options = list(names) or ["(none)"]
+            if tuple(self.experiment.options) != tuple(options):
+                current = self.experiment.value
+                self.experiment.options = options
+                if current in options:
+                    self.experiment.value = current
+            exp_id = self._experiment_id()
+            if exp_id is None:
+                return
+            with self.db.session() as session:
+                try:
+                    exp = experiments_repo.get_experiment(session, exp_id)
+                except RacError:
+                    return
+                title = exp.name
+                rounds = [(r.index, r.status.value, budget_repo.budget_summary(session, r.id)) for r in exp.rounds]
+                jobs = _page(jobs_repo.list_jobs, session, experiment_id=exp_id)
+                for job in jobs:
+                    for step, loss in loss_points(job.progress or {}):
+                        self._losses.setdefault(job.id, {})[step] = loss
+                job_lines = [f"job {j.id}: {j.status.value} {_job_progress(j.progress)}" for j in jobs]
+                data = {
+                    "learning_curve": learning_curve(session, exp_id),
+                    "composition": segment_composition(session, exp_id),
+                    "recoveries": recovery_scatter(session, exp_id),
+                    "losses": {k: sorted(v.items()) for k, v in self._losses.items()
+                               if k in {j.id for j in jobs}},
+                }
+                episodes = _page(episodes_repo.list_episodes, session, experiment_id=exp_id)
+                episode_options = [f"{e.id}: round {e.round.index} {e.mode.value} {e.outcome.value if e.outcome else e.status.value}"
+                                   f"{' (excluded)' if e.excluded else ''}" for e in episodes]
+            lines = [f"**{title}** ({exp.protocol.value}, budget {exp.round_budget} frames/round, {exp.num_rounds} rounds)",
+                     ""]
+            for index, status, summary in rounds:
+                frac = 0.0 if not summary.budget else min(1.0, summary.charged / summary.budget)
+                bar = "█" * int(round(20 * frac)) + "░" * (20 - int(round(20 * frac)))
+                lines.append(f"round {index} · {status} · `{bar}` {summary.charged}/{summary.budget}")
+            self.overview.content = "\n\n".join(lines)
+            self.bars.content = "\n\n".join(job_lines) if job_lines else "no training jobs"
+            renderers = {"learning_curve": plot_learning_curve, "composition": plot_composition,
+                         "recoveries": plot_scatter, "losses": plot_losses}
+            for plot, value in data.items():
+                key = repr(value)
+                if force or self._keys.get(plot) != key:
+                    png = renderers[plot](value, title)
+                    self._pngs[plot] = png
+                    self._keys[plot] = key
+                    self.images[plot].image = png_to_rgb(png)
+                    self.renders += 1
+            options = episode_options or ["(none)"]
+            if tuple(self.episode.options) != tuple(options):
+                current = self.episode.value
+                self.episode.options = options
+                match = [o for o in options if o.split(":")[0] == str(current).split(":")[0]]
+                self.episode.value = match[0] if match else options[0]
+
+    def _episode_id(self) -> int | None:
+        try:
+            return int(str(self.episode.value).split(":", 1)[0])
+        except ValueError:
+            return None
+
+    def show_episode(self) -> None:
+        """Show the selected episode: its summary, segments and first recorded frame."""
+        episode_id = self._episode_id()
+        if episode_id is None:
+            return
+        with self.db.session() as session:
+            try:
+                ep = episodes_repo.get_episode(session, episode_id)
+            except RacError:
+                return
+            segs = _page(segments_repo.list_segments, session, episode_id=episode_id)
+            seg_text = ", ".join(f"{s.kind.value} {s.first_frame}-{s.last_frame} ({s.labeled_by.value})" for s in segs)
+            info = (f"episode {ep.id}: {ep.mode.value}, {ep.outcome.value if ep.outcome else ep.status.value}, "
+                    f"progress {ep.progress}, {ep.length} frames ({ep.human_frames} human)"
+                    f"{', excluded: ' + (ep.exclude_reason or '') if ep.excluded else ''}\n\nsegments: {seg_text or '-'}")
+        self.episode_info.content = info
+        try:
+            reader = self.store.reader(episode_id)
+            n = len(reader)
+        except RacError:
+            n = 0
+        self.frame.max = max(1, n - 1)
+        self.frame.value = 0
+        self.show_frame()
+
+    def show_frame(self) -> None:
+        """Show the selected frame of the selected episode, with its actor and segment."""
+        episode_id = self._episode_id()
+        if episode_id is None:
+            return
+        try:
+            reader = self.store.reader(episode_id)
+            i = int(self.frame.value)
+            # cameras are recorded at camera rate: show the newest recorded frame at or before i
+            for j in range(min(i, len(reader) - 1), -1, -1):
+                image = reader.camera("overhead", j)
+                if image is not None:
+                    break
+            else:
+                return
+            frame = reader.frame(i, decode_cameras=False)
+        except RacError:
+            return
+        self.replay.image = image
+        label = f"frame {i}: {frame.actor.value if hasattr(frame.actor, 'value') else frame.actor} / " \
+                f"{frame.segment.value if hasattr(frame.segment, 'value') else frame.segment}"
+        self.replay.label = label
+
+    def _curate(self, *, exclude: bool) -> None:
+        episode_id = self._episode_id()
+        if episode_id is not None:
+            self.curate(episode_id, exclude=exclude, reason=self.reason.value)
+
+    def curate(self, episode_id: int, *, exclude: bool, reason: str = "") -> bool:
+        """Exclude an episode from training (saying why) or include it again; False if refused."""
+        reason = reason.strip()
+        try:
+            with self.db.session() as session:
+                if exclude:
+                    episodes_repo.exclude_episode(session, episode_id, reason=reason)
+                else:
+                    episodes_repo.include_episode(session, episode_id)
+        except RacError as exc:
+            self.client.add_notification("Refused", str(exc), color="red", auto_close_seconds=5.0)
+            return False
+        self.client.add_notification("Curated", f"episode {episode_id} {'excluded' if exclude else 'included'}",
+                                     color="green", auto_close_seconds=3.0)
+        self.refresh(force=False)
+        self.show_episode()
+        return True
+
+
+def _job_progress(progress: dict[str, Any] | None) -> str:
+    if not progress:
+        return ""
+    parts = [f"{k} {progress[k]:.4g}" if _finite(progress.get(k)) else "" for k in ("step", "loss")]
+    return " · ".join(p for p in parts if p)
