@@ -23,6 +23,8 @@ from rac_core.errors import InvalidInput
 
 VISION_BACKBONES = ("resnet18", "resnet50")
 NORMALIZATIONS = ("mean_std", "min_max")
+ACTION_FRAMES = ("absolute", "relative", "relative_topdown")
+ARM_ACTION_DIM = 7  # per arm: target position 3, rotation vector 3, gripper 1
 MLP_KINDS = ("geglu", "gelu")
 
 
@@ -56,6 +58,9 @@ class PolicyConfig:
     time_frequencies: int = 256  # sinusoidal features of the flow time tau before its MLP
     flow_steps: int = 10  # Euler integration steps from noise (tau = 0) to actions (tau = 1)
     normalization: str = "mean_std"  # per-feature normalisation of state, privileged and actions
+    action_frame: str = "absolute"  # "absolute": the network predicts the robot's targets; "relative": per arm, position and rotation vector as offsets from the tool pose in the chunk's state (rotation offsets wrapped to (-pi, pi]), gripper absolute; "relative_topdown": position offsets, the tool-down target yaw as (cos 2yaw, sin 2yaw) (a parallel gripper is symmetric under a half turn; tilt is not modelled), gripper absolute
+    state_dropped: tuple[int, ...] = ()  # state features the network never sees (zero after normalisation), e.g. the last gripper command, which invites copying the policy's own past actions
+    pose_index: tuple[int, ...] = ()  # per arm, index in the state of its tool position (3 features) followed by its rotation vector (3); needed by action_frame "relative"
 
     def __post_init__(self) -> None:
         if self.vision_backbone not in VISION_BACKBONES:
@@ -67,6 +72,25 @@ class PolicyConfig:
             raise InvalidInput(
                 f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}",
                 field="normalization",
+            )
+        if self.action_frame not in ACTION_FRAMES:
+            raise InvalidInput(
+                f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}", field="action_frame"
+            )
+        if self.action_frame != "absolute":
+            if not self.pose_index or self.action_dim != ARM_ACTION_DIM * len(self.pose_index):
+                raise InvalidInput(
+                    f"action_frame 'relative' needs pose_index with one state index per arm and action_dim = "
+                    f"{ARM_ACTION_DIM} x arms; got pose_index {self.pose_index}, action_dim {self.action_dim}",
+                    field="pose_index",
+                )
+            if any(i < 0 or i + 6 > self.state_dim for i in self.pose_index):
+                raise InvalidInput(
+                    f"pose_index {self.pose_index} points outside the {self.state_dim}-D state", field="pose_index"
+                )
+        if any(i < 0 or i >= self.state_dim for i in self.state_dropped):
+            raise InvalidInput(
+                f"state_dropped {self.state_dropped} points outside the {self.state_dim}-D state", field="state_dropped"
             )
         if self.mlp not in MLP_KINDS:
             raise InvalidInput(f"mlp must be one of {MLP_KINDS}, got {self.mlp!r}", field="mlp")
@@ -94,6 +118,8 @@ class PolicyConfig:
         out = dataclasses.asdict(self)
         out["cameras"] = list(self.cameras)
         out["image_size"] = list(self.image_size)
+        out["pose_index"] = list(self.pose_index)
+        out["state_dropped"] = list(self.state_dropped)
         return out
 
     @classmethod
@@ -108,6 +134,10 @@ class PolicyConfig:
             values["cameras"] = tuple(values["cameras"])
         if "image_size" in values:
             values["image_size"] = tuple(values["image_size"])
+        if "state_dropped" in values:
+            values["state_dropped"] = tuple(values["state_dropped"])
+        if "pose_index" in values:
+            values["pose_index"] = tuple(values["pose_index"])
         return cls(**values)
 
     def replace(self, **changes: Any) -> PolicyConfig:
@@ -141,6 +171,7 @@ _PRESETS: dict[str, PolicyConfig] = {
         heads=4,
         mlp_ratio=2.0,
         time_frequencies=64,
+        pose_index=(0, 16),  # left and right tool pose in STATE_NAMES (ee_pos xyz, ee_rotvec xyz)
     ),
     "tiny": PolicyConfig(
         name="tiny",

@@ -2,7 +2,9 @@
 
 ``infer(observation)`` normalises the observation with the checkpoint's statistics, samples
 one chunk with ``flow_steps`` Euler steps from seeded Gaussian noise, and returns it
-un-normalised as a float32 array ``(H, action_dim)``. The noise comes from the policy's own
+un-normalised as a float32 array ``(H, action_dim)`` of absolute targets (a checkpoint trained
+with ``action_frame="relative"`` predicts offsets from the tool pose of ``state``; they are
+added back here). The noise comes from the policy's own
 generator, so a policy created (or ``reset``) with the same seed returns the same sequence of
 chunks for the same observations, on any device.
 
@@ -19,10 +21,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from rac_core.errors import InvalidInput
 from rac_core.policy.config import PolicyConfig
 from rac_core.policy.flow import sample_chunk
 from rac_core.policy.model import BadObservation, FlowMMDiT
-from rac_core.policy.normalize import Normalizer
+from rac_core.policy.normalize import Normalizer, actions_from_policy_frame, drop_state_features
 from rac_core.policy.trainer import load_checkpoint
 from rac_core.runtime import Policy, PolicyMetadata
 
@@ -48,6 +51,7 @@ class FlowPolicy(Policy):
         device: str | torch.device = "cpu",
         seed: int = 0,
         steps: int | None = None,
+        noise_scale: float = 1.0,
     ):
         payload = load_checkpoint(checkpoint, map_location="cpu")
         # The encoder weights are in the checkpoint; the original weights file is not needed.
@@ -61,6 +65,7 @@ class FlowPolicy(Policy):
             seed=seed,
             steps=steps,
             provenance={"checkpoint": os.fspath(checkpoint), "train_step": int(payload["step"])},
+            noise_scale=noise_scale,
         )
 
     @classmethod
@@ -72,10 +77,12 @@ class FlowPolicy(Policy):
         device: str | torch.device = "cpu",
         seed: int = 0,
         steps: int | None = None,
+        noise_scale: float = 1.0,
     ) -> FlowPolicy:
         """A policy around a network already in memory (e.g. straight after training)."""
         policy = cls.__new__(cls)
-        policy._setup(model, normalizer, device=device, seed=seed, steps=steps, provenance={"checkpoint": None})
+        policy._setup(model, normalizer, device=device, seed=seed, steps=steps, provenance={"checkpoint": None},
+                      noise_scale=noise_scale)
         return policy
 
     def _setup(
@@ -87,7 +94,11 @@ class FlowPolicy(Policy):
         seed: int,
         steps: int | None,
         provenance: dict[str, Any],
+        noise_scale: float = 1.0,
     ) -> None:
+        if not noise_scale >= 0:
+            raise InvalidInput(f"noise_scale must be >= 0, got {noise_scale}", field="noise_scale")
+        self.noise_scale = float(noise_scale)
         self.config = model.config
         self.normalizer = normalizer
         self.device = torch.device(device)
@@ -105,6 +116,8 @@ class FlowPolicy(Policy):
             "cameras": list(self.config.cameras),
             "image_size": list(self.config.image_size),
             "flow_steps": self.steps,
+            "noise_scale": self.noise_scale,
+            "action_frame": self.config.action_frame,
             "device": str(self.device),
         }
 
@@ -136,7 +149,7 @@ class FlowPolicy(Policy):
     def _batch(self, observation: Mapping[str, Any]) -> dict[str, Any]:
         cfg, norm = self.config, self.normalizer
         state = torch.from_numpy(_vector(observation, "state", cfg.state_dim))[None]
-        batch: dict[str, Any] = {"state": norm.normalize("state", state).to(self.device)}
+        batch: dict[str, Any] = {"state": drop_state_features(norm.normalize("state", state), cfg).to(self.device)}
         if cfg.privileged_dim:
             priv = torch.from_numpy(_vector(observation, "privileged", cfg.privileged_dim))[None]
             batch["privileged"] = norm.normalize("privileged", priv).to(self.device)
@@ -160,6 +173,11 @@ class FlowPolicy(Policy):
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         """One action chunk ``(H, action_dim)`` float32 in the robot's action units."""
         batch = self._batch(observation)
-        chunk = sample_chunk(self.model, batch, steps=self.steps, generator=self._generator)
-        actions = self.normalizer.unnormalize("actions", chunk.float().cpu())
-        return actions[0].numpy().astype(np.float32, copy=False)
+        cfg = self.config
+        noise = torch.randn((1, cfg.chunk, cfg.action_dim), generator=self._generator, dtype=torch.float32)
+        chunk = sample_chunk(self.model, batch, steps=self.steps, noise=noise * self.noise_scale)
+        actions = self.normalizer.unnormalize("actions", chunk.float().cpu())[0].numpy()
+        if self.config.action_frame != "absolute":  # offsets from the current tool pose -> targets
+            state = _vector(observation, "state", self.config.state_dim)
+            actions = actions_from_policy_frame(actions, state, self.config)
+        return actions.astype(np.float32, copy=False)

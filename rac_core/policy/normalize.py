@@ -205,3 +205,69 @@ def compute_stats_from_dataset(dataset: Any, mode: str = "mean_std", max_samples
     indices = np.unique(np.linspace(0, n - 1, num=min(n, max_samples)).round().astype(int))
     getter = getattr(dataset, "lowdim", None) or dataset.__getitem__
     return compute_stats((getter(int(i)) for i in indices), mode=mode)
+
+
+# ---------------------------------------------------------------------------------------------
+# action frames (``PolicyConfig.action_frame``)
+
+
+def _pose_columns(config: Any) -> list[tuple[int, int]]:
+    """(first action column, first state column) of each arm's position + rotation vector."""
+    return [(7 * arm, int(index)) for arm, index in enumerate(config.pose_index)]
+
+
+def actions_to_policy_frame(actions: np.ndarray, state: np.ndarray, config: Any) -> np.ndarray:
+    """Robot actions ``(..., H, A)`` as the network predicts them under ``config.action_frame``.
+
+    ``relative``: per arm, the target position minus the tool position of ``state`` ``(..., S)``
+    (both in the arm's base frame) and the target rotation vector minus the tool's, each
+    component wrapped to (-pi, pi] so a half turn of the wrist is never learned as a full one;
+    the gripper stays absolute. ``relative_topdown``: position offsets as above, and the target
+    orientation (assumed tool-down, ``r = (0, 0, yaw)``) as ``(cos 2 yaw, sin 2 yaw, 0)``: a
+    parallel gripper turned by half a turn grasps the same way, so both equivalent yaws map to
+    one value and the representation has no wrap-around. ``absolute`` returns the actions unchanged.
+    """
+    if config.action_frame == "absolute":
+        return actions
+    out = np.array(actions, dtype=np.float32, copy=True)
+    state = np.asarray(state, dtype=np.float32)[..., None, :]
+    for a, s in _pose_columns(config):
+        out[..., a : a + 3] -= state[..., s : s + 3]
+        if config.action_frame == "relative_topdown":
+            yaw = out[..., a + 5]
+            out[..., a + 3], out[..., a + 4], out[..., a + 5] = np.cos(2 * yaw), np.sin(2 * yaw), 0.0
+            continue
+        rot = out[..., a + 3 : a + 6] - state[..., s + 3 : s + 6]
+        out[..., a + 3 : a + 6] = np.pi - np.mod(np.pi - rot, 2 * np.pi)  # wrap to (-pi, pi]
+    return out
+
+
+def actions_from_policy_frame(actions: np.ndarray, state: np.ndarray, config: Any) -> np.ndarray:
+    """Inverse of ``actions_to_policy_frame``: the network's chunk back in the robot's action units.
+
+    Under ``relative_topdown`` the yaw is the one of the two half-turn-equivalent yaws nearest to
+    the tool's current yaw (what the scripted expert does too), tilt zero.
+    """
+    if config.action_frame == "absolute":
+        return actions
+    out = np.array(actions, dtype=np.float32, copy=True)
+    state = np.asarray(state, dtype=np.float32)[..., None, :]
+    for a, s in _pose_columns(config):
+        if config.action_frame == "relative_topdown":
+            out[..., a : a + 3] += state[..., s : s + 3]
+            half = np.arctan2(out[..., a + 4], out[..., a + 3]) / 2.0  # yaw modulo pi
+            current = state[..., s + 5]
+            step = np.mod(half - current + np.pi / 2, np.pi) - np.pi / 2  # in [-pi/2, pi/2)
+            out[..., a + 3], out[..., a + 4], out[..., a + 5] = 0.0, 0.0, current + step
+            continue
+        out[..., a : a + 6] += state[..., s : s + 6]
+    return out
+
+
+def drop_state_features(state: Any, config: Any) -> Any:
+    """The normalised state ``(..., S)`` with ``config.state_dropped`` features set to zero."""
+    if not config.state_dropped:
+        return state
+    state = state.clone() if isinstance(state, torch.Tensor) else np.array(state, copy=True)
+    state[..., list(config.state_dropped)] = 0
+    return state

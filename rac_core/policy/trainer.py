@@ -6,7 +6,9 @@ A sample of the training dataset (any map-style ``torch.utils.data.Dataset``) is
      "actions": (H, 14), "action_mask": (H,) bool}
 
 in raw units; the mask marks the real steps of a chunk (the rest is padding at an episode or
-segment end and is left out of the loss). The trainer normalises in the data-loader
+segment end and is left out of the loss). Under ``PolicyConfig.action_frame="relative"`` the
+trainer wraps the dataset in ``PolicyFrameDataset``, which turns each chunk's arm targets into
+offsets from the tool pose of the sample's state before statistics and loss see them. The trainer normalises in the data-loader
 collate (so in worker processes when ``num_workers > 0``), draws flow noise and times from a
 per-step seeded generator, and writes checkpoints holding everything needed to resume or to
 serve: policy config, normalisation statistics, model and optimizer state, step.
@@ -40,7 +42,12 @@ from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.policy.config import PolicyConfig
 from rac_core.policy.flow import flow_matching_loss
 from rac_core.policy.model import FlowMMDiT
-from rac_core.policy.normalize import Normalizer, compute_stats_from_dataset
+from rac_core.policy.normalize import (
+    Normalizer,
+    actions_to_policy_frame,
+    compute_stats_from_dataset,
+    drop_state_features,
+)
 
 CHECKPOINT_FORMAT = "rac-flow-policy/1"
 LAST_CHECKPOINT = "last.pt"
@@ -209,6 +216,42 @@ def _as_tensor(value: Any, dtype: torch.dtype | None = None) -> Tensor:
     return t.to(dtype) if dtype is not None else t
 
 
+class PolicyFrameDataset(Dataset):
+    """A training dataset with its chunks' actions in the policy's ``action_frame``.
+
+    Samples come in robot units (absolute targets); under ``action_frame="relative"`` each
+    sample's actions become offsets from the tool pose of its own state
+    (``normalize.actions_to_policy_frame``), so the normalisation statistics and the loss both
+    see what the network predicts. ``lowdim`` is passed through when the dataset has it.
+    """
+
+    def __init__(self, dataset: Dataset, config: PolicyConfig):
+        self.dataset = dataset
+        self.config = config
+        if hasattr(dataset, "lowdim"):
+            self.lowdim = self._lowdim
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def _convert(self, sample: Mapping[str, Any]) -> dict[str, Any]:
+        out = dict(sample)
+        state = sample["state"]
+        actions = sample["actions"]
+        out["actions"] = actions_to_policy_frame(
+            np.asarray(actions.numpy() if isinstance(actions, Tensor) else actions, dtype=np.float32),
+            np.asarray(state.numpy() if isinstance(state, Tensor) else state, dtype=np.float32),
+            self.config,
+        )
+        return out
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        return self._convert(self.dataset[i])
+
+    def _lowdim(self, i: int) -> dict[str, Any]:
+        return self._convert(self.dataset.lowdim(i))
+
+
 class NormalizingCollate:
     """Stacks samples into a batch and normalises state, privileged state and actions.
 
@@ -219,6 +262,7 @@ class NormalizingCollate:
         self.normalizer = normalizer
         self.cameras = tuple(config.cameras)
         self.privileged = config.privileged_dim > 0
+        self.config = config
 
     def __call__(self, samples: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         norm = self.normalizer
@@ -231,7 +275,7 @@ class NormalizingCollate:
                 for m in masks
             ]
         )
-        obs: dict[str, Any] = {"state": norm.normalize("state", state)}
+        obs: dict[str, Any] = {"state": drop_state_features(norm.normalize("state", state), self.config)}
         if self.privileged:
             priv = torch.stack([_as_tensor(s["privileged"], torch.float32) for s in samples])
             obs["privileged"] = norm.normalize("privileged", priv)
@@ -327,6 +371,8 @@ class Trainer:
             )
         self.policy_config = policy_config
         self.train_config = train_config
+        if policy_config.action_frame != "absolute":
+            dataset = PolicyFrameDataset(dataset, policy_config)
         self.dataset = dataset
         self.checkpoint_dir = Path(checkpoint_dir)
         self.normalizer = normalizer

@@ -116,3 +116,16 @@ def test_camera_policy_takes_images_under_either_key(tmp_path):
         policy.infer({**obs, "images": {"left_wrist": image}})
     with pytest.raises(BadObservation, match="uint8"):
         policy.infer({**obs, "images": {"overhead": image.astype(np.float32)}})
+
+
+def test_noise_scale_zero_samples_the_same_chunk_whatever_the_seed(trained):
+    path, data = trained
+    a = FlowPolicy(path, seed=1, noise_scale=0.0).infer(_obs(data, 0))
+    b = FlowPolicy(path, seed=2, noise_scale=0.0).infer(_obs(data, 0))
+    np.testing.assert_array_equal(a, b)
+    c = FlowPolicy(path, seed=1).infer(_obs(data, 0))
+    d = FlowPolicy(path, seed=2).infer(_obs(data, 0))
+    assert not np.array_equal(c, d)  # the default draws Gaussian noise from the seed
+    assert FlowPolicy(path, noise_scale=0.0).metadata.extra["noise_scale"] == 0.0
+    with pytest.raises(Exception, match="noise_scale"):
+        FlowPolicy(path, noise_scale=-1.0)
