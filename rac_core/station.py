@@ -169,6 +169,8 @@ class TeleopInput(HumanInput):
         self._grip = False
         self._a = False
         self._b = False
+        self._a_count = 0
+        self._b_count = 0
         self._need_regrip = False
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
@@ -179,6 +181,9 @@ class TeleopInput(HumanInput):
         self._grip = self._held(sample, "grip")
         self._a = self._held(sample, "a_x")
         self._b = self._held(sample, "b_y")
+        # presses counted before this episode belong to earlier episodes
+        self._a_count = sample.a_x_presses if sample is not None else 0
+        self._b_count = sample.b_y_presses if sample is not None else 0
         self._need_regrip = self._grip
 
     @staticmethod
@@ -206,11 +211,16 @@ class TeleopInput(HumanInput):
                 out.append(Event.CLUTCH_RELEASE)
             self._grip = grip
         a, b = self._held(sample, "a_x"), self._held(sample, "b_y")
-        if a and not self._a:
+        counts = (sample.a_x_presses, sample.b_y_presses) if sample is not None else (0, 0)
+        # a device that counts presses catches taps shorter than a tick; otherwise use level edges
+        mark = counts[0] > self._a_count if counts[0] else (a and not self._a)
+        end = counts[1] > self._b_count if counts[1] else (b and not self._b)
+        if mark:
             out.append(Event.MARK_CORRECTING)
-        if b and not self._b:
+        if end:
             out.append(Event.END_INTERVENTION)
         self._a, self._b = a, b
+        self._a_count, self._b_count = max(self._a_count, counts[0]), max(self._b_count, counts[1])
         return out
 
     def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:

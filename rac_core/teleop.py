@@ -20,6 +20,8 @@ intervention". The JSON schema is :func:`teleop_message_schema`.
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import threading
@@ -183,6 +185,10 @@ class TeleopSample:
     seq: int  # sender's sequence number
     t_client: float  # sender's clock, seconds
     t_received: float  # receiver's monotonic clock (time.monotonic()), seconds
+    # Presses of A/X and B/Y counted by the device since it connected: a tap shorter than a
+    # control tick still shows up as a count the loop has not seen yet (0: not counted).
+    a_x_presses: int = 0
+    b_y_presses: int = 0
 
     @classmethod
     def from_message(cls, message: TeleopMessage, t_received: float) -> TeleopSample:
@@ -239,6 +245,8 @@ class WebXRTeleopDevice(TeleopDevice):
         self._lock = threading.Lock()
         self._latest: TeleopSample | None = None
         self._connected = False
+        self._held_buttons = (False, False)  # A/X, B/Y held in the last accepted message
+        self._presses = (0, 0)  # A/X and B/Y presses counted since creation (kept across reconnects)
         self.accepted = 0  # messages accepted
         self.rejected = 0  # messages refused (malformed or out of order)
 
@@ -247,6 +255,7 @@ class WebXRTeleopDevice(TeleopDevice):
         with self._lock:
             self._connected = True
             self._last_seq: int | None = None
+            self._held_buttons = (False, False)
 
     def disconnect(self) -> None:
         """Refuse further messages."""
@@ -278,6 +287,11 @@ class WebXRTeleopDevice(TeleopDevice):
                     last_seq=self._last_seq,
                 )
             sample = TeleopSample.from_message(message, self._clock())
+            held = (any(c.a_x for c in sample.controllers.values()), any(c.b_y for c in sample.controllers.values()))
+            was = self._held_buttons
+            self._presses = (self._presses[0] + (held[0] and not was[0]), self._presses[1] + (held[1] and not was[1]))
+            self._held_buttons = held
+            sample = dataclasses.replace(sample, a_x_presses=self._presses[0], b_y_presses=self._presses[1])
             self._last_seq = message.seq
             self._latest = sample
             self.accepted += 1

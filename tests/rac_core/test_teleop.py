@@ -163,3 +163,26 @@ def test_button_edges_become_arbitration_events() -> None:
     assert edges.update(_buttons(grip=True)) == []
     assert edges.update(_buttons(grip=False)) == []
     assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+
+
+def test_a_tap_shorter_than_a_tick_is_not_lost():
+    """Press and release of A/X between two control ticks still marks "correcting" once."""
+    from rac_core.arbitration import Event, Phase
+    from rac_core.station import TeleopInput
+
+    device = WebXRTeleopDevice(clock=lambda: 0.0)
+    device.connect()
+
+    def msg(seq, a):
+        pose = {"position": [0.0, 0.0, 0.0], "quaternion": [0.0, 0.0, 0.0, 1.0]}
+        return {"seq": seq, "t_client": seq / 72, "right": {"pose": pose, "buttons": {"grip": True, "trigger": 0.0, "a_x": a}}}
+
+    device.submit(msg(1, False))
+    human = TeleopInput(device)
+    human.begin_episode(None, None)
+    device.submit(msg(2, True))  # tap ...
+    device.submit(msg(3, False))  # ... released before the loop polls
+    events = human.events(Phase.RECOVERY, None, None, now=0.0)
+    assert events.count(Event.MARK_CORRECTING) == 1
+    assert Event.MARK_CORRECTING not in human.events(Phase.CORRECTION, None, None, now=0.0)
+    assert device.latest().a_x_presses == 1
