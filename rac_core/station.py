@@ -362,6 +362,7 @@ class StationLoop:
         self._wall = wall_clock
         self._lock = threading.Lock()
         self._commands: list[EpisodeSpec] = []
+        self._busy = False  # an episode is queued or running on the loop thread
         self._wake = threading.Condition(self._lock)
         self._thread: threading.Thread | None = None
         self._stop = False
@@ -414,10 +415,18 @@ class StationLoop:
         with self._lock:
             if self._thread is None:
                 raise Conflict("the station loop is not running: call start() first")
-            if self._snapshot.running or self._commands:
+            # busy from the moment an episode is queued until it has ended (no window in between)
+            if self._busy or self._snapshot.running or self._commands:
                 raise Conflict("an episode is already running on this station")
+            self._busy = True
             self._commands.append(spec)
             self._wake.notify_all()
+
+    @property
+    def busy(self) -> bool:
+        """An episode is queued or running on the loop thread."""
+        with self._lock:
+            return self._busy
 
     def snapshot(self) -> StationSnapshot:
         """The live state (cheap; safe from any thread)."""
@@ -464,6 +473,9 @@ class StationLoop:
             except Exception as exc:  # keep the station alive; the error is shown to the operator
                 with self._lock:
                     self._snapshot = replace(self._snapshot, running=False, last_error=f"{type(exc).__name__}: {exc}")
+            finally:
+                with self._lock:
+                    self._busy = False
 
     # -- the episode -------------------------------------------------------------------------------
     def _idle_snapshot(self, spec: EpisodeSpec | None, task: TaskState | None) -> StationSnapshot:

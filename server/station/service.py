@@ -30,7 +30,7 @@ from rac_core.station import (
     TickRecord,
 )
 from rac_core.teleop import TeleopDevice, WebXRTeleopDevice
-from rac_core.vocabulary import EpisodeMode, Protocol
+from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, Protocol
 from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -150,7 +150,7 @@ class StationService:
         Conflict if an episode is running here, the round is not collecting or refuses the mode.
         """
         with self._lock:
-            if self.loop.snapshot().running:
+            if self.loop.busy or self.loop.snapshot().running:
                 raise Conflict(f"station {self.station_id} is already running an episode")
             self.recorder.wait_idle(30)
             with self.db.session() as session:
@@ -175,7 +175,13 @@ class StationService:
                 )
                 episode_id = episode.id
             self._round_id = round_id
-            self.loop.start_episode(EpisodeSpec(mode=arb, seed=seed, episode_id=episode_id))
+            try:
+                self.loop.start_episode(EpisodeSpec(mode=arb, seed=seed, episode_id=episode_id))
+            except Conflict:
+                with self.db.session() as session:  # the row must not stay "recording" forever
+                    budget.finish_episode(session, episode_id, outcome=Outcome.FAILURE, progress=0, length=0,
+                                          human_frames=0, intervened=False, status=EpisodeStatus.ABORTED)
+                raise
             return episode_id
 
     def request(self, event: Event) -> TransitionResult:
