@@ -21,7 +21,7 @@ delivered nothing (cameras run slower than the control loop).
 
 Commit protocol (the manifest is the only commit point):
 
-1. the chunk is written to ``.tmp-chunk_XXXXXXXX.arrow``, fsync'd, renamed to its
+1. the chunk is written to ``.tmp-chunk_<first frame>.arrow``, fsync'd, renamed to its
    final name, and the directory fsync'd;
 2. the manifest is written to ``.tmp-manifest.json``, fsync'd and renamed over
    ``manifest.json`` (atomic replace), and the directory fsync'd again;
