@@ -26,6 +26,7 @@ Usage (CPU, one torch thread):
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import logging
 import multiprocessing as mp
@@ -38,6 +39,7 @@ import numpy as np
 import torch
 
 from rac_core.evaluation import summarize
+from rac_core.operators import OperatorConfig
 from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.model import FlowMMDiT
 from rac_core.policy.trainer import load_checkpoint
@@ -66,7 +68,8 @@ def collect(db: Database, store: FrameStore, args, training: dict) -> tuple[int,
         exp_id, round_id = exp.id, rnd.id
     started = time.perf_counter()
     report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=0, episodes=args.demos,
-                                                   seed=args.demo_seed, max_episode_s=args.demo_episode_s))
+                                                   seed=args.demo_seed, max_episode_s=args.demo_episode_s,
+                                                   operator=OperatorConfig(noise=args.demo_noise)))
     wall = time.perf_counter() - started
     frames = sum(r.summary.length for r in report.episodes)
     progress = [r.summary.progress for r in report.episodes]
@@ -90,7 +93,7 @@ def describe(name: str, results: list[TrialResult], wall: float) -> dict:
 def _evaluate(job: tuple) -> tuple[list[TrialResult], float]:
     """Roll out the trained checkpoint, or an untrained network of its configuration (random
     weights from seed 0, the checkpoint's normalisation statistics)."""
-    name, path, trials, seed, episode_s, threads = job
+    name, path, trials, seed, episode_s, threads, request_at = job
     torch.set_num_threads(threads)
     if name == "trained":
         policy = FlowPolicy(path, seed=0)
@@ -100,7 +103,7 @@ def _evaluate(job: tuple) -> tuple[list[TrialResult], float]:
         torch.manual_seed(0)
         policy = FlowPolicy.from_model(FlowMMDiT(config), Normalizer.from_dict(payload["normalizer"]), seed=0)
     t0 = time.perf_counter()
-    results = run_trials(policy, trials=trials, seed=seed, max_episode_s=episode_s)
+    results = run_trials(policy, trials=trials, seed=seed, max_episode_s=episode_s, request_at=request_at)
     return results, time.perf_counter() - t0
 
 
@@ -109,16 +112,22 @@ def main() -> None:
     ap.add_argument("--demos", type=int, default=50)
     ap.add_argument("--demo-seed", type=int, default=0)
     ap.add_argument("--demo-episode-s", type=float, default=60.0)
+    ap.add_argument("--demo-noise", type=float, default=1.0,
+                    help="the scripted expert's noise setting for the demos (0: deterministic given the seed)")
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--eval-seed", type=int, default=10_000, help="trial i uses seed eval-seed + i (unseen by demos)")
     ap.add_argument("--episode-s", type=float, default=40.0, help="evaluation episode time limit (s)")
     ap.add_argument("--steps", type=int, default=1500)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--lr-schedule", default="cosine", choices=["constant", "cosine"])
+    ap.add_argument("--warmup-steps", type=int, default=200)
     ap.add_argument("--chunk", type=int, default=30, help="action chunk H (0: the preset's 60)")
     ap.add_argument("--action-frame", default="relative_topdown", choices=["absolute", "relative", "relative_topdown"])
     ap.add_argument("--drop-gripper-cmd", type=int, default=1,
                     help="1: hide the last gripper command (state features 15, 31) from the network")
+    ap.add_argument("--request-at", type=int, default=0,
+                    help="actions run from each chunk before the next is inferred (0: the runner's H // 2)")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--workdir", default=None, help="keep DB, frames and checkpoints here (reuses its demos)")
     ap.add_argument("--skip-untrained", action="store_true")
@@ -134,7 +143,8 @@ def main() -> None:
     if args.drop_gripper_cmd:
         overrides["state_dropped"] = [STATE_NAMES.index(f"{arm}.gripper_cmd") for arm in ("left", "right")]
     training = {"policy": "sim-small", "policy_overrides": overrides, "steps": args.steps,
-                "batch_size": args.batch_size, "lr": args.lr, "log_every": 100, "checkpoint_every": 1000,
+                "batch_size": args.batch_size, "lr": args.lr, "lr_schedule": args.lr_schedule,
+                "warmup_steps": args.warmup_steps, "log_every": 100, "checkpoint_every": 1000,
                 "device": "cpu"}
     print(f"config: {json.dumps(training)}", flush=True)
 
@@ -154,6 +164,7 @@ def main() -> None:
         meta = json.loads(meta_file.read_text())
         exp_id, round_id = meta["experiment_id"], meta["round_id"]
         with db.session() as s:  # train the same round again with this run's settings
+            job_queue.requeue_stale(s, stale_after=dt.timedelta(0))  # a job left running by an interrupted run
             exp = s.get(Experiment, exp_id)
             exp.config = {**(exp.config or {}), "training": training}
             job_queue.enqueue(s, exp_id, round_id=round_id, config=training)
@@ -174,7 +185,8 @@ def main() -> None:
           f"{payload['dataset_size']} windows, wall {wall:.1f} s", flush=True)
 
     names = ["trained"] + ([] if args.skip_untrained else ["untrained"])
-    jobs = [(name, str(path), args.trials, args.eval_seed, args.episode_s, args.threads) for name in names]
+    jobs = [(name, str(path), args.trials, args.eval_seed, args.episode_s, args.threads, args.request_at or None)
+            for name in names]
     t0 = time.perf_counter()
     if args.parallel_eval and len(jobs) > 1:  # one process per policy, the same seeds
         with ProcessPoolExecutor(max_workers=len(jobs), mp_context=mp.get_context("spawn")) as pool:

@@ -15,7 +15,8 @@ from pathlib import Path
 
 from rac_core.arbitration import ArbitrationMode
 from rac_core.evaluation import EvaluationSummary, RecoveryCounter, summarize
-from rac_core.runtime import Policy
+from rac_core.errors import InvalidInput
+from rac_core.runtime import ChunkRunnerConfig, Policy
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EvaluationStatus, Outcome
 from storage.db import Database
@@ -46,8 +47,13 @@ class _Recoveries(Subscriber):
 
 
 def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: float = 60.0, backend=None,
-               on_trial: Callable[[TrialResult], None] | None = None) -> list[TrialResult]:
-    """Roll ``policy`` out ``trials`` times in the sim from seeds ``seed .. seed + trials - 1``."""
+               on_trial: Callable[[TrialResult], None] | None = None,
+               request_at: int | None = None) -> list[TrialResult]:
+    """Roll ``policy`` out ``trials`` times in the sim from seeds ``seed .. seed + trials - 1``.
+
+    ``request_at``: actions executed from each chunk before the next is inferred (the
+    ``ChunkRunnerConfig`` default, ``H // 2``, when None).
+    """
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim.expert import ScriptedExpert
 
@@ -57,8 +63,11 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
         backend.connect()
     judge = ScriptedExpert(backend)  # only its start-region test is used, never its actions
     counter = RecoveryCounter(lambda k, obs: judge.in_start_region(min(k, 2), obs))
+    if request_at is not None and request_at < 1:
+        raise InvalidInput(f"request_at must be at least 1, got {request_at}", field="request_at")
     loop = StationLoop(backend, policy=policy, config=StationConfig(control_hz=backend.control_hz, realtime=False,
-                                                                    max_episode_s=max_episode_s),
+                                                                    max_episode_s=max_episode_s,
+                                                                    runner=ChunkRunnerConfig(request_at=request_at)),
                        subscribers=[_Recoveries(counter)])
     results = []
     try:
@@ -78,7 +87,8 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
 
 def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *, trials: int, seed: int = 0,
                         max_episode_s: float = 60.0, device: str = "cpu",
-                        on_trial: Callable[[TrialResult], None] | None = None) -> tuple[int, EvaluationSummary]:
+                        on_trial: Callable[[TrialResult], None] | None = None,
+                        request_at: int | None = None) -> tuple[int, EvaluationSummary]:
     """Evaluate a registered checkpoint; returns the evaluation id and its summary."""
     from rac_core.policy.inference import FlowPolicy
 
@@ -96,7 +106,8 @@ def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *
             if on_trial is not None:
                 on_trial(result)
 
-        results = run_trials(policy, trials=trials, seed=seed, max_episode_s=max_episode_s, on_trial=record)
+        results = run_trials(policy, trials=trials, seed=seed, max_episode_s=max_episode_s, on_trial=record,
+                             request_at=request_at)
     except BaseException:
         with db.session() as session:
             evaluations.finish_evaluation(session, evaluation_id, summary={"error": "interrupted"},

@@ -63,6 +63,12 @@ class PolicyConfig:
     pose_index: tuple[int, ...] = ()  # per arm, index in the state of its tool position (3 features) followed by its rotation vector (3); needed by action_frame "relative"
 
     def __post_init__(self) -> None:
+        # Sequences given as lists (JSON, job configs) are stored as tuples, so that a config built
+        # from overrides equals the one read back from a checkpoint (resume compares them).
+        for name in ("cameras", "image_size", "state_dropped", "pose_index"):
+            value = getattr(self, name)
+            if not isinstance(value, tuple):
+                object.__setattr__(self, name, tuple(value))
         if self.vision_backbone not in VISION_BACKBONES:
             raise InvalidInput(
                 f"vision_backbone must be one of {VISION_BACKBONES}, got {self.vision_backbone!r}",

@@ -25,6 +25,7 @@ reports progress and writes checkpoints.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -50,6 +51,7 @@ from rac_core.policy.normalize import (
 )
 
 CHECKPOINT_FORMAT = "rac-flow-policy/1"
+LR_SCHEDULES = ("constant", "cosine")
 LAST_CHECKPOINT = "last.pt"
 
 
@@ -67,7 +69,10 @@ class TrainConfig:
 
     steps: int = 10_000  # optimizer steps in total; a resumed run continues up to this count
     batch_size: int = 64  # samples per optimizer step, summed over all DDP processes
-    lr: float = 1e-4  # AdamW learning rate, constant (no schedule)
+    lr: float = 1e-4  # AdamW peak learning rate
+    lr_schedule: str = "constant"  # "constant" (the paper) or "cosine": linear warm-up, then cosine decay to lr_min_ratio x lr at the last step
+    warmup_steps: int = 0  # steps of linear warm-up from 0 to lr (both schedules)
+    lr_min_ratio: float = 0.05  # final lr of the cosine schedule as a fraction of lr
     weight_decay: float = 0.01  # AdamW decoupled weight decay (torch's default)
     betas: tuple[float, float] = (0.9, 0.999)  # AdamW moment decay rates
     grad_clip: float = 0.0  # max global gradient norm; 0 disables clipping (the paper's default AdamW)
@@ -84,6 +89,23 @@ class TrainConfig:
                 raise InvalidInput(f"{name} must be at least 1, got {getattr(self, name)}", field=name)
         if self.lr <= 0:
             raise InvalidInput(f"lr must be positive, got {self.lr}", field="lr")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise InvalidInput(
+                f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}", field="lr_schedule"
+            )
+        if self.warmup_steps < 0 or not 0.0 <= self.lr_min_ratio <= 1.0:
+            raise InvalidInput("warmup_steps must be >= 0 and lr_min_ratio in [0, 1]", field="warmup_steps")
+
+    def lr_at(self, step: int) -> float:
+        """Learning rate of optimizer step ``step`` (0-based): a pure function of the step, so a
+        resumed run continues the same schedule."""
+        if self.warmup_steps and step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        if self.lr_schedule == "constant":
+            return self.lr
+        span = max(1, self.steps - self.warmup_steps - 1)
+        frac = min(1.0, (step - self.warmup_steps) / span)
+        return self.lr * (self.lr_min_ratio + (1.0 - self.lr_min_ratio) * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
@@ -511,6 +533,8 @@ class Trainer:
                 )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            for group in optimizer.param_groups:
+                group["lr"] = tc.lr_at(step)
             if tc.grad_clip > 0:
                 nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             optimizer.step()

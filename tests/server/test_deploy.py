@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from rac_core.arbitration import ArbitrationMode
+from rac_core.errors import InvalidInput
 from rac_core.evaluation import wilson_interval
 from rac_core.policies import WeakExpertPolicy
 from rac_core.policy.config import named_config
@@ -159,3 +160,31 @@ def test_evaluation_writes_trials_and_a_wilson_summary(tmp_path, sqlite_url):
         assert ev.status == EvaluationStatus.COMPLETE and [t.seed for t in ev.trials] == [7, 8, 9]
         expected = wilson_interval(sum(t.success for t in ev.trials), 3)
         assert ev.summary["success_high"] == pytest.approx(expected.high)
+
+
+def test_evaluation_replans_after_request_at_actions_of_each_chunk():
+    from rac_core.runtime import Policy, PolicyMetadata
+    from server.evaluate import run_trials
+
+    class HoldStill(Policy):
+        """Keeps both tools where they are; counts its inferences."""
+
+        def __init__(self) -> None:
+            self.calls = 0
+
+        @property
+        def metadata(self) -> PolicyMetadata:
+            return PolicyMetadata(name="hold-still", chunk_size=20)
+
+        def infer(self, observation):
+            self.calls += 1
+            s = np.asarray(observation["state"], dtype=np.float32)
+            action = np.concatenate([s[0:6], [0.0], s[16:22], [0.0]])
+            return np.tile(action, (20, 1))
+
+    default, every_5 = HoldStill(), HoldStill()
+    run_trials(default, trials=1, max_episode_s=1.0)  # 60 ticks, a new chunk every H // 2 = 10
+    run_trials(every_5, trials=1, max_episode_s=1.0, request_at=5)
+    assert default.calls == 6 and every_5.calls == 12
+    with pytest.raises(InvalidInput, match="request_at"):
+        run_trials(HoldStill(), trials=1, max_episode_s=1.0, request_at=0)

@@ -15,7 +15,7 @@ from rac_core.vocabulary import Actor, EpisodeMode, JobStatus, Outcome, Protocol
 from server.worker import TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import Frame, FrameStore
-from storage.models import Checkpoint, DatasetSnapshot, Round, TrainingJob
+from storage.models import Checkpoint, DatasetSnapshot, Experiment, Round, TrainingJob
 from storage.repositories import budget, experiments, job_queue, tasks
 
 TINY = {"policy": "tiny", "batch_size": 8, "log_every": 2, "checkpoint_every": 2}
@@ -155,3 +155,25 @@ def test_two_workers_on_postgres_never_run_the_same_job(tmp_path, postgres_url):
         assert len(jobs) == 4
         assert all(j.status == JobStatus.SUCCEEDED and j.attempts == 1 for j in jobs), [(j.id, j.status, j.attempts) for j in jobs]
         assert len({j.checkpoint_id for j in jobs}) == 4
+
+
+def test_the_experiments_training_settings_reach_the_trainer(tmp_path, sqlite_url):
+    from rac_core.policy.trainer import load_checkpoint
+
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    exp_id, _ = _demo_round(db, store, steps=4)
+    with db.session() as s:
+        exp = s.get(Experiment, exp_id)
+        exp.config = {"training": {**TINY, "steps": 4, "lr": 3e-3, "lr_schedule": "cosine", "warmup_steps": 1,
+                                   "lr_min_ratio": 0.2, "policy_overrides": {"state_dropped": [1, 3]}}}
+    outcome = TrainingWorker(db, store, tmp_path / "artifacts", WorkerConfig(heartbeat_s=0.5)).run_once()
+    assert outcome is not None and outcome.status == "succeeded", outcome
+    with db.session() as s:
+        path = tmp_path / "artifacts" / s.get(Checkpoint, outcome.checkpoint_id).path
+    payload = load_checkpoint(path)
+    tc = payload["train_config"]
+    assert (tc["lr"], tc["lr_schedule"], tc["warmup_steps"], tc["lr_min_ratio"]) == (3e-3, "cosine", 1, 0.2)
+    assert payload["policy_config"]["state_dropped"] == [1, 3]
+    # the optimiser ended on the schedule's floor
+    assert payload["optimizer"]["param_groups"][0]["lr"] == pytest.approx(3e-3 * 0.2)

@@ -171,3 +171,39 @@ def test_camera_policy_trains_with_loader_workers(tmp_path):
     payload = load_checkpoint(result.checkpoint)
     assert payload["policy_config"]["cameras"] == ["overhead"]
     assert any(k.startswith("encoders.overhead.trunk.") for k in payload["model"])
+
+
+def test_cosine_schedule_warms_up_decays_to_its_floor_and_survives_resume(tmp_path):
+    tc = TrainConfig(steps=101, lr=1e-3, lr_schedule="cosine", warmup_steps=10, lr_min_ratio=0.1)
+    assert tc.lr_at(0) == pytest.approx(1e-4)  # warm-up starts low
+    assert tc.lr_at(9) == pytest.approx(1e-3)
+    assert tc.lr_at(10) == pytest.approx(1e-3)  # peak after warm-up
+    assert tc.lr_at(100) == pytest.approx(1e-4)  # the floor at the last step
+    lrs = [tc.lr_at(s) for s in range(10, 101)]
+    assert all(a >= b for a, b in zip(lrs, lrs[1:]))  # monotone decay
+    assert TrainConfig(lr=3e-4).lr_at(5000) == 3e-4  # the default stays constant
+    with pytest.raises(InvalidInput, match="lr_schedule"):
+        TrainConfig(lr_schedule="linear")
+    # A crashed cosine run resumes on the same schedule: same weights as an uninterrupted one.
+    whole = _train(tmp_path, "whole", 6, checkpoint_every=3, lr=1e-2, lr_schedule="cosine", warmup_steps=2)
+
+    def crash(p):
+        if p.step == 4:
+            raise RuntimeError("crash")
+
+    with pytest.raises(RuntimeError):
+        _train(tmp_path, "crashed", 6, checkpoint_every=3, progress=crash, lr=1e-2, lr_schedule="cosine",
+               warmup_steps=2)
+    resumed = _train(tmp_path, "crashed", 6, checkpoint_every=3, lr=1e-2, lr_schedule="cosine", warmup_steps=2)
+    a, b = load_checkpoint(whole.checkpoint)["model"], load_checkpoint(resumed.checkpoint)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_run_configured_from_json_lists_resumes_from_its_checkpoint(tmp_path):
+    # Job configs come from JSON, so sequence overrides arrive as lists; the checkpoint holds the
+    # config it was written with, and resuming compares the two.
+    listed = named_config("tiny", state_dropped=[0, 2])
+    assert listed == named_config("tiny", state_dropped=(0, 2))
+    _train(tmp_path, "run", 3, policy_config=listed, checkpoint_every=1)
+    resumed = _train(tmp_path, "run", 5, policy_config=named_config("tiny", state_dropped=[0, 2]))
+    assert resumed.resumed_from == 3 and resumed.step == 5
