@@ -10,7 +10,20 @@ on one machine's clock (loopback).
 The control loop's lateness is measured over the same kind of episode three times: with no
 browser, with the browser connected and receiving, and after it disconnected.
 
-Usage: ``MUJOCO_GL=egl python bench/bench_console.py [--seconds 8]``
+Backpressure: ``--frames-in-flight N`` (N > 0) makes the console keep at most N camera frame sets
+per client that the page has not taken in yet (a round trip through the page's message queue
+tells), leaving newer frames out meanwhile (printed as "left out"). 0, the console's default, sends
+at camera rate and relies on viser's coalescing of unsent image updates. ``--compare`` runs the
+whole measurement twice, first with 0 and then with N, so both are measured under the same load.
+The latency's p50 over the first and the second half of the window shows whether a queue grows.
+
+The browser: headless Chromium without a GPU renders viser's three.js canvas with SwiftShader in
+its GPU process, which is where most of its CPU goes. Running as root it raises its browser and GPU
+processes to nice -8, undoing a plain ``nice``; the wrapper drops CAP_SYS_NICE (``setpriv``) so
+``--browser-nice`` holds (the nice levels are printed). ``--query '?fixedDpr=0.5'`` is viser's
+client-side render scale: a quarter of the canvas pixels.
+
+Usage: ``MUJOCO_GL=egl python bench/bench_console.py [--seconds 8] [--compare]``
 """
 
 from __future__ import annotations
@@ -121,6 +134,11 @@ def main() -> None:
     parser.add_argument("--camera-size", type=int, default=224, help="camera image side (pixels)")
     parser.add_argument("--camera-hz", type=float, default=ConsoleConfig.camera_hz, help="console camera rate (Hz)")
     parser.add_argument("--status-hz", type=float, default=ConsoleConfig.status_hz, help="console status/3D rate (Hz)")
+    parser.add_argument("--jpeg-quality", type=int, default=ConsoleConfig.jpeg_quality, help="camera JPEG quality")
+    parser.add_argument("--frames-in-flight", type=int, default=ConsoleConfig.frames_in_flight,
+                        help="frame sets a page may not have taken in yet (0: no backpressure, the old behaviour)")
+    parser.add_argument("--compare", action="store_true",
+                        help="measure twice: --frames-in-flight 0 first, then the configured value")
     parser.add_argument("--no-sign-in", action="store_true",
                         help="leave the browser on the sign-in form (isolates the browser's own CPU use)")
     parser.add_argument("--width", type=int, default=1200, help="browser viewport width (pixels)")
@@ -128,30 +146,57 @@ def main() -> None:
     parser.add_argument("--browser-nice", type=int, default=19,
                         help="nice level of Chromium: on loopback the browser stands in for the operator's own "
                              "machine, so by default it only gets CPU the station does not need (0: compete)")
+    parser.add_argument("--query", default="",
+                        help="query string of the console page, e.g. '?fixedDpr=0.5' (viser's client-side render scale)")
+    parser.add_argument("--switch-interval", type=float, default=None,
+                        help="sys.setswitchinterval for this process (s; Python's default 0.005): how long the "
+                             "control thread may wait for the GIL that the console's threads hold")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parser.parse_args()
+    if args.switch_interval:
+        sys.setswitchinterval(args.switch_interval)
+    runs = [0, args.frames_in_flight] if args.compare else [args.frames_in_flight]
+    for i, frames_in_flight in enumerate(runs):
+        if i:
+            print()
+        measure(args, frames_in_flight)
 
+
+def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
+    """One full measurement (no browser, browser connected, browser gone) with one console config."""
     from playwright.sync_api import sync_playwright
 
     stamper = Stamper()
     tmp = Path(tempfile.mkdtemp(prefix="bench-console-"))
     chromium = args.chromium
     if args.browser_nice:
+        # Chromium running as root raises its own browser and GPU processes to nice -8 (the GPU
+        # process does the software WebGL and compositing here), so a plain `nice` is undone;
+        # without CAP_SYS_NICE it cannot go below the nice level it was started with.
+        drop = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice " if shutil.which("setpriv") else ""
         chromium = str(tmp / "chromium-niced")
-        Path(chromium).write_text(f'#!/bin/sh\nexec nice -n {args.browser_nice} {args.chromium} "$@"\n')
+        Path(chromium).write_text(f'#!/bin/sh\nexec {drop}nice -n {args.browser_nice} {args.chromium} "$@"\n')
         os.chmod(chromium, 0o755)
-    stack = LiveStack(tmp / "data", camera_size=args.camera_size, console_kwargs={"frame_hook": stamper, "config": ConsoleConfig(camera_hz=args.camera_hz, status_hz=args.status_hz)})
+    config = ConsoleConfig(camera_hz=args.camera_hz, status_hz=args.status_hz, jpeg_quality=args.jpeg_quality,
+                           frames_in_flight=frames_in_flight)
+    stack = LiveStack(tmp / "data", camera_size=args.camera_size,
+                      console_kwargs={"frame_hook": stamper, "config": config})
     stack.start()
     try:
-        print(f"browser nice {args.browser_nice}, viewport {args.width}x{args.height}; "
+        backpressure = (f"at most {frames_in_flight} frame set(s) in flight per page" if frames_in_flight
+                        else "no backpressure (frames-in-flight 0)")
+        print(f"== {backpressure}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        print(f"browser nice {args.browser_nice}, viewport {args.width}x{args.height}{args.query}, "
+              f"GIL switch interval {sys.getswitchinterval() * 1000:g} ms; "
               f"cameras {len(CAMERAS)} x {args.camera_size}x{args.camera_size}, control {stack.service.loop.config.control_hz:g} Hz, "
-              f"console camera rate {stack.console.config.camera_hz:g} Hz, CPUs {os.cpu_count()}")
+              f"console camera rate {stack.console.config.camera_hz:g} Hz, JPEG quality {config.jpeg_quality}, "
+              f"CPUs {os.cpu_count()}")
         no_browser = run_episode_window(stack, args.seconds)
 
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=chromium, args=CHROMIUM_ARGS)
             page = browser.new_page(viewport={"width": args.width, "height": args.height})
-            page.goto(stack.console_url)
+            page.goto(stack.console_url + args.query)
             field = page.locator("xpath=//label[normalize-space()='Token']/ancestor::*[.//input][1]//input").first
             field.wait_for(timeout=60_000)
             if not args.no_sign_in:
@@ -162,20 +207,23 @@ def main() -> None:
                 page.get_by_text("CLUTCH RELEASED").wait_for(timeout=60_000)
                 page.wait_for_selector("img[src^='blob:']", timeout=60_000)
             page.evaluate(PAGE_PROBE)
+            print(f"Chromium processes' nice levels {_chromium_nice_levels()}")
             busy0 = dict(stack.console.busy_s)
+            counts0 = _client_counts(stack)
             t0 = time.time()
             with_browser = run_episode_window(stack, args.seconds)
             t1 = time.time()
             busy = {k: stack.console.busy_s[k] - busy0[k] for k in busy0}
+            counts = {k: v - counts0[k] for k, v in _client_counts(stack).items()}
             stamps = page.evaluate("window.__stamps")
             browser.close()
         after = run_episode_window(stack, args.seconds)
+        load = os.getloadavg()
     finally:
         stack.stop()
         shutil.rmtree(tmp, ignore_errors=True)
 
     base = percentile(no_browser, 99)
-    print()
     print("control loop lateness")
     print(describe("no browser", no_browser))
     print(describe("browser connected", with_browser, base))
@@ -183,7 +231,8 @@ def main() -> None:
 
     print("console threads busy while the browser was connected: " + ", ".join(
         f"{k} {1000 * v / (t1 - t0):.0f} ms/s" for k, v in busy.items()))
-    print()
+    print(f"frame sets sent {counts['sent']}, newer frames left out while the page caught up {counts['dropped']}, "
+          f"round trips written off {counts['lost']}")
     print("camera -> browser (tick that produced the frame -> image decoded in the page)")
     window = [s for s in stamps if t0 * 1000 <= s[2] <= t1 * 1000]
     duration = t1 - t0
@@ -195,9 +244,31 @@ def main() -> None:
             if t_tick is not None and 0 <= t_ms / 1000 - t_tick < 5:
                 latencies.append(t_ms - t_tick * 1000)
         fps = len({fid for _, fid, _ in mine}) / duration
+        half = len(latencies) // 2  # a queue that grows shows as a later half slower than the first
         print(f"{cam:<12} delivered {fps:5.1f} fps  latency p50 {percentile(latencies, 50):6.1f} ms  "
-              f"p95 {percentile(latencies, 95):6.1f} ms  max {max(latencies) if latencies else float('nan'):6.1f} ms  "
-              f"(target < 100 ms, >= 15 fps)")
+              f"p95 {percentile(latencies, 95):6.1f} ms  p99 {percentile(latencies, 99):6.1f} ms  "
+              f"max {max(latencies) if latencies else float('nan'):6.1f} ms  (target < 100 ms, >= 15 fps)  "
+              f"p50 first/second half {percentile(latencies[:half], 50):.0f}/{percentile(latencies[half:], 50):.0f} ms")
+    print(f"load average at the end {' '.join(f'{x:.2f}' for x in load)}")
+
+
+def _chromium_nice_levels() -> list[int]:
+    """The distinct nice levels of the Chromium processes running now (from /proc)."""
+    levels = set()
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if "chromium" not in Path(f"/proc/{pid}/cmdline").read_text():
+                continue
+            levels.add(int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[16]))
+        except (OSError, ValueError, IndexError):
+            continue
+    return sorted(levels)
+
+
+def _client_counts(stack: LiveStack) -> dict[str, int]:
+    views = stack.console.views()
+    return {"sent": sum(v.images_sent for v in views), "dropped": sum(v.frames_dropped for v in views),
+            "lost": sum(v.acks_lost for v in views)}
 
 
 if __name__ == "__main__":

@@ -8,10 +8,26 @@ admins any live station plus the supervisor dashboard (``webui.dashboard``).
 
 Threading (DESIGN.md "UI threading"): nothing here runs on the control thread or makes it wait.
 A camera publisher thread reads the station's newest frame (``StationService.latest``) at camera
-rate, JPEG-encodes it and replaces the image of each signed-in client in place, so a slow browser
-only ever sees the newest frame (stale frames are dropped, never queued). A status thread reads
-``StationLoop.snapshot()`` and the 3D pose of the sim at a modest rate. Button callbacks only post
-commands (``StationService.request`` / ``start_episode``), on viser's callback threads.
+rate, JPEG-encodes it and replaces the image of each signed-in client in place. Stale frames are
+dropped, never queued: viser coalesces a client's image updates that are not yet on the wire (its
+per-client buffer keeps the newest update per image while the socket is busy) and the page shows
+only the newest image it has handled.
+
+Backpressure (``ConsoleConfig.frames_in_flight`` > 0): the console also keeps at most that many
+frame sets per client that its page has not yet taken in. It learns what the page took in from a
+round trip through the page's message queue (``page_round_trip``), one at a time per client, sent
+after a frame set and answered once the page has handled everything before it. A busy page or a
+slow network thus gets fewer frames, each of them the newest, instead of a longer queue (in the
+socket buffers as much as in the browser); the frames left out are counted per client
+(``_ClientView.frames_dropped``), and the status panel and 3D view ride on the same round trip.
+It is off by default: in viser 1.1.1 the only public round trip (a localStorage read) is not a
+GUI-only message, so the page renders its 3D canvas for each one (a 250 ms settle window), and on
+a software-WebGL browser that costs more than the queue it saves (``bench/bench_console.py
+--compare``).
+
+A status thread reads ``StationLoop.snapshot()`` and the 3D pose of the sim at a modest rate.
+Button callbacks only post commands (``StationService.request`` / ``start_episode``), on viser's
+callback threads.
 """
 
 from __future__ import annotations
@@ -21,6 +37,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,6 +61,7 @@ from webui.scene3d import RobotScene
 log = logging.getLogger(__name__)
 
 CAMERAS = ("overhead", "left_wrist", "right_wrist")  # the views, in display order
+ACK_KEY = "rac-console-frame-ack"  # localStorage key the delivery round trip reads (its value is unused)
 BUDGET_REFRESH_S = 1.0  # how often the console re-reads a round's budget (s)
 GIZMO_GRACE_S = 1.0  # an engaged gizmo the station does not report as engaged after this long is released (s)
 PHASE_COLOURS = {  # banner background per arbitration phase
@@ -63,6 +81,8 @@ class ConsoleConfig:
     status_hz: float = 10.0  # status panel and 3D view refresh rate (Hz)
     heartbeat_hz: float = 50.0  # gizmo heartbeats while its clutch is engaged (Hz); stale after 100 ms
     jpeg_quality: int = 80  # JPEG quality of the camera views (0-100)
+    frames_in_flight: int = 0  # > 0: frame sets a page may not have taken in yet (round trips); 0: off, see above
+    ack_timeout_s: float = 2.0  # a frame set whose round trip has not come back after this is written off (s)
     dashboard_refresh_s: float = 3.0  # how often the dashboard re-reads the database (s)
 
 
@@ -157,8 +177,21 @@ class _ClientView:
     dashboard: Any = None
     last_html: dict[str, str] = field(default_factory=dict)
     overlays: dict[float, Any] = field(default_factory=dict)
-    images_sent: int = 0
+    images_sent: int = 0  # camera frame sets sent to this client
+    frames_dropped: int = 0  # newer frames left out because the page had not taken in the ones in flight
+    confirmed: int = 0  # frame sets the page has taken in (answered round trips; written-off ones count)
+    trip_pending: bool = False  # a delivery round trip is on its way (at most one at a time)
+    acks_lost: int = 0  # round trips written off after ConsoleConfig.ack_timeout_s
+    sent_at: float = -1e9  # when the last frame set went out (monotonic s)
+    dropped_seq: int = -1  # the newest frame counted in frames_dropped
+    status_at: float = -1e9  # when the status panel and 3D view were last refreshed (monotonic s)
+    refresh_lock: threading.Lock = field(default_factory=threading.Lock)
     engaged_at: float | None = None  # when this client's gizmo clutch was engaged (monotonic s)
+
+    @property
+    def in_flight(self) -> int:
+        """Frame sets sent that the page has not taken in yet (as far as the console knows)."""
+        return self.images_sent - self.confirmed
 
 
 class OperatorConsole:
@@ -191,7 +224,10 @@ class OperatorConsole:
         self._budgets: dict[int, tuple[float, dict | None]] = {}  # round id -> (read at, summary)
         self._lock = threading.Lock()
         self._stop = threading.Event()
+        self._wake = threading.Event()  # a page took its frames in: the camera publisher may send again
         self._threads: list[threading.Thread] = []
+        self._acks: ThreadPoolExecutor | None = None  # waits for the pages' round trips
+        self._flight_lock = threading.Lock()  # guards _ClientView.confirmed and trip_pending
         self.published = {cam: 0 for cam in CAMERAS}  # camera frames sent (all clients), per camera
         self.busy_s = {"cameras": 0.0, "status": 0.0, "dashboard": 0.0}  # time spent per publisher thread (s)
 
@@ -214,12 +250,16 @@ class OperatorConsole:
     def stop(self) -> None:
         """Stop the threads and the viser server."""
         self._stop.set()
+        self._wake.set()
         for thread in self._threads:
             thread.join(5)
         self._threads.clear()
         if self.server is not None:
-            self.server.stop()
+            self.server.stop()  # pending round trips fail at once: their clients are gone
             self.server = None
+        if self._acks is not None:
+            self._acks.shutdown(wait=True, cancel_futures=True)
+            self._acks = None
 
     @property
     def url(self) -> str:
@@ -468,27 +508,35 @@ class OperatorConsole:
 
     # -- publisher threads -----------------------------------------------------------------------
     def _camera_loop(self) -> None:
+        # wakes at camera rate, and as soon as a page has taken its frames in (so a page slower than
+        # the camera rate gets its next frame without waiting for the next tick)
         period = 1.0 / self.config.camera_hz
         last_seq: dict[int, int] = {}
         next_t = time.monotonic()
         while not self._stop.is_set():
-            next_t += period
             t0 = time.perf_counter()
             try:
                 self.publish_cameras(last_seq)
             except Exception:  # a browser that vanished mid-update must not stop the publisher
                 log.exception("camera publisher")
             self.busy_s["cameras"] += time.perf_counter() - t0
-            delay = next_t - time.monotonic()
-            if delay > 0:
-                self._stop.wait(delay)
-            else:
-                next_t = time.monotonic()  # fell behind: skip, never queue
+            now = time.monotonic()
+            if next_t <= now:
+                next_t = now + period - (now - next_t) % period  # fell behind: skip, never queue
+            self._wake.wait(next_t - now)
+            self._wake.clear()
 
     def publish_cameras(self, last_seq: dict[int, int] | None = None) -> int:
-        """Send the newest camera frames to every signed-in client; returns images sent."""
+        """Send the newest camera frames to every signed-in client that can take them; returns images sent.
+
+        A client gets a frame set at most at camera rate, and only while fewer than
+        ``ConsoleConfig.frames_in_flight`` of the sets it was sent are still on their way to its
+        page; a newer frame it does not get is counted in its ``frames_dropped``.
+        """
         last_seq = last_seq if last_seq is not None else {}
         sent = 0
+        limit = self.config.frames_in_flight
+        min_gap = 0.9 / self.config.camera_hz  # at most camera rate when round trips wake the loop
         encoded: dict[tuple[int, str, Any], np.ndarray] = {}
         for view in self.views():
             service = self._service(view.station_id)
@@ -498,6 +546,14 @@ class OperatorConsole:
             seq, obs, record = latest.seq, latest.observation, latest.record
             key = view.client.client_id
             if obs is None or last_seq.get(key) == seq:
+                continue
+            now = time.monotonic()
+            if limit > 0 and now - view.sent_at < min_gap:
+                continue  # woken by a round trip less than a camera period after the last set
+            if limit > 0 and view.in_flight >= limit:
+                if view.dropped_seq != seq:  # count each frame left out once
+                    view.dropped_seq = seq
+                    view.frames_dropped += 1
                 continue
             last_seq[key] = seq
             subtask = record.subtask if record is not None else 0
@@ -521,7 +577,44 @@ class OperatorConsole:
                 self.published[cam] += 1
                 sent += 1
             view.images_sent += 1
+            view.sent_at = now
+            if limit > 0:
+                self._follow_with_round_trip(view, now)
         return sent
+
+    def _follow_with_round_trip(self, view: _ClientView, now: float) -> None:
+        """After a frame set: the status and 3D view if due, then a round trip unless one is on its way."""
+        view.client.flush()  # the images go out on their own, ahead of the status and the round trip
+        if now - view.status_at >= 0.9 / self.config.status_hz:
+            self.refresh_status(view)  # under the same round trip (the status thread skips a busy page)
+        with self._flight_lock:
+            if view.trip_pending:
+                return  # the answer to the pending one frees slots; the next set asks again
+            view.trip_pending = True
+        try:
+            self._ack_pool().submit(self._await_page, view, view.images_sent)
+        except RuntimeError:  # shutting down
+            with self._flight_lock:
+                view.trip_pending = False
+
+    def _ack_pool(self) -> ThreadPoolExecutor:
+        with self._flight_lock:
+            if self._acks is None:
+                self._acks = ThreadPoolExecutor(max_workers=8, thread_name_prefix="console-ack")
+            return self._acks
+
+    def _await_page(self, view: _ClientView, upto: int) -> None:
+        """Wait (on a pool thread) until ``view``'s page has taken in frame sets up to number ``upto``."""
+        answered = False
+        try:
+            answered = page_round_trip(view.client, self.config.ack_timeout_s)
+        finally:
+            with self._flight_lock:
+                if not answered:
+                    view.acks_lost += 1  # written off: the client still gets frames, one set per timeout
+                view.confirmed = max(view.confirmed, upto)
+                view.trip_pending = False
+            self._wake.set()
 
     def _overlay(self, view: _ClientView, opacity: float) -> Any:
         from rac_core.heatmap import HeatmapOverlay
@@ -531,15 +624,30 @@ class OperatorConsole:
         return view.overlays[opacity]
 
     def _status_loop(self) -> None:
+        # a page still taking in its frames is left alone (the camera publisher refreshes its status
+        # with its next frame set, under the same round trip), except for the gizmo's safety release
         period = 1.0 / self.config.status_hz
         while not self._stop.wait(period):
             t0 = time.perf_counter()
             for view in self.views():
                 try:
-                    self.refresh_status(view)
+                    if self._page_behind(view):
+                        self._check_gizmo_only(view)
+                    elif self.config.frames_in_flight <= 0 or time.monotonic() - view.status_at >= 0.9 * period:
+                        self.refresh_status(view)  # (with round trips the camera publisher may just have)
                 except Exception:  # a client that disconnected mid-update
                     log.exception("status refresh of client %s", view.client.client_id)
             self.busy_s["status"] += time.perf_counter() - t0
+
+    def _page_behind(self, view: _ClientView) -> bool:
+        limit = self.config.frames_in_flight
+        return limit > 0 and view.in_flight >= limit
+
+    def _check_gizmo_only(self, view: _ClientView) -> None:
+        service = self._service(view.station_id)
+        if service is not None and view.clutch is not None:
+            with view.refresh_lock:
+                self._check_gizmo_held(view, self._gizmo_of(service), service.loop.snapshot())
 
     def _heartbeat_loop(self) -> None:
         # the gizmo's "still here" while a connected browser holds its clutch (see webui.gizmo)
@@ -565,6 +673,11 @@ class OperatorConsole:
 
     def refresh_status(self, view: _ClientView) -> None:
         """Update one client's clutch indicator, banner, counters, budget, 3D view and gizmo."""
+        with view.refresh_lock:  # the status thread and the camera publisher both refresh
+            view.status_at = time.monotonic()
+            self._refresh_status(view)
+
+    def _refresh_status(self, view: _ClientView) -> None:
         service = self._service(view.station_id)
         if service is None or view.clutch is None:
             return
@@ -646,6 +759,28 @@ class OperatorConsole:
         if view.last_html.get(key) != content:
             handle.content = content
             view.last_html[key] = content
+
+
+def page_round_trip(client: Any, timeout_s: float) -> bool:
+    """Block until ``client``'s page has handled every message queued to it before this call.
+
+    viser has no delivery acknowledgement of its own; this uses its public localStorage read
+    (``ClientHandle.local_storage.get_item``), a request the page answers from its message handler,
+    in order after the messages queued before it (the image updates). The value read is unused.
+    False when the page did not answer within ``timeout_s`` (or the client left, or the browser
+    refuses localStorage): the caller writes that frame set off rather than waiting forever. A viser
+    without ``local_storage`` (older versions) cannot tell: False after waiting ``timeout_s``, so
+    the client still gets frames, at one set per timeout.
+    """
+    storage = getattr(client, "local_storage", None)
+    if storage is None:
+        time.sleep(timeout_s)
+        return False
+    try:
+        storage.get_item(ACK_KEY, timeout=timeout_s)
+    except (TimeoutError, RuntimeError):
+        return False
+    return True
 
 
 def _arm_bases(service: StationService) -> list[np.ndarray]:

@@ -7,6 +7,7 @@ of them ever runs on the control thread or makes it wait.
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -18,7 +19,7 @@ import numpy as np
 from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
 from rac_core.backend import Backend, Observation
 from rac_core.clutch import ClutchConfig
-from rac_core.errors import Conflict, InvalidInput, NotFound
+from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
 from rac_core.runtime import Policy
 from rac_core.station import (
     EpisodeSpec,
@@ -37,6 +38,9 @@ from storage.framestore import FrameStore
 from storage.repositories import budget
 
 EVENT_WAIT_S = 1.0  # how long an API call waits for the loop to consume its event (s)
+IDLE_FRAME_WAIT_S = 10.0  # how long start() waits for the cameras' first frame of the idle scene (s)
+
+log = logging.getLogger(__name__)
 
 
 def arbitration_mode(protocol: Protocol, episode_mode: EpisodeMode) -> ArbitrationMode:
@@ -58,6 +62,12 @@ class LatestFrame(Subscriber):
 
     def on_episode_start(self, spec: EpisodeSpec, first: Observation) -> None:
         self.observation = first
+        self.seq += 1
+
+    def show_idle(self, observation: Observation) -> None:
+        """Show ``observation`` while no episode has run yet (no tick record goes with it)."""
+        self.record = None
+        self.observation = observation
         self.seq += 1
 
     def on_step(self, record: TickRecord) -> None:
@@ -122,10 +132,31 @@ class StationService:
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def start(self) -> None:
-        """Connect the backend and start the loop thread."""
+        """Connect the backend, show the scene as it stands (before any episode), start the loop thread."""
         if not self.backend.is_connected:
             self.backend.connect()
+        self._show_idle_scene()
         self.loop.start()
+
+    def _show_idle_scene(self) -> None:
+        # Rendered here, on the caller's thread and before the loop thread exists, so the control
+        # loop never waits for it and nothing else touches the backend meanwhile. Without it the
+        # camera views stay black until the first episode starts.
+        if not self.backend.camera_names:
+            return
+        deadline = time.monotonic() + IDLE_FRAME_WAIT_S
+        try:
+            obs = self.backend.observe()
+            while not obs.images and time.monotonic() < deadline:  # frames arrive asynchronously
+                time.sleep(0.02)
+                obs = self.backend.observe()
+        except RacError:
+            log.exception("station %s: no idle frame", self.station_id)
+            return
+        if obs.images:
+            self.latest.show_idle(obs)
+        else:
+            log.warning("station %s: the cameras sent no frame within %.0f s", self.station_id, IDLE_FRAME_WAIT_S)
 
     def stop(self) -> None:
         """Abort a running episode, stop the loop, file what was recorded, release the backend."""

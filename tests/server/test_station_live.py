@@ -190,3 +190,24 @@ def test_state_stream_reports_phase_and_budget(live):
     assert frames[-1]["budget"]["budget"] == 100_000
     aborted = c.post(f"/api/v1/stations/{sid}/abort", headers=_auth(live["op"]))
     assert aborted.status_code in (200, 409)
+
+
+def test_the_cameras_show_the_scene_before_the_first_episode(tmp_path, sqlite_url):
+    app = create_app(make_settings(tmp_path, sqlite_url))
+    db = app.state.db
+    with db.session() as s:
+        station_id = stations.create_station(s, name="sim-idle").id
+    backend = SimBackend(SimConfig(cameras=("overhead", "left_wrist"), image_size=(64, 64)))
+    service = StationService(station_id, db, app.state.frames, backend)
+    service.start()
+    try:
+        assert not service.loop.snapshot().running
+        latest = service.latest
+        assert latest.observation is not None and latest.record is None and latest.seq > 0
+        for cam in ("overhead", "left_wrist"):
+            image = latest.observation.images[cam]
+            assert image.shape == (64, 64, 3)
+            assert image.std() > 5.0  # the table and the arms, not a black frame
+    finally:
+        service.stop()
+        db.dispose()
