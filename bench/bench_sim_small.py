@@ -13,14 +13,21 @@ Prints demos collected and their wall time, training steps / final loss / wall t
 progress (sub-tasks done, 0..3) with its 95% interval and the success rate (95% Wilson) of both
 policies, and the evaluation wall time.
 
-Defaults (the configuration of the reported run): actions relative to the tool pose with the
-wrist yaw as (cos 2 yaw, sin 2 yaw) (``action_frame="relative_topdown"``), the last gripper
-command hidden from the network, chunk 30, AdamW lr 1e-3, batch 64, 1500 steps; evaluation
-episodes of at most 40 s (a demo takes about 25 s), trained and untrained in two processes.
+Defaults (the configuration of the reported run): demos with the expert's noise setting 1
+(grasp points, heights, speeds and hover points vary per episode), actions relative to the tool
+pose with the wrist yaw as (cos 2 yaw, sin 2 yaw) (``action_frame="relative_topdown"``), the last
+gripper command hidden from the network, chunk 30 of which the first 15 run before the next is
+inferred, AdamW lr 1e-3 with 200 warm-up steps and a cosine decay, batch 64, 12000 steps;
+evaluation episodes of at most 40 s (a demo takes about 25 s) with the sampler's initial noise
+scaled by 0.5 (``--noise-scale``; 1 samples the trained distribution as is), trained and
+untrained in two processes. ``--eval-checkpoint ID`` evaluates a checkpoint of ``--workdir``
+again without collecting or training. The reported
+run took about 25 minutes of training on one core.
 
 Usage (CPU, one torch thread):
     python bench/bench_sim_small.py --demos 50 --trials 50
     python bench/bench_sim_small.py --workdir W --demos 10 --trials 5 --episode-s 30   # reuse W's demos
+    python bench/bench_sim_small.py --workdir W --eval-checkpoint 1 --noise-scale 1.0   # evaluate again
 """
 
 from __future__ import annotations
@@ -93,18 +100,53 @@ def describe(name: str, results: list[TrialResult], wall: float) -> dict:
 def _evaluate(job: tuple) -> tuple[list[TrialResult], float]:
     """Roll out the trained checkpoint, or an untrained network of its configuration (random
     weights from seed 0, the checkpoint's normalisation statistics)."""
-    name, path, trials, seed, episode_s, threads, request_at = job
+    name, path, trials, seed, episode_s, threads, request_at, noise_scale = job
     torch.set_num_threads(threads)
     if name == "trained":
-        policy = FlowPolicy(path, seed=0)
+        policy = FlowPolicy(path, seed=0, noise_scale=noise_scale)
     else:
         payload = load_checkpoint(path)
         config = FlowPolicy(path).config
         torch.manual_seed(0)
-        policy = FlowPolicy.from_model(FlowMMDiT(config), Normalizer.from_dict(payload["normalizer"]), seed=0)
+        policy = FlowPolicy.from_model(FlowMMDiT(config), Normalizer.from_dict(payload["normalizer"]), seed=0,
+                                       noise_scale=noise_scale)
     t0 = time.perf_counter()
     results = run_trials(policy, trials=trials, seed=seed, max_episode_s=episode_s, request_at=request_at)
     return results, time.perf_counter() - t0
+
+
+def train(db: Database, store: FrameStore, work: Path, args, training: dict) -> Path:
+    """Record the demos (or reuse the work folder's), train on the round, return the checkpoint path."""
+    meta_file = work / "demos.json"
+    if not meta_file.exists():
+        exp_id, round_id, _, _ = collect(db, store, args, training)
+        with db.session() as s:
+            budget.close_round(s, round_id)  # queues the round's training job
+        meta_file.write_text(json.dumps({"experiment_id": exp_id, "round_id": round_id}))
+    else:
+        meta = json.loads(meta_file.read_text())
+        exp_id, round_id = meta["experiment_id"], meta["round_id"]
+        with db.session() as s:  # train the same round again with this run's settings
+            job_queue.requeue_stale(s, stale_after=dt.timedelta(0))  # a job left running by an interrupted run
+            exp = s.get(Experiment, exp_id)
+            exp.config = {**(exp.config or {}), "training": training}
+            job_queue.enqueue(s, exp_id, round_id=round_id, config=training)
+        print(f"demos: reusing round {round_id} of {work}", flush=True)
+    if args.collect_only:
+        raise SystemExit(0)
+
+    started = time.perf_counter()
+    worker = TrainingWorker(db, store, work / "artifacts", WorkerConfig(heartbeat_s=5.0, device="cpu"))
+    outcome = worker.run_once()
+    if outcome is None or outcome.status != "succeeded":
+        raise SystemExit(f"training failed: {outcome}")
+    with db.session() as s:
+        path = work / "artifacts" / s.get(Checkpoint, outcome.checkpoint_id).path
+    wall = time.perf_counter() - started
+    payload = load_checkpoint(path)
+    print(f"training: {outcome.steps} steps, batch {args.batch_size}, lr {args.lr}, final loss {outcome.loss:.4f}, "
+          f"{payload['dataset_size']} windows, wall {wall:.1f} s", flush=True)
+    return path
 
 
 def main() -> None:
@@ -117,7 +159,7 @@ def main() -> None:
     ap.add_argument("--trials", type=int, default=50)
     ap.add_argument("--eval-seed", type=int, default=10_000, help="trial i uses seed eval-seed + i (unseen by demos)")
     ap.add_argument("--episode-s", type=float, default=40.0, help="evaluation episode time limit (s)")
-    ap.add_argument("--steps", type=int, default=1500)
+    ap.add_argument("--steps", type=int, default=12000)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--lr-schedule", default="cosine", choices=["constant", "cosine"])
@@ -128,6 +170,10 @@ def main() -> None:
                     help="1: hide the last gripper command (state features 15, 31) from the network")
     ap.add_argument("--request-at", type=int, default=0,
                     help="actions run from each chunk before the next is inferred (0: the runner's H // 2)")
+    ap.add_argument("--noise-scale", type=float, default=0.5,
+                    help="scale of the sampler's initial noise in the evaluation (1: as trained)")
+    ap.add_argument("--eval-checkpoint", type=int, default=None,
+                    help="skip collection and training: evaluate this checkpoint id of --workdir's DB")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--workdir", default=None, help="keep DB, frames and checkpoints here (reuses its demos)")
     ap.add_argument("--skip-untrained", action="store_true")
@@ -154,39 +200,21 @@ def main() -> None:
     migrate.upgrade(url)
     db = Database(url)
     store = FrameStore(work / "frames")
-    meta_file = work / "demos.json"
-    if not meta_file.exists():
-        exp_id, round_id, _, _ = collect(db, store, args, training)
+    if args.eval_checkpoint is not None:
         with db.session() as s:
-            budget.close_round(s, round_id)  # queues the round's training job
-        meta_file.write_text(json.dumps({"experiment_id": exp_id, "round_id": round_id}))
+            ckpt = s.get(Checkpoint, args.eval_checkpoint)
+            if ckpt is None:
+                raise SystemExit(f"no checkpoint {args.eval_checkpoint} in {work / 'rac.db'}")
+            path = work / "artifacts" / ckpt.path
+        payload = load_checkpoint(path)
+        print(f"evaluating checkpoint {args.eval_checkpoint} ({payload['step']} steps, final loss {payload['loss']:.4f})",
+              flush=True)
     else:
-        meta = json.loads(meta_file.read_text())
-        exp_id, round_id = meta["experiment_id"], meta["round_id"]
-        with db.session() as s:  # train the same round again with this run's settings
-            job_queue.requeue_stale(s, stale_after=dt.timedelta(0))  # a job left running by an interrupted run
-            exp = s.get(Experiment, exp_id)
-            exp.config = {**(exp.config or {}), "training": training}
-            job_queue.enqueue(s, exp_id, round_id=round_id, config=training)
-        print(f"demos: reusing round {round_id} of {work}", flush=True)
-    if args.collect_only:
-        return
-
-    started = time.perf_counter()
-    worker = TrainingWorker(db, store, work / "artifacts", WorkerConfig(heartbeat_s=5.0, device="cpu"))
-    outcome = worker.run_once()
-    if outcome is None or outcome.status != "succeeded":
-        raise SystemExit(f"training failed: {outcome}")
-    with db.session() as s:
-        path = work / "artifacts" / s.get(Checkpoint, outcome.checkpoint_id).path
-    wall = time.perf_counter() - started
-    payload = load_checkpoint(path)
-    print(f"training: {outcome.steps} steps, batch {args.batch_size}, lr {args.lr}, final loss {outcome.loss:.4f}, "
-          f"{payload['dataset_size']} windows, wall {wall:.1f} s", flush=True)
+        path = train(db, store, work, args, training)
 
     names = ["trained"] + ([] if args.skip_untrained else ["untrained"])
-    jobs = [(name, str(path), args.trials, args.eval_seed, args.episode_s, args.threads, args.request_at or None)
-            for name in names]
+    jobs = [(name, str(path), args.trials, args.eval_seed, args.episode_s, args.threads, args.request_at or None,
+             args.noise_scale) for name in names]
     t0 = time.perf_counter()
     if args.parallel_eval and len(jobs) > 1:  # one process per policy, the same seeds
         with ProcessPoolExecutor(max_workers=len(jobs), mp_context=mp.get_context("spawn")) as pool:

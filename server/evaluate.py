@@ -88,8 +88,12 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
 def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *, trials: int, seed: int = 0,
                         max_episode_s: float = 60.0, device: str = "cpu",
                         on_trial: Callable[[TrialResult], None] | None = None,
-                        request_at: int | None = None) -> tuple[int, EvaluationSummary]:
-    """Evaluate a registered checkpoint; returns the evaluation id and its summary."""
+                        request_at: int | None = None, noise_scale: float = 1.0) -> tuple[int, EvaluationSummary]:
+    """Evaluate a registered checkpoint; returns the evaluation id and its summary.
+
+    ``noise_scale`` scales the sampler's initial Gaussian noise (1: the trained distribution;
+    smaller values sample closer to its mode).
+    """
     from rac_core.policy.inference import FlowPolicy
 
     with db.session() as session:
@@ -97,7 +101,8 @@ def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *
         path = Path(ckpt.path)
         evaluation_id = evaluations.create_evaluation(session, num_trials=trials, checkpoint_id=checkpoint_id,
                                                       seed=seed).id
-    policy = FlowPolicy(path if path.is_absolute() else Path(artifacts_dir) / path, device=device, seed=seed)
+    policy = FlowPolicy(path if path.is_absolute() else Path(artifacts_dir) / path, device=device, seed=seed,
+                        noise_scale=noise_scale)
     try:
         def record(result: TrialResult) -> None:
             with db.session() as session:

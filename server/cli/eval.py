@@ -24,6 +24,8 @@ def register(app: typer.Typer) -> None:
         device: Annotated[str, typer.Option("--device", help="Torch device for inference.")] = "cpu",
         request_at: Annotated[int | None, typer.Option(
             "--request-at", min=1, help="Actions run from each chunk before the next is inferred (default H/2).")] = None,
+        noise_scale: Annotated[float, typer.Option(
+            "--noise-scale", min=0.0, help="Scale of the sampler's initial noise (1: as trained).")] = 1.0,
         as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON.")] = False,
     ) -> None:
         """Evaluate a checkpoint (no human): success rate (95% Wilson), mean progress (95% CI), recoveries, length."""
@@ -40,7 +42,7 @@ def register(app: typer.Typer) -> None:
                 task = bar.add_task("trials", total=trials)
                 evaluation_id, summary = evaluate_checkpoint(
                     db, settings.artifacts_dir, checkpoint, trials=trials, seed=seed, max_episode_s=max_seconds,
-                    device=device, on_trial=lambda _r: bar.advance(task), request_at=request_at)
+                    device=device, on_trial=lambda _r: bar.advance(task), request_at=request_at, noise_scale=noise_scale)
         except RacError as exc:
             console.print(f"[red]{exc}[/red]")
             raise typer.Exit(1) from None
