@@ -18,16 +18,15 @@ Defaults (the configuration of the reported run): demos with the expert's noise 
 pose with the wrist yaw as (cos 2 yaw, sin 2 yaw) (``action_frame="relative_topdown"``), the last
 gripper command hidden from the network, chunk 30 of which the first 15 run before the next is
 inferred, AdamW lr 1e-3 with 200 warm-up steps and a cosine decay, batch 64, 12000 steps;
-evaluation episodes of at most 40 s (a demo takes about 25 s) with the sampler's initial noise
-scaled by 0.5 (``--noise-scale``; 1 samples the trained distribution as is), trained and
-untrained in two processes. ``--eval-checkpoint ID`` evaluates a checkpoint of ``--workdir``
+evaluation episodes of at most 40 s (a demo takes about 25 s), the sampler's initial noise as
+trained (``--noise-scale`` scales it), trained and untrained in two processes. ``--eval-checkpoint ID`` evaluates a checkpoint of ``--workdir``
 again without collecting or training. The reported
 run took about 25 minutes of training on one core.
 
 Usage (CPU, one torch thread):
     python bench/bench_sim_small.py --demos 50 --trials 50
     python bench/bench_sim_small.py --workdir W --demos 10 --trials 5 --episode-s 30   # reuse W's demos
-    python bench/bench_sim_small.py --workdir W --eval-checkpoint 1 --noise-scale 1.0   # evaluate again
+    python bench/bench_sim_small.py --workdir W --eval-checkpoint 1 --eval-seed 20000   # evaluate again
 """
 
 from __future__ import annotations
@@ -170,7 +169,7 @@ def main() -> None:
                     help="1: hide the last gripper command (state features 15, 31) from the network")
     ap.add_argument("--request-at", type=int, default=0,
                     help="actions run from each chunk before the next is inferred (0: the runner's H // 2)")
-    ap.add_argument("--noise-scale", type=float, default=0.5,
+    ap.add_argument("--noise-scale", type=float, default=1.0,
                     help="scale of the sampler's initial noise in the evaluation (1: as trained)")
     ap.add_argument("--eval-checkpoint", type=int, default=None,
                     help="skip collection and training: evaluate this checkpoint id of --workdir's DB")
