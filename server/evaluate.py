@@ -121,5 +121,6 @@ def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *
     summary = summarize([r.success for r in results], [r.progress for r in results],
                         [r.recoveries for r in results], [r.length for r in results])
     with db.session() as session:
-        evaluations.finish_evaluation(session, evaluation_id, summary=summary.as_dict())
+        settings = {"max_episode_s": max_episode_s, "request_at": request_at, "noise_scale": noise_scale}
+        evaluations.finish_evaluation(session, evaluation_id, summary={**summary.as_dict(), "settings": settings})
     return evaluation_id, summary

@@ -153,13 +153,16 @@ def test_evaluation_writes_trials_and_a_wilson_summary(tmp_path, sqlite_url):
         exp = experiments.create_experiment(s, name="e", task_id=task.id, protocol=Protocol.RAC, round_budget=10,
                                             num_rounds=1)
         ckpt_id = checkpoints.create_checkpoint(s, experiment_id=exp.id, path="c.pt").id
-    evaluation_id, summary = evaluate_checkpoint(db, artifacts, ckpt_id, trials=3, seed=7, max_episode_s=1.0)
+    evaluation_id, summary = evaluate_checkpoint(db, artifacts, ckpt_id, trials=3, seed=7, max_episode_s=1.0,
+                                                 noise_scale=0.5)
     assert summary.trials == 3 and summary.length_mean == 60
     with db.session() as s:
         ev = s.get(Evaluation, evaluation_id)
         assert ev.status == EvaluationStatus.COMPLETE and [t.seed for t in ev.trials] == [7, 8, 9]
         expected = wilson_interval(sum(t.success for t in ev.trials), 3)
         assert ev.summary["success_high"] == pytest.approx(expected.high)
+        # the rollout settings are kept with the figures, so two evaluations can be compared
+        assert ev.summary["settings"] == {"max_episode_s": 1.0, "request_at": None, "noise_scale": 0.5}
 
 
 def test_evaluation_replans_after_request_at_actions_of_each_chunk():
