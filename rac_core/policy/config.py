@@ -135,16 +135,7 @@ class PolicyConfig:
         unknown = set(data) - known
         if unknown:
             raise InvalidInput(f"unknown policy config keys: {sorted(unknown)}", keys=sorted(unknown))
-        values = dict(data)
-        if "cameras" in values:
-            values["cameras"] = tuple(values["cameras"])
-        if "image_size" in values:
-            values["image_size"] = tuple(values["image_size"])
-        if "state_dropped" in values:
-            values["state_dropped"] = tuple(values["state_dropped"])
-        if "pose_index" in values:
-            values["pose_index"] = tuple(values["pose_index"])
-        return cls(**values)
+        return cls(**data)  # lists become tuples in __post_init__
 
     def replace(self, **changes: Any) -> PolicyConfig:
         """A copy with some fields changed (validated again)."""

@@ -12,14 +12,6 @@ from rac_core.policy.flow import flow_matching_loss, sample_chunk
 from rac_core.policy.model import FlowMMDiT
 
 
-@pytest.fixture(autouse=True)
-def _few_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _obs(cfg, b: int, seed: int = 0) -> dict:
     g = torch.Generator().manual_seed(seed)
     return {

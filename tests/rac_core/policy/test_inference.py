@@ -16,14 +16,6 @@ from rac_core.runtime import ChunkRunner, Policy
 CFG = named_config("tiny")
 
 
-@pytest.fixture(autouse=True)
-def _few_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny policy fitted to 6 chunks whose actions live far from zero (raw units ~ 50 +- 2)."""

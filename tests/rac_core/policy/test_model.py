@@ -20,14 +20,6 @@ from rac_core.policy.model import BadObservation, FlowMMDiT, MissingVisionWeight
 PAPER_PARAMETERS = 367.865e6  # Appendix A of the paper
 
 
-@pytest.fixture(autouse=True)
-def _few_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def _camera_tiny(**overrides) -> PolicyConfig:
     return named_config("tiny", cameras=("overhead", "left_wrist"), **overrides)
 

@@ -23,14 +23,6 @@ from rac_core.policy.trainer import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _few_threads():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 CFG = named_config("tiny")
 
 
