@@ -74,6 +74,10 @@ class ChunkRunnerConfig:
     request_at: int | None = None  # actions into a chunk at which the next is requested; None: H // 2
     latency_compensation: bool = True  # skip the actions of a new chunk for ticks that passed during inference
 
+    def __post_init__(self) -> None:
+        if self.request_at is not None and self.request_at < 1:
+            raise InvalidInput(f"request_at must be at least 1, got {self.request_at}", field="request_at")
+
 
 @dataclass(frozen=True)
 class RunnerStep:

@@ -15,7 +15,6 @@ from pathlib import Path
 
 from rac_core.arbitration import ArbitrationMode
 from rac_core.evaluation import EvaluationSummary, RecoveryCounter, summarize
-from rac_core.errors import InvalidInput
 from rac_core.runtime import ChunkRunnerConfig, Policy
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EvaluationStatus, Outcome
@@ -57,17 +56,16 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim.expert import ScriptedExpert
 
+    runner = ChunkRunnerConfig(request_at=request_at)  # refuses a bad request_at before anything starts
     own = backend is None
     backend = backend or SimBackend(SimConfig(episode_seconds=max_episode_s))
     if not backend.is_connected:
         backend.connect()
     judge = ScriptedExpert(backend)  # only its start-region test is used, never its actions
     counter = RecoveryCounter(lambda k, obs: judge.in_start_region(min(k, 2), obs))
-    if request_at is not None and request_at < 1:
-        raise InvalidInput(f"request_at must be at least 1, got {request_at}", field="request_at")
     loop = StationLoop(backend, policy=policy, config=StationConfig(control_hz=backend.control_hz, realtime=False,
                                                                     max_episode_s=max_episode_s,
-                                                                    runner=ChunkRunnerConfig(request_at=request_at)),
+                                                                    runner=runner),
                        subscribers=[_Recoveries(counter)])
     results = []
     try:
