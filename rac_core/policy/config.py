@@ -9,7 +9,7 @@ Three presets are named:
 - ``tiny``: about 0.25M parameters on low-dimensional input, for tests (add a camera with
   ``named_config("tiny", cameras=("overhead",))``: a ResNet-18 on 32x32 images).
 
-``sim-small`` takes the simulator's observation sizes (39-D state, 33-D privileged state of
+``sim-small`` takes the simulator's observation sizes (39-D state, 60-D privileged state of
 ``rac_core.sim``); another task overrides them (``named_config("sim-small", state_dim=...)``).
 """
 
@@ -159,7 +159,7 @@ _PRESETS: dict[str, PolicyConfig] = {
     "sim-small": PolicyConfig(
         name="sim-small",
         state_dim=39,  # rac_core.sim STATE_NAMES
-        privileged_dim=33,  # rac_core.sim PRIVILEGED_NAMES
+        privileged_dim=60,  # rac_core.sim PRIVILEGED_NAMES
         action_dim=14,
         chunk=60,
         cameras=(),

@@ -16,8 +16,14 @@ State (39-D, ``STATE_NAMES``), per arm: tool position (base frame, m), rotation 
 linear (m/s) and angular (rad/s) velocity in world axes, pad opening (m), its rate (m/s), finger
 force as a fraction of its limit, last gripper command; then the right tool's position relative
 to the left one (world axes, m), their relative rotation vector (left tool frame) and their
-distance (m). Privileged (33-D, ``PRIVILEGED_NAMES``): per object world position, (w, x, y, z)
-quaternion and linear velocity, then the platform's top-centre position.
+distance (m). Privileged (60-D, ``PRIVILEGED_NAMES``): per object world position, (w, x, y, z)
+quaternion and linear velocity, then the platform's top-centre position; then the same
+positions as differences (world axes, m) that the task turns on: each object from each tool
+(``{obj}.from_{arm}_tool``), the block from the socket, the cap from the block and the socket
+from the platform top (``RELATIVE_PAIRS``). The differences repeat what the absolute positions
+already say, but a small network reads a millimetre-scale offset from one feature far more
+precisely than from two features normalised over the whole workspace (robosuite's low-dimensional
+observations carry ``object_to_eef`` differences for the same reason).
 """
 
 from __future__ import annotations
@@ -107,12 +113,21 @@ def _state_names() -> tuple[str, ...]:
     return tuple(names)
 
 
+RELATIVE_PAIRS = (("white_block", "blue_socket"), ("pink_cap", "white_block"), ("blue_socket", "platform"))
+"""(object, reference) position differences of the privileged state, besides object from tool."""
+
+
 def _privileged_names() -> tuple[str, ...]:
     names = []
     for obj in OBJECTS:
         names += [f"{obj}.pos.{a}" for a in "xyz"] + [f"{obj}.quat.{a}" for a in "wxyz"]
         names += [f"{obj}.linvel.{a}" for a in "xyz"]
     names += ["platform.pos.x", "platform.pos.y", "platform.pos.z"]
+    for obj in OBJECTS:
+        for arm in ARMS:
+            names += [f"{obj}.from_{arm}_tool.{a}" for a in "xyz"]
+    for obj, ref in RELATIVE_PAIRS:
+        names += [f"{obj}.from_{ref}.{a}" for a in "xyz"]
     return tuple(names)
 
 
@@ -199,7 +214,7 @@ class SimBackend(Backend):
     # --- specs -------------------------------------------------------------------------------
     @property
     def observation_spec(self) -> ObservationSpec:
-        """Names of the 39 state and 33 privileged entries, and the camera image shapes."""
+        """Names of the 39 state and 60 privileged entries, and the camera image shapes."""
         return self._obs_spec
 
     @property
@@ -310,13 +325,21 @@ class SimBackend(Backend):
         return np.concatenate([np.ravel(x) for x in parts]).astype(np.float32)
 
     def privileged_vector(self) -> np.ndarray:
-        """The 33-D privileged state (``PRIVILEGED_NAMES``): object poses and velocities, float32."""
+        """The 60-D privileged state (``PRIVILEGED_NAMES``): object poses, velocities and the
+        position differences the task turns on, float32."""
         ph = self.physics
         parts = []
+        where = {}
         for obj in OBJECTS:
             p, _ = ph.object_pose(obj)
+            where[obj] = np.asarray(p, dtype=np.float64)
             parts += [p, ph.object_quat(obj), ph.object_velocity(obj)]
-        parts.append([scene.PLATFORM_POS[0], scene.PLATFORM_POS[1], 2 * scene.PLATFORM_HALF[2]])
+        where["platform"] = np.array([scene.PLATFORM_POS[0], scene.PLATFORM_POS[1], 2 * scene.PLATFORM_HALF[2]])
+        parts.append(where["platform"])
+        tools = {arm: ph.tcp_pose(arm)[0] for arm in ARMS}
+        for obj in OBJECTS:
+            parts += [where[obj] - tools[arm] for arm in ARMS]
+        parts += [where[obj] - where[ref] for obj, ref in RELATIVE_PAIRS]
         return np.concatenate([np.ravel(x) for x in parts]).astype(np.float32)
 
     def current_action(self) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Gymnasium wrapper ``rac/BimanualAssembly-v0`` around ``SimBackend``, for people who bring their own learners.
 
-Observation: a ``Dict`` with ``state`` (39,), ``privileged`` (33,) and one ``uint8`` image per
+Observation: a ``Dict`` with ``state`` (39,), ``privileged`` (60,) and one ``uint8`` image per
 enabled camera under ``images``. Action: the backend's 14-D end-effector action. Reward: the
 number of sub-tasks completed in this step (sparse, 0..3 per episode). ``terminated`` on
 success or irrecoverable failure, ``truncated`` at the episode time limit. ``info`` holds the

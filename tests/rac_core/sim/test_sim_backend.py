@@ -52,6 +52,30 @@ def test_state_reports_the_tool_poses_and_their_distance(backend: SimBackend) ->
     assert s["rel.pos.y"] == pytest.approx(-0.8, abs=1e-3)
 
 
+def test_privileged_state_carries_the_offsets_the_task_turns_on(backend: SimBackend) -> None:
+    """The difference features equal the differences of the positions they come from."""
+    obs = backend.reset(3)
+    for _ in range(30):  # move the tools off home so tool offsets are not all alike
+        backend.act(backend.current_action() + np.r_[0.002, 0, -0.002, 0, 0, 0, 0, 0, -0.002, 0, 0, 0, 0, 0])
+    obs = backend.observe()
+    s = dict(zip(STATE_NAMES, obs.state.tolist()))
+    p = dict(zip(PRIVILEGED_NAMES, obs.privileged.tolist()))
+    assert len(PRIVILEGED_NAMES) == 60
+
+    def world(name: str) -> np.ndarray:
+        return np.array([p[f"{name}.pos.{a}"] for a in "xyz"])
+
+    for arm in scene.ARMS:
+        tool = np.array([s[f"{arm}.ee_pos.{a}"] for a in "xyz"]) + scene.ARM_BASES[arm]
+        for obj in ("white_block", "blue_socket", "pink_cap"):
+            got = np.array([p[f"{obj}.from_{arm}_tool.{a}"] for a in "xyz"])
+            np.testing.assert_allclose(got, world(obj) - tool, atol=1e-5)
+    block_in_socket = np.array([p[f"white_block.from_blue_socket.{a}"] for a in "xyz"])
+    np.testing.assert_allclose(block_in_socket, world("white_block") - world("blue_socket"), atol=1e-6)
+    socket_on_platform = np.array([p[f"blue_socket.from_platform.{a}"] for a in "xyz"])
+    np.testing.assert_allclose(socket_on_platform, world("blue_socket") - world("platform"), atol=1e-6)
+
+
 @pytest.mark.parametrize(
     ("action", "expected"),
     [
