@@ -17,6 +17,16 @@ at camera rate and relies on viser's coalescing of unsent image updates. ``--com
 whole measurement twice, first with 0 and then with N, so both are measured under the same load.
 The latency's p50 over the first and the second half of the window shows whether a queue grows.
 
+The 3D view: viser's page applies the messages that touch its 3D scene inside its render loop
+and renders on for a quarter second after each, so a 3D view that follows the robot keeps the
+canvas rendering all the time, and camera images queued behind a scene update wait for the next
+rendered frame. ``--view-3d`` picks the console's "3D view" mode (``live``: at the status rate,
+``1 Hz``, ``paused``: camera and status updates are then GUI-only messages, which the page
+applies at once); ``--compare-3d`` measures the three in turn under the same load. Each rendered
+frame is read back to the compositor (``GLES2::ReadPixels`` in a Chromium trace) because
+software compositing cannot share the WebGL buffer. The console turns off viser's shadow cascades
+(nothing casts one) and image-based light; ``--viser-lighting`` measures with them, as before.
+
 The browser: headless Chromium without a GPU renders viser's three.js canvas with SwiftShader in
 its GPU process, which is where most of its CPU goes. Running as root it raises its browser and GPU
 processes to nice -8, undoing a plain ``nice``; the wrapper drops CAP_SYS_NICE (``setpriv``) so
@@ -44,7 +54,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rac_core.arbitration import Event  # noqa: E402
 from rac_core.vocabulary import EpisodeMode  # noqa: E402
-from webui.console import CAMERAS, ConsoleConfig  # noqa: E402
+from webui.console import CAMERAS, VIEW_3D_MODES, ConsoleConfig  # noqa: E402
 from webui.live import LiveStack  # noqa: E402
 
 BITS = 12  # frame-id bits painted per image
@@ -139,6 +149,12 @@ def main() -> None:
                         help="frame sets a page may not have taken in yet (0: no backpressure, the old behaviour)")
     parser.add_argument("--compare", action="store_true",
                         help="measure twice: --frames-in-flight 0 first, then the configured value")
+    parser.add_argument("--view-3d", default=ConsoleConfig.view_3d, choices=list(VIEW_3D_MODES),
+                        help="the console's '3D view' mode: how often the 3D view follows the robot")
+    parser.add_argument("--compare-3d", action="store_true",
+                        help="measure each 3D view mode in turn (live, 1 Hz, paused)")
+    parser.add_argument("--viser-lighting", action="store_true",
+                        help="viser's own lighting (three shadow cascades, image-based light) as before 2026-12-12")
     parser.add_argument("--no-sign-in", action="store_true",
                         help="leave the browser on the sign-in form (isolates the browser's own CPU use)")
     parser.add_argument("--width", type=int, default=1200, help="browser viewport width (pixels)")
@@ -155,14 +171,15 @@ def main() -> None:
     args = parser.parse_args()
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
-    runs = [0, args.frames_in_flight] if args.compare else [args.frames_in_flight]
-    for i, frames_in_flight in enumerate(runs):
+    flights = [0, args.frames_in_flight] if args.compare else [args.frames_in_flight]
+    views = list(VIEW_3D_MODES) if args.compare_3d else [args.view_3d]
+    for i, (frames_in_flight, view_3d) in enumerate((f, v) for f in flights for v in views):
         if i:
             print()
-        measure(args, frames_in_flight)
+        measure(args, frames_in_flight, view_3d)
 
 
-def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
+def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> None:
     """One full measurement (no browser, browser connected, browser gone) with one console config."""
     from playwright.sync_api import sync_playwright
 
@@ -178,14 +195,15 @@ def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
         Path(chromium).write_text(f'#!/bin/sh\nexec {drop}nice -n {args.browser_nice} {args.chromium} "$@"\n')
         os.chmod(chromium, 0o755)
     config = ConsoleConfig(camera_hz=args.camera_hz, status_hz=args.status_hz, jpeg_quality=args.jpeg_quality,
-                           frames_in_flight=frames_in_flight)
+                           frames_in_flight=frames_in_flight, view_3d=view_3d, viser_lighting=args.viser_lighting)
     stack = LiveStack(tmp / "data", camera_size=args.camera_size,
                       console_kwargs={"frame_hook": stamper, "config": config})
     stack.start()
     try:
         backpressure = (f"at most {frames_in_flight} frame set(s) in flight per page" if frames_in_flight
                         else "no backpressure (frames-in-flight 0)")
-        print(f"== {backpressure}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        lighting = "viser's lighting" if args.viser_lighting else "plain lighting"
+        print(f"== 3D view {view_3d} ({lighting}), {backpressure}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
         print(f"browser nice {args.browser_nice}, viewport {args.width}x{args.height}{args.query}, "
               f"GIL switch interval {sys.getswitchinterval() * 1000:g} ms; "
               f"cameras {len(CAMERAS)} x {args.camera_size}x{args.camera_size}, control {stack.service.loop.config.control_hz:g} Hz, "
@@ -207,6 +225,9 @@ def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
                 page.get_by_text("CLUTCH RELEASED").wait_for(timeout=60_000)
                 page.wait_for_selector("img[src^='blob:']", timeout=60_000)
             page.evaluate(PAGE_PROBE)
+            cdp = page.context.new_cdp_session(page)
+            cdp.send("Performance.enable")
+            metrics0 = _page_metrics(cdp)
             print(f"Chromium processes' nice levels {_chromium_nice_levels()}")
             busy0 = dict(stack.console.busy_s)
             counts0 = _client_counts(stack)
@@ -216,6 +237,7 @@ def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
             busy = {k: stack.console.busy_s[k] - busy0[k] for k in busy0}
             counts = {k: v - counts0[k] for k, v in _client_counts(stack).items()}
             stamps = page.evaluate("window.__stamps")
+            metrics = {k: v - metrics0.get(k, 0.0) for k, v in _page_metrics(cdp).items()}
             browser.close()
         after = run_episode_window(stack, args.seconds)
         load = os.getloadavg()
@@ -231,6 +253,8 @@ def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
 
     print("console threads busy while the browser was connected: " + ", ".join(
         f"{k} {1000 * v / (t1 - t0):.0f} ms/s" for k, v in busy.items()))
+    print("page main thread busy: " + ", ".join(
+        f"{name} {1000 * metrics.get(key, 0.0) / (t1 - t0):.0f} ms/s" for name, key in PAGE_METRICS))
     print(f"frame sets sent {counts['sent']}, newer frames left out while the page caught up {counts['dropped']}, "
           f"round trips written off {counts['lost']}")
     print("camera -> browser (tick that produced the frame -> image decoded in the page)")
@@ -250,6 +274,15 @@ def measure(args: argparse.Namespace, frames_in_flight: int) -> None:
               f"max {max(latencies) if latencies else float('nan'):6.1f} ms  (target < 100 ms, >= 15 fps)  "
               f"p50 first/second half {percentile(latencies[:half], 50):.0f}/{percentile(latencies[half:], 50):.0f} ms")
     print(f"load average at the end {' '.join(f'{x:.2f}' for x in load)}")
+
+
+PAGE_METRICS = (("tasks", "TaskDuration"), ("script", "ScriptDuration"), ("layout", "LayoutDuration"),
+                ("style", "RecalcStyleDuration"))  # Chromium's Performance domain, seconds of main-thread time
+
+
+def _page_metrics(cdp) -> dict[str, float]:
+    """Chromium's cumulative page metrics (the Performance domain of the DevTools protocol)."""
+    return {m["name"]: float(m["value"]) for m in cdp.send("Performance.getMetrics")["metrics"]}
 
 
 def _chromium_nice_levels() -> list[int]:

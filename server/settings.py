@@ -5,6 +5,7 @@ from __future__ import annotations
 import ipaddress
 from functools import lru_cache
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -38,6 +39,9 @@ class Settings(BaseSettings):
     control_hz: float = Field(60.0, gt=0, le=1000, description="Control loop rate (Hz)")
     camera_width: int = Field(224, ge=16, le=1920, description="Camera image width (pixels)")
     camera_height: int = Field(224, ge=16, le=1080, description="Camera image height (pixels)")
+    console_view_3d: Literal["live", "1 Hz", "paused"] = Field(
+        "live", description="How often the console's 3D view follows the robot at first (each browser can change "
+                            "its own; 1 Hz or paused keep the camera views fluid in a browser without a GPU)")
     sim_station: bool = Field(True, description="`rac serve` runs a simulated station (sim-1) with the API")
     max_episode_s: float = Field(120.0, gt=0, le=3600, description="Episode time limit on a live station (s)")
     frame_chunk_size: int = Field(60, ge=1, le=10_000, description="Frames per fsync'd frame-store chunk")

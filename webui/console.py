@@ -28,6 +28,17 @@ a software-WebGL browser that costs more than the queue it saves (``bench/bench_
 A status thread reads ``StationLoop.snapshot()`` and the 3D pose of the sim at a modest rate.
 Button callbacks only post commands (``StationService.request`` / ``start_episode``), on viser's
 callback threads.
+
+The 3D view and the camera views: viser's page applies a batch of messages that touches its 3D
+scene inside its render loop, and renders on for 250 ms after it; a batch of GUI-only messages
+(camera images, status, banners) it applies at once. A 3D view that follows the robot thus keeps
+the canvas rendering and makes camera images wait for rendered frames, which a browser without
+a GPU (software WebGL, each frame read back for software compositing) cannot afford. Each browser
+picks how often its 3D view follows the robot (``VIEW_3D_MODES``: live, 1 Hz, paused; the initial
+mode is ``ConsoleConfig.view_3d``); the view follows live whenever that browser holds the gizmo
+clutch. The console also turns off viser's default shadow cascades (nothing in the view casts a
+shadow) and its image-based light, in favour of a hemisphere light (``ConsoleConfig.viser_lighting``
+keeps viser's own).
 """
 
 from __future__ import annotations
@@ -44,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from rac_core.arbitration import Event
-from rac_core.errors import RacError
+from rac_core.errors import InvalidInput, RacError
 from rac_core.teleop import Hand
 from rac_core.vocabulary import EpisodeMode, Protocol, RoundStatus, Role
 from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
@@ -64,6 +75,7 @@ CAMERAS = ("overhead", "left_wrist", "right_wrist")  # the views, in display ord
 ACK_KEY = "rac-console-frame-ack"  # localStorage key the delivery round trip reads (its value is unused)
 BUDGET_REFRESH_S = 1.0  # how often the console re-reads a round's budget (s)
 GIZMO_GRACE_S = 1.0  # an engaged gizmo the station does not report as engaged after this long is released (s)
+VIEW_3D_MODES = {"live": None, "1 Hz": 1.0, "paused": 0.0}  # 3D view refresh: status rate, 1 Hz, never
 PHASE_COLOURS = {  # banner background per arbitration phase
     "policy": "#1f6feb",
     "recovery": "#d29922",
@@ -79,6 +91,12 @@ class ConsoleConfig:
 
     camera_hz: float = 20.0  # camera views refreshed per second (Hz); frames in between are dropped
     status_hz: float = 10.0  # status panel and 3D view refresh rate (Hz)
+    view_3d: str = "live"  # the 3D view's initial mode (VIEW_3D_MODES; each browser can change its own)
+    viser_lighting: bool = False  # True: viser's own lighting (shadow cascades, image-based light); costly without a GPU
+
+    def __post_init__(self) -> None:
+        if self.view_3d not in VIEW_3D_MODES:
+            raise InvalidInput(f"view_3d must be one of {tuple(VIEW_3D_MODES)}, not {self.view_3d!r}")
     heartbeat_hz: float = 50.0  # gizmo heartbeats while its clutch is engaged (Hz); stale after 100 ms
     jpeg_quality: int = 80  # JPEG quality of the camera views (0-100)
     frames_in_flight: int = 0  # > 0: frame sets a page may not have taken in yet (round trips); 0: off, see above
@@ -174,6 +192,8 @@ class _ClientView:
     gizmos: dict[Hand, Any] = field(default_factory=dict)
     targets: dict[Hand, Any] = field(default_factory=dict)
     robot: RobotScene | None = None
+    view_3d: Any = None  # the "3D view" mode dropdown (None: no 3D view)
+    scene_at: float = -1e9  # when the 3D view was last refreshed (monotonic s)
     dashboard: Any = None
     last_html: dict[str, str] = field(default_factory=dict)
     overlays: dict[float, Any] = field(default_factory=dict)
@@ -238,6 +258,14 @@ class OperatorConsole:
 
         self.server = viser.ViserServer(host=self.host, port=self.port, label="RaC console", verbose=False)
         self.server.scene.set_up_direction("+z")
+        # nothing in the 3D view casts a shadow, but viser's default light renders three shadow
+        # cascades a frame anyway; its image-based lighting costs as much again in a browser that
+        # renders WebGL in software (see bench/bench_console.py)
+        if not self.config.viser_lighting:
+            self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
+            self.server.scene.configure_environment_map(None)
+            self.server.scene.add_light_hemisphere("/lights/sky", sky_color=(255, 255, 255),
+                                                   ground_color=(120, 120, 130), intensity=1.2)
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
         self._stop.clear()
@@ -386,6 +414,17 @@ class OperatorConsole:
         if service is not None and hasattr(service.backend, "physics"):
             view.robot = RobotScene(client.scene, service.backend.physics.model)
         gizmo = self._gizmo_of(service)
+        if view.robot is not None or gizmo is not None:
+            view.view_3d = gui.add_dropdown(
+                "3D view", tuple(VIEW_3D_MODES), initial_value=self.config.view_3d,
+                hint="How often the 3D view follows the robot. A browser without a GPU redraws it in "
+                     "software, which slows the camera views: pick 1 Hz or paused there. It follows "
+                     "live while you hold the gizmo clutch.")
+
+            @view.view_3d.on_update
+            def _(_e: Any) -> None:
+                view.scene_at = -1e9  # a changed mode shows the robot now
+                self.refresh_status(view)
         if gizmo is not None:
             with gui.add_folder("Desktop teleop"):
                 gui.add_markdown("Drag the gizmos in the 3D view; the clutch makes the robot follow them.")
@@ -491,6 +530,10 @@ class OperatorConsole:
             self._notify(view, "Busy", "another browser drives the gizmos", error=True)
             return
         gizmo.driver = view.client.client_id
+        service = self._service(view.station_id)
+        if view.view_3d is not None and view.view_3d.value != "live" and service is not None:
+            with view.refresh_lock:  # a slow or paused view's gizmos may lag the tools: back onto them first
+                self._refresh_scene(view, service, None)
         for hand, handle in view.gizmos.items():
             gizmo.set_pose(hand, handle.position, handle.wxyz)
         self._sync_grippers(view, gizmo)
@@ -693,6 +736,22 @@ class OperatorConsole:
             view.budget_bar.value = float(min(100.0, 100.0 * budget["charged"] / budget["budget"]))
         gizmo = self._gizmo_of(service)
         self._check_gizmo_held(view, gizmo, snap)
+        if self.scene_due(view, gizmo, view.status_at):
+            self._refresh_scene(view, service, gizmo)
+        self._update_gizmo_button(view, gizmo)
+
+    def scene_due(self, view: _ClientView, gizmo: Any, now: float) -> bool:
+        """Whether ``view``'s 3D view follows the robot at this refresh: its mode's rate, or always
+        while it holds the gizmo clutch (the first refresh after a mode change always does)."""
+        if gizmo is not None and gizmo.engaged and gizmo.driver == view.client.client_id:
+            return True
+        rate = VIEW_3D_MODES.get(view.view_3d.value) if view.view_3d is not None else None
+        if rate is None:
+            return True
+        return now - view.scene_at >= (1.0 / rate if rate > 0 else float("inf"))
+
+    def _refresh_scene(self, view: _ClientView, service: StationService, gizmo: Any) -> None:
+        view.scene_at = time.monotonic()
         record = service.latest.record
         if view.robot is not None:
             view.robot.update(service.backend.physics.data.qpos)
@@ -713,6 +772,9 @@ class OperatorConsole:
             if gizmo is None or not gizmo.engaged or gizmo.driver != view.client.client_id:
                 view.gizmos[hand].position = pos
                 view.gizmos[hand].wxyz = rot
+
+    @staticmethod
+    def _update_gizmo_button(view: _ClientView, gizmo: Any) -> None:
         if view.gizmo_button is not None and gizmo is not None:
             engaged_here = gizmo.engaged and gizmo.driver == view.client.client_id
             label = "Release gizmo clutch" if engaged_here else "Engage gizmo clutch"

@@ -102,7 +102,7 @@ def start_console(settings: Settings, db: Database, store: FrameStore, manager: 
     """
     from rac_core.heatmap import Heatmap
     from storage.repositories import heatmaps
-    from webui.console import OperatorConsole
+    from webui.console import ConsoleConfig, OperatorConsole
 
     heatmap = None
     with db.session() as session:
@@ -113,7 +113,8 @@ def start_console(settings: Settings, db: Database, store: FrameStore, manager: 
             heatmap = Heatmap.load(path)
         except Exception:  # a broken artifact must not keep the console from starting
             log.exception("could not load heatmap %s", path)
-    console = OperatorConsole(manager, db, store, settings, heatmap=heatmap)
+    console = OperatorConsole(manager, db, store, settings, heatmap=heatmap,
+                              config=ConsoleConfig(view_3d=settings.console_view_3d))
     console.start()
     log.info("operator console on http://%s:%s", settings.host, settings.viser_port)
     return console

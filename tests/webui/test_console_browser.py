@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from tests.webui.conftest import SwayPolicy, sign_in
+from tests.webui.conftest import SwayPolicy, gui_input, sign_in
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -237,4 +237,67 @@ def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifa
         press(page, "Abort")
     finally:
         stack.console.heatmap = None
+        page.close()
+
+
+def choose(page, label: str, option: str) -> None:
+    """Pick ``option`` in the viser dropdown labelled ``label``."""
+    gui_input(page, label).click(force=True)
+    page.get_by_role("option", name=option, exact=True).click(force=True)
+
+
+def tool_positions(stack, view, samples: int = 8, every_s: float = 0.2):
+    """The left tool body as the 3D view shows it and as the sim has it, sampled over time."""
+    import numpy as np
+
+    physics = stack.service.backend.physics
+    body = int(physics.model.site_bodyid[physics.tcp_site["left"]])
+    shown, real = [], []
+    for _ in range(samples):
+        shown.append(np.array(view.robot.bodies[body].position))
+        real.append(physics.data.xpos[body].copy())
+        time.sleep(every_s)
+    return np.array(shown), np.array(real)
+
+
+def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, browser, artifacts):
+    import numpy as np
+
+    token = stack.world.operator_token
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    try:
+        sign_in(page, stack.console_url, token)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        view = max((v for v in stack.console.views() if v.view_3d is not None), key=lambda v: v.client.client_id)
+        assert view.view_3d.value == "live"
+        press(page, "Start episode")
+        wait_for_phase(stack, token, "policy")
+
+        choose(page, "3D view", "paused")
+        deadline = time.monotonic() + 20
+        while view.view_3d.value != "paused":
+            assert time.monotonic() < deadline, "the 3D view mode did not reach the console"
+            time.sleep(0.1)
+        time.sleep(0.3)  # a refresh under way when the mode changed
+        shown, real = tool_positions(stack, view)
+        assert np.ptp(real, axis=0).max() > 0.01, "the swaying policy did not move the tool"
+        assert np.ptp(shown, axis=0).max() == 0.0, "a paused 3D view still followed the robot"
+
+        choose(page, "3D view", "live")
+        shown, real = tool_positions(stack, view)
+        assert np.ptp(shown, axis=0).max() > 0.01, "the live 3D view did not follow the robot"
+        assert np.linalg.norm(shown[-1] - real[-1]) < 0.02
+
+        choose(page, "3D view", "paused")
+        time.sleep(1.0)
+        shown, real = tool_positions(stack, view, samples=1)
+        stale = np.linalg.norm(shown[0] - real[0])
+        press(page, "Engage gizmo clutch")  # the operator takes over: the view shows the robot again, live
+        wait_for_phase(stack, token, "recovery")
+        time.sleep(0.5)
+        shown, real = tool_positions(stack, view, samples=3)
+        assert np.linalg.norm(shown[-1] - real[-1]) < 0.003, f"the held gizmo's 3D view lags (was {stale:.3f} m off)"
+        page.screenshot(path=str(artifacts / "console_3d_paused_gizmo_held.png"))
+        press(page, "Abort")
+    finally:
         page.close()

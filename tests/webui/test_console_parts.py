@@ -104,3 +104,36 @@ def test_the_3d_view_follows_the_sim_joints():
         assert np.allclose(after, physics.data.xpos[left_tcp_body], atol=1e-9)
     finally:
         server.stop()
+
+
+def test_an_unknown_3d_view_mode_is_refused():
+    from rac_core.errors import InvalidInput
+    from webui.console import VIEW_3D_MODES, ConsoleConfig
+
+    assert ConsoleConfig().view_3d == "live" and set(VIEW_3D_MODES) == {"live", "1 Hz", "paused"}
+    with pytest.raises(InvalidInput, match="view_3d must be one of"):
+        ConsoleConfig(view_3d="sometimes")
+
+
+def test_the_3d_view_mode_sets_how_often_the_robot_is_redrawn():
+    from types import SimpleNamespace
+
+    from server.auth import Principal
+    from webui.console import ConsoleConfig, OperatorConsole, _ClientView
+
+    console = OperatorConsole(None, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
+                              config=ConsoleConfig())
+    client = SimpleNamespace(client_id=7)
+    view = _ClientView(client=client, principal=Principal(None, "op", Role.OPERATOR),
+                       view_3d=SimpleNamespace(value="live"))
+    view.scene_at = 100.0
+    released = SimpleNamespace(engaged=False, driver=None)
+    held_here = SimpleNamespace(engaged=True, driver=7)
+    held_elsewhere = SimpleNamespace(engaged=True, driver=8)
+    assert console.scene_due(view, released, 100.01)  # live: every status refresh
+    view.view_3d.value = "1 Hz"
+    assert not console.scene_due(view, released, 100.5) and console.scene_due(view, released, 101.0)
+    view.view_3d.value = "paused"
+    assert not console.scene_due(view, released, 1e6)
+    assert not console.scene_due(view, held_elsewhere, 1e6)
+    assert console.scene_due(view, held_here, 100.01)  # the operator holding the gizmo sees it live
