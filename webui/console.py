@@ -194,6 +194,7 @@ class _ClientView:
     robot: RobotScene | None = None
     view_3d: Any = None  # the "3D view" mode dropdown (None: no 3D view)
     scene_at: float = -1e9  # when the 3D view was last refreshed (monotonic s)
+    scene_pending: bool = True  # the next status refresh redraws the 3D view whatever its mode
     dashboard: Any = None
     last_html: dict[str, str] = field(default_factory=dict)
     overlays: dict[float, Any] = field(default_factory=dict)
@@ -423,7 +424,7 @@ class OperatorConsole:
 
             @view.view_3d.on_update
             def _(_e: Any) -> None:
-                view.scene_at = -1e9  # a changed mode shows the robot now
+                view.scene_pending = True  # a changed mode shows the robot now
                 self.refresh_status(view)
         if gizmo is not None:
             with gui.add_folder("Desktop teleop"):
@@ -743,7 +744,7 @@ class OperatorConsole:
     def scene_due(self, view: _ClientView, gizmo: Any, now: float) -> bool:
         """Whether ``view``'s 3D view follows the robot at this refresh: its mode's rate, or always
         while it holds the gizmo clutch (the first refresh after a mode change always does)."""
-        if gizmo is not None and gizmo.engaged and gizmo.driver == view.client.client_id:
+        if view.scene_pending or (gizmo is not None and gizmo.engaged and gizmo.driver == view.client.client_id):
             return True
         rate = VIEW_3D_MODES.get(view.view_3d.value) if view.view_3d is not None else None
         if rate is None:
@@ -752,6 +753,7 @@ class OperatorConsole:
 
     def _refresh_scene(self, view: _ClientView, service: StationService, gizmo: Any) -> None:
         view.scene_at = time.monotonic()
+        view.scene_pending = False
         record = service.latest.record
         if view.robot is not None:
             view.robot.update(service.backend.physics.data.qpos)

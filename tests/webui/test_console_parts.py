@@ -126,7 +126,7 @@ def test_the_3d_view_mode_sets_how_often_the_robot_is_redrawn():
     client = SimpleNamespace(client_id=7)
     view = _ClientView(client=client, principal=Principal(None, "op", Role.OPERATOR),
                        view_3d=SimpleNamespace(value="live"))
-    view.scene_at = 100.0
+    view.scene_at, view.scene_pending = 100.0, False
     released = SimpleNamespace(engaged=False, driver=None)
     held_here = SimpleNamespace(engaged=True, driver=7)
     held_elsewhere = SimpleNamespace(engaged=True, driver=8)
@@ -137,3 +137,5 @@ def test_the_3d_view_mode_sets_how_often_the_robot_is_redrawn():
     assert not console.scene_due(view, released, 1e6)
     assert not console.scene_due(view, held_elsewhere, 1e6)
     assert console.scene_due(view, held_here, 100.01)  # the operator holding the gizmo sees it live
+    view.scene_pending = True  # the mode just changed: the view shows the robot once, even paused
+    assert console.scene_due(view, released, 100.01)
