@@ -40,7 +40,7 @@ class Settings(BaseSettings):
     camera_width: int = Field(224, ge=16, le=1920, description="Camera image width (pixels)")
     camera_height: int = Field(224, ge=16, le=1080, description="Camera image height (pixels)")
     console_view_3d: Literal["live", "1 Hz", "paused"] = Field(
-        "live", description="How often the console's 3D view follows the robot at first (each browser can change "
+        "1 Hz", description="How often the console's 3D view follows the robot at first (each browser can change "
                             "its own; 1 Hz or paused keep the camera views fluid in a browser without a GPU)")
     sim_station: bool = Field(True, description="`rac serve` runs a simulated station (sim-1) with the API")
     max_episode_s: float = Field(120.0, gt=0, le=3600, description="Episode time limit on a live station (s)")

@@ -91,7 +91,7 @@ class ConsoleConfig:
 
     camera_hz: float = 20.0  # camera views refreshed per second (Hz); frames in between are dropped
     status_hz: float = 10.0  # status panel and 3D view refresh rate (Hz)
-    view_3d: str = "live"  # the 3D view's initial mode (VIEW_3D_MODES; each browser can change its own)
+    view_3d: str = "1 Hz"  # the 3D view's initial mode (VIEW_3D_MODES; each browser can change its own)
     viser_lighting: bool = False  # True: viser's own lighting (shadow cascades, image-based light); costly without a GPU
 
     def __post_init__(self) -> None:
@@ -418,9 +418,9 @@ class OperatorConsole:
         if view.robot is not None or gizmo is not None:
             view.view_3d = gui.add_dropdown(
                 "3D view", tuple(VIEW_3D_MODES), initial_value=self.config.view_3d,
-                hint="How often the 3D view follows the robot. A browser without a GPU redraws it in "
-                     "software, which slows the camera views: pick 1 Hz or paused there. It follows "
-                     "live while you hold the gizmo clutch.")
+                hint="How often the 3D view follows the robot. Live suits a browser with a GPU; one "
+                     "without redraws the view in software, which slows the camera views (1 Hz or "
+                     "paused keep them fluid). It follows live while you hold the gizmo clutch.")
 
             @view.view_3d.on_update
             def _(_e: Any) -> None:

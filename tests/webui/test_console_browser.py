@@ -269,7 +269,7 @@ def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, bro
         sign_in(page, stack.console_url, token)
         page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
         view = max((v for v in stack.console.views() if v.view_3d is not None), key=lambda v: v.client.client_id)
-        assert view.view_3d.value == "live"
+        assert view.view_3d.value == "1 Hz"  # the default: the camera views come first
         press(page, "Start episode")
         wait_for_phase(stack, token, "policy")
 

@@ -110,7 +110,7 @@ def test_an_unknown_3d_view_mode_is_refused():
     from rac_core.errors import InvalidInput
     from webui.console import VIEW_3D_MODES, ConsoleConfig
 
-    assert ConsoleConfig().view_3d == "live" and set(VIEW_3D_MODES) == {"live", "1 Hz", "paused"}
+    assert ConsoleConfig().view_3d == "1 Hz" and set(VIEW_3D_MODES) == {"live", "1 Hz", "paused"}
     with pytest.raises(InvalidInput, match="view_3d must be one of"):
         ConsoleConfig(view_3d="sometimes")
 
