@@ -167,6 +167,9 @@ def main() -> None:
     parser.add_argument("--switch-interval", type=float, default=None,
                         help="sys.setswitchinterval for this process (s; Python's default 0.005): how long the "
                              "control thread may wait for the GIL that the console's threads hold")
+    parser.add_argument("--control-nice", type=int, default=None,
+                        help="set the control thread's nice level after it started (e.g. 0: as before it asked for "
+                             "StationConfig.control_nice)")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parser.parse_args()
     if args.switch_interval:
@@ -200,6 +203,12 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
                       console_kwargs={"frame_hook": stamper, "config": config})
     stack.start()
     try:
+        loop_tid = stack.service.loop._thread.native_id
+        if args.control_nice is not None:
+            deadline = time.monotonic() + 5
+            while stack.service.loop.control_nice is None and time.monotonic() < deadline:
+                time.sleep(0.01)  # let it ask first, then override
+            os.setpriority(os.PRIO_PROCESS, loop_tid, args.control_nice)
         backpressure = (f"at most {frames_in_flight} frame set(s) in flight per page" if frames_in_flight
                         else "no backpressure (frames-in-flight 0)")
         lighting = "viser's lighting" if args.viser_lighting else "plain lighting"
@@ -208,7 +217,7 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
               f"GIL switch interval {sys.getswitchinterval() * 1000:g} ms; "
               f"cameras {len(CAMERAS)} x {args.camera_size}x{args.camera_size}, control {stack.service.loop.config.control_hz:g} Hz, "
               f"console camera rate {stack.console.config.camera_hz:g} Hz, JPEG quality {config.jpeg_quality}, "
-              f"CPUs {os.cpu_count()}")
+              f"CPUs {os.cpu_count()}, control thread nice {os.getpriority(os.PRIO_PROCESS, loop_tid)}")
         no_browser = run_episode_window(stack, args.seconds)
 
         with sync_playwright() as p:

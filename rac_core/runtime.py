@@ -29,6 +29,7 @@ import numpy as np
 
 from rac_core.backend import ACTION_DIM
 from rac_core.errors import Conflict, InvalidInput
+from rac_core.realtime import priority_as_process
 
 
 @dataclass(frozen=True)
@@ -280,6 +281,7 @@ class ChunkRunner:
         return RunnerStep(self._hold.copy(), held=True, stalled=stalled, chunk=self._chunk_id, index=-1)
 
     def _work(self) -> None:
+        priority_as_process()  # a runner the control thread starts (a hot swap) must not inherit its priority
         while True:
             with self._lock:
                 while self._job is None and not self._closed:

@@ -15,6 +15,12 @@ late is counted, and when the loop falls more than one period behind it drops th
 (counted as dropped) instead of bursting to catch up. In headless mode (scripted studies, tests)
 ticks run back to back, faster than real time, and inference is waited for (a virtual clock):
 runs are deterministic for a seed.
+
+CPU priority: in real-time mode the loop's thread asks the OS for the nice level
+``StationConfig.control_nice`` (-10 by default: ahead of the console's publisher threads, the
+render process and a browser on the same machine). Without the right to raise its priority
+(``CAP_SYS_NICE`` or a ``RLIMIT_NICE`` that allows it) it logs that once and runs at the process's
+level; ``StationLoop.control_nice`` says which level it got.
 """
 
 from __future__ import annotations
@@ -32,6 +38,7 @@ from rac_core.arbitration import Arbiter, ArbitrationMode, Event, Phase, TickDec
 from rac_core.backend import Backend, Observation, TaskState
 from rac_core.clutch import BimanualClutch, ClutchConfig
 from rac_core.errors import Conflict, RacError
+from rac_core.realtime import raise_thread_priority
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.teleop import StaleInputGuard, TeleopDevice, TeleopSample
@@ -48,6 +55,7 @@ class StationConfig:
     realtime: bool = True  # sleep to nominal tick times; False: back-to-back ticks, virtual clock
     chunk_wait_s: float = 10.0  # headless mode: longest wait for a chunk before counting a stall (s)
     runner: ChunkRunnerConfig = field(default_factory=ChunkRunnerConfig)  # chunk request point
+    control_nice: int | None = -10  # nice level the loop thread asks for in real-time mode (None: leave it)
 
 
 @dataclass(frozen=True)
@@ -365,6 +373,7 @@ class StationLoop:
         self._busy = False  # an episode is queued or running on the loop thread
         self._wake = threading.Condition(self._lock)
         self._thread: threading.Thread | None = None
+        self.control_nice: int | None = None  # the loop thread's nice level once it asked (None: not asked)
         self._stop = False
         self.stats = LoopStats()
         try:  # show the task's sub-tasks before the first episode
@@ -458,6 +467,8 @@ class StationLoop:
             self._runner.close()
 
     def _serve(self) -> None:
+        if self.config.realtime and self.config.control_nice is not None:
+            self.control_nice = raise_thread_priority(self.config.control_nice)
         while True:
             with self._lock:
                 while not self._commands and not self._stop:

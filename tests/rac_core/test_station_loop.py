@@ -127,3 +127,89 @@ def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
         assert not snap.running and snap.frame == 60
     finally:
         loop.stop()
+
+
+def _can_raise_priority() -> bool:
+    import os
+    import threading
+
+    result = []
+
+    def probe():
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) - 1)
+            result.append(True)
+        except OSError:
+            result.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return result[0]
+
+
+def _wait_for_nice(loop) -> int | None:
+    import time
+
+    deadline = time.monotonic() + 5
+    while loop.control_nice is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return loop.control_nice
+
+
+def test_the_real_time_loop_thread_asks_for_cpu_priority_and_nothing_else_does(backend):
+    import os
+
+    process_nice = os.getpriority(os.PRIO_PROCESS, 0)
+    loop = StationLoop(backend, config=StationConfig(control_hz=backend.control_hz, control_nice=process_nice - 5))
+    loop.start()
+    try:
+        got = _wait_for_nice(loop)
+        if _can_raise_priority():
+            assert got == process_nice - 5  # ahead of the console, the renderer and a local browser
+        else:
+            assert got == process_nice  # refused: logged, and the loop runs at the process's level
+        assert loop.snapshot().running is False and loop._thread.is_alive()
+    finally:
+        loop.stop()
+    assert os.getpriority(os.PRIO_PROCESS, 0) == process_nice  # the rest of the process is untouched
+
+    headless, _ = _loop(backend, human=None)
+    headless.start()  # back-to-back ticks must not outrank everything else on the machine
+    try:
+        import time
+
+        time.sleep(0.2)
+        assert headless.control_nice is None
+    finally:
+        headless.stop()
+
+
+def test_a_thread_the_control_thread_starts_goes_back_to_the_process_priority():
+    import os
+    import threading
+
+    from rac_core.realtime import priority_as_process, raise_thread_priority
+
+    if not _can_raise_priority():
+        pytest.skip("this user may not raise a thread's priority (CAP_SYS_NICE)")
+    process = os.getpriority(os.PRIO_PROCESS, os.getpid())
+    seen = {}
+
+    def control():
+        seen["control"] = raise_thread_priority(process - 5)
+
+        def helper():  # as the policy runner's inference thread after a hot swap
+            seen["inherited"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+            priority_as_process()
+            seen["helper"] = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+        t = threading.Thread(target=helper)
+        t.start()
+        t.join()
+
+    t = threading.Thread(target=control)
+    t.start()
+    t.join()
+    assert seen == {"control": process - 5, "inherited": process - 5, "helper": process}
