@@ -87,13 +87,13 @@ def _controller(seq, *, grip, x=0.0, a=False, b=False, trigger=0.0):
 class _Streamer(threading.Thread):
     """Sends grip-held controller messages at 72 Hz until stopped."""
 
-    def __init__(self, ws, seq):
+    def __init__(self, ws, seq, x=0.0):
         super().__init__(daemon=True)
-        self.ws, self.seq, self._stop_flag = ws, seq, threading.Event()
+        self.ws, self.seq, self.x, self._stop_flag = ws, seq, x, threading.Event()
 
     def run(self):
         while not self._stop_flag.is_set():
-            self.ws.send_text(_controller(self.seq, grip=True))
+            self.ws.send_text(_controller(self.seq, grip=True, x=self.x))
             self.ws.receive_json()
             self.seq += 1
             time.sleep(1 / 72)
@@ -134,7 +134,14 @@ def test_operator_drives_an_intervention_over_rest_and_teleop(live):
             ws.send_text(_controller(seq, grip=True, x=0.002 * k))
             ws.receive_json()
             time.sleep(1 / 72)
-        state = _wait(live, lambda s: s["snapshot"]["phase"] == "recovery")
+        # the grip stays held while the state is read (input silent for 100 ms releases the clutch)
+        holder = _Streamer(ws, seq + 1, x=0.002 * 19)
+        holder.start()
+        try:
+            state = _wait(live, lambda s: s["snapshot"]["phase"] == "recovery" and s["snapshot"]["clutch"])
+        finally:
+            holder.stop()
+        seq = holder.seq
         assert state["snapshot"]["clutch"] is True
         # silence while engaged: after 100 ms the robot holds and the clutch must be re-engaged
         time.sleep(0.4)
