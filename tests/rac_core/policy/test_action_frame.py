@@ -13,13 +13,6 @@ from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.normalize import actions_from_policy_frame, actions_to_policy_frame
 from rac_core.policy.trainer import TrainConfig, Trainer, load_checkpoint
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
 
 REL = named_config("tiny", state_dim=12, privileged_dim=0, pose_index=(0, 6), action_frame="relative", chunk=4)
 
