@@ -8,7 +8,16 @@ control tick that produced the frame (``TickRecord.t_wall``) to the image decode
 on one machine's clock (loopback).
 
 The control loop's lateness is measured over the same kind of episode three times: with no
-browser, with the browser connected and receiving, and after it disconnected.
+browser, with the browser connected and receiving, and after it disconnected. Beside each window
+a scheduler probe runs: a 60 Hz sleeper in a process of its own, on the same CPUs and at the
+control thread's nice level. It shares no interpreter lock with anything, so lateness it sees
+too comes from the machine (CPU time the browser takes), and lateness only the control loop
+sees comes from inside the station's process.
+
+On loopback the browser runs on the station's own two cores; an operator's browser runs on
+another machine. ``--station-cpus 0 --browser-cpus 1`` stands one in for the other: this process
+(and the render process it starts) on core 0, Chromium and Playwright's driver on core 1, so the
+station keeps one core in all three windows and the browser's own CPU time is out of the picture.
 
 Backpressure: ``--frames-in-flight N`` (N > 0) makes the console keep at most N camera frame sets
 per client that the page has not taken in yet (a round trip through the page's message queue
@@ -111,8 +120,35 @@ def percentile(values, q):
     return float(np.percentile(np.asarray(values), q)) if len(values) else float("nan")
 
 
-def run_episode_window(stack: LiveStack, seconds: float) -> list[float]:
-    """Start an episode, return the lateness (ms) of its ticks during ``seconds``, then abort it."""
+# A 60 Hz sleeper in a process of its own, on the station's CPUs at the control thread's nice
+# level: the lateness the OS scheduler alone gives a thread like the control thread (no
+# interpreter lock shared with anything), beside the control loop's own.
+PROBE = """
+import json, os, sys, time
+nice, seconds, hz = int(sys.argv[1]), float(sys.argv[2]), float(sys.argv[3])
+try:
+    os.setpriority(os.PRIO_PROCESS, 0, nice)
+except OSError:
+    pass
+period, late = 1.0 / hz, []
+t = time.perf_counter()
+end = t + seconds
+while t < end:
+    t += period
+    wait = t - time.perf_counter()
+    if wait > 0:
+        time.sleep(wait)
+    late.append((time.perf_counter() - t) * 1000.0)
+print(json.dumps(late))
+"""
+
+
+def run_episode_window(stack: LiveStack, seconds: float) -> tuple[list[float], list[float]]:
+    """Start an episode; the lateness (ms) of its ticks during ``seconds`` and of the scheduler
+    probe's over the same time; then abort it."""
+    import json
+    import subprocess
+
     service = stack.service
     while service.loop.snapshot().running:
         time.sleep(0.05)
@@ -120,14 +156,18 @@ def run_episode_window(stack: LiveStack, seconds: float) -> list[float]:
     while service.loop.snapshot().phase != "policy":
         time.sleep(0.02)
     time.sleep(0.5)  # skip the episode's start (reset, first chunk)
+    nice = os.getpriority(os.PRIO_PROCESS, service.loop._thread.native_id)
+    probe = subprocess.Popen([sys.executable, "-c", PROBE, str(nice), str(seconds), str(service.loop.config.control_hz)],
+                             stdout=subprocess.PIPE, text=True)
     start = len(service.loop.stats.late_ms)
     time.sleep(seconds)
     late = list(service.loop.stats.late_ms[start:])
+    probe_late = json.loads(probe.communicate(timeout=30)[0] or "[]")
     try:
         service.request(Event.OPERATOR_ABORT)
     except Exception:  # it may have ended on its own
         pass
-    return late
+    return late, probe_late
 
 
 def describe(name: str, late: list[float], base_p99: float | None = None) -> str:
@@ -170,8 +210,15 @@ def main() -> None:
     parser.add_argument("--control-nice", type=int, default=None,
                         help="set the control thread's nice level after it started (e.g. 0: as before it asked for "
                              "StationConfig.control_nice)")
+    parser.add_argument("--browser-cpus", default=None,
+                        help="CPU list Chromium runs on (taskset -c), e.g. 1: with --station-cpus 0 the browser "
+                             "stands in for one on the operator's own machine, and the station keeps its core either way")
+    parser.add_argument("--station-cpus", default=None,
+                        help="CPU list this process (station, console, API, renderer) runs on, e.g. 0")
     parser.add_argument("--chromium", default=shutil.which("chromium") or "/usr/bin/chromium")
     args = parser.parse_args()
+    if args.station_cpus:
+        os.sched_setaffinity(0, _cpu_list(args.station_cpus))  # threads and processes started later inherit it
     if args.switch_interval:
         sys.setswitchinterval(args.switch_interval)
     flights = [0, args.frames_in_flight] if args.compare else [args.frames_in_flight]
@@ -189,13 +236,14 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
     stamper = Stamper()
     tmp = Path(tempfile.mkdtemp(prefix="bench-console-"))
     chromium = args.chromium
-    if args.browser_nice:
+    if args.browser_nice or args.browser_cpus:
         # Chromium running as root raises its own browser and GPU processes to nice -8 (the GPU
         # process does the software WebGL and compositing here), so a plain `nice` is undone;
         # without CAP_SYS_NICE it cannot go below the nice level it was started with.
         drop = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice " if shutil.which("setpriv") else ""
         chromium = str(tmp / "chromium-niced")
-        Path(chromium).write_text(f'#!/bin/sh\nexec {drop}nice -n {args.browser_nice} {args.chromium} "$@"\n')
+        pin = f"taskset -c {args.browser_cpus} " if args.browser_cpus else ""
+        Path(chromium).write_text(f'#!/bin/sh\nexec {pin}{drop}nice -n {args.browser_nice} {args.chromium} "$@"\n')
         os.chmod(chromium, 0o755)
     config = ConsoleConfig(camera_hz=args.camera_hz, status_hz=args.status_hz, jpeg_quality=args.jpeg_quality,
                            frames_in_flight=frames_in_flight, view_3d=view_3d, viser_lighting=args.viser_lighting)
@@ -217,7 +265,7 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
               f"GIL switch interval {sys.getswitchinterval() * 1000:g} ms; "
               f"cameras {len(CAMERAS)} x {args.camera_size}x{args.camera_size}, control {stack.service.loop.config.control_hz:g} Hz, "
               f"console camera rate {stack.console.config.camera_hz:g} Hz, JPEG quality {config.jpeg_quality}, "
-              f"CPUs {os.cpu_count()}, control thread nice {os.getpriority(os.PRIO_PROCESS, loop_tid)}")
+              f"CPUs {os.cpu_count()} (station on {sorted(os.sched_getaffinity(0))}, browser on {args.browser_cpus or 'any'}), control thread nice {os.getpriority(os.PRIO_PROCESS, loop_tid)}")
         no_browser = run_episode_window(stack, args.seconds)
 
         with sync_playwright() as p:
@@ -237,6 +285,8 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
             cdp = page.context.new_cdp_session(page)
             cdp.send("Performance.enable")
             metrics0 = _page_metrics(cdp)
+            if args.browser_cpus:
+                _pin_chromium_threads(_cpu_list(args.browser_cpus))
             print(f"Chromium processes' nice levels {_chromium_nice_levels()}")
             busy0 = dict(stack.console.busy_s)
             counts0 = _client_counts(stack)
@@ -254,11 +304,15 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
         stack.stop()
         shutil.rmtree(tmp, ignore_errors=True)
 
-    base = percentile(no_browser, 99)
-    print("control loop lateness")
-    print(describe("no browser", no_browser))
-    print(describe("browser connected", with_browser, base))
-    print(describe("after the browser left", after, base))
+    base = percentile(no_browser[0], 99)
+    print("control loop lateness (and the scheduler probe's: a 60 Hz sleeper in its own process at the same nice level)")
+    print(describe("no browser", no_browser[0]))
+    print(describe("browser connected", with_browser[0], base))
+    print(describe("after the browser left", after[0], base))
+    probe_base = percentile(no_browser[1], 99)
+    print(describe("  probe, no browser", no_browser[1]))
+    print(describe("  probe, browser connected", with_browser[1], probe_base))
+    print(describe("  probe, after it left", after[1], probe_base))
 
     print("console threads busy while the browser was connected: " + ", ".join(
         f"{k} {1000 * v / (t1 - t0):.0f} ms/s" for k, v in busy.items()))
@@ -292,6 +346,31 @@ PAGE_METRICS = (("tasks", "TaskDuration"), ("script", "ScriptDuration"), ("layou
 def _page_metrics(cdp) -> dict[str, float]:
     """Chromium's cumulative page metrics (the Performance domain of the DevTools protocol)."""
     return {m["name"]: float(m["value"]) for m in cdp.send("Performance.getMetrics")["metrics"]}
+
+
+def _cpu_list(text: str) -> set[int]:
+    """``"0"``, ``"0,1"`` or ``"0-1"`` as a set of CPU numbers."""
+    cpus: set[int] = set()
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        cpus.update(range(int(lo), int(hi or lo) + 1))
+    return cpus
+
+
+def _pin_chromium_threads(cpus: set[int]) -> None:
+    """Put every thread of the running Chromium processes (and Playwright's node driver) on ``cpus``.
+
+    ``taskset`` on the launcher is inherited, but SwiftShader's worker threads (in the GPU
+    process) set their own affinity to every core when they start, so they are moved afterwards.
+    """
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            if Path(f"/proc/{pid}/comm").read_text().strip() not in ("chromium", "node", "node-MainThread"):
+                continue
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                os.sched_setaffinity(int(tid), cpus)
+        except (OSError, ValueError):
+            continue  # gone meanwhile
 
 
 def _chromium_nice_levels() -> list[int]:
