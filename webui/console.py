@@ -348,8 +348,12 @@ class OperatorConsole:
 
     def _build(self, client: Any, principal: Principal) -> None:
         view = _ClientView(client=client, principal=principal)
-        client.camera.position = (-0.6, 0.0, 1.2)  # behind the arms, as an operator stands
-        client.camera.look_at = (0.45, 0.0, 0.1)
+        # the control panel docked right, as the camera panel is docked left: the 3D view gets the
+        # space between them, uncovered (both arms in sight), and a browser that draws it in
+        # software has about half the pixels to draw (bench/bench_console.py); each dock collapses
+        client.gui.main_panel.dock_right()
+        client.camera.position = (-0.95, 0.0, 1.35)  # behind the arms, as an operator stands
+        client.camera.look_at = (0.4, 0.0, 0.0)
         stations = drivable_stations(self.db, principal, self.manager.ids())
         view.station_id = stations[0] if stations else None
         tabs = client.gui.add_tab_group()
@@ -757,15 +761,19 @@ class OperatorConsole:
         record = service.latest.record
         if view.robot is not None:
             view.robot.update(service.backend.physics.data.qpos)
-        if record is not None and view.targets:
-            self._update_targets(view, service, record, gizmo)
+        if not view.targets:
+            return
+        action = record.action if record is not None else _idle_action(service)
+        if action is not None:
+            self._update_targets(view, service, action, gizmo)
 
-    def _update_targets(self, view: _ClientView, service: StationService, record: Any, gizmo: Any) -> None:
+    def _update_targets(self, view: _ClientView, service: StationService, action: np.ndarray, gizmo: Any) -> None:
+        """Put the target frames (and released gizmos) at the end-effector targets of a 14-D ``action``."""
         from rac_core.se3 import SE3
 
         bases = _arm_bases(service)
         for i, hand in enumerate(Hand):
-            target = SE3.from_pos_rotvec(np.asarray(record.action[7 * i: 7 * i + 6], dtype=np.float64))
+            target = SE3.from_pos_rotvec(np.asarray(action[7 * i: 7 * i + 6], dtype=np.float64))
             rot = _tool_rotation(target)
             pos = target.translation + bases[i]
             view.targets[hand].position = pos
@@ -845,6 +853,21 @@ def page_round_trip(client: Any, timeout_s: float) -> bool:
     except (TimeoutError, RuntimeError):
         return False
     return True
+
+
+def _idle_action(service: StationService) -> np.ndarray | None:
+    """Before a station's first episode: the action that holds its tools where they are (None if unknown).
+
+    Read only while no episode runs, when the control thread leaves the backend alone (and only
+    read: the tool poses MuJoCo computed last).
+    """
+    current = getattr(service.backend, "current_action", None)
+    if current is None or service.loop.snapshot().running:
+        return None
+    try:
+        return np.asarray(current(), dtype=np.float64)
+    except RacError:
+        return None
 
 
 def _arm_bases(service: StationService) -> list[np.ndarray]:

@@ -152,6 +152,36 @@ def test_operator_drives_the_station_from_the_console(stack, browser, artifacts)
         page.close()
 
 
+LARGEST_CANVAS = """() => {
+  // viser's 3D view is the page's largest canvas
+  let best = null;
+  for (const c of document.querySelectorAll("canvas")) {
+    const r = c.getBoundingClientRect();
+    if (!best || r.width * r.height > best.width * best.height) best = {x: r.x, width: r.width, height: r.height};
+  }
+  return best;
+}"""
+
+
+def test_the_3d_view_lies_uncovered_between_the_camera_and_control_panels(stack, browser, artifacts):
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    try:
+        sign_in(page, stack.console_url, stack.world.operator_token)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        page.wait_for_selector("img[src^='blob:']", timeout=30_000)
+        page.wait_for_timeout(500)  # the docks settle
+        canvas = page.evaluate(LARGEST_CANVAS)
+        cameras = page.locator("img[src^='blob:']").first.bounding_box()
+        controls = page.get_by_text("Signed in as").bounding_box()
+        page.screenshot(path=str(artifacts / "console_layout.png"))
+        # nothing of the 3D view (the gizmos the operator drags) hides under either panel
+        assert canvas["x"] >= cameras["x"] + cameras["width"] - 1, (canvas, cameras)
+        assert canvas["x"] + canvas["width"] <= controls["x"] + 1, (canvas, controls)
+        assert canvas["width"] >= 300 and canvas["height"] >= 600, canvas
+    finally:
+        page.close()
+
+
 def test_a_wrong_token_is_refused_and_shows_nothing(stack, browser):
     page = browser.new_page()
     try:

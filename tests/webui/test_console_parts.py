@@ -139,3 +139,43 @@ def test_the_3d_view_mode_sets_how_often_the_robot_is_redrawn():
     assert console.scene_due(view, held_here, 100.01)  # the operator holding the gizmo sees it live
     view.scene_pending = True  # the mode just changed: the view shows the robot once, even paused
     assert console.scene_due(view, released, 100.01)
+
+
+def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
+    # before any episode there is no tick record to read the targets from: the gizmos must still
+    # start on the end effectors (where an operator grabs them), not at the world origin
+    from types import SimpleNamespace
+
+    import viser
+
+    from rac_core.sim import SimBackend, SimConfig
+    from rac_core.teleop import Hand
+    from server.auth import Principal
+    from webui.console import ConsoleConfig, OperatorConsole, _ClientView, _idle_action
+
+    backend = SimBackend(SimConfig())
+    backend.connect()
+    backend.reset(seed=3)
+    snapshot = SimpleNamespace(running=False)
+    service = SimpleNamespace(backend=backend, latest=SimpleNamespace(record=None),
+                              loop=SimpleNamespace(snapshot=lambda: snapshot))
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        console = OperatorConsole(None, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
+                                  config=ConsoleConfig())
+        view = _ClientView(client=SimpleNamespace(client_id=1), principal=Principal(None, "op", Role.OPERATOR))
+        for hand in Hand:
+            view.gizmos[hand] = server.scene.add_transform_controls(f"/teleop/{hand.value}", scale=0.15)
+            view.targets[hand] = server.scene.add_frame(f"/targets/{hand.value}")
+        console._refresh_scene(view, service, None)
+        physics = backend.physics
+        for hand in Hand:
+            tool = physics.data.site_xpos[physics.tcp_site[hand.value]]
+            assert np.linalg.norm(np.asarray(view.gizmos[hand].position) - tool) < 1e-6, hand
+            assert np.linalg.norm(tool) > 0.1  # (the origin would have passed for a tool there)
+
+        snapshot.running = True  # while an episode runs the backend belongs to the control thread
+        assert _idle_action(service) is None
+    finally:
+        server.stop()
+        backend.close()
