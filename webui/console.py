@@ -153,24 +153,30 @@ def phase_html(phase: str | None, running: bool, last_outcome: str | None) -> st
     )
 
 
-def status_markdown(snap: Any, budget: dict | None) -> str:
-    """Sub-task list, timer and counters of a snapshot."""
-    lines = []
+def status_html(snap: Any, budget: dict | None) -> str:
+    """Sub-task list, timer and counters of a snapshot (HTML: ``#rac-status``, one
+    ``data-subtask`` row per sub-task, ``done`` / ``now`` / ``todo``)."""
+    rows = []
     names = snap.subtask_names or tuple(f"sub-task {i + 1}" for i in range(snap.n_subtasks))
     for i, name in enumerate(names):
-        mark = "✓ done" if i < snap.progress else ("▶ now" if i == snap.subtask and snap.running else "○")
-        lines.append(f"{mark} {i + 1}. {name}")
+        done, now = i < snap.progress, i == snap.subtask and snap.running
+        mark = "✓ done" if done else ("▶ now" if now else "○")
+        state = "done" if done else ("now" if now else "todo")
+        weight = "600" if now else "400"
+        rows.append(f'<div data-subtask="{state}" style="font-weight:{weight}">'
+                    f"{mark} {i + 1}. {html.escape(str(name))}</div>")
     minutes, seconds = divmod(int(snap.elapsed_s), 60)
-    lines.append("")
-    lines.append(f"**Episode** {snap.episode_id or '-'} ({snap.mode or '-'}) · **time** {minutes:02d}:{seconds:02d}"
-                 f" · **frames** {snap.frame}")
-    lines.append(f"**late ticks** {snap.late_ticks} · **dropped** {snap.dropped_ticks} · **stalls** {snap.stall_ticks}"
-                 f" · **interventions** {snap.interventions}")
+    episode = html.escape(str(snap.episode_id or "-"))
+    mode = html.escape(str(snap.mode or "-"))
+    rows.append(f'<div style="margin-top:6px"><b>Episode</b> {episode} ({mode}) · '
+                f"<b>time</b> {minutes:02d}:{seconds:02d} · <b>frames</b> {snap.frame}</div>")
+    rows.append(f"<div><b>late ticks</b> {snap.late_ticks} · <b>dropped</b> {snap.dropped_ticks} · "
+                f"<b>stalls</b> {snap.stall_ticks} · <b>interventions</b> {snap.interventions}</div>")
     if budget:
-        lines.append(f"**Budget** {budget.get('charged', 0)} / {budget.get('budget', 0)} frames")
+        rows.append(f"<div><b>Budget</b> {int(budget.get('charged', 0))} / {int(budget.get('budget', 0))} frames</div>")
     if snap.last_error:
-        lines.append(f"**Error:** {snap.last_error}")
-    return "\n\n".join(lines)
+        rows.append(f'<div style="color:#cf222e"><b>Error:</b> {html.escape(str(snap.last_error))}</div>')
+    return f'<div id="rac-status" style="font-size:0.875em;line-height:1.55;padding:0 2px">{"".join(rows)}</div>'
 
 
 @dataclass
@@ -398,7 +404,7 @@ class OperatorConsole:
             view.overlay_opacity = gui.add_slider("Overlay opacity", min=0.0, max=1.0, step=0.05, initial_value=0.5)
         panel.dock_left()
         panel.set_width(340)
-        view.status = gui.add_markdown("")
+        view.status = gui.add_html("")
         view.budget_bar = gui.add_progress_bar(0.0, color="teal")
 
         with gui.add_folder("Episode"):
@@ -733,7 +739,7 @@ class OperatorConsole:
         budget = self._budget(service)
         self._set_html(view, "clutch", view.clutch, clutch_html(snap.running and snap.clutch))
         self._set_html(view, "phase", view.phase, phase_html(snap.phase, snap.running, snap.last_outcome))
-        text = status_markdown(snap, budget)
+        text = status_html(snap, budget)
         if view.last_html.get("status") != text:
             view.status.content = text
             view.last_html["status"] = text

@@ -81,6 +81,17 @@ OVERHEAD_DIGEST = """async () => {
 }"""
 
 
+def shown_frames(page) -> int:
+    """The frame count the status panel shows."""
+    import re
+
+    status = page.locator("#rac-status")
+    status.wait_for(timeout=10_000)
+    match = re.search(r"frames (\d+)", status.inner_text())
+    assert match, status.inner_text()
+    return int(match.group(1))
+
+
 def overhead_digest(page, timeout: float = 20.0):
     deadline = time.monotonic() + timeout
     while True:
@@ -115,10 +126,12 @@ def test_operator_drives_the_station_from_the_console(stack, browser, artifacts)
         assert state["snapshot"]["running"] and state["snapshot"]["mode"] == "rac"
         page.get_by_text("PHASE: POLICY").wait_for(timeout=10_000)
 
-        first = overhead_digest(page)
+        first, frames_before = overhead_digest(page), shown_frames(page)
         page.wait_for_timeout(1500)
-        second = overhead_digest(page)
+        second, frames_after = overhead_digest(page), shown_frames(page)
         assert first != second, "the overhead view did not change while the policy ran"
+        assert frames_after > frames_before, "the frame count stood still while the policy ran"
+        assert "▶ now 1. insert_block" in page.locator("#rac-status").inner_text()
         press(page, "Abort")
         state = wait_for_phase(stack, token, "ended")
         assert state["snapshot"]["last_outcome"] == "aborted"

@@ -179,3 +179,26 @@ def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
     finally:
         server.stop()
         backend.close()
+
+
+def test_the_status_lists_the_subtasks_and_counts_what_the_operator_watches():
+    from dataclasses import replace
+
+    from rac_core.station import StationSnapshot
+    from webui.console import status_html
+
+    snap = StationSnapshot(running=True, episode_id=12, mode="rac", phase="recovery", clutch=True, subtask=1, progress=1,
+                           n_subtasks=3, subtask_names=("insert_block", "seat_cap", "<b>place</b>"), frame=754,
+                           elapsed_s=75.9, late_ticks=4, dropped_ticks=2, stall_ticks=1, interventions=3,
+                           policy="pi_1", last_outcome=None, last_error=None)
+    text = status_html(snap, {"charged": 310, "budget": 5000})
+    assert "✓ done 1. insert_block" in text and "▶ now 2. seat_cap" in text
+    assert "○ 3. &lt;b&gt;place&lt;/b&gt;" in text  # names are escaped
+    assert "<b>time</b> 01:15" in text and "<b>frames</b> 754" in text and "Episode</b> 12 (rac)" in text
+    assert "<b>late ticks</b> 4" in text and "<b>dropped</b> 2" in text and "<b>stalls</b> 1" in text
+    assert "<b>interventions</b> 3" in text and "<b>Budget</b> 310 / 5000 frames" in text
+    assert "Error" not in text
+
+    idle = status_html(replace(snap, running=False, progress=3, last_error="render process died"), None)
+    assert idle.count('data-subtask="done"') == 3 and "▶ now" not in idle  # nothing is "now" between episodes
+    assert "Budget" not in idle and "<b>Error:</b> render process died" in idle
