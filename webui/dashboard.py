@@ -12,6 +12,7 @@ from ``Database.session()`` and read through the repositories only.
 
 from __future__ import annotations
 
+import html
 import io
 import math
 import threading
@@ -367,7 +368,7 @@ class DashboardView:
                     exp = experiments_repo.get_experiment(session, exp_id)
                 except RacError:
                     return
-                title = exp.name
+                title = html.escape(exp.name)  # markdown passes raw HTML through
                 rounds = [(r.index, r.status.value, budget_repo.budget_summary(session, r.id)) for r in exp.rounds]
                 jobs = _page(jobs_repo.list_jobs, session, experiment_id=exp_id)
                 for job in jobs:
@@ -429,7 +430,7 @@ class DashboardView:
             seg_text = ", ".join(f"{s.kind.value} {s.first_frame}-{s.last_frame} ({s.labeled_by.value})" for s in segs)
             info = (f"episode {ep.id}: {ep.mode.value}, {ep.outcome.value if ep.outcome else ep.status.value}, "
                     f"progress {ep.progress}, {ep.length} frames ({ep.human_frames} human)"
-                    f"{', excluded: ' + (ep.exclude_reason or '') if ep.excluded else ''}\n\nsegments: {seg_text or '-'}")
+                    f"{', excluded: ' + html.escape(ep.exclude_reason or '') if ep.excluded else ''}\n\nsegments: {seg_text or '-'}")
         self.episode_info.content = info
         try:
             reader = self.store.reader(episode_id)

@@ -89,3 +89,30 @@ def test_figures_are_pngs_with_something_drawn(sqlite_db):
         assert image.shape == (360, 600, 3), name
         coloured = np.abs(image.astype(int) - image.mean(axis=2, keepdims=True)).max(axis=2) > 40
         assert coloured.sum() > 200, f"{name}: no coloured data drawn"
+
+
+def test_names_and_reasons_are_shown_as_text_not_markup(sqlite_db, tmp_path):
+    # viser's markdown passes raw HTML through: a name or a curation reason must not become markup
+    from types import SimpleNamespace
+
+    import viser
+
+    from storage.framestore import FrameStore
+    from storage.repositories import episodes
+    from webui.dashboard import DashboardView
+    from webui.live import free_port
+
+    h = build_history(sqlite_db, name="<img src=x onerror=alert(1)>")
+    with sqlite_db.session() as s:
+        victim = next(e for e in episodes.list_episodes(s, experiment_id=h.experiment_id).items if not e.excluded)
+        episodes.exclude_episode(s, victim.id, reason="<b>shaky</b> arm")
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        view = DashboardView(SimpleNamespace(gui=server.gui), sqlite_db, FrameStore(tmp_path / "frames"))
+        view.refresh(force=True)
+        assert "&lt;img src=x onerror=alert(1)&gt;" in view.overview.content and "<img" not in view.overview.content
+        view.episode.value = next(o for o in view.episode.options if o.startswith(f"{victim.id}:"))
+        view.show_episode()
+        assert "excluded: &lt;b&gt;shaky&lt;/b&gt; arm" in view.episode_info.content
+    finally:
+        server.stop()
