@@ -387,7 +387,7 @@ class OperatorConsole:
 
             @choice.on_update
             def _(_e: Any) -> None:
-                view.station_id = int(choice.value)
+                self.choose_station(view, int(choice.value))
 
         # the clutch, the phase and the camera views live in their own panel, docked left, so
         # they stay in sight while the control panel scrolls
@@ -510,47 +510,78 @@ class OperatorConsole:
             handle = scene.add_transform_controls(f"/teleop/{hand.value}", scale=0.15, depth_test=False)
             view.gizmos[hand] = handle
             view.targets[hand] = scene.add_frame(f"/targets/{hand.value}", axes_length=0.06, axes_radius=0.005)
-
-            def moved(event: Any, hand: Hand = hand) -> None:
-                if gizmo.driver not in (None, view.client.client_id):
-                    return  # another browser drives the arms
-                target = event.target
-                gizmo.set_pose(hand, target.position, target.wxyz)
-
-            handle.on_update(moved)
-
+            handle.on_update(lambda event, hand=hand: self.gizmo_moved(view, hand, event.target.position,
+                                                                        event.target.wxyz))
         for hand, slider in view.grippers.items():
-            slider.on_update(lambda e, hand=hand, slider=slider: gizmo.set_gripper(hand, slider.value))
+            slider.on_update(lambda _event, hand=hand, slider=slider: self.gripper_moved(view, hand, slider.value))
 
         @view.gizmo_button.on_click
         def _(_e: Any) -> None:
             self.toggle_gizmo_clutch(view)
+
+    def choose_station(self, view: _ClientView, station_id: int) -> None:
+        """Show (and drive) ``station_id`` in ``view``; the clutch of the station it leaves is released."""
+        self._release_gizmo(view)
+        view.station_id = station_id
+        gizmo = self._gizmo_of(self._service(station_id))
+        if gizmo is not None:
+            gizmo.connect()
+
+    def gizmo_moved(self, view: _ClientView, hand: Hand, position: Any, wxyz: Any) -> None:
+        """``view``'s browser dragged the gizmo of ``hand`` (ignored while another browser drives)."""
+        gizmo = self._gizmo_of(self._service(view.station_id))  # the station this browser shows now
+        if gizmo is not None and gizmo.driver in (None, view.client.client_id):
+            gizmo.set_pose(hand, position, wxyz)
+
+    def gripper_moved(self, view: _ClientView, hand: Hand, value: float) -> None:
+        """``view``'s gripper slider of ``hand`` moved: it commands the gripper only while this browser drives."""
+        gizmo = self._gizmo_of(self._service(view.station_id))
+        if gizmo is not None and gizmo.driver == view.client.client_id:
+            gizmo.set_gripper(hand, value)
 
     def toggle_gizmo_clutch(self, view: _ClientView) -> None:
         """Engage the desktop clutch (latching at the gizmos' poses) or release it."""
         gizmo = self._gizmo_of(self._service(view.station_id))
         if gizmo is None:
             return
-        if gizmo.engaged:
-            gizmo.set_clutch(False)
-            gizmo.driver = None
-            view.gizmo_button.label = "Engage gizmo clutch"
-            view.gizmo_button.color = "green"
+        mine = gizmo.driver == view.client.client_id
+        if gizmo.engaged and (mine or gizmo.driver is None):
+            self._release_gizmo(view)
             return
-        if gizmo.driver not in (None, view.client.client_id):
+        if gizmo.engaged or not (mine or gizmo.driver is None):
+            # a browser watching the same station never takes or drops the driver's clutch
             self._notify(view, "Busy", "another browser drives the gizmos", error=True)
             return
         gizmo.driver = view.client.client_id
-        service = self._service(view.station_id)
-        if view.view_3d is not None and view.view_3d.value != "live" and service is not None:
-            with view.refresh_lock:  # a slow or paused view's gizmos may lag the tools: back onto them first
-                self._refresh_scene(view, service, None)
-        for hand, handle in view.gizmos.items():
-            gizmo.set_pose(hand, handle.position, handle.wxyz)
-        self._sync_grippers(view, gizmo)
-        gizmo.set_clutch(True)
+        view.engaged_at = None  # a fresh grace period for the station to see the grip
+        try:
+            service = self._service(view.station_id)
+            if view.view_3d is not None and view.view_3d.value != "live" and service is not None:
+                with view.refresh_lock:  # a slow or paused view's gizmos may lag the tools: back onto them first
+                    self._refresh_scene(view, service, None)
+            for hand, handle in view.gizmos.items():
+                gizmo.set_pose(hand, handle.position, handle.wxyz)
+            self._sync_grippers(view, gizmo)
+            gizmo.set_clutch(True)
+        except RacError as exc:  # a bad pose: nothing engaged, and nobody left holding the driver's seat
+            gizmo.driver = None
+            self._notify(view, "Gizmo clutch not engaged", str(exc), error=True)
+            return
         view.gizmo_button.label = "Release gizmo clutch"
         view.gizmo_button.color = "red"
+
+    def _release_gizmo(self, view: _ClientView) -> None:
+        """Release the gizmo clutch of ``view``'s station if this browser drives it (or nobody does)."""
+        gizmo = self._gizmo_of(self._service(view.station_id))
+        if gizmo is None or gizmo.driver not in (None, view.client.client_id):
+            return
+        if gizmo.engaged:
+            gizmo.set_clutch(False)
+        gizmo.driver = None
+        view.engaged_at = None
+        if view.gizmo_button is not None:
+            view.gizmo_button.label = "Engage gizmo clutch"
+            view.gizmo_button.color = "green"
 
     def _sync_grippers(self, view: _ClientView, gizmo: GizmoTeleopDevice) -> None:
         service = self._service(view.station_id)
@@ -565,7 +596,7 @@ class OperatorConsole:
         # wakes at camera rate, and as soon as a page has taken its frames in (so a page slower than
         # the camera rate gets its next frame without waiting for the next tick)
         period = 1.0 / self.config.camera_hz
-        last_seq: dict[int, int] = {}
+        last_seq: dict = {}  # (client, station) -> the last frame number sent
         next_t = time.monotonic()
         while not self._stop.is_set():
             t0 = time.perf_counter()
@@ -580,7 +611,7 @@ class OperatorConsole:
             self._wake.wait(next_t - now)
             self._wake.clear()
 
-    def publish_cameras(self, last_seq: dict[int, int] | None = None) -> int:
+    def publish_cameras(self, last_seq: dict | None = None) -> int:
         """Send the newest camera frames to every signed-in client that can take them; returns images sent.
 
         A client gets a frame set at most at camera rate, and only while fewer than
@@ -589,51 +620,59 @@ class OperatorConsole:
         """
         last_seq = last_seq if last_seq is not None else {}
         sent = 0
-        limit = self.config.frames_in_flight
-        min_gap = 0.9 / self.config.camera_hz  # at most camera rate when round trips wake the loop
-        encoded: dict[tuple[int, str, Any], np.ndarray] = {}
+        encoded: dict[tuple[int | None, int, str, Any], np.ndarray] = {}  # frames shared by clients of a station
         for view in self.views():
-            service = self._service(view.station_id)
-            if service is None or not view.images:
+            try:
+                sent += self._publish_to(view, last_seq, encoded)
+            except Exception:  # one client's failure (it just left, say) must not starve the others
+                log.exception("camera frames for client %s", view.client.client_id)
+        return sent
+
+    def _publish_to(self, view: _ClientView, last_seq: dict, encoded: dict) -> int:
+        """The newest frame set of ``view``'s station to ``view``, if it can take it; returns images sent."""
+        service = self._service(view.station_id)
+        if service is None or not view.images:
+            return 0
+        limit = self.config.frames_in_flight
+        latest = service.latest
+        seq, obs, record = latest.seq, latest.observation, latest.record
+        key = (view.client.client_id, view.station_id)  # each station numbers its own frames
+        if obs is None or last_seq.get(key) == seq:
+            return 0
+        now = time.monotonic()
+        if limit > 0 and now - view.sent_at < 0.9 / self.config.camera_hz:
+            return 0  # woken by a round trip less than a camera period after the last set
+        if limit > 0 and view.in_flight >= limit:
+            if view.dropped_seq != seq:  # count each frame left out once
+                view.dropped_seq = seq
+                view.frames_dropped += 1
+            return 0
+        last_seq[key] = seq
+        sent = 0
+        subtask = record.subtask if record is not None else 0
+        for cam in CAMERAS:
+            image = obs.images.get(cam)
+            if image is None:
                 continue
-            latest = service.latest
-            seq, obs, record = latest.seq, latest.observation, latest.record
-            key = view.client.client_id
-            if obs is None or last_seq.get(key) == seq:
-                continue
-            now = time.monotonic()
-            if limit > 0 and now - view.sent_at < min_gap:
-                continue  # woken by a round trip less than a camera period after the last set
-            if limit > 0 and view.in_flight >= limit:
-                if view.dropped_seq != seq:  # count each frame left out once
-                    view.dropped_seq = seq
-                    view.frames_dropped += 1
-                continue
-            last_seq[key] = seq
-            subtask = record.subtask if record is not None else 0
-            for cam in CAMERAS:
-                image = obs.images.get(cam)
-                if image is None:
-                    continue
-                overlay = None
-                if cam == "overhead" and self.heatmap is not None and view.overlay_on.value:
-                    overlay = round(float(view.overlay_opacity.value), 2)
-                cache_key = (seq, cam, overlay)
-                shown = encoded.get(cache_key)
-                if shown is None:
-                    shown = image
-                    if overlay is not None:
-                        shown = self._overlay(view, overlay).render(np.asarray(image), subtask)
-                    if self.frame_hook is not None:
-                        shown = self.frame_hook(cam, shown, record)
-                    encoded[cache_key] = shown
-                view.images[cam].image = shown
-                self.published[cam] += 1
-                sent += 1
-            view.images_sent += 1
-            view.sent_at = now
-            if limit > 0:
-                self._follow_with_round_trip(view, now)
+            overlay = None
+            if cam == "overhead" and self.heatmap is not None and view.overlay_on.value:
+                overlay = round(float(view.overlay_opacity.value), 2)
+            cache_key = (view.station_id, seq, cam, overlay)
+            shown = encoded.get(cache_key)
+            if shown is None:
+                shown = image
+                if overlay is not None:
+                    shown = self._overlay(view, overlay).render(np.asarray(image), subtask)
+                if self.frame_hook is not None:
+                    shown = self.frame_hook(cam, shown, record)
+                encoded[cache_key] = shown
+            view.images[cam].image = shown
+            self.published[cam] += 1
+            sent += 1
+        view.images_sent += 1
+        view.sent_at = now
+        if limit > 0:
+            self._follow_with_round_trip(view, now)
         return sent
 
     def _follow_with_round_trip(self, view: _ClientView, now: float) -> None:
@@ -708,9 +747,12 @@ class OperatorConsole:
         period = 1.0 / self.config.heartbeat_hz
         while not self._stop.wait(period):
             for view in self.views():
-                gizmo = self._gizmo_of(self._service(view.station_id))
-                if gizmo is not None and gizmo.driver == view.client.client_id:
-                    gizmo.heartbeat()
+                try:
+                    gizmo = self._gizmo_of(self._service(view.station_id))
+                    if gizmo is not None and gizmo.driver == view.client.client_id:
+                        gizmo.heartbeat()
+                except Exception:  # one client's failure must not end every clutch's heartbeat
+                    log.exception("gizmo heartbeat of client %s", view.client.client_id)
 
     def _dashboard_loop(self) -> None:
         # its own thread: database reads and figure rendering must not delay the live views
@@ -868,8 +910,8 @@ def _idle_action(service: StationService) -> np.ndarray | None:
     read: the tool poses MuJoCo computed last).
     """
     current = getattr(service.backend, "current_action", None)
-    if current is None or service.loop.snapshot().running:
-        return None
+    if current is None or service.loop.busy or service.loop.snapshot().running:
+        return None  # (busy: an episode is queued, and its reset may be rewriting the sim's state)
     try:
         return np.asarray(current(), dtype=np.float64)
     except RacError:

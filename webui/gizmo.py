@@ -56,7 +56,9 @@ class GizmoTeleopDevice(TeleopDevice):
 
     Thread-safe: the console's callback threads write, the control loop reads :meth:`latest`.
     Both arms are driven while the clutch is engaged (like holding both grips on a headset); the
-    gripper sliders act as the triggers.
+    gripper sliders act as the triggers. A released gizmo's sample keeps the time of the release:
+    moving it (or its slider) updates the sample without making it fresher, so it never takes over
+    from a headset that drives the same station (the station follows the freshest sample).
     """
 
     def __init__(self, headset_to_base: SO3 | None = None, clock: Callable[[], float] = time.monotonic) -> None:
@@ -108,7 +110,7 @@ class GizmoTeleopDevice(TeleopDevice):
         pose = pose_from_viser(position, wxyz)
         with self._lock:
             self._poses[Hand(hand)] = self._base_to_headset @ pose
-            self._publish_locked()
+            self._publish_locked(fresh=self._engaged)
 
     def set_gripper(self, hand: Hand | str, value: float) -> None:
         """Gripper command of ``hand``: 0 open .. 1 closed."""
@@ -117,7 +119,7 @@ class GizmoTeleopDevice(TeleopDevice):
             raise InvalidInput(f"gripper command must be in [0, 1], got {value!r}", field="gripper")
         with self._lock:
             self._grippers[Hand(hand)] = v
-            self._publish_locked()
+            self._publish_locked(fresh=self._engaged)
 
     def set_clutch(self, engaged: bool) -> None:
         """Engage (True) or release (False) the gizmo clutch."""
@@ -131,7 +133,8 @@ class GizmoTeleopDevice(TeleopDevice):
             if self._engaged:
                 self._publish_locked()
 
-    def _publish_locked(self) -> None:
+    def _publish_locked(self, fresh: bool = True) -> None:
+        # fresh: stamped now; otherwise the sample keeps the previous one's time (a released gizmo)
         if not self._connected or set(self._poses) != set(Hand):
             return
         self._seq += 1
@@ -141,5 +144,5 @@ class GizmoTeleopDevice(TeleopDevice):
             )
             for hand in Hand
         }
-        now = self._clock()
+        now = self._clock() if fresh or self._latest is None else self._latest.t_received
         self._latest = TeleopSample(controllers, seq=self._seq, t_client=time.time(), t_received=now)

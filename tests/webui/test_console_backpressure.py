@@ -161,3 +161,27 @@ def test_more_frames_in_flight_pipeline_before_dropping():
         for _ in range(frames_in_flight):
             page.released.release()
         console.stop()
+
+
+def test_each_client_gets_its_own_stations_frames_even_when_the_frame_numbers_agree():
+    # each station numbers its own frames: two stations at the same number are two different frames
+    one, two = Station(), Station()
+    one.show(1)
+    two.show(1)
+    two.latest.observation.images = {cam: np.full((8, 8, 3), 200, np.uint8) for cam in CAMERAS}
+    stations = {1: one, 2: two}
+    manager = SimpleNamespace(get=lambda station_id: stations[station_id])
+    console = OperatorConsole(manager, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
+                              config=ConsoleConfig(camera_hz=1000.0))
+    views = {}
+    for client_id, station_id in ((1, 1), (2, 2)):
+        views[client_id] = _ClientView(client=SlowPage(client_id), principal=Principal(None, "op", Role.OPERATOR),
+                                       station_id=station_id, images={cam: Shown() for cam in CAMERAS})
+        console._views[client_id] = views[client_id]
+    last: dict = {}
+    assert console.publish_cameras(last) == 2 * len(CAMERAS)
+    assert shown_frame(views[1]) == 1 and shown_frame(views[2]) == 200
+
+    views[1].station_id = 2  # client 1 switches to station 2, whose frame has the same number
+    assert console.publish_cameras(last) == len(CAMERAS)
+    assert shown_frame(views[1]) == 200

@@ -157,8 +157,8 @@ def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
     backend.connect()
     backend.reset(seed=3)
     snapshot = SimpleNamespace(running=False)
-    service = SimpleNamespace(backend=backend, latest=SimpleNamespace(record=None),
-                              loop=SimpleNamespace(snapshot=lambda: snapshot))
+    loop = SimpleNamespace(snapshot=lambda: snapshot, busy=False)
+    service = SimpleNamespace(backend=backend, latest=SimpleNamespace(record=None), loop=loop)
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         console = OperatorConsole(None, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
@@ -174,7 +174,9 @@ def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
             assert np.linalg.norm(np.asarray(view.gizmos[hand].position) - tool) < 1e-6, hand
             assert np.linalg.norm(tool) > 0.1  # (the origin would have passed for a tool there)
 
-        snapshot.running = True  # while an episode runs the backend belongs to the control thread
+        loop.busy = True  # an episode is queued: its reset may be rewriting the sim's state
+        assert _idle_action(service) is None
+        loop.busy, snapshot.running = False, True  # while an episode runs the backend is the loop's
         assert _idle_action(service) is None
     finally:
         server.stop()
@@ -202,3 +204,94 @@ def test_the_status_lists_the_subtasks_and_counts_what_the_operator_watches():
     idle = status_html(replace(snap, running=False, progress=3, last_error="render process died"), None)
     assert idle.count('data-subtask="done"') == 3 and "▶ now" not in idle  # nothing is "now" between episodes
     assert "Budget" not in idle and "<b>Error:</b> render process died" in idle
+
+
+class _Button:
+    def __init__(self) -> None:
+        self.label, self.color = "Engage gizmo clutch", "green"
+
+
+class _Browser:
+    """The client surface the gizmo clutch uses: an id and notifications."""
+
+    def __init__(self, client_id: int) -> None:
+        self.client_id = client_id
+        self.notes: list[str] = []
+
+    def add_notification(self, title: str, body: str, **_kw) -> None:
+        self.notes.append(title)
+
+
+def _gizmo_station():
+    from types import SimpleNamespace
+
+    from webui.gizmo import GizmoTeleopDevice
+
+    gizmo = GizmoTeleopDevice()
+    gizmo.connect()
+    return gizmo, SimpleNamespace(devices={"gizmo": gizmo}, latest=SimpleNamespace(record=None))
+
+
+def _gizmo_view(client_id: int, station_id: int = 1):
+    from types import SimpleNamespace
+
+    from rac_core.teleop import Hand
+    from server.auth import Principal
+    from webui.console import _ClientView
+
+    view = _ClientView(client=_Browser(client_id), principal=Principal(None, f"u{client_id}", Role.OPERATOR),
+                       station_id=station_id)
+    view.gizmo_button = _Button()
+    for i, hand in enumerate(Hand):
+        view.gizmos[hand] = SimpleNamespace(position=(0.3, 0.4 - 0.8 * i, 0.2), wxyz=(1.0, 0.0, 0.0, 0.0))
+        view.grippers[hand] = SimpleNamespace(value=0.0)
+    return view
+
+
+def test_a_watching_browser_neither_takes_nor_drops_the_drivers_gizmo_clutch():
+    from types import SimpleNamespace
+
+    from rac_core.teleop import Hand
+    from webui.console import OperatorConsole
+
+    gizmo, service = _gizmo_station()
+    console = OperatorConsole(SimpleNamespace(get=lambda _id: service), None, None,
+                              SimpleNamespace(host="127.0.0.1", viser_port=0))
+    driver, watcher = _gizmo_view(1), _gizmo_view(2)
+    console.toggle_gizmo_clutch(driver)
+    assert gizmo.engaged and gizmo.driver == 1 and driver.gizmo_button.label == "Release gizmo clutch"
+
+    console.toggle_gizmo_clutch(watcher)  # its button says "Engage": pressing it must not release the driver
+    assert gizmo.engaged and gizmo.driver == 1 and watcher.client.notes == ["Busy"]
+    console.gripper_moved(watcher, Hand.LEFT, 0.9)  # nor do its sliders or gizmos command anything
+    console.gizmo_moved(watcher, Hand.LEFT, (0.9, 0.9, 0.9), (1.0, 0.0, 0.0, 0.0))
+    sample = gizmo.latest()
+    assert sample.controllers[Hand.LEFT].trigger == 0.0
+    console.gripper_moved(driver, Hand.LEFT, 0.9)
+    assert gizmo.latest().controllers[Hand.LEFT].trigger == 0.9  # the driver's slider does
+
+    console.toggle_gizmo_clutch(driver)
+    assert not gizmo.engaged and gizmo.driver is None and driver.gizmo_button.label == "Engage gizmo clutch"
+    console.toggle_gizmo_clutch(watcher)  # now free: the watcher may take over
+    assert gizmo.engaged and gizmo.driver == 2
+
+
+def test_switching_station_releases_the_clutch_of_the_one_left_behind():
+    from types import SimpleNamespace
+
+    from rac_core.teleop import Hand
+    from webui.console import OperatorConsole
+
+    (first, one), (second, two) = _gizmo_station(), _gizmo_station()
+    services = {1: one, 2: two}
+    console = OperatorConsole(SimpleNamespace(get=lambda station_id: services[station_id]), None, None,
+                              SimpleNamespace(host="127.0.0.1", viser_port=0))
+    view = _gizmo_view(1, station_id=1)
+    console.toggle_gizmo_clutch(view)
+    assert first.engaged and first.driver == 1
+    console.choose_station(view, 2)
+    assert not first.engaged and first.driver is None  # station 1 is free for its other operators
+    assert view.gizmo_button.label == "Engage gizmo clutch"
+    console.gizmo_moved(view, Hand.LEFT, (0.5, 0.5, 0.5), (1.0, 0.0, 0.0, 0.0))
+    console.gizmo_moved(view, Hand.RIGHT, (0.5, -0.5, 0.5), (1.0, 0.0, 0.0, 0.0))
+    assert second.latest() is not None and first.latest().controllers[Hand.LEFT].pose.translation[0] != 0.5

@@ -129,3 +129,30 @@ def test_gripper_commands_outside_zero_one_are_refused():
     with pytest.raises(InvalidInput, match="gripper"):
         device.set_gripper(Hand.RIGHT, 1.5)
     assert device.latest().controllers[Hand.RIGHT].trigger == 0.75
+
+
+def test_a_released_gizmo_moved_by_a_watcher_never_takes_over_from_a_headset():
+    # the station follows the freshest sample of its devices (headset, gizmo): a released gizmo
+    # that somebody drags must not look fresher than the headset that drives
+    from types import SimpleNamespace
+
+    from server.station.service import _AnyDevice
+
+    clock = Clock()
+    device = ready_device(clock=clock)
+    released_at = device.latest().t_received
+    clock.t += 0.3
+    heard = SimpleNamespace(t_received=clock.t - 0.01, name="headset")  # its last message, 10 ms ago
+    both = _AnyDevice({"webxr": SimpleNamespace(latest=lambda: heard), "gizmo": device})
+    device.set_pose(Hand.LEFT, (0.5, 0.5, 0.5), wxyz_z(1.0))
+    device.set_gripper(Hand.LEFT, 0.6)
+    sample = device.latest()
+    assert sample.t_received == released_at  # updated, but no fresher
+    assert sample.controllers[Hand.LEFT].trigger == 0.6
+    assert getattr(both.latest(), "name", None) == "headset"
+
+    device.set_clutch(True)  # engaging is news: the gizmo drives from now on
+    assert device.latest().t_received == clock.t and both.latest() is device.latest()
+    clock.t += 0.01
+    device.set_pose(Hand.LEFT, (0.6, 0.5, 0.5), wxyz_z(1.0))
+    assert device.latest().t_received == clock.t  # an engaged drag is fresh
