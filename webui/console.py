@@ -74,6 +74,8 @@ log = logging.getLogger(__name__)
 CAMERAS = ("overhead", "left_wrist", "right_wrist")  # the views, in display order
 ACK_KEY = "rac-console-frame-ack"  # localStorage key the delivery round trip reads (its value is unused)
 BUDGET_REFRESH_S = 1.0  # how often the console re-reads a round's budget (s)
+SESSION_CHECK_S = 3.0  # how often signed-in tokens, station assignments and the collecting rounds are re-read (s)
+NO_ROUND = "(no collecting round)"
 GIZMO_GRACE_S = 1.0  # an engaged gizmo the station does not report as engaged after this long is released (s)
 VIEW_3D_MODES = {"live": None, "1 Hz": 1.0, "paused": 0.0}  # 3D view refresh: status rate, 1 Hz, never
 PHASE_COLOURS = {  # banner background per arbitration phase
@@ -214,6 +216,8 @@ class _ClientView:
     status_at: float = -1e9  # when the status panel and 3D view were last refreshed (monotonic s)
     refresh_lock: threading.Lock = field(default_factory=threading.Lock)
     engaged_at: float | None = None  # when this client's gizmo clutch was engaged (monotonic s)
+    token_hash: str | None = None  # of the token it signed in with (None: the bootstrap admin)
+    round_choice: Any = None  # the "Round" dropdown (None: no station tab)
 
     @property
     def in_flight(self) -> int:
@@ -332,15 +336,21 @@ class OperatorConsole:
             token = client.gui.add_text("Token", initial_value="", hint="rac_... (from `rac users token`)")
             button = client.gui.add_button("Sign in", color="green")
 
+        signing_in = threading.Lock()  # a double click must not build the console twice
+
         @button.on_click
         def _(_event: Any) -> None:
+            if not signing_in.acquire(blocking=False):
+                return
             principal = authenticate(self.db, self.settings.admin_token, token.value)
             if principal is None:
+                signing_in.release()
                 client.add_notification("Sign-in failed", "Unknown or revoked token.", color="red",
                                         auto_close_seconds=5.0)
                 return
             folder.remove()
-            self._build(client, principal)
+            bootstrap = is_bootstrap_token(token.value.strip(), self.settings.admin_token)
+            self._build(client, principal, None if bootstrap else hash_token(token.value.strip()))
 
     def _on_disconnect(self, client: Any) -> None:
         with self._lock:
@@ -352,8 +362,8 @@ class OperatorConsole:
             gizmo.set_clutch(False)  # the browser that drove the arms left: hand back at once
             gizmo.driver = None
 
-    def _build(self, client: Any, principal: Principal) -> None:
-        view = _ClientView(client=client, principal=principal)
+    def _build(self, client: Any, principal: Principal, token_hash: str | None = None) -> None:
+        view = _ClientView(client=client, principal=principal, token_hash=token_hash)
         # the control panel docked right, as the camera panel is docked left: the 3D view gets the
         # space between them, uncovered (both arms in sight), and a browser that draws it in
         # software has about half the pixels to draw (bench/bench_console.py); each dock collapses
@@ -377,6 +387,8 @@ class OperatorConsole:
                 view.dashboard.refresh()
         with self._lock:
             self._views[client.client_id] = view
+        if self.server is not None and client.client_id not in self.server.get_clients():
+            self._on_disconnect(client)  # it left while the console was being built
 
     # -- the station tab -------------------------------------------------------------------------
     def _build_station(self, view: _ClientView, stations: list[int]) -> None:
@@ -448,8 +460,9 @@ class OperatorConsole:
     def _build_episode_controls(self, view: _ClientView) -> None:
         gui = view.client.gui
         rounds = self._collecting_rounds()
-        labels = [label for label, _ in rounds] or ["(no collecting round)"]
+        labels = [label for label, _ in rounds] or [NO_ROUND]
         choice = gui.add_dropdown("Round", labels, initial_value=labels[0])
+        view.round_choice = choice
         seed = gui.add_number("Seed (-1 random)", initial_value=-1, min=-1, max=2**31 - 1, step=1)
         start = gui.add_button("Start episode", color="blue")
 
@@ -720,8 +733,16 @@ class OperatorConsole:
         # a page still taking in its frames is left alone (the camera publisher refreshes its status
         # with its next frame set, under the same round trip), except for the gizmo's safety release
         period = 1.0 / self.config.status_hz
+        checked_at = time.monotonic()
         while not self._stop.wait(period):
             t0 = time.perf_counter()
+            if time.monotonic() - checked_at >= SESSION_CHECK_S:
+                checked_at = time.monotonic()
+                try:
+                    self.check_sessions()
+                    self.refresh_round_choices()
+                except Exception:  # the database away for a moment: try again next time
+                    log.exception("session and round check")
             for view in self.views():
                 try:
                     if self._page_behind(view):
@@ -731,6 +752,52 @@ class OperatorConsole:
                 except Exception:  # a client that disconnected mid-update
                     log.exception("status refresh of client %s", view.client.client_id)
             self.busy_s["status"] += time.perf_counter() - t0
+
+    def check_sessions(self) -> None:
+        """Sign out every browser whose token was revoked or whose station was taken from it."""
+        for view in self.views():
+            reason = self._signed_out_because(view)
+            if reason is not None:
+                self.sign_out(view, reason)
+
+    def _signed_out_because(self, view: _ClientView) -> str | None:
+        if view.token_hash is not None:  # (the bootstrap admin's token is the server's own setting)
+            with self.db.session() as session:
+                row = users_repo.find_active_token(session, view.token_hash)
+                if row is None:
+                    return "your token was revoked"
+                if row.user.role != view.principal.role:
+                    return "your role changed"
+        if view.station_id is not None and view.station_id not in drivable_stations(
+                self.db, view.principal, self.manager.ids()):
+            return f"you no longer drive station {view.station_id}"
+        return None
+
+    def sign_out(self, view: _ClientView, reason: str) -> None:
+        """Release what ``view`` drives, clear its page and show the sign-in again, saying why."""
+        client = view.client
+        with self._lock:
+            if self._views.pop(client.client_id, None) is None:
+                return
+        self._release_gizmo(view)
+        with view.refresh_lock:
+            client.gui.reset()
+            client.scene.reset()
+        self._notify(view, "Signed out", f"{reason}; sign in again to go on.", error=True)
+        self._on_connect(client)
+
+    def refresh_round_choices(self) -> None:
+        """Bring every "Round" dropdown up to date with the rounds collecting now."""
+        views = [v for v in self.views() if v.round_choice is not None]
+        if not views:
+            return
+        labels = tuple(label for label, _ in self._collecting_rounds()) or (NO_ROUND,)
+        for view in views:
+            choice = view.round_choice
+            if tuple(choice.options) != labels:
+                current = choice.value
+                choice.options = labels
+                choice.value = current if current in labels else labels[0]
 
     def _page_behind(self, view: _ClientView) -> bool:
         limit = self.config.frames_in_flight

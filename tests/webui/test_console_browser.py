@@ -344,3 +344,71 @@ def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, bro
         press(page, "Abort")
     finally:
         page.close()
+
+
+def test_a_revoked_token_signs_the_browser_out_and_frees_the_gizmo(stack, browser, artifacts):
+    from rac_core.vocabulary import Role
+    from server.auth import hash_token, new_token
+    from storage.repositories import users
+
+    token = new_token()
+    with stack.db.session() as s:
+        user = users.create_user(s, name="sup-revoked", role=Role.SUPERVISOR)  # supervisors drive every station
+        token_id = users.create_token(s, user.id, token_hash=hash_token(token), name="browser").id
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    try:
+        sign_in(page, stack.console_url, token)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        press(page, "Start episode")
+        wait_for_phase(stack, stack.world.supervisor_token, "policy")
+        press(page, "Engage gizmo clutch")
+        wait_for_phase(stack, stack.world.supervisor_token, "recovery")  # the browser drives the arms
+
+        with stack.db.session() as s:
+            users.revoke_token(s, token_id)  # as DELETE /api/v1/users/{id}/tokens/{token_id} does
+        page.get_by_text("your token was revoked").wait_for(timeout=20_000)
+        page.get_by_role("button", name="Sign in").wait_for(timeout=10_000)  # back at the sign-in
+        page.screenshot(path=str(artifacts / "console_signed_out.png"))
+        assert page.locator("#rac-clutch:visible, #rac-status:visible").count() == 0
+        assert not stack.gizmo.engaged and stack.gizmo.driver is None  # the arms are not left to a gone browser
+        state = station_state(stack, stack.world.supervisor_token)
+        assert not state["snapshot"]["clutch"], state  # and the station no longer follows its gizmo
+    finally:
+        page.close()
+
+
+def test_a_round_opened_after_sign_in_can_be_picked_without_a_reload(stack, browser):
+    from rac_core.vocabulary import Protocol
+    from storage.repositories import budget, experiments
+
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    try:
+        sign_in(page, stack.console_url, stack.world.operator_token)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        with stack.db.session() as s:
+            task_id = experiments.get_experiment(s, stack.world.experiment_id).task_id
+            exp = experiments.create_experiment(s, name="late-exp", task_id=task_id, protocol=Protocol.RAC,
+                                                round_budget=1000, num_rounds=2)
+            round_id = budget.open_round(s, exp.id).id  # round 0: demonstrations
+        try:
+            label = "late-exp · round 0 · demo"
+            deadline = time.monotonic() + 20
+            while True:  # the console re-reads the rounds every few seconds
+                gui_input(page, "Round").click(force=True)
+                option = page.get_by_role("option", name=label, exact=True)
+                if option.count():
+                    option.click(force=True)
+                    break
+                page.keyboard.press("Escape")
+                assert time.monotonic() < deadline, "the new round never appeared in the Round dropdown"
+                page.wait_for_timeout(1000)
+            view = max(stack.console.views(), key=lambda v: v.client.client_id)
+            deadline = time.monotonic() + 10
+            while view.round_choice.value != label:  # the pick reached the console: Start uses it
+                assert time.monotonic() < deadline, view.round_choice.value
+                time.sleep(0.1)
+        finally:
+            with stack.db.session() as s:
+                budget.close_round(s, round_id)
+    finally:
+        page.close()
