@@ -217,6 +217,11 @@ class TeleopInput(HumanInput):
                 out.append(Event.CLUTCH_ENGAGE)
             elif not grip and self._grip:
                 out.append(Event.CLUTCH_RELEASE)
+            if grip != self._grip:
+                # every engage latches afresh (and the gripper picks up again): where the policy
+                # drives in between (HG-DAgger hands back on release), action() is not called and
+                # the old latch would turn the controller's motion meanwhile into one increment
+                self.clutch.release()
             self._grip = grip
         a, b = self._held(sample, "a_x"), self._held(sample, "b_y")
         counts = (sample.a_x_presses, sample.b_y_presses) if sample is not None else (0, 0)

@@ -40,6 +40,7 @@ from rac_core.se3 import SE3, SO3
 
 STALE_AFTER_S = 0.100  # seconds without a message while engaged before the robot holds
 QUATERNION_NORM_TOLERANCE = 0.05  # accepted deviation of |q| from 1 before a pose is refused
+MAX_MESSAGE_CHARS = 64 * 1024  # a controller message is about 400 characters; anything this long is refused unread
 
 
 class Hand(StrEnum):
@@ -149,10 +150,12 @@ def parse_teleop_message(raw: str | bytes | Mapping[str, Any]) -> TeleopMessage:
     triggers, non-unit quaternions, unknown fields and wrong shapes are all refused.
     """
     if isinstance(raw, (str, bytes, bytearray)):
+        if len(raw) > MAX_MESSAGE_CHARS:
+            raise MalformedTeleopMessage(f"message is {len(raw)} characters long; at most {MAX_MESSAGE_CHARS}")
         try:
             data = json.loads(raw)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise MalformedTeleopMessage(f"message is not valid JSON: {exc}") from None
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            raise MalformedTeleopMessage(f"message is not valid JSON: {type(exc).__name__}: {exc}") from None
     else:
         data = raw
     if not isinstance(data, Mapping):

@@ -31,6 +31,7 @@ router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR
 ws_router = APIRouter(tags=["station control"])
 
 STATE_STREAM_HZ = 10.0  # rate of the /ws/station state stream (Hz)
+TELEOP_RECHECK_S = 3.0  # how often an open teleop socket's token and station assignment are re-read (s)
 
 
 class EpisodeStart(BaseModel):
@@ -263,9 +264,25 @@ async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
         return
     device = service.teleop
     device.connect()
+    loop = asyncio.get_running_loop()
+    checked_at = loop.time()
     try:
         while True:
-            raw = await websocket.receive_text()
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            if loop.time() - checked_at >= TELEOP_RECHECK_S:
+                # a revoked token or a station taken away ends the session (the station then
+                # sees no input, and its stale-input guard releases the clutch within 100 ms)
+                checked_at = loop.time()
+                refusal = await asyncio.to_thread(_still_drives, websocket, station_id)
+                if refusal is not None:
+                    await websocket.send_json({"type": "error", "status": refusal[0], "message": refusal[1]})
+                    await websocket.close(code=4000 + refusal[0])
+                    return
+            raw = message.get("text")
+            if raw is None:
+                raw = message.get("bytes") or b""
             try:
                 sample = device.submit(raw)
             except RacError as exc:
@@ -275,3 +292,18 @@ async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
             await websocket.send_json({"type": "ack", "seq": sample.seq, "phase": snap.phase, "clutch": snap.clutch})
     except WebSocketDisconnect:
         return
+
+
+def _still_drives(websocket: WebSocket, station_id: int) -> tuple[int, str] | None:
+    """None while the socket's token is valid and its holder may drive ``station_id``; else (status, why)."""
+    principal = _ws_principal(websocket)
+    if principal is None:
+        return 401, "the token was revoked"
+    try:
+        with websocket.app.state.db.session() as session:
+            _drivable(session, principal, station_id)
+    except PermissionDenied as exc:
+        return 403, str(exc)
+    except RacError as exc:
+        return 404, str(exc)
+    return None

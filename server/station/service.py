@@ -11,7 +11,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -279,7 +279,16 @@ class _AnyDevice(TeleopDevice):
 
     def latest(self):
         samples = [s for s in (d.latest() for d in self.devices.values()) if s is not None]
-        return max(samples, key=lambda s: s.t_received) if samples else None
+        if not samples:
+            return None
+        newest = max(samples, key=lambda s: s.t_received)
+        if len(samples) == 1:
+            return newest
+        # the A/X and B/Y press counts of all devices together: each device counts its own, and
+        # the station compares counts between ticks, so whichever device is freshest must not
+        # make another's earlier presses look new (or hide them)
+        return replace(newest, a_x_presses=sum(s.a_x_presses for s in samples),
+                       b_y_presses=sum(s.b_y_presses for s in samples))
 
 
 class StationManager:

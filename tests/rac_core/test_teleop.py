@@ -186,3 +186,45 @@ def test_a_tap_shorter_than_a_tick_is_not_lost():
     assert events.count(Event.MARK_CORRECTING) == 1
     assert Event.MARK_CORRECTING not in human.events(Phase.CORRECTION, None, None, now=0.0)
     assert device.latest().a_x_presses == 1
+
+
+def _vr(seq: int, z: float, grip: bool, trigger: float = 0.0, a_x: bool = False, b_y: bool = False) -> dict:
+    pose = {"position": [0.0, 1.0, z], "quaternion": [0.0, 0.0, 0.0, 1.0]}
+    return {"seq": seq, "t_client": seq / 72,
+            "right": {"pose": pose, "buttons": {"grip": grip, "trigger": trigger, "a_x": a_x, "b_y": b_y}}}
+
+
+def test_taking_over_again_after_the_policy_drove_latches_afresh():
+    # HG-DAgger hands back to the policy on release, so the human action is not asked for while
+    # the controller moves; the next grip must start from where the robot is, not add that motion
+    from rac_core.arbitration import Phase
+    from rac_core.station import TeleopInput
+
+    device = WebXRTeleopDevice(clock=lambda: 0.0)
+    device.connect()
+    human = TeleopInput(device)
+    held = np.array([0.4, 0.2, 0.2, 0, 0, 0, 1.0, 0.4, -0.2, 0.2, 0, 0, 0, 1.0])  # both grippers closed
+    device.submit(_vr(1, 0.0, grip=False))
+    human.begin_episode(None, None)
+    device.submit(_vr(2, 0.0, grip=True, trigger=1.0))
+    assert human.events(Phase.POLICY, None, None, now=0.0) == [Event.CLUTCH_ENGAGE]
+    command = held
+    for seq in range(3, 6):  # the human drives the right arm 1.5 cm
+        device.submit(_vr(seq, -0.005 * (seq - 2), grip=True, trigger=1.0))
+        human.events(Phase.CORRECTION, None, None, now=0.0)
+        command = human.action(Phase.CORRECTION, None, command, now=0.0)
+    device.submit(_vr(6, -0.015, grip=False))
+    assert human.events(Phase.CORRECTION, None, None, now=0.0) == [Event.CLUTCH_RELEASE]
+    for seq in range(7, 10):  # the policy drives; the operator moves the controller 15 cm meanwhile
+        device.submit(_vr(seq, -0.015 - 0.05 * (seq - 6), grip=False))
+        human.events(Phase.POLICY, None, None, now=0.0)
+    robot_now = command.copy()
+    robot_now[7:10] += [0.03, 0.0, 0.0]  # where the policy left the arm
+    device.submit(_vr(10, -0.165, grip=True, trigger=0.0))  # grip again, trigger released
+    assert human.events(Phase.POLICY, None, None, now=0.0) == [Event.CLUTCH_ENGAGE]
+    first = human.action(Phase.CORRECTION, None, robot_now, now=0.0)
+    assert np.allclose(first, robot_now)  # no jump, and the closed gripper stays closed ...
+    device.submit(_vr(11, -0.165, grip=True, trigger=0.0))
+    human.events(Phase.CORRECTION, None, None, now=0.0)
+    assert human.action(Phase.CORRECTION, None, first, now=0.0)[13] == 1.0  # ... until the trigger picks it up
+

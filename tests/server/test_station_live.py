@@ -186,6 +186,45 @@ def test_operators_drive_only_their_own_station(live):
     assert _state(live)["teleop"]["accepted"] == 0
 
 
+def test_odd_frames_get_an_error_frame_and_the_socket_stays_open(live):
+    c, sid = live["client"], live["station"]
+    with c.websocket_connect(f"/ws/teleop/{sid}?token={live['op']}") as ws:
+        for odd in (b"\x00\x01binary", "[" * 50_000, "{" + " " * 70_000 + "}"):  # bytes, too deep, too long
+            if isinstance(odd, bytes):
+                ws.send_bytes(odd)
+            else:
+                ws.send_text(odd)
+            frame = ws.receive_json()
+            assert frame["type"] == "error" and frame["message"], frame
+        ws.send_text(_controller(1, grip=False))
+        assert ws.receive_json()["type"] == "ack"  # still open, and a good message still works
+    assert _state(live)["teleop"]["accepted"] == 1
+
+
+def test_a_token_revoked_mid_session_closes_the_teleop_socket(live, monkeypatch):
+    from server.routes import station_control
+
+    monkeypatch.setattr(station_control, "TELEOP_RECHECK_S", 0.0)  # re-read at every message
+    c, sid = live["client"], live["station"]
+    with c.websocket_connect(f"/ws/teleop/{sid}?token={live['op']}") as ws:
+        ws.send_text(_controller(1, grip=False))
+        assert ws.receive_json()["type"] == "ack"
+        with live["db"].session() as s:
+            user = users.find_active_token(s, hash_token(live["op"])).user
+            for token in users.list_tokens(s, user.id).items:
+                users.revoke_token(s, token.id)
+        ws.send_text(_controller(2, grip=True))
+        frame = ws.receive_json()
+        assert frame["type"] == "error" and frame["status"] == 401, frame
+    assert _state_as_admin(live)["teleop"]["accepted"] == 1  # the message after the revocation changed nothing
+
+
+def _state_as_admin(live):
+    r = live["client"].get(f"/api/v1/stations/{live['station']}/state", headers=_auth(ADMIN_TOKEN))
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
 def test_state_stream_reports_phase_and_budget(live):
     c, sid = live["client"], live["station"]
     c.post(f"/api/v1/stations/{sid}/episodes", json={"round_id": live["round"], "mode": "intervention"},
