@@ -36,7 +36,8 @@
   }
 
   const ui = {};
-  const state = { ws: null, seq: 0, sent: 0, session: null, refSpace: null, gl: null, clutch: false };
+  const state = { ws: null, seq: 0, sent: 0, session: null, refSpace: null, gl: null, clutch: false,
+                  releaseOnce: false };
 
   function setStatus(text, cls) {
     ui.status.textContent = text;
@@ -60,7 +61,12 @@
       const ws = new WebSocket(socketUrl(station, token));
       ws.onopen = function () { ui.socket.textContent = "connected"; resolve(ws); };
       ws.onerror = function () { ui.socket.textContent = "error"; reject(new Error("websocket error")); };
-      ws.onclose = function () { ui.socket.textContent = "closed"; state.ws = null; };
+      ws.onclose = function () {
+        ui.socket.textContent = "closed";
+        if (state.ws === ws) state.ws = null;  // (a newer socket may have replaced this one)
+        showClutch(false);  // no link, no clutch: the station holds the arms once input stops
+        if (state.session) setStatus("Connection to the station lost: exit VR and enter again.", "unavailable");
+      };
       ws.onmessage = function (event) {
         let msg;
         try { msg = JSON.parse(event.data); } catch (e) { return; }
@@ -69,6 +75,8 @@
           ui.phase.textContent = msg.phase || "-";
         } else if (msg.type === "error") {
           setStatus("Station refused: " + msg.message, "unavailable");
+          // not signed in, not this operator's station, no such station: nothing to stream to
+          if ((msg.status === 401 || msg.status === 403 || msg.status === 404) && state.session) state.session.end();
         }
       };
     });
@@ -84,7 +92,10 @@
       const pose = space && frame.getPose(space, state.refSpace);
       if (!pose) continue;  // not tracked this frame: sent as null
       parts[source.handedness] = controllerMessage(pose.transform, source.gamepad);
+      // after the headset recentred, one frame with the grips released re-latches the mapping
+      if (state.releaseOnce) parts[source.handedness].buttons.grip = false;
     }
+    if (parts.left || parts.right) state.releaseOnce = false;
     if (state.ws && state.ws.readyState === WebSocket.OPEN && (parts.left || parts.right)) {
       state.seq += 1;
       state.ws.send(JSON.stringify(teleopMessage(state.seq, Date.now() / 1000, parts.left, parts.right)));
@@ -95,7 +106,10 @@
     const gl = state.gl, layer = session.renderState.baseLayer;
     if (gl && layer) {
       gl.bindFramebuffer(gl.FRAMEBUFFER, layer.framebuffer);
-      if (state.clutch) gl.clearColor(0.1, 0.7, 0.3, 1.0); else gl.clearColor(0.15, 0.15, 0.15, 1.0);
+      const linked = state.ws && state.ws.readyState === WebSocket.OPEN;
+      if (!linked) gl.clearColor(0.6, 0.1, 0.1, 1.0);  // red: no connection to the station
+      else if (state.clutch) gl.clearColor(0.1, 0.7, 0.3, 1.0);
+      else gl.clearColor(0.15, 0.15, 0.15, 1.0);
       gl.clear(gl.COLOR_BUFFER_BIT);
     }
   }
@@ -107,6 +121,7 @@
       return;
     }
     sessionStorage.setItem("rac-token", token);
+    ui.enter.disabled = true;  // one session (and one socket) at a time
     try {
       state.ws = await openSocket(station, token);
       state.seq = 0;
@@ -116,16 +131,19 @@
       state.gl = canvas.getContext("webgl", { xrCompatible: true });
       session.updateRenderState({ baseLayer: new XRWebGLLayer(session, state.gl) });
       state.refSpace = await session.requestReferenceSpace("local-floor");
+      state.refSpace.addEventListener("reset", function () { state.releaseOnce = true; });
       session.addEventListener("end", function () {
         state.session = null;
         setStatus("VR session ended.", "ready");
         if (state.ws) state.ws.close();
+        ui.enter.disabled = false;
       });
       setStatus("Streaming controllers to station " + station + ".", "ready");
       session.requestAnimationFrame(onXRFrame);
     } catch (err) {
       setStatus("Could not start VR: " + (err && err.message ? err.message : err), "unavailable");
       if (state.ws) state.ws.close();
+      ui.enter.disabled = false;
     }
   }
 
