@@ -56,6 +56,7 @@ import numpy as np
 
 from rac_core.arbitration import Event
 from rac_core.errors import InvalidInput, RacError
+from rac_core.realtime import raise_thread_priority
 from rac_core.teleop import Hand
 from rac_core.vocabulary import EpisodeMode, Protocol, RoundStatus, Role
 from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
@@ -100,6 +101,7 @@ class ConsoleConfig:
         if self.view_3d not in VIEW_3D_MODES:
             raise InvalidInput(f"view_3d must be one of {tuple(VIEW_3D_MODES)}, not {self.view_3d!r}")
     heartbeat_hz: float = 50.0  # gizmo heartbeats while its clutch is engaged (Hz); stale after 100 ms
+    heartbeat_nice: int | None = -5  # nice level the heartbeat thread asks for (None: the process's)
     jpeg_quality: int = 80  # JPEG quality of the camera views (0-100)
     frames_in_flight: int = 0  # > 0: frame sets a page may not have taken in yet (round trips); 0: off, see above
     ack_timeout_s: float = 2.0  # a frame set whose round trip has not come back after this is written off (s)
@@ -810,7 +812,12 @@ class OperatorConsole:
                 self._check_gizmo_held(view, self._gizmo_of(service), service.loop.snapshot())
 
     def _heartbeat_loop(self) -> None:
-        # the gizmo's "still here" while a connected browser holds its clutch (see webui.gizmo)
+        # the gizmo's "still here" while a connected browser holds its clutch (see webui.gizmo). Its
+        # work is tiny but its timing is a safety timeout's: ahead of the console's other threads
+        # and the browser, a busy machine does not make the station drop the clutch (refused
+        # without CAP_SYS_NICE: logged, and it runs at the process's level)
+        if self.config.heartbeat_nice is not None:
+            raise_thread_priority(self.config.heartbeat_nice)
         period = 1.0 / self.config.heartbeat_hz
         while not self._stop.wait(period):
             for view in self.views():
