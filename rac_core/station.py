@@ -180,6 +180,7 @@ class TeleopInput(HumanInput):
         self._a_count = 0
         self._b_count = 0
         self._need_regrip = False
+        self._source = ""  # the input stream of the last sample (TeleopSample.source)
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
         self.clutch.release()
@@ -193,6 +194,7 @@ class TeleopInput(HumanInput):
         self._a_count = sample.a_x_presses if sample is not None else 0
         self._b_count = sample.b_y_presses if sample is not None else 0
         self._need_regrip = self._grip
+        self._source = sample.source if sample is not None else ""
 
     @staticmethod
     def _held(sample: TeleopSample | None, button: str) -> bool:
@@ -204,8 +206,11 @@ class TeleopInput(HumanInput):
         stale = self.guard.check(now, engaged=self._grip and not self._need_regrip,
                                  last_input_at=None if sample is None else sample.t_received)
         out: list[Event] = []
-        if stale and self._grip and not self._need_regrip:
-            self._need_regrip = True  # hold; re-engage needed
+        source = sample.source if sample is not None else self._source
+        switched = source != self._source  # another device, or a new connection, took over
+        self._source = source
+        if (stale or switched) and self._grip and not self._need_regrip:
+            self._need_regrip = True  # hold; re-engage needed (a new stream's poses are not increments)
             self.clutch.release()
             out.append(Event.CLUTCH_RELEASE)
         if self._need_regrip:

@@ -35,7 +35,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from rac_core.arbitration import Event
-from rac_core.errors import InvalidInput
+from rac_core.errors import Conflict, InvalidInput
 from rac_core.se3 import SE3, SO3
 
 STALE_AFTER_S = 0.100  # seconds without a message while engaged before the robot holds
@@ -56,6 +56,10 @@ class MalformedTeleopMessage(InvalidInput):
 
 class OutOfOrderTeleopMessage(InvalidInput):
     """A message whose sequence number is not above the last accepted one; it changes nothing."""
+
+
+class SupersededTeleopConnection(Conflict):
+    """A message on a connection that a newer one to the same station replaced; it changes nothing."""
 
 
 # -- wire schema -----------------------------------------------------------------------------
@@ -192,6 +196,9 @@ class TeleopSample:
     # control tick still shows up as a count the loop has not seen yet (0: not counted).
     a_x_presses: int = 0
     b_y_presses: int = 0
+    # Which input stream it came from (device and connection): a held grip that changes stream
+    # is not a continuation (the station makes the operator grip again), whatever the poses say.
+    source: str = ""
 
     @classmethod
     def from_message(cls, message: TeleopMessage, t_received: float) -> TeleopSample:
@@ -252,13 +259,20 @@ class WebXRTeleopDevice(TeleopDevice):
         self._presses = (0, 0)  # A/X and B/Y presses counted since creation (kept across reconnects)
         self.accepted = 0  # messages accepted
         self.rejected = 0  # messages refused (malformed or out of order)
+        self._connection = 0  # number of the newest connection
 
-    def connect(self) -> None:
-        """Accept messages (a new connection: sequence numbers start over)."""
+    def connect(self) -> int:
+        """Accept messages from a new connection, which replaces any earlier one; returns its number.
+
+        Sequence numbers start over; messages submitted with an earlier connection's number are
+        refused (:class:`SupersededTeleopConnection`).
+        """
         with self._lock:
             self._connected = True
             self._last_seq: int | None = None
             self._held_buttons = (False, False)
+            self._connection += 1
+            return self._connection
 
     def disconnect(self) -> None:
         """Refuse further messages."""
@@ -270,8 +284,8 @@ class WebXRTeleopDevice(TeleopDevice):
         """Whether a client is connected."""
         return self._connected
 
-    def submit(self, raw: str | bytes | Mapping[str, Any]) -> TeleopSample:
-        """Validate and store one message; return the sample it became."""
+    def submit(self, raw: str | bytes | Mapping[str, Any], connection: int | None = None) -> TeleopSample:
+        """Validate and store one message of ``connection`` (None: the newest); return the sample it became."""
         try:
             message = parse_teleop_message(raw)
         except MalformedTeleopMessage:
@@ -282,6 +296,9 @@ class WebXRTeleopDevice(TeleopDevice):
             if not self._connected:
                 self.rejected += 1
                 raise MalformedTeleopMessage("teleop device is not connected")
+            if connection is not None and connection != self._connection:
+                self.rejected += 1
+                raise SupersededTeleopConnection("a newer connection to this station's teleop took over")
             if self._last_seq is not None and message.seq <= self._last_seq:
                 self.rejected += 1
                 raise OutOfOrderTeleopMessage(
@@ -294,7 +311,8 @@ class WebXRTeleopDevice(TeleopDevice):
             was = self._held_buttons
             self._presses = (self._presses[0] + (held[0] and not was[0]), self._presses[1] + (held[1] and not was[1]))
             self._held_buttons = held
-            sample = dataclasses.replace(sample, a_x_presses=self._presses[0], b_y_presses=self._presses[1])
+            sample = dataclasses.replace(sample, a_x_presses=self._presses[0], b_y_presses=self._presses[1],
+                                         source=f"webxr#{self._connection}")
             self._last_seq = message.seq
             self._latest = sample
             self.accepted += 1

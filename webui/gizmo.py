@@ -145,4 +145,4 @@ class GizmoTeleopDevice(TeleopDevice):
             for hand in Hand
         }
         now = self._clock() if fresh or self._latest is None else self._latest.t_received
-        self._latest = TeleopSample(controllers, seq=self._seq, t_client=time.time(), t_received=now)
+        self._latest = TeleopSample(controllers, seq=self._seq, t_client=time.time(), t_received=now, source="gizmo")

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.arbitration import Event
 from rac_core.errors import Conflict, PermissionDenied, RacError
-from rac_core.teleop import teleop_message_schema
+from rac_core.teleop import SupersededTeleopConnection, teleop_message_schema
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
 from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
 from server.deps import AnyUser, PathId, current_principal
@@ -263,7 +263,7 @@ async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
     if service is None:
         return
     device = service.teleop
-    device.connect()
+    connection = device.connect()  # replaces an earlier connection to this station (told at its next message)
     loop = asyncio.get_running_loop()
     checked_at = loop.time()
     try:
@@ -284,7 +284,11 @@ async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
             if raw is None:
                 raw = message.get("bytes") or b""
             try:
-                sample = device.submit(raw)
+                sample = device.submit(raw, connection)
+            except SupersededTeleopConnection as exc:
+                await websocket.send_json({"type": "error", "status": 409, "message": str(exc)})
+                await websocket.close(code=4409)
+                return
             except RacError as exc:
                 await websocket.send_json({"type": "error", "message": str(exc)})
                 continue

@@ -228,3 +228,31 @@ def test_taking_over_again_after_the_policy_drove_latches_afresh():
     human.events(Phase.CORRECTION, None, None, now=0.0)
     assert human.action(Phase.CORRECTION, None, first, now=0.0)[13] == 1.0  # ... until the trigger picks it up
 
+
+
+def test_a_newer_connection_replaces_the_older_and_its_grip_is_not_a_continuation():
+    from rac_core.arbitration import Phase
+    from rac_core.station import TeleopInput
+    from rac_core.teleop import SupersededTeleopConnection
+
+    device = WebXRTeleopDevice(clock=lambda: 0.0)
+    first = device.connect()
+    human = TeleopInput(device)
+    human.begin_episode(None, None)
+    command = np.array([0.4, 0.2, 0.2, 0, 0, 0, 0.0, 0.4, -0.2, 0.2, 0, 0, 0, 0.0])
+    device.submit(_vr(1, 0.0, grip=True), first)
+    assert human.events(Phase.POLICY, None, None, now=0.0) == [Event.CLUTCH_ENGAGE]
+    command = human.action(Phase.RECOVERY, None, command, now=0.0)
+
+    second = device.connect()  # another headset (or the same one, reconnected) on this station
+    with pytest.raises(SupersededTeleopConnection):
+        device.submit(_vr(2, 0.0, grip=True), first)  # the old one is refused ...
+    device.submit(_vr(1, 0.3, grip=True), second)  # ... and the new one starts its own count, grip held
+    # a held grip on another stream: the arm holds until that grip is released and pressed again
+    assert human.events(Phase.RECOVERY, None, None, now=0.0) == [Event.CLUTCH_RELEASE]
+    assert human.action(Phase.RECOVERY, None, command, now=0.0) is None
+    device.submit(_vr(2, 0.3, grip=False), second)
+    assert human.events(Phase.RECOVERY, None, None, now=0.0) == []
+    device.submit(_vr(3, 0.3, grip=True), second)
+    assert human.events(Phase.RECOVERY, None, None, now=0.0) == [Event.CLUTCH_ENGAGE]
+    assert np.allclose(human.action(Phase.RECOVERY, None, command, now=0.0), command)  # no jump: latched afresh

@@ -219,6 +219,22 @@ def test_a_token_revoked_mid_session_closes_the_teleop_socket(live, monkeypatch)
     assert _state_as_admin(live)["teleop"]["accepted"] == 1  # the message after the revocation changed nothing
 
 
+def test_a_second_teleop_socket_takes_over_and_the_first_is_told(live):
+    c, sid = live["client"], live["station"]
+    with c.websocket_connect(f"/ws/teleop/{sid}?token={live['op']}") as old:
+        old.send_text(_controller(1, grip=False))
+        assert old.receive_json()["type"] == "ack"
+        with c.websocket_connect(f"/ws/teleop/{sid}?token={live['op']}") as new:
+            new.send_text(_controller(1, grip=False))  # its own sequence from 1
+            assert new.receive_json()["type"] == "ack"
+            old.send_text(_controller(2, grip=True))
+            frame = old.receive_json()
+            assert frame["type"] == "error" and frame["status"] == 409, frame
+            new.send_text(_controller(2, grip=False))
+            assert new.receive_json()["type"] == "ack"
+    assert _state(live)["teleop"]["accepted"] == 3
+
+
 def _state_as_admin(live):
     r = live["client"].get(f"/api/v1/stations/{live['station']}/state", headers=_auth(ADMIN_TOKEN))
     assert r.status_code == 200, r.text

@@ -136,23 +136,24 @@ def test_a_released_gizmo_moved_by_a_watcher_never_takes_over_from_a_headset():
     # that somebody drags must not look fresher than the headset that drives
     from types import SimpleNamespace
 
+    from rac_core.teleop import TeleopSample
     from server.station.service import _AnyDevice
 
     clock = Clock()
     device = ready_device(clock=clock)
     released_at = device.latest().t_received
     clock.t += 0.3
-    heard = SimpleNamespace(t_received=clock.t - 0.01, name="headset")  # its last message, 10 ms ago
+    heard = TeleopSample({}, seq=9, t_client=0.0, t_received=clock.t - 0.01, source="webxr#1")  # 10 ms ago
     both = _AnyDevice({"webxr": SimpleNamespace(latest=lambda: heard), "gizmo": device})
     device.set_pose(Hand.LEFT, (0.5, 0.5, 0.5), wxyz_z(1.0))
     device.set_gripper(Hand.LEFT, 0.6)
     sample = device.latest()
     assert sample.t_received == released_at  # updated, but no fresher
     assert sample.controllers[Hand.LEFT].trigger == 0.6
-    assert getattr(both.latest(), "name", None) == "headset"
+    assert both.latest().source == "webxr#1"  # the headset still drives
 
     device.set_clutch(True)  # engaging is news: the gizmo drives from now on
-    assert device.latest().t_received == clock.t and both.latest() is device.latest()
+    assert device.latest().t_received == clock.t and both.latest().source == "gizmo"
     clock.t += 0.01
     device.set_pose(Hand.LEFT, (0.6, 0.5, 0.5), wxyz_z(1.0))
     assert device.latest().t_received == clock.t  # an engaged drag is fresh
