@@ -19,6 +19,26 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 POSTGRES_URL_ENV = "RAC_TEST_POSTGRES_URL"
 
 
+def can_raise_thread_priority() -> bool:
+    """Whether a thread here may lower its own nice level (CAP_SYS_NICE, or a permissive RLIMIT_NICE)."""
+    import threading
+
+    result = []
+
+    def probe():
+        tid = threading.get_native_id()
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) - 1)
+            result.append(True)
+        except OSError:
+            result.append(False)
+
+    t = threading.Thread(target=probe)
+    t.start()
+    t.join()
+    return result[0]
+
+
 def _postgres_admin_url() -> str | None:
     return os.environ.get(POSTGRES_URL_ENV)
 

@@ -14,6 +14,7 @@ from rac_core.policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import Actor, Outcome
+from tests.conftest import can_raise_thread_priority
 
 
 class Collect(Subscriber):
@@ -129,26 +130,6 @@ def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
         loop.stop()
 
 
-def _can_raise_priority() -> bool:
-    import os
-    import threading
-
-    result = []
-
-    def probe():
-        tid = threading.get_native_id()
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) - 1)
-            result.append(True)
-        except OSError:
-            result.append(False)
-
-    t = threading.Thread(target=probe)
-    t.start()
-    t.join()
-    return result[0]
-
-
 def _wait_for_nice(loop) -> int | None:
     import time
 
@@ -166,7 +147,7 @@ def test_the_real_time_loop_thread_asks_for_cpu_priority_and_nothing_else_does(b
     loop.start()
     try:
         got = _wait_for_nice(loop)
-        if _can_raise_priority():
+        if can_raise_thread_priority():
             assert got == process_nice - 5  # ahead of the console, the renderer and a local browser
         else:
             assert got == process_nice  # refused: logged, and the loop runs at the process's level
@@ -192,7 +173,7 @@ def test_a_thread_the_control_thread_starts_goes_back_to_the_process_priority():
 
     from rac_core.realtime import priority_as_process, raise_thread_priority
 
-    if not _can_raise_priority():
+    if not can_raise_thread_priority():
         pytest.skip("this user may not raise a thread's priority (CAP_SYS_NICE)")
     process = os.getpriority(os.PRIO_PROCESS, os.getpid())
     seen = {}

@@ -301,32 +301,21 @@ def test_the_gizmo_heartbeat_thread_asks_to_run_ahead_of_the_rest(sqlite_db):
     # its 50 Hz "still here" keeps the station's 100 ms stale-input timeout from dropping a held
     # gizmo clutch on a busy machine
     import os
-    import threading
     import time
     from types import SimpleNamespace
 
     from server.station.service import StationManager
+    from tests.conftest import can_raise_thread_priority
     from webui.console import ConsoleConfig, OperatorConsole
 
-    allowed = []
-
-    def try_raise() -> None:
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), -5)
-            allowed.append(True)
-        except OSError:
-            allowed.append(False)
-
-    probe = threading.Thread(target=try_raise)
-    probe.start()
-    probe.join()
+    allowed = can_raise_thread_priority()
     settings = SimpleNamespace(host="127.0.0.1", viser_port=free_port(), admin_token=ADMIN)
     console = OperatorConsole(StationManager(), sqlite_db, None, settings, config=ConsoleConfig(heartbeat_nice=-5))
     console.start()
     try:
         thread = next(t for t in console._threads if t.name == "console-gizmo")
         process_level = os.getpriority(os.PRIO_PROCESS, os.getpid())
-        want = -5 if allowed[0] else process_level
+        want = -5 if allowed else process_level
         deadline = time.monotonic() + 5
         while os.getpriority(os.PRIO_PROCESS, thread.native_id) != want:
             assert time.monotonic() < deadline, os.getpriority(os.PRIO_PROCESS, thread.native_id)
