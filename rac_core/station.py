@@ -204,7 +204,8 @@ class TeleopInput(HumanInput):
         sample = self.device.latest()
         grip = self._held(sample, "grip")
         stale = self.guard.check(now, engaged=self._grip and not self._need_regrip,
-                                 last_input_at=None if sample is None else sample.t_received)
+                                 last_input_at=None if sample is None else sample.t_received,
+                                 timeout_s=None if sample is None else sample.stale_after_s)
         out: list[Event] = []
         source = sample.source if sample is not None else self._source
         switched = source != self._source  # another device, or a new connection, took over

@@ -199,6 +199,10 @@ class TeleopSample:
     # Which input stream it came from (device and connection): a held grip that changes stream
     # is not a continuation (the station makes the operator grip again), whatever the poses say.
     source: str = ""
+    # How long this input stays valid without a newer sample while engaged (None: the station's
+    # stale-input timeout, STALE_AFTER_S). A stream over the network (the headset) keeps the
+    # default; an in-process device whose liveness is a heartbeat (the console's gizmo) says more.
+    stale_after_s: float | None = None
 
     @classmethod
     def from_message(cls, message: TeleopMessage, t_received: float) -> TeleopSample:
@@ -345,14 +349,16 @@ class StaleInputGuard:
         self.tripped = False
         self.trips = 0
 
-    def check(self, now: float, *, engaged: bool, last_input_at: float | None) -> bool:
-        """Return True when the arm must hold this tick. ``now``/``last_input_at`` on one monotonic clock."""
+    def check(self, now: float, *, engaged: bool, last_input_at: float | None,
+              timeout_s: float | None = None) -> bool:
+        """Return True when the arm must hold this tick. ``now``/``last_input_at`` on one monotonic clock;
+        ``timeout_s`` overrides the guard's own for this input (``TeleopSample.stale_after_s``)."""
         if not engaged:
             self.tripped = False
             return False
         if self.tripped:
             return True
-        if last_input_at is None or now - last_input_at > self.timeout_s:
+        if last_input_at is None or now - last_input_at > (timeout_s or self.timeout_s):
             self.tripped = True
             self.trips += 1
             return True

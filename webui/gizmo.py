@@ -14,12 +14,16 @@ The station's clutch maps "headset" axes to the base with ``ClutchConfig.headset
 its end-effector target by ``d`` metres in the same world direction, and a gizmo turned about an
 axis turns the tool about the same world axis, whatever ``R_b_v`` is.
 
-Freshness: the station holds the arms when the input of an engaged clutch goes stale (no sample
-for 100 ms). A gizmo that is not being dragged still means "stay here", so while the clutch is
-engaged the console calls :meth:`GizmoTeleopDevice.heartbeat` at its refresh rate; when the
-browser that drives it disconnects the heartbeats stop and the station holds, as it would for a
-headset that lost tracking. While the clutch is released the device does not heartbeat, so a
-headset on ``/ws/teleop`` (whose samples are fresher) is not overridden by an idle gizmo.
+Freshness: the station holds the arms when the input of an engaged clutch goes stale. A gizmo
+that is not being dragged still means "stay here", so while the clutch is engaged the console
+calls :meth:`GizmoTeleopDevice.heartbeat` at its refresh rate (50 Hz); when the browser that
+drives it disconnects the console releases the clutch at once, and if the heartbeats stop the
+station holds after ``HEARTBEAT_TIMEOUT_S``. That is longer than a headset stream's 100 ms
+(``rac_core.teleop.STALE_AFTER_S``): the heartbeat is a thread in this process, which a busy
+machine can hold up for a tenth of a second now and then (seen in the browser tests), while a
+lost browser is noticed by its disconnection, not by the heartbeat. While the clutch is released
+the device does not heartbeat, so a headset on ``/ws/teleop`` (whose samples are fresher) is not
+overridden by an idle gizmo.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ import numpy as np
 from rac_core.errors import InvalidInput
 from rac_core.se3 import SE3, SO3
 from rac_core.teleop import ControllerState, Hand, TeleopDevice, TeleopSample
+
+HEARTBEAT_TIMEOUT_S = 0.5  # an engaged gizmo without a heartbeat for this long is stale: the station holds (s)
 
 
 class InvalidGizmoPose(InvalidInput):
@@ -145,4 +151,5 @@ class GizmoTeleopDevice(TeleopDevice):
             for hand in Hand
         }
         now = self._clock() if fresh or self._latest is None else self._latest.t_received
-        self._latest = TeleopSample(controllers, seq=self._seq, t_client=time.time(), t_received=now, source="gizmo")
+        self._latest = TeleopSample(controllers, seq=self._seq, t_client=time.time(), t_received=now, source="gizmo",
+                                    stale_after_s=HEARTBEAT_TIMEOUT_S)
