@@ -23,12 +23,15 @@ import socket
 import threading
 import time
 import traceback
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from rac_core.errors import Conflict, InvalidInput, RacError
-from rac_core.policy.config import named_config
+from rac_core.policy.config import PolicyConfig, named_config
 from rac_core.policy.trainer import TrainConfig, Trainer, TrainProgress
 from rac_core.vocabulary import RoundStatus
 from storage.db import Database
@@ -66,6 +69,41 @@ class JobOutcome:
     steps: int = 0
     loss: float | None = None
     wall_s: float = 0.0
+
+
+def fit_sizes_to_data(
+    config: PolicyConfig, sample: Mapping[str, Any], overrides: Mapping[str, Any] | None = None
+) -> PolicyConfig:
+    """``config`` with the state size (and the privileged size, when it takes privileged input) of the data.
+
+    ``sample`` is one training sample (``SnapshotWindows.lowdim``). A preset's sizes are those of
+    the data it was made for; the frames a job trains on decide. A size named in ``overrides``
+    (the job's ``policy_overrides``) is what the user asked for: when the data disagrees,
+    InvalidInput names both sizes instead of training something else.
+    """
+    sizes = {"state_dim": int(np.shape(sample["state"])[-1])}
+    if config.privileged_dim > 0:
+        sizes["privileged_dim"] = int(np.shape(sample["privileged"])[-1]) if "privileged" in sample else 0
+    changes = {}
+    for name, data_size in sizes.items():
+        wanted = getattr(config, name)
+        if wanted == data_size:
+            continue
+        what = name.removesuffix("_dim")
+        if name in (overrides or {}):
+            raise InvalidInput(
+                f"policy_overrides sets {name} = {wanted}, but the frames of this job have a {data_size}-D {what}"
+                f"; drop {name} from policy_overrides to take the data's size",
+                field=name, configured=wanted, data=data_size,
+            )
+        if data_size == 0:
+            raise InvalidInput(
+                f"policy {config.name!r} takes a {wanted}-D {what} input, but the frames of this job carry none"
+                f"; set policy_overrides {name} = 0 to train without it",
+                field=name, configured=wanted, data=data_size,
+            )
+        changes[name] = data_size
+    return config.replace(**changes) if changes else config
 
 
 class TrainingWorker:
@@ -181,6 +219,15 @@ class TrainingWorker:
                 raise InvalidInput(f"the snapshot of round {job.round_id} holds no frames to train on")
             dataset = SnapshotWindows(self.store, episodes, horizon=policy_config.chunk,
                                       cameras=policy_config.cameras, with_privileged=policy_config.privileged_dim > 0)
+            if len(dataset):
+                with self.db.session() as session:
+                    from storage.repositories.experiments import get_experiment
+
+                    exp_training = dict((get_experiment(session, job.experiment_id).config or {}).get("training", {}))
+                # a size the (job's or experiment's) policy_overrides name, and that made it into the config
+                named = {**exp_training.get("policy_overrides", {}), **(job.config or {}).get("policy_overrides", {})}
+                explicit = {k: v for k, v in named.items() if getattr(policy_config, k, None) == v}
+                policy_config = fit_sizes_to_data(policy_config, dataset.lowdim(0), explicit)
             ckpt_dir = self.artifacts_dir / "checkpoints" / f"job-{job.id:06d}"
             history: list[list[float]] = list(progress.get("loss_curve", []))
 

@@ -177,3 +177,95 @@ def test_the_experiments_training_settings_reach_the_trainer(tmp_path, sqlite_ur
     assert payload["policy_config"]["state_dropped"] == [1, 3]
     # the optimiser ended on the schedule's floor
     assert payload["optimizer"]["param_groups"][0]["lr"] == pytest.approx(3e-3 * 0.2)
+
+
+def _sim_round(db: Database, store: FrameStore, training: dict, *, episodes: int = 2, length: int = 30) -> int:
+    """An experiment whose closed round 0 holds demos recorded from the simulator (39-D state, 60-D privileged)."""
+    from rac_core.sim.env import SimBackend, SimConfig
+
+    with db.session() as s:
+        task = tasks.create_task(s, name=f"t{time.time_ns()}", subtasks=["a", "b"])
+        exp = experiments.create_experiment(s, name=f"e{time.time_ns()}", task_id=task.id, protocol=Protocol.RAC,
+                                            round_budget=10**6, num_rounds=1, config={"training": training})
+        rnd = budget.open_round(s, exp.id)
+        ids = [budget.start_episode(s, rnd.id, mode=EpisodeMode.DEMO).id for _ in range(episodes)]
+        exp_id, round_id = exp.id, rnd.id
+    backend = SimBackend(SimConfig())
+    backend.connect()
+    rng = np.random.default_rng(0)
+    try:
+        for seed, ep in enumerate(ids):
+            obs = backend.reset(seed=seed)
+            with store.open_writer(ep) as w:
+                for i in range(length):
+                    action = backend.current_action()
+                    for k in (0, 7):  # nudge both arms' position targets
+                        action[k : k + 3] += rng.normal(0, 0.01, 3)
+                    applied = backend.act(action)
+                    w.append(Frame(frame_index=i, t_wall=float(i), t_sim=obs.t_sim, state=obs.state,
+                                   privileged=obs.privileged, action=applied.action, actor=Actor.HUMAN,
+                                   segment=SegmentKind.DEMO))
+                    obs = backend.observe(images=False)
+            with db.session() as s:
+                budget.finish_episode(s, ep, outcome=Outcome.SUCCESS, progress=2, length=length,
+                                      human_frames=length, intervened=False)
+    finally:
+        backend.close()
+    with db.session() as s:
+        budget.close_round(s, round_id)  # queues the round's training job
+    return exp_id
+
+
+def test_the_tiny_preset_takes_its_observation_sizes_from_the_sim_frames_it_trains_on(tmp_path, sqlite_url):
+    from rac_core.policy.config import named_config
+    from rac_core.policy.inference import FlowPolicy
+    from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES
+
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    preset = named_config("tiny")
+    assert (preset.state_dim, preset.privileged_dim) != (len(STATE_NAMES), len(PRIVILEGED_NAMES))
+    _sim_round(db, store, {**TINY, "steps": 2})
+    outcome = TrainingWorker(db, store, tmp_path / "artifacts", WorkerConfig(heartbeat_s=0.5)).run_once()
+    assert outcome is not None and outcome.status == "succeeded", outcome
+    with db.session() as s:
+        ckpt = s.get(Checkpoint, outcome.checkpoint_id)
+        stored = ckpt.config["policy"]
+        path = tmp_path / "artifacts" / ckpt.path
+    assert (stored["name"], stored["state_dim"], stored["privileged_dim"]) == ("tiny", 39, 60)
+    assert (stored["hidden"], stored["chunk"]) == (preset.hidden, preset.chunk)  # the rest is the preset's
+    policy = FlowPolicy(path)
+    chunk = policy.infer({"state": np.zeros(len(STATE_NAMES), np.float32),
+                          "privileged": np.zeros(len(PRIVILEGED_NAMES), np.float32)})
+    assert chunk.shape == (preset.chunk, 14) and np.isfinite(chunk).all()
+
+
+def test_a_size_the_job_names_that_the_frames_do_not_have_fails_the_job_naming_both(tmp_path, sqlite_url):
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    _sim_round(db, store, {**TINY, "steps": 2, "policy_overrides": {"privileged_dim": 12}}, episodes=1, length=12)
+    outcome = TrainingWorker(db, store, tmp_path / "artifacts", WorkerConfig(heartbeat_s=0.5)).run_once()
+    assert outcome is not None and outcome.status == "failed"
+    assert "privileged_dim = 12" in outcome.error and "60-D privileged" in outcome.error, outcome.error
+    with db.session() as s:
+        job = s.query(TrainingJob).one()
+        assert job.status == JobStatus.FAILED and job.error == outcome.error
+        assert s.query(Checkpoint).count() == 0
+
+
+def test_fit_sizes_to_data_replaces_preset_sizes_and_refuses_named_ones():
+    from rac_core.errors import InvalidInput
+    from rac_core.policy.config import named_config
+    from server.worker import fit_sizes_to_data
+
+    sample = {"state": np.zeros(39, np.float32), "privileged": np.zeros(60, np.float32)}
+    tiny = named_config("tiny")
+    fitted = fit_sizes_to_data(tiny, sample)
+    assert (fitted.state_dim, fitted.privileged_dim) == (39, 60)
+    no_priv = named_config("tiny", privileged_dim=0)
+    assert fit_sizes_to_data(no_priv, {"state": sample["state"]}).privileged_dim == 0  # no privileged input: kept
+    assert fit_sizes_to_data(fitted, sample) is fitted
+    with pytest.raises(InvalidInput, match=r"state_dim = 7.*39-D state"):
+        fit_sizes_to_data(named_config("tiny", state_dim=7), sample, {"state_dim": 7})
+    with pytest.raises(InvalidInput, match="carry none"):
+        fit_sizes_to_data(tiny, {"state": sample["state"], "privileged": np.zeros(0, np.float32)})
