@@ -1,8 +1,9 @@
-"""``rac db``: schema migrations (upgrade, current, check) and crash recovery of episodes."""
+"""``rac db``: schema migrations (upgrade, current, check) and crash recovery of episodes and evaluations."""
 
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -135,17 +136,30 @@ def recover(
         Path | None,
         typer.Option(help="Frame-store folder to use instead of RAC_DATA_DIR/frames.", show_default=False),
     ] = None,
+    evaluations_older_than: Annotated[
+        float | None,
+        typer.Option(
+            "--evaluations-older-than",
+            min=0.0,
+            help="Only fail running evaluations started more than this many seconds ago, sparing a `rac eval` "
+            "that is running now (default: every running evaluation).",
+            show_default=False,
+        ),
+    ] = None,
 ) -> None:
-    """Mark episodes left `recording` by a crash as `incomplete`, keeping every committed frame."""
+    """Mark episodes left `recording` by a crash as `incomplete` (keeping every committed frame) and
+    evaluations left `running` as `failed`."""
     from storage.db import Database
     from storage.framestore import FrameStore
     from storage.recovery import recover as run_recovery
+    from storage.repositories import evaluations
 
     settings = get_settings()
     url = _url(database_url)
     store = FrameStore(frames_dir or settings.frames_dir, chunk_size=settings.frame_chunk_size)
     console = _console()
     db = Database(url)
+    older_than = None if evaluations_older_than is None else dt.timedelta(seconds=evaluations_older_than)
     try:
         with _reaching(url), Progress(
             TextColumn("recovering episodes"),
@@ -159,17 +173,26 @@ def recover(
             results = run_recovery(
                 db, store, on_progress=lambda done, total: progress.update(task, completed=done, total=total)
             )
+        with _reaching(url), db.session() as session:
+            failed_evaluations = evaluations.fail_running(session, older_than=older_than)
     finally:
         db.dispose()
     if not results:
         console.print("nothing to recover: no episode is left recording")
-        return
-    table = Table(title="Recovered episodes")
-    table.add_column("episode", justify="right")
-    table.add_column("status")
-    table.add_column("committed frames", justify="right")
-    table.add_column("dropped files", justify="right")
-    for r in results:
-        status = "incomplete" if r.marked_incomplete else "[yellow]writer alive, left recording[/yellow]"
-        table.add_row(str(r.episode_id), status, str(r.committed_frames), str(len(r.dropped_files)))
-    console.print(table)
+    else:
+        table = Table(title="Recovered episodes")
+        table.add_column("episode", justify="right")
+        table.add_column("status")
+        table.add_column("committed frames", justify="right")
+        table.add_column("dropped files", justify="right")
+        for r in results:
+            status = "incomplete" if r.marked_incomplete else "[yellow]writer alive, left recording[/yellow]"
+            table.add_row(str(r.episode_id), status, str(r.committed_frames), str(len(r.dropped_files)))
+        console.print(table)
+    if failed_evaluations:
+        n = len(failed_evaluations)
+        console.print(f"marked {n} interrupted evaluation{'s' if n != 1 else ''} failed: "
+                      f"{', '.join(map(str, failed_evaluations))}")
+    else:
+        console.print("no evaluation is left running" + ("" if older_than is None else
+                                                        f" for more than {evaluations_older_than:g} s"))

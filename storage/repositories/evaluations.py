@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from typing import Any
 
 from sqlalchemy import select
@@ -9,7 +10,7 @@ from sqlalchemy.orm import Session, selectinload
 
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.vocabulary import EvaluationStatus
-from storage.models import Evaluation, EvaluationTrial
+from storage.models import Evaluation, EvaluationTrial, utcnow
 from storage.repositories.checkpoints import get_checkpoint
 from storage.repositories.common import Page, flush, paginate
 from storage.repositories.experiments import get_experiment
@@ -74,6 +75,31 @@ def finish_evaluation(
     evaluation.status = EvaluationStatus(status)
     flush(session, f"evaluation {evaluation_id}")
     return evaluation
+
+
+INTERRUPTED_SUMMARY = {"error": "interrupted"}  # what an evaluation that did not run to its end is left with
+
+
+def fail_running(session: Session, *, older_than: dt.timedelta | None = None) -> list[int]:
+    """Mark evaluations left ``running`` as ``failed`` (summary ``{"error": "interrupted"}``); returns their ids.
+
+    For crash recovery: an evaluation whose process died stays ``running`` forever, since only
+    that process ends it. Its recorded trials are kept. Evaluations have no heartbeat, so one
+    that a live ``rac eval`` is running now would be failed too (its next trial is then refused);
+    ``older_than`` spares those created within that time.
+    """
+    stmt = select(Evaluation).where(Evaluation.status == EvaluationStatus.RUNNING).order_by(Evaluation.id)
+    if older_than is not None:
+        stmt = stmt.where(Evaluation.created_at < utcnow() - older_than)
+    if session.get_bind().dialect.name == "postgresql":
+        stmt = stmt.with_for_update(skip_locked=True)
+    ids = []
+    for evaluation in session.scalars(stmt):
+        evaluation.status = EvaluationStatus.FAILED
+        evaluation.summary = dict(INTERRUPTED_SUMMARY)
+        ids.append(evaluation.id)
+    flush(session, "interrupted evaluations")
+    return ids
 
 
 def get_evaluation(session: Session, evaluation_id: int) -> Evaluation:
