@@ -23,7 +23,7 @@ import socket
 import threading
 import time
 import traceback
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,11 +109,21 @@ def fit_sizes_to_data(
 class TrainingWorker:
     """Claims and runs training jobs against one database and frame store."""
 
-    def __init__(self, db: Database, store: FrameStore, artifacts_dir: Path, config: WorkerConfig | None = None) -> None:
+    def __init__(
+        self,
+        db: Database,
+        store: FrameStore,
+        artifacts_dir: Path,
+        config: WorkerConfig | None = None,
+        *,
+        on_progress: Callable[[int, TrainProgress], None] | None = None,
+    ) -> None:
+        """``on_progress(job_id, progress)`` is called with each training progress report (for progress bars)."""
         self.db = db
         self.store = store
         self.artifacts_dir = Path(artifacts_dir)
         self.config = config or WorkerConfig()
+        self.on_progress = on_progress
         self._stop = threading.Event()
 
     def stop(self) -> None:
@@ -235,6 +245,8 @@ class TrainingWorker:
                 history.append([p.step, round(p.loss, 6)])
                 beat({"step": p.step, "steps": p.steps, "loss": p.loss, "samples_per_s": p.samples_per_s,
                       "data_wait_share": p.data_wait_share, "epoch": p.epoch, "loss_curve": history[-500:]})
+                if self.on_progress is not None:
+                    self.on_progress(job.id, p)
 
             threading.Thread(target=heartbeat_loop, name=f"heartbeat-{job.id}", daemon=True).start()
             trainer = Trainer(policy_config, train_config, dataset, ckpt_dir, progress=on_progress,

@@ -7,7 +7,6 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from rac_core.errors import RacError
@@ -30,6 +29,7 @@ def register(app: typer.Typer) -> None:
         as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
     ) -> None:
         """Run a headless collection into round K of an experiment and print the round's ledger."""
+        from server.cli.progress import progress_bar
         from server.settings import get_settings
         from server.station.collect import CollectPlan, run_collection
         from storage.db import Database
@@ -46,9 +46,9 @@ def register(app: typer.Typer) -> None:
                            protocol=protocol, seed=seed, failure_rate=failure_rate, max_episode_s=max_seconds)
         rows = []
         try:
-            with Progress(TextColumn("collecting"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          console=console, disable=as_json, transient=True) as bar:
-                task = bar.add_task("episodes", total=episodes)
+            # with --json the console is stderr's: the bar never mixes into the JSON on stdout
+            with progress_bar(console, unit="episode", speed_estimate_period=3600.0) as bar:
+                task = bar.add_task("collecting episodes", total=episodes)
 
                 def tick(result) -> None:
                     bar.advance(task)

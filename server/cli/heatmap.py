@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -12,7 +13,6 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 
 import typer  # noqa: E402
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from rac_core.backend import ARMS
 from rac_core.errors import RacError
@@ -47,6 +47,7 @@ def build(
     as_json: Annotated[bool, typer.Option("--json", help="Print the heatmap's row as JSON on stdout.")] = False,
 ) -> None:
     """Build a guidance heatmap from a round's demos, store it as an artifact and print what went in."""
+    from server.cli.progress import progress_bar
     from server.heatmaps import BuildRequest, BuildStep
 
     service = _service()
@@ -62,15 +63,25 @@ def build(
             sam2_image_size=sam2_size,
             device=device,
         )
-        columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-        with Progress(*columns, console=err, transient=True) as bar:
-            ep_task = bar.add_task("episodes", total=None)
-            fr_task = bar.add_task(f"{tracker.value} frames", total=None)
+        # on stderr, like every message of this command: stdout holds only the path or the JSON row; a
+        # console of this call's own sees whether stderr is a terminal now, not when the module was imported
+        with progress_bar(Console(stderr=True), unit="frame") as bar:
+            ep_task = bar.add_task("episodes", total=None, unit="episode")
+            fr_task = bar.add_task(f"frames ({tracker.value})", total=None)
+
+            started = time.perf_counter()
+            frames_before: dict[int, int] = {}  # frames of each episode before the current one
 
             def on_step(step: BuildStep) -> None:
-                bar.update(ep_task, total=step.episodes, completed=step.episode_index + (step.frames_done >= step.frames_total))
+                # fractional: the build's rate and time left move with every frame, not once an episode
+                done = step.episode_index + step.frames_done / max(1, step.frames_total)
+                bar.update(ep_task, total=step.episodes, completed=done)
+                # the frame rate is the build's (the sim tracker reports an episode's frames all at once)
+                frames_before[step.episode_index] = step.frames_total
+                frames = sum(n for k, n in frames_before.items() if k < step.episode_index) + step.frames_done
                 bar.update(fr_task, total=step.frames_total, completed=step.frames_done,
-                           description=f"{tracker.value} frames of episode {step.episode_id}")
+                           description=f"episode {step.episode_id} ({tracker.value})",
+                           per_s=frames / max(time.perf_counter() - started, 1e-6))
 
             info = service.build(experiment, request, progress=on_step)
     except RacError as exc:

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.console import Console
+
+if TYPE_CHECKING:
+    from rich.progress import TaskID
+
+    from rac_core.policy.trainer import TrainProgress
 
 
 def register(app: typer.Typer) -> None:
@@ -22,6 +27,9 @@ def register(app: typer.Typer) -> None:
         worker_id: Annotated[str | None, typer.Option("--id", help="Worker name in job rows (default host:pid).")] = None,
     ) -> None:
         """Claim queued training jobs, train on each round's snapshot, register checkpoints."""
+        from rich.progress import TextColumn
+
+        from server.cli.progress import progress_bar
         from server.settings import get_settings
         from server.worker import TrainingWorker, WorkerConfig
         from storage.db import Database
@@ -32,11 +40,28 @@ def register(app: typer.Typer) -> None:
         db = Database(settings.resolved_database_url)
         cfg = WorkerConfig(poll_s=poll, stale_after_s=stale_after, heartbeat_s=heartbeat, device=device,
                            **({"worker_id": worker_id} if worker_id else {}))
+        # the trainer's own rate (samples/s) stands for the rate; the time left comes from the steps
+        bar = progress_bar(console, TextColumn("loss {task.fields[loss]:.4f}  {task.fields[samples_per_s]:,.0f} samples/s"),
+                           unit=None)
+        tasks: dict[int, TaskID] = {}
+
+        def show(job_id: int, p: TrainProgress) -> None:
+            if job_id not in tasks:  # a new job: its bar replaces the previous job's
+                for old in tasks.values():
+                    bar.remove_task(old)
+                tasks.clear()
+                # starts at the first report's step: a resumed job's earlier steps do not count as speed
+                tasks[job_id] = bar.add_task(f"job {job_id}", total=p.steps, completed=p.step,
+                                             loss=p.loss, samples_per_s=p.samples_per_s)
+            bar.update(tasks[job_id], total=p.steps, completed=p.step, loss=p.loss, samples_per_s=p.samples_per_s)
+
         w = TrainingWorker(db, FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size),
-                           settings.artifacts_dir, cfg)
+                           settings.artifacts_dir, cfg, on_progress=show)
         console.print(f"worker {cfg.worker_id} polling {settings.resolved_database_url.split('@')[-1]}")
         try:
-            outcomes = w.run_forever(max_jobs=1 if once else max_jobs) if not once else [o for o in [w.run_once()] if o]
+            with bar:
+                outcomes = (w.run_forever(max_jobs=1 if once else max_jobs) if not once
+                            else [o for o in [w.run_once()] if o])
         except KeyboardInterrupt:
             outcomes = []
         finally:

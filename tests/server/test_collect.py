@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -165,6 +166,33 @@ def test_rac_collect_cli_prints_the_ledger(tmp_path):
     doc = json.loads(out.stdout)
     assert len(doc["episodes"]) == 2
     assert doc["ledger"]["ledger_total"] == sum(e["charged"] for e in doc["episodes"])
+
+
+
+def test_rac_collect_json_stays_clean_while_the_progress_bar_draws_on_stderr(tmp_path, sqlite_url, monkeypatch):
+    from typer.testing import CliRunner
+
+    from server import settings as settings_module
+    from server.cli import app as rac
+
+    db = Database(sqlite_url)
+    exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
+    db.dispose()
+    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich draws the bar as on a terminal
+    monkeypatch.setenv("COLUMNS", "120")
+    settings_module.get_settings.cache_clear()
+    try:
+        result = CliRunner().invoke(rac, ["collect", "--experiment", str(exp_id), "--round", "1", "--episodes", "2",
+                                          "--failure-rate", "1.0", "--max-seconds", "1", "--json"])
+    finally:
+        settings_module.get_settings.cache_clear()
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert len(doc["episodes"]) == 2 and doc["ledger"]["stopped_because"] == "ran 2 episodes"
+    assert "collecting episodes" in result.stderr and "2/2" in result.stderr
+    assert re.search(r"\d+\.\d (episodes/s|s/episode)", result.stderr), result.stderr  # the rate, once known
 
 
 def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):

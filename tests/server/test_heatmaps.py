@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import json
+import re
 from pathlib import Path
 
 import cv2
@@ -511,6 +512,18 @@ def test_cli_build_and_show_write_the_artifact_and_a_png(cli_env, tmp_path):
 
     bad = runner.invoke(rac, ["heatmap", "show", "--experiment", exp, "--subtask", "9", "--out", str(tmp_path / "x.png")])
     assert bad.exit_code == 1 and "not 9" in bad.stderr
+
+
+def test_cli_build_json_stays_clean_while_the_progress_bar_draws_on_stderr(cli_env, monkeypatch):
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich draws the bar as on a terminal
+    monkeypatch.setenv("COLUMNS", "120")
+    built = CliRunner().invoke(rac, ["heatmap", "build", "--experiment", str(cli_env["experiment"]), "--json"])
+    assert built.exit_code == 0, built.output
+    row = json.loads(built.stdout)
+    assert row["params"]["episode_ids"] == cli_env["episodes"]
+    frames = 3 * PER_SUBTASK
+    assert f"{frames}/{frames}" in built.stderr and "2/2" in built.stderr  # the last episode's frames, all episodes
+    assert re.search(r"\d+\.\d frames/s", built.stderr), built.stderr
 
 
 def test_cli_sam2_needs_a_checkpoint_that_exists(cli_env, tmp_path):

@@ -269,3 +269,64 @@ def test_fit_sizes_to_data_replaces_preset_sizes_and_refuses_named_ones():
         fit_sizes_to_data(named_config("tiny", state_dim=7), sample, {"state_dim": 7})
     with pytest.raises(InvalidInput, match="carry none"):
         fit_sizes_to_data(tiny, {"state": sample["state"], "privileged": np.zeros(0, np.float32)})
+
+
+def test_the_worker_reports_each_training_progress_to_its_callback(tmp_path, sqlite_url):
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    _demo_round(db, store, steps=6)
+    seen = []
+    worker = TrainingWorker(db, store, tmp_path / "artifacts", WorkerConfig(heartbeat_s=0.5),
+                            on_progress=lambda job_id, p: seen.append((job_id, p.step, p.steps, p.loss)))
+    outcome = worker.run_once()
+    assert outcome is not None and outcome.status == "succeeded", outcome
+    assert {job_id for job_id, *_ in seen} == {outcome.job_id}
+    steps = [step for _, step, _, _ in seen]
+    assert steps == sorted(set(steps)) and steps[-1] == 6 and len(steps) >= 3  # log_every 2: increasing to the end
+    assert all(total == 6 and np.isfinite(loss) for _, _, total, loss in seen)
+
+
+def test_rac_worker_shows_a_progress_bar_with_loss_and_samples_per_second(tmp_path, sqlite_url, monkeypatch):
+    from typer.testing import CliRunner
+
+    from server import settings as settings_module
+    from server.cli import app as rac
+
+    db = Database(sqlite_url)
+    _demo_round(db, FrameStore(tmp_path / "data" / "frames"), steps=6)
+    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
+    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich draws the bar as on a terminal
+    monkeypatch.setenv("COLUMNS", "120")
+    settings_module.get_settings.cache_clear()
+    try:
+        result = CliRunner().invoke(rac, ["worker", "--once", "--device", "cpu", "--heartbeat", "0.5"])
+    finally:
+        settings_module.get_settings.cache_clear()
+    assert result.exit_code == 0, result.output
+    assert "job 1: succeeded, 6 steps" in result.stdout
+    assert "6/6" in result.stdout and "samples/s" in result.stdout and "loss " in result.stdout
+    with db.session() as s:
+        assert s.query(TrainingJob).one().status == JobStatus.SUCCEEDED
+
+
+def test_rac_worker_draws_no_bar_when_stdout_is_not_a_terminal(tmp_path, sqlite_url, monkeypatch):
+    from typer.testing import CliRunner
+
+    from server import settings as settings_module
+    from server.cli import app as rac
+
+    db = Database(sqlite_url)
+    _demo_round(db, FrameStore(tmp_path / "data" / "frames"), steps=4)
+    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
+    for name in ("TTY_COMPATIBLE", "FORCE_COLOR"):
+        monkeypatch.delenv(name, raising=False)
+    settings_module.get_settings.cache_clear()
+    try:
+        result = CliRunner().invoke(rac, ["worker", "--once", "--device", "cpu", "--heartbeat", "0.5"])
+    finally:
+        settings_module.get_settings.cache_clear()
+    assert result.exit_code == 0, result.output
+    assert "samples/s" not in result.output and "\x1b" not in result.output  # a log file gets no redraws
+    assert result.stdout.splitlines()[-1].startswith("job 1: succeeded, 4 steps")
