@@ -2,6 +2,7 @@
 
 - success rate with a 95% Wilson score interval (good at small N and at rates near 0 or 1);
 - mean progress with a 95% Student-t interval;
+- milestone rates: per milestone, the share of trials that got at least that far (Wilson interval);
 - self-recoveries: the number of times, per rollout, that the policy returns into the start
   region of the sub-task it is attempting after having left it for a while, without progress
   in between — a reset-and-retry, detected from state.
@@ -89,6 +90,22 @@ def summarize(successes: Sequence[bool], progress: Sequence[float], recoveries: 
         recoveries_mean=sum(recoveries) / n,
         length_mean=sum(lengths) / n,
     )
+
+
+def milestone_rates(furthest: Sequence[int], names: Sequence[str]) -> dict[str, Interval]:
+    """Per milestone ``k`` (``names`` in order), the share of trials whose furthest milestone is
+    ``>= k``, with its 95% Wilson interval.
+
+    ``furthest`` holds one index into ``names`` per trial (-1: none reached). The rates never
+    increase along ``names``. No trials: an empty dict.
+    """
+    n = len(furthest)
+    if not n:
+        return {}
+    bad = [f for f in furthest if not -1 <= int(f) < len(names)]
+    if bad:
+        raise InvalidInput(f"furthest milestone indices must be in -1..{len(names) - 1}, got {bad[:5]}")
+    return {name: wilson_interval(sum(1 for f in furthest if f >= k), n) for k, name in enumerate(names)}
 
 
 class RecoveryCounter:

@@ -196,6 +196,8 @@ class Episode(Base):
     )
     outcome: Mapped[Outcome | None] = mapped_column(str_enum(Outcome, "outcome"), default=None)
     progress: Mapped[int] = mapped_column(Integer, default=0)  # sub-tasks completed in order
+    # furthest milestone reached (index into the task's milestone names; -1 none; NULL not tracked)
+    milestone: Mapped[int | None] = mapped_column(Integer, default=None)
     length: Mapped[int] = mapped_column(Integer, default=0)  # frames
     human_frames: Mapped[int] = mapped_column(Integer, default=0)
     intervened: Mapped[bool] = mapped_column(Boolean, default=False)
@@ -319,6 +321,8 @@ class EvaluationTrial(Base):
     evaluation_id: Mapped[int] = mapped_column(ForeignKey("evaluations.id", ondelete="CASCADE"), index=True)
     seed: Mapped[int] = mapped_column(BigInteger)
     progress: Mapped[int] = mapped_column(Integer)  # sub-tasks completed
+    # furthest milestone reached (index into the task's milestone names; -1 none; NULL not tracked)
+    milestone: Mapped[int | None] = mapped_column(Integer, default=None)
     success: Mapped[bool] = mapped_column(Boolean)
     recoveries: Mapped[int] = mapped_column(Integer, default=0)  # self-recoveries detected from state
     length: Mapped[int] = mapped_column(Integer)  # frames

@@ -3,8 +3,11 @@
 The figures follow the paper's analyses: per round, the success rate (95% Wilson interval) and the
 mean progress (95% normal interval) of the round's evaluated policy against the cumulative human
 frames collected up to that round; the recovery / correction composition of each round's
-intervention data; and the scatter of self-recoveries per rollout against success (test-time
-scaling). Figures are rendered with matplotlib to PNG, shown as images and downloadable as PNG.
+intervention data; the scatter of self-recoveries per rollout against success (test-time
+scaling); and, per evaluation, its milestone rates: the share of trials that got at least as far
+as each milestone of ``rac_core.sim.milestones`` (95% Wilson interval), where learning shows
+before it shows in sub-task success. Figures are rendered with matplotlib to PNG, shown as images
+and downloadable as PNG.
 
 The data functions (``learning_curve``, ``segment_composition`` ...) take a SQLAlchemy session
 from ``Database.session()`` and read through the repositories only.
@@ -22,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from rac_core.errors import RacError
+from rac_core.evaluation import Interval, milestone_rates
 from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, LabeledBy, SegmentKind
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -35,6 +39,7 @@ from storage.repositories import segments as segments_repo
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 MAX_ROWS = 500  # largest page read from a repository list
+MILESTONE_COLUMNS = 8  # evaluations shown side by side in the milestone table (the newest)
 
 
 def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
@@ -148,6 +153,71 @@ def recovery_scatter(session, experiment_id: int) -> list[tuple[int, bool, int]]
         for t in evaluations_repo.get_evaluation(session, ev.id).trials:
             out.append((int(t.recoveries), bool(t.success), int(t.length)))
     return out
+
+
+@dataclass(frozen=True)
+class EvaluationMilestones:
+    """One evaluation's milestone rates, from its trials that tracked their furthest milestone."""
+
+    evaluation_id: int
+    round_index: int | None  # round of the evaluated checkpoint (None: no checkpoint or round)
+    status: str
+    trials: int  # trials with a tracked milestone
+    rates: dict[str, Interval]  # milestone name -> share reaching at least it, 95% Wilson interval
+
+
+def milestone_names() -> tuple[str, ...]:
+    """The simulated task's milestone names, in order (stored trials hold indices into them)."""
+    from rac_core.sim.milestones import MILESTONES  # the simulator, loaded only when there are milestones
+
+    return MILESTONES
+
+
+def evaluation_milestones(session, experiment_id: int) -> list[EvaluationMilestones]:
+    """Milestone rates of every evaluation of the experiment whose trials tracked milestones, oldest first."""
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    index_of_round = {r.id: r.index for r in exp.rounds}
+    names = None
+    out = []
+    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id):
+        tracked = [int(t.milestone) for t in evaluations_repo.get_evaluation(session, ev.id).trials
+                   if t.milestone is not None]
+        if not tracked:
+            continue
+        names = names or milestone_names()
+        furthest = [f for f in tracked if -1 <= f < len(names)]  # an index no milestone has is left out
+        if not furthest:
+            continue
+        round_index = None
+        if ev.checkpoint_id is not None:
+            round_index = index_of_round.get(checkpoints_repo.get_checkpoint(session, ev.checkpoint_id).round_id)
+        out.append(EvaluationMilestones(ev.id, round_index, ev.status.value, len(furthest),
+                                        milestone_rates(furthest, names)))
+    return out
+
+
+def milestone_table(rows: list[EvaluationMilestones], columns: int = MILESTONE_COLUMNS) -> str:
+    """Markdown table: one row per milestone, one column per evaluation (the newest ``columns``),
+    each cell the rate in percent with its 95% interval; text is escaped (markdown passes HTML)."""
+    if not rows:
+        return "no evaluation with milestones yet"
+    shown = rows[-columns:]
+    names = list(shown[-1].rates)
+    head = ["milestone"] + [
+        html.escape(f"eval {r.evaluation_id}" + (f" · round {r.round_index}" if r.round_index is not None else "")
+                    + (f" ({r.status})" if r.status != EvaluationStatus.COMPLETE.value else "")
+                    + f" · n={r.trials}")
+        for r in shown
+    ]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name in names:
+        cells = [html.escape(name)]
+        for r in shown:
+            iv = r.rates.get(name)
+            cells.append("-" if iv is None else f"{100 * iv.estimate:.0f}% ({100 * iv.low:.0f}–{100 * iv.high:.0f})")
+        lines.append("| " + " | ".join(cells) + " |")
+    note = f"\n\nnewest {len(shown)} of {len(rows)} evaluations" if len(rows) > len(shown) else ""
+    return "\n".join(lines) + note
 
 
 def loss_points(progress: dict[str, Any]) -> list[tuple[float, float]]:
@@ -315,6 +385,8 @@ class DashboardView:
                 self.images[plot] = gui.add_image(blank, label=label, format="png")
                 button = gui.add_button(f"Download {plot}.png")
                 button.on_click(lambda e, plot=plot: self.download(plot))
+        with gui.add_folder("Milestones per evaluation"):
+            self.milestones = gui.add_markdown("")
         with gui.add_folder("Episodes"):
             self.episode = gui.add_dropdown("Episode", ["(none)"])
             self.episode_info = gui.add_markdown("")
@@ -382,6 +454,7 @@ class DashboardView:
                     "losses": {k: sorted(v.items()) for k, v in self._losses.items()
                                if k in {j.id for j in jobs}},
                 }
+                milestones = milestone_table(evaluation_milestones(session, exp_id))
                 episodes = _page(episodes_repo.list_episodes, session, experiment_id=exp_id)
                 episode_options = [f"{e.id}: round {e.round.index} {e.mode.value} {e.outcome.value if e.outcome else e.status.value}"
                                    f"{' (excluded)' if e.excluded else ''}" for e in episodes]
@@ -393,6 +466,8 @@ class DashboardView:
                 lines.append(f"round {index} · {status} · `{bar}` {summary.charged}/{summary.budget}")
             self.overview.content = "\n\n".join(lines)
             self.bars.content = "\n\n".join(job_lines) if job_lines else "no training jobs"
+            if self.milestones.content != milestones:
+                self.milestones.content = milestones
             renderers = {"learning_curve": plot_learning_curve, "composition": plot_composition,
                          "recoveries": plot_scatter, "losses": plot_losses}
             for plot, value in data.items():
@@ -429,7 +504,8 @@ class DashboardView:
             segs = _page(segments_repo.list_segments, session, episode_id=episode_id)
             seg_text = ", ".join(f"{s.kind.value} {s.first_frame}-{s.last_frame} ({s.labeled_by.value})" for s in segs)
             info = (f"episode {ep.id}: {ep.mode.value}, {ep.outcome.value if ep.outcome else ep.status.value}, "
-                    f"progress {ep.progress}, {ep.length} frames ({ep.human_frames} human)"
+                    f"progress {ep.progress}{_milestone_text(ep.milestone)}, "
+                    f"{ep.length} frames ({ep.human_frames} human)"
                     f"{', excluded: ' + html.escape(ep.exclude_reason or '') if ep.excluded else ''}\n\nsegments: {seg_text or '-'}")
         self.episode_info.content = info
         try:
@@ -486,6 +562,16 @@ class DashboardView:
         self.refresh(force=False)
         self.show_episode()
         return True
+
+
+def _milestone_text(index: int | None) -> str:
+    """``, milestone NAME`` for an episode's furthest milestone ('' when not tracked)."""
+    if index is None:
+        return ""
+    if index < 0:
+        return ", no milestone"
+    names = milestone_names()
+    return f", milestone {html.escape(names[index]) if index < len(names) else index}"
 
 
 def _job_progress(progress: dict[str, Any] | None) -> str:

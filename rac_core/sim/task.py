@@ -60,17 +60,22 @@ def upright(rot: np.ndarray) -> bool:
     return bool(rot[2, 2] > UPRIGHT_COS)
 
 
-def block_inserted(phys: Physics) -> bool:
-    """The white block stands on the floor of the blue socket's cavity, the socket upright."""
+def block_in_socket(phys: Physics) -> bool:
+    """The white block stands on the floor of the blue socket's cavity, seen in the socket's frame
+    (the socket itself may be tilted, as it is while carried)."""
     p, r = _rel(phys, "white_block", "blue_socket")
-    _, rs = phys.object_pose("blue_socket")
     return bool(
         abs(p[0]) < INSERT_TOL_XY
         and abs(p[1]) < INSERT_TOL_XY
         and abs(p[2] - (scene.SOCKET_FLOOR + scene.BLOCK_HALF[2])) < SEAT_TOL_Z
         and r[2, 2] > UPRIGHT_COS
-        and upright(rs)
     )
+
+
+def block_inserted(phys: Physics) -> bool:
+    """The white block stands on the floor of the blue socket's cavity, the socket upright."""
+    _, rs = phys.object_pose("blue_socket")
+    return upright(rs) and block_in_socket(phys)
 
 
 def cap_seated(phys: Physics) -> bool:
@@ -84,17 +89,23 @@ def cap_seated(phys: Physics) -> bool:
     )
 
 
+def workpiece_assembled(phys: Physics) -> bool:
+    """The block is inserted in the socket and the cap seated on the block."""
+    return block_inserted(phys) and cap_seated(phys)
+
+
+def socket_over_platform(phys: Physics) -> bool:
+    """The blue socket's base lies within the platform's top face in x and y (at any height)."""
+    p, _ = phys.object_pose("blue_socket")
+    d = np.abs(p[:2] - scene.PLATFORM_POS)
+    margin = scene.SOCKET_INNER + scene.WALL
+    return bool(d[0] < scene.PLATFORM_HALF[0] - margin + 0.01 and d[1] < scene.PLATFORM_HALF[1] - margin + 0.01)
+
+
 def socket_on_platform(phys: Physics) -> bool:
     """The blue socket stands upright with its whole base on the platform."""
     p, r = phys.object_pose("blue_socket")
-    d = np.abs(p[:2] - scene.PLATFORM_POS)
-    margin = scene.SOCKET_INNER + scene.WALL
-    return bool(
-        d[0] < scene.PLATFORM_HALF[0] - margin + 0.01
-        and d[1] < scene.PLATFORM_HALF[1] - margin + 0.01
-        and abs(p[2] - PLATFORM_TOP) < SEAT_TOL_Z
-        and upright(r)
-    )
+    return bool(socket_over_platform(phys) and abs(p[2] - PLATFORM_TOP) < SEAT_TOL_Z and upright(r))
 
 
 def at_rest(phys: Physics, *names: str) -> bool:
@@ -112,15 +123,13 @@ def subtask_success(phys: Physics, k: int) -> bool:
         )
     if k == 1:
         return (
-            block_inserted(phys)
-            and cap_seated(phys)
+            workpiece_assembled(phys)
             and not phys.arm_touches_object("right", "pink_cap")
             and at_rest(phys, "pink_cap")
         )
     if k == 2:
         return (
-            block_inserted(phys)
-            and cap_seated(phys)
+            workpiece_assembled(phys)
             and socket_on_platform(phys)
             and not any(phys.arm_touches_object("left", n) for n in OBJECTS)
             and at_rest(phys, *OBJECTS)

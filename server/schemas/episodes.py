@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome
 from server.schemas.common import NonEmptyText, PublicModel
@@ -22,6 +22,9 @@ class EpisodePublic(PublicModel):
     status: EpisodeStatus
     outcome: Outcome | None
     progress: int
+    milestone: int | None = Field(
+        description="Index of the furthest milestone reached (-1: none; null: not tracked, e.g. a real robot)"
+    )
     length: int
     human_frames: int
     intervened: bool

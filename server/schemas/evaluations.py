@@ -5,6 +5,8 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
+from pydantic import BaseModel, Field, computed_field
+
 from rac_core.vocabulary import EvaluationStatus
 from server.schemas.common import PublicModel
 
@@ -15,9 +17,20 @@ class TrialPublic(PublicModel):
     id: int
     seed: int
     progress: int
+    milestone: int | None = Field(
+        description="Index of the furthest milestone reached (-1: none; null: not tracked)"
+    )
     success: bool
     recoveries: int
     length: int
+
+
+class MilestoneRate(BaseModel):
+    """The share of trials that got at least as far as a milestone, with its 95% Wilson interval."""
+
+    rate: float
+    low: float
+    high: float
 
 
 class EvaluationPublic(PublicModel):
@@ -37,3 +50,24 @@ class EvaluationDetail(EvaluationPublic):
     """An evaluation with its trials."""
 
     trials: list[TrialPublic]
+
+    @computed_field(description="Milestone name -> share of the trials (those that tracked their furthest "
+                                "milestone) that got at least that far, with its 95% Wilson interval; the same "
+                                "shape as the summary's `milestones`, and empty when no trial tracked one")
+    @property
+    def milestones(self) -> dict[str, MilestoneRate]:
+        """Milestone rates of the trials that tracked their furthest milestone."""
+        return milestone_rates_of([t.milestone for t in self.trials])
+
+
+def milestone_rates_of(furthest: list[int | None]) -> dict[str, MilestoneRate]:
+    """Milestone name -> rate among the trials that tracked one (``None`` left out; so is an index no
+    milestone has)."""
+    if all(f is None for f in furthest):
+        return {}
+    from rac_core.evaluation import milestone_rates
+    from rac_core.sim.milestones import MILESTONES  # the simulator, loaded only once there is something to name
+
+    tracked = [f for f in furthest if f is not None and -1 <= f < len(MILESTONES)]
+    return {name: MilestoneRate(rate=i.estimate, low=i.low, high=i.high)
+            for name, i in milestone_rates(tracked, MILESTONES).items()}

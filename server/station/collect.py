@@ -90,7 +90,7 @@ def run_collection(
     operator = operator_cls(backend, plan.operator)
     if policy is None and mode != ArbitrationMode.DEMO:
         policy = WeakExpertPolicy(backend, failure_rate=plan.failure_rate, seed=plan.seed)
-    recorder = recorder or EpisodeRecorder(db, store)
+    recorder = recorder or EpisodeRecorder(db, store, backend=backend)
     loop = StationLoop(
         backend,
         policy=policy,

@@ -6,6 +6,10 @@ it (the frame writer encodes and fsyncs on its own thread). At the end of an epi
 runs on the recorder's own finisher thread, after the writer has committed every frame, so a
 crash between the two leaves an episode ``recording`` that recovery turns ``incomplete`` with all
 its committed frames, and never a charge without frames.
+
+On a simulated backend (one with ``.physics``) the recorder also tracks the episode's furthest
+milestone (``rac_core.sim.milestones``) on the loop thread, a few geometric tests per tick, and
+files it with the episode; on other backends the episode's ``milestone`` stays NULL.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ from itertools import groupby
 
 import numpy as np
 
-from rac_core.backend import Observation
+from rac_core.backend import Backend, Observation
 from rac_core.labeller import InterventionProposal, SegmentLabeller
 from rac_core.station import EpisodeSpec, EpisodeSummary, Subscriber, TickRecord
 from rac_core.vocabulary import EpisodeStatus, LabeledBy, Outcome, SegmentKind
@@ -41,6 +45,7 @@ class FinishedEpisode:
     segments: list[tuple[str, int, int]]  # operator segments (kind, first, last)
     proposals: list[InterventionProposal] = field(default_factory=list)  # the labeller's splits
     error: str | None = None
+    milestone: int | None = None  # furthest milestone index filed (None: not tracked)
 
 
 def label_runs(labels: list[str]) -> list[tuple[str, int, int]]:
@@ -54,8 +59,21 @@ def label_runs(labels: list[str]) -> list[tuple[str, int, int]]:
     return out
 
 
+def milestone_subscriber(backend: Backend | None):  # -> MilestoneSubscriber | None
+    """A milestone tracker for a simulated backend (one with ``.physics``), ``None`` for others."""
+    if backend is None or getattr(backend, "physics", None) is None:
+        return None
+    from rac_core.sim.milestones import MilestoneSubscriber  # the simulator only where there is one
+
+    return MilestoneSubscriber.for_backend(backend)
+
+
 class EpisodeRecorder(Subscriber):
-    """Records the station's episodes that carry an ``episode_id``; others are ignored."""
+    """Records the station's episodes that carry an ``episode_id``; others are ignored.
+
+    ``backend``: the station's backend; when it is simulated, each recorded episode's furthest
+    milestone is tracked and filed with it.
+    """
 
     def __init__(
         self,
@@ -64,8 +82,10 @@ class EpisodeRecorder(Subscriber):
         *,
         labeller: SegmentLabeller | None = None,
         labeller_features: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+        backend: Backend | None = None,
     ) -> None:
         self.db = db
+        self.milestones = milestone_subscriber(backend)
         self.store = store
         self.labeller = labeller
         # features the labeller scores: (states, privileged) -> (T, D); default state ++ privileged
@@ -87,10 +107,14 @@ class EpisodeRecorder(Subscriber):
         self._spec = spec if spec.episode_id is not None else None
         self._labels, self._actors, self._states, self._privileged = [], [], [], []
         self._writer = self.store.open_writer(spec.episode_id) if self._spec is not None else None
+        if self._writer is not None and self.milestones is not None:
+            self.milestones.on_episode_start(spec, first)
 
     def on_step(self, record: TickRecord) -> None:
         if self._writer is None:
             return
+        if self.milestones is not None:
+            self.milestones.on_step(record)
         obs = record.observation
         cameras = {}
         times = {}
@@ -127,7 +151,11 @@ class EpisodeRecorder(Subscriber):
     def on_episode_end(self, summary: EpisodeSummary) -> None:
         if self._writer is None or self._spec is None:
             return
-        job = (self._writer, summary, self._labels, self._actors, self._states, self._privileged)
+        milestone = None
+        if self.milestones is not None:
+            self.milestones.on_episode_end(summary)
+            milestone = self.milestones.furthest
+        job = (self._writer, summary, self._labels, self._actors, self._states, self._privileged, milestone)
         self._writer = None
         self._jobs.put(job)
 
@@ -160,7 +188,7 @@ class EpisodeRecorder(Subscriber):
         features = self.labeller_features(states, privileged)
         return self.labeller.label_episode(features, actors)
 
-    def _finish(self, writer, summary, labels, actors, states, privileged) -> FinishedEpisode:
+    def _finish(self, writer, summary, labels, actors, states, privileged, milestone) -> FinishedEpisode:
         committed = writer.close()
         episode_id = summary.spec.episode_id
         length = min(committed, len(labels))
@@ -201,6 +229,7 @@ class EpisodeRecorder(Subscriber):
                 human_frames=human,
                 intervened=summary.intervened,
                 status=status,
+                milestone=milestone,
             )
             charged = entry.frames if entry is not None else 0
-        return FinishedEpisode(episode_id, summary, committed, charged, runs, proposals)
+        return FinishedEpisode(episode_id, summary, committed, charged, runs, proposals, milestone=milestone)

@@ -113,7 +113,7 @@ class StationService:
         self.teleop.connect()
         self.devices: dict[str, TeleopDevice] = {"webxr": self.teleop, **(extra_devices or {})}
         self.human = TeleopInput(_AnyDevice(self.devices), clutch)
-        self.recorder = EpisodeRecorder(db, store)
+        self.recorder = EpisodeRecorder(db, store, backend=backend)  # tracks milestones on a sim
         self.latest = LatestFrame()
         hz = control_hz or backend.control_hz
         self.loop = StationLoop(
@@ -243,6 +243,7 @@ class StationService:
                 "outcome": f.summary.outcome.value,
                 "aborted": f.summary.aborted,
                 "progress": f.summary.progress,
+                "milestone": f.milestone,
                 "length": f.committed_frames,
                 "human_frames": f.summary.human_frames,
                 "charged": f.charged,

@@ -24,6 +24,7 @@ from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, RoundStatus
 from storage.models import BudgetEntry, Episode, Experiment, Round, utcnow
 from storage.repositories import job_queue
+from storage.repositories.common import check_milestone
 
 
 @dataclass(frozen=True)
@@ -220,12 +221,15 @@ def finish_episode(
     human_frames: int,
     intervened: bool,
     status: EpisodeStatus = EpisodeStatus.COMPLETE,
+    milestone: int | None = None,
 ) -> tuple[Episode, BudgetEntry | None]:
     """End a recording episode and charge its round per Algorithm 1, atomically and idempotently.
 
-    Calling it again for an episode already finished with the same figures returns the
-    existing ledger entry and charges nothing; different figures are a Conflict.
+    ``milestone``: index of the furthest milestone the episode reached (-1: none; ``None``: not
+    tracked, as on a real robot). Calling it again for an episode already finished with the same
+    figures returns the existing ledger entry and charges nothing; different figures are a Conflict.
     """
+    check_milestone(milestone)
     episode = session.get(Episode, episode_id)
     if episode is None:
         raise NotFound(f"episode {episode_id} does not exist", episode_id=episode_id)
@@ -253,6 +257,7 @@ def finish_episode(
     episode.status = status
     episode.outcome = outcome
     episode.progress = progress
+    episode.milestone = milestone
     episode.length = length
     episode.human_frames = human_frames
     episode.intervened = intervened

@@ -9,7 +9,7 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from rac_core.errors import Conflict
+from rac_core.errors import Conflict, InvalidInput
 
 T = TypeVar("T")
 
@@ -41,6 +41,13 @@ def flush(session: Session, what: str) -> None:
         session.flush()
     except IntegrityError as exc:
         raise Conflict(f"{what} conflicts with existing data: {exc.orig}") from exc
+
+
+def check_milestone(milestone: int | None) -> None:
+    """A furthest-milestone index is ``None`` (not tracked), -1 (none reached) or a milestone's index."""
+    if milestone is not None and (isinstance(milestone, bool) or not isinstance(milestone, int)
+                                  or not -1 <= milestone < 2**31):
+        raise InvalidInput(f"milestone must be None or an index >= -1, got {milestone!r}", field="milestone")
 
 
 def ping(session: Session) -> None:

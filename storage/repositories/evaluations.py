@@ -12,7 +12,7 @@ from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.vocabulary import EvaluationStatus
 from storage.models import Evaluation, EvaluationTrial, utcnow
 from storage.repositories.checkpoints import get_checkpoint
-from storage.repositories.common import Page, flush, paginate
+from storage.repositories.common import Page, check_milestone, flush, paginate
 from storage.repositories.experiments import get_experiment
 
 
@@ -50,14 +50,28 @@ def create_evaluation(
 
 
 def add_trial(
-    session: Session, evaluation_id: int, *, seed: int, progress: int, success: bool, length: int, recoveries: int = 0
+    session: Session,
+    evaluation_id: int,
+    *,
+    seed: int,
+    progress: int,
+    success: bool,
+    length: int,
+    recoveries: int = 0,
+    milestone: int | None = None,
 ) -> EvaluationTrial:
-    """Record one trial of a running evaluation."""
+    """Record one trial of a running evaluation.
+
+    ``milestone``: index of the furthest milestone the rollout reached (-1: none; ``None``: not
+    tracked, e.g. not a simulated rollout).
+    """
     evaluation = get_evaluation(session, evaluation_id)
     if evaluation.status != EvaluationStatus.RUNNING:
         raise Conflict(f"evaluation {evaluation_id} is {evaluation.status.value}", evaluation_id=evaluation_id)
+    check_milestone(milestone)
     trial = EvaluationTrial(
-        evaluation_id=evaluation_id, seed=seed, progress=progress, success=success, length=length, recoveries=recoveries
+        evaluation_id=evaluation_id, seed=seed, progress=progress, success=success, length=length,
+        recoveries=recoveries, milestone=milestone,
     )
     session.add(trial)
     flush(session, f"trial of evaluation {evaluation_id}")

@@ -1,11 +1,11 @@
-"""Evaluation statistics: Wilson and t intervals, and the self-recovery counter."""
+"""Evaluation statistics: Wilson and t intervals, milestone rates, and the self-recovery counter."""
 
 from __future__ import annotations
 
 import pytest
 
 from rac_core.errors import InvalidInput
-from rac_core.evaluation import RecoveryCounter, mean_interval, summarize, wilson_interval
+from rac_core.evaluation import RecoveryCounter, mean_interval, milestone_rates, summarize, wilson_interval
 
 
 def test_wilson_interval_matches_known_values():
@@ -26,6 +26,21 @@ def test_mean_interval_uses_student_t():
     assert iv.high - iv.estimate == pytest.approx(3.1824 * 0.6455, rel=1e-3)
     s = summarize([True, False, True], [3, 1, 3], [1, 0, 2], [100, 200, 300])
     assert s.success.estimate == pytest.approx(2 / 3) and s.recoveries_mean == 1 and s.length_mean == 200
+
+
+def test_milestone_rates_count_trials_that_got_at_least_that_far():
+    names = ("grasp", "carry", "place")
+    rates = milestone_rates([-1, 0, 2, 1, 2], names)
+    assert list(rates) == list(names)
+    assert [rates[n].estimate for n in names] == [4 / 5, 3 / 5, 2 / 5]  # >= 0, >= 1, >= 2
+    assert rates["carry"] == wilson_interval(3, 5)
+    assert [r.estimate for r in milestone_rates([-1, -1], names).values()] == [0.0, 0.0, 0.0]
+    assert milestone_rates([2], names)["place"].high == 1.0
+    assert milestone_rates([], names) == {}
+    with pytest.raises(InvalidInput):
+        milestone_rates([0, 3], names)  # no milestone 3
+    with pytest.raises(InvalidInput):
+        milestone_rates([-2], names)
 
 
 def test_recovery_counter_counts_returns_to_the_start_region_not_the_first_approach():

@@ -56,6 +56,20 @@ def test_episode_detail_and_404(operator, world):
     assert operator.get("/episodes/4040").status_code == 404
 
 
+def test_episodes_show_their_furthest_milestone(operator, world):
+    from storage.repositories import budget
+
+    untracked = world.episode()
+    tracked = world.episode(finished=False)
+    with world.db.session() as s:
+        budget.finish_episode(s, tracked, outcome=Outcome.FAILURE, progress=1, length=80, human_frames=20,
+                              intervened=True, milestone=8)
+    assert operator.get(f"/episodes/{tracked}").json()["milestone"] == 8
+    assert operator.get(f"/episodes/{untracked}").json()["milestone"] is None
+    listed = {e["id"]: e["milestone"] for e in operator.get("/episodes").json()["items"]}
+    assert listed == {untracked: None, tracked: 8}
+
+
 def test_exclude_with_reason_then_include_again(supervisor, operator, world):
     episode_id = world.episode()
     empty = supervisor.post(f"/episodes/{episode_id}/exclude", json={"reason": "   "})

@@ -80,3 +80,26 @@ def test_evaluations_with_trials(operator, world):
     assert operator.get("/evaluations", params={"checkpoint_id": detail["checkpoint_id"]}).json()["total"] == 1
     assert operator.get("/evaluations", params={"status": "complete"}).json()["total"] == 0
     assert operator.get("/evaluations/999").status_code == 404
+
+
+def test_an_evaluation_shows_its_trials_milestones_and_their_rates(operator, world):
+    from rac_core.evaluation import wilson_interval
+    from rac_core.sim.milestones import MILESTONES
+    from storage.repositories import evaluations
+
+    untracked = world.evaluation(trials=2)
+    assert operator.get(f"/evaluations/{untracked}").json()["milestones"] == {}
+    with world.db.session() as s:
+        ev = evaluations.create_evaluation(s, checkpoint_id=world.checkpoint(), num_trials=4, seed=0)
+        for i, furthest in enumerate([-1, 2, 5, None]):
+            evaluations.add_trial(s, ev.id, seed=i, progress=int(furthest == 5), success=False, length=10,
+                                  milestone=furthest)
+        evaluation_id = ev.id
+    detail = operator.get(f"/evaluations/{evaluation_id}").json()
+    assert [t["milestone"] for t in detail["trials"]] == [-1, 2, 5, None]
+    rates = detail["milestones"]
+    assert list(rates) == list(MILESTONES)  # in task order
+    # of the three trials that tracked one: two got at least to milestone 2, one to 5, none beyond
+    iv = wilson_interval(2, 3)
+    assert rates[MILESTONES[2]] == {"rate": iv.estimate, "low": iv.low, "high": iv.high}
+    assert [rates[n]["rate"] for n in MILESTONES[:7]] == [2 / 3, 2 / 3, 2 / 3, 1 / 3, 1 / 3, 1 / 3, 0.0]

@@ -144,3 +144,29 @@ def test_unreachable_database_is_a_one_line_error_not_a_traceback(tmp_path):
         assert result.exit_code == 2, result.output
         assert "cannot use database" in result.output and "hunter2" not in result.output
         assert "Traceback" not in result.output
+
+
+def test_0003_adds_nullable_milestone_columns_and_downgrades(empty_sqlite_url):
+    from alembic import command
+
+    migrate.upgrade(empty_sqlite_url, "0002")
+    engine = create_engine(empty_sqlite_url)
+    try:
+        with engine.begin() as conn:  # an evaluation and a trial recorded before milestones existed
+            conn.execute(text("INSERT INTO evaluations (num_trials, seed, status, summary, created_at) "
+                              "VALUES (1, 0, 'complete', '{}', '2026-01-01 00:00:00')"))
+            conn.execute(text("INSERT INTO evaluation_trials (evaluation_id, seed, progress, success, recoveries, "
+                              "length) VALUES (1, 0, 1, 0, 0, 10)"))
+        migrate.upgrade(empty_sqlite_url)
+        for table in ("episodes", "evaluation_trials"):
+            cols = {c["name"]: c for c in inspect(engine).get_columns(table)}
+            assert cols["milestone"]["nullable"], table
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT milestone FROM evaluation_trials")).scalar_one() is None
+        command.downgrade(migrate.alembic_config(empty_sqlite_url), "0002")
+        for table in ("episodes", "evaluation_trials"):
+            assert "milestone" not in {c["name"] for c in inspect(engine).get_columns(table)}, table
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM evaluation_trials")).scalar_one() == 1
+    finally:
+        engine.dispose()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from rac_core.vocabulary import EpisodeMode, Outcome
 from tests.webui.history import DEMO_FRAMES, HUMAN, SUCCESSES, TRIALS, build_history
 from webui.dashboard import (
     learning_curve,
@@ -114,5 +115,70 @@ def test_names_and_reasons_are_shown_as_text_not_markup(sqlite_db, tmp_path):
         view.episode.value = next(o for o in view.episode.options if o.startswith(f"{victim.id}:"))
         view.show_episode()
         assert "excluded: &lt;b&gt;shaky&lt;/b&gt; arm" in view.episode_info.content
+    finally:
+        server.stop()
+
+
+def _milestone_evaluation(db, experiment_id: int, furthest) -> int:
+    from storage.repositories import checkpoints, evaluations, experiments
+
+    with db.session() as s:
+        rnd = experiments.get_experiment(s, experiment_id).rounds[-1]
+        ckpt = checkpoints.create_checkpoint(s, experiment_id=experiment_id, round_id=rnd.id, path="ckpt-ms.pt")
+        ev = evaluations.create_evaluation(s, checkpoint_id=ckpt.id, num_trials=len(furthest), seed=7)
+        for i, f in enumerate(furthest):
+            evaluations.add_trial(s, ev.id, seed=7 + i, progress=0, success=False, length=100, milestone=f)
+        return ev.id
+
+
+def test_milestone_rates_per_evaluation_from_its_trials(sqlite_db):
+    from rac_core.evaluation import wilson_interval as wilson
+    from rac_core.sim.milestones import MILESTONES
+    from webui.dashboard import evaluation_milestones, milestone_table
+
+    h = build_history(sqlite_db)
+    with sqlite_db.session() as s:
+        assert evaluation_milestones(s, h.experiment_id) == []  # no trial tracked a milestone yet
+    assert milestone_table([]) == "no evaluation with milestones yet"
+    ev_id = _milestone_evaluation(sqlite_db, h.experiment_id, [-1, 1, 3, 3, None])
+    with sqlite_db.session() as s:
+        (row,) = evaluation_milestones(s, h.experiment_id)
+    assert (row.evaluation_id, row.round_index, row.status, row.trials) == (ev_id, 1, "running", 4)
+    assert list(row.rates) == list(MILESTONES)
+    assert row.rates["socket_at_assembly"] == wilson(3, 4) and row.rates["block_over_socket"] == wilson(2, 4)
+    assert row.rates["block_seated"].estimate == 0.0
+    table = milestone_table([row])
+    lines = table.splitlines()
+    assert lines[0] == f"| milestone | eval {ev_id} · round 1 (running) · n=4 |"
+    assert len(lines) == 2 + len(MILESTONES)
+    assert lines[2].startswith("| socket_held | 75% (") and lines[-1].startswith("| workpiece_released | 0% (0–")
+
+
+def test_the_dashboard_shows_milestone_rates_and_an_episodes_milestone(sqlite_db, tmp_path):
+    from types import SimpleNamespace
+
+    import viser
+
+    from storage.framestore import FrameStore
+    from storage.repositories import budget
+    from webui.dashboard import DashboardView
+    from webui.live import free_port
+
+    h = build_history(sqlite_db, name="<b>ms</b>")
+    _milestone_evaluation(sqlite_db, h.experiment_id, [0, 5])
+    with sqlite_db.session() as s:
+        rnd_id = budget.open_round(s, h.experiment_id).id
+        ep = budget.start_episode(s, rnd_id, mode=EpisodeMode.INTERVENTION, seed=9)
+        budget.finish_episode(s, ep.id, outcome=Outcome.FAILURE, progress=1, length=10, human_frames=5,
+                              intervened=True, milestone=7)
+        ep_id = ep.id
+    server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        view = DashboardView(SimpleNamespace(gui=server.gui), sqlite_db, FrameStore(tmp_path / "frames"))
+        view.refresh(force=True)
+        assert "| block_released | 50% (" in view.milestones.content and "<b>" not in view.milestones.content
+        view.episode.value = next(o for o in view.episode.options if o.startswith(f"{ep_id}:"))
+        view.show_episode()
+        assert "progress 1, milestone cap_over_block," in view.episode_info.content
     finally:
         server.stop()
