@@ -9,7 +9,13 @@ any reasonable state of a sub-task ("correct from here"). ``recover_action`` dri
 to the start poses of the current sub-task (the in-distribution region demos start it from).
 
 ``noise`` (0 = none, 1 = the default for diverse demonstrations) perturbs grasp points, heights,
-speeds and adds jitter to the commanded targets, drawn from ``seed``.
+speeds and hover points once per episode, drawn from ``seed``. There is no per-tick jitter: it
+would only be label noise for a policy that imitates the expert.
+
+A part that goes into a cavity (the block into the socket, the cap over the block) is pushed
+down until it is seated, held there closed for ``SEAT_DWELL_S`` and only then released, so
+demonstrations show the state "seated, gripper still closed" and the decision to open in it
+(opening as soon as the part is inside the cavity left that state to a handful of frames).
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ HANDLE_OFFSET = np.array([0.0, scene.SOCKET_INNER + scene.WALL + scene.HANDLE_HA
 ASSEMBLY_XY = np.array([0.42, 0.0])  # where the left arm holds the socket for assembly (m, world)
 CARRY_Z = 0.21  # tool height while carrying parts over the table (m)
 SAFE_Z = 0.17  # tool height recovery rises to before moving sideways (m)
+SEATED_TOL_Z = 0.0025  # a part this close above its seat counts as seated (m)
+SEAT_DWELL_S = 0.1  # how long a seated part is held closed before the gripper opens (s)
 
 
 def _wrap(a: float) -> float:
@@ -52,6 +60,7 @@ class _Arm:
     vel: np.ndarray = field(default_factory=lambda: np.zeros(3))  # commanded velocity (m/s)
     grip: float = 0.0  # gripper command
     step: str = "idle"  # current step, for display and hysteresis
+    dwell: int = 0  # consecutive calls spent in the current step
 
 
 @dataclass(frozen=True)
@@ -142,7 +151,6 @@ class ScriptedExpert:
         self.approach_dz = r.uniform(0.06, 0.06 + 0.05 * n)
         self.speed_scale = float(np.clip(1.0 + r.uniform(-0.3, 0.3) * n, 0.5, 1.5))
         self.hover = r.uniform(-1, 1, 2) * 0.03 * n
-        self.jitter = 0.001 * n
 
     def reset(self, seed: int | None = None) -> None:
         """Forget the commanded targets (new episode); redraw the noise from ``seed`` if given."""
@@ -312,9 +320,12 @@ class ScriptedExpert:
         sp = w.obj_pos["blue_socket"]
         rs = w.obj_rot["blue_socket"]
         rel = rs.T @ (bp - sp)
-        inserted = abs(rel[0]) < 0.006 and abs(rel[1]) < 0.006 and rel[2] < scene.SOCKET_FLOOR + scene.BLOCK_HALF[2] + 0.006
-        if inserted:
+        seat_z = scene.SOCKET_FLOOR + scene.BLOCK_HALF[2]
+        inside = abs(rel[0]) < 0.006 and abs(rel[1]) < 0.006
+        if inside and rel[2] < seat_z + 0.006 and self._releasing("right", "block"):
             return self._release_and_retract(w, "right", "release_block")
+        if inside and rel[2] < seat_z + SEATED_TOL_Z:
+            return self._hold_seated(w, "right", "block")
         top = bp + w.obj_rot["white_block"] @ np.array([0.0, 0.0, scene.BLOCK_HALF[2] - 0.014])
         off = w.obj_rot["white_block"] @ np.array([self.grasp_offset["block"][0], 0.0, 0.0])
         yaw = self._part_grasp_yaw(w, "white_block")
@@ -334,8 +345,12 @@ class ScriptedExpert:
         bp = w.obj_pos["white_block"]
         rb = w.obj_rot["white_block"]
         rel = rb.T @ (cp - bp)
-        if abs(rel[0]) < 0.006 and abs(rel[1]) < 0.006 and rel[2] < scene.BLOCK_HALF[2] - scene.CAP_DEPTH + 0.005:
+        seat_z = scene.BLOCK_HALF[2] - scene.CAP_DEPTH
+        inside = abs(rel[0]) < 0.006 and abs(rel[1]) < 0.006
+        if inside and rel[2] < seat_z + 0.005 and self._releasing("right", "cap"):
             return self._release_and_retract(w, "right", "release_cap")
+        if inside and rel[2] < seat_z + SEATED_TOL_Z:
+            return self._hold_seated(w, "right", "cap")
         grip_pt = cp + w.obj_rot["pink_cap"] @ np.array([0.0, 0.0, 0.026])
         off = w.obj_rot["pink_cap"] @ np.array([self.grasp_offset["cap"][0], 0.0, 0.0])
         yaw = self._part_grasp_yaw(w, "pink_cap")
@@ -382,6 +397,17 @@ class ScriptedExpert:
         if far and tcp[2] < z - 0.03:
             return Goal(np.array([tcp[0], tcp[1], z]), yaw, 1.0, 0.2, f"lift_{name}")
         return Goal(np.array([goal_xy[0], goal_xy[1], z]), yaw, 1.0, 0.25 if far else 0.06, f"align_{name}")
+
+    def _releasing(self, arm: str, part: str) -> bool:
+        """The arm already opened on ``part`` (or held it seated long enough): keep releasing."""
+        c = self.arms[arm]
+        if c.step in (f"release_{part}", f"retract_release_{part}"):
+            return True
+        return c.step == f"seated_{part}" and c.dwell + 1 >= round(SEAT_DWELL_S / self.dt)
+
+    def _hold_seated(self, w: WorldView, arm: str, part: str) -> Goal:
+        """Keep a seated part pressed in place, gripper closed (the dwell before opening)."""
+        return Goal(w.tcp_pos[arm].copy(), w.tcp_yaw(arm), 1.0, 0.02, f"seated_{part}")
 
     def _release_and_retract(self, w: WorldView, arm: str, name: str) -> Goal:
         """Open in place, then lift straight up to the carry height."""
@@ -467,9 +493,9 @@ class ScriptedExpert:
                 e *= max_r / en
             c.rot = pin.exp3(e) @ c.rot
             c.grip = g.grip
+            c.dwell = c.dwell + 1 if g.step == c.step else 0
             c.step = g.step
-            pos = c.pos + (self.rng.normal(0.0, self.jitter, 3) if self.jitter > 0 else 0.0)
-            out += [pos - scene.ARM_BASES[arm], mat_to_rotvec(c.rot), [c.grip]]
+            out += [c.pos - scene.ARM_BASES[arm], mat_to_rotvec(c.rot), [c.grip]]
         return np.concatenate(out)
 
     @property
