@@ -1,11 +1,14 @@
 """Configuration of the flow-matching MM-DiT policy and its named presets.
 
-Three presets are named:
+Four presets are named:
 
 - ``paper``: the paper's real-robot policy (Appendix A): hidden 768, depth 12, heads 12,
   chunk H=60, three cameras with separate ResNet-50 encoders, state 40-D, action 14-D.
 - ``sim-small``: a low-dimensional policy for the simulator (proprio + privileged object
   state, no cameras), small enough to train on a laptop CPU in minutes.
+- ``sim-cpu``: the same inputs as ``sim-small`` through ``FlowMLP`` (one residual MLP over a
+  16-step chunk, actions relative to the tool pose, the last gripper command hidden): the
+  preset that learns the simulated task on one CPU core in minutes.
 - ``tiny``: about 0.25M parameters on low-dimensional input, for tests (add a camera with
   ``named_config("tiny", cameras=("overhead",))``: a ResNet-18 on 32x32 images).
 
@@ -26,6 +29,7 @@ NORMALIZATIONS = ("mean_std", "min_max")
 ACTION_FRAMES = ("absolute", "relative", "relative_topdown")
 ARM_ACTION_DIM = 7  # per arm: target position 3, rotation vector 3, gripper 1
 MLP_KINDS = ("geglu", "gelu")
+ACTION_HEADS = ("mmdit", "mlp")
 
 
 class UnknownPolicyConfig(InvalidInput):
@@ -41,6 +45,7 @@ class PolicyConfig:
     """
 
     name: str = "custom"  # preset this configuration came from (informational)
+    action_head: str = "mmdit"  # velocity network: "mmdit" (FlowMMDiT, one token per chunk step) or "mlp" (FlowMLP, one residual MLP over the flattened chunk)
     state_dim: int = 40  # proprioceptive state q_t, features per frame
     privileged_dim: int = 0  # privileged object state (sim only), features per frame; 0 = no token
     action_dim: int = 14  # action a_t, features per frame (per arm: target position 3, rotation vector 3, gripper 1)
@@ -98,6 +103,9 @@ class PolicyConfig:
             raise InvalidInput(
                 f"state_dropped {self.state_dropped} points outside the {self.state_dim}-D state", field="state_dropped"
             )
+        if self.action_head not in ACTION_HEADS:
+            raise InvalidInput(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}",
+                               field="action_head")
         if self.mlp not in MLP_KINDS:
             raise InvalidInput(f"mlp must be one of {MLP_KINDS}, got {self.mlp!r}", field="mlp")
         if self.hidden % self.heads:
@@ -169,6 +177,23 @@ _PRESETS: dict[str, PolicyConfig] = {
         mlp_ratio=2.0,
         time_frequencies=64,
         pose_index=(0, 16),  # left and right tool pose in STATE_NAMES (ee_pos xyz, ee_rotvec xyz)
+    ),
+    "sim-cpu": PolicyConfig(
+        name="sim-cpu",
+        action_head="mlp",
+        state_dim=39,  # rac_core.sim STATE_NAMES
+        privileged_dim=60,  # rac_core.sim PRIVILEGED_NAMES
+        action_dim=14,
+        chunk=16,
+        cameras=(),
+        hidden=384,
+        depth=3,
+        heads=8,  # unused by the MLP head
+        mlp_ratio=1.0,
+        time_frequencies=64,
+        action_frame="relative",
+        state_dropped=(15, 31),  # left and right gripper_cmd: the policy's own last command invites copying it
+        pose_index=(0, 16),
     ),
     "tiny": PolicyConfig(
         name="tiny",

@@ -15,7 +15,7 @@ camera images ``uint8 (H, W, 3)`` under ``images`` (or ``cameras``, the frame re
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -24,7 +24,7 @@ import torch
 from rac_core.errors import InvalidInput
 from rac_core.policy.config import PolicyConfig
 from rac_core.policy.flow import sample_chunk
-from rac_core.policy.model import BadObservation, FlowMMDiT
+from rac_core.policy.model import BadObservation, build_model
 from rac_core.policy.normalize import Normalizer, actions_from_policy_frame, drop_state_features
 from rac_core.policy.trainer import load_checkpoint
 from rac_core.runtime import Policy, PolicyMetadata
@@ -41,6 +41,9 @@ def _vector(observation: Mapping[str, Any], key: str, size: int) -> np.ndarray:
     return arr
 
 
+PRECISIONS = ("float32", "float64")
+
+
 class FlowPolicy(Policy):
     """A flow-matching MM-DiT checkpoint that returns one action chunk per observation."""
 
@@ -52,11 +55,12 @@ class FlowPolicy(Policy):
         seed: int = 0,
         steps: int | None = None,
         noise_scale: float = 1.0,
+        precision: str = "float32",
     ):
         payload = load_checkpoint(checkpoint, map_location="cpu")
         # The encoder weights are in the checkpoint; the original weights file is not needed.
         config = PolicyConfig.from_dict(payload["policy_config"]).replace(vision_weights=None)
-        model = FlowMMDiT(config)
+        model = build_model(config)
         model.load_state_dict(payload["model"])
         self._setup(
             model,
@@ -66,28 +70,30 @@ class FlowPolicy(Policy):
             steps=steps,
             provenance={"checkpoint": os.fspath(checkpoint), "train_step": int(payload["step"])},
             noise_scale=noise_scale,
+            precision=precision,
         )
 
     @classmethod
     def from_model(
         cls,
-        model: FlowMMDiT,
+        model: torch.nn.Module,
         normalizer: Normalizer,
         *,
         device: str | torch.device = "cpu",
         seed: int = 0,
         steps: int | None = None,
         noise_scale: float = 1.0,
+        precision: str = "float32",
     ) -> FlowPolicy:
         """A policy around a network already in memory (e.g. straight after training)."""
         policy = cls.__new__(cls)
         policy._setup(model, normalizer, device=device, seed=seed, steps=steps, provenance={"checkpoint": None},
-                      noise_scale=noise_scale)
+                      noise_scale=noise_scale, precision=precision)
         return policy
 
     def _setup(
         self,
-        model: FlowMMDiT,
+        model: torch.nn.Module,
         normalizer: Normalizer,
         *,
         device: str | torch.device,
@@ -95,15 +101,20 @@ class FlowPolicy(Policy):
         steps: int | None,
         provenance: dict[str, Any],
         noise_scale: float = 1.0,
+        precision: str = "float32",
     ) -> None:
         if not noise_scale >= 0:
             raise InvalidInput(f"noise_scale must be >= 0, got {noise_scale}", field="noise_scale")
+        if precision not in PRECISIONS:
+            raise InvalidInput(f"precision must be one of {PRECISIONS}, got {precision!r}", field="precision")
+        self.precision = precision
+        self._dtype = torch.float64 if precision == "float64" else torch.float32
         self.noise_scale = float(noise_scale)
         self.config = model.config
         self.normalizer = normalizer
         self.device = torch.device(device)
         self.steps = self.config.flow_steps if steps is None else steps
-        self.model = model.to(self.device).eval()
+        self.model = model.to(device=self.device, dtype=self._dtype).eval()
         self.seed = seed
         self._generator = torch.Generator().manual_seed(seed)
         self._provenance = provenance
@@ -117,6 +128,7 @@ class FlowPolicy(Policy):
             "image_size": list(self.config.image_size),
             "flow_steps": self.steps,
             "noise_scale": self.noise_scale,
+            "precision": self.precision,
             "action_frame": self.config.action_frame,
             "device": str(self.device),
         }
@@ -146,38 +158,70 @@ class FlowPolicy(Policy):
         self.seed = self.seed if seed is None else seed
         self._generator = torch.Generator().manual_seed(self.seed)
 
-    def _batch(self, observation: Mapping[str, Any]) -> dict[str, Any]:
+    def new_noise_stream(self) -> torch.Generator:
+        """A fresh noise generator from the policy's seed: what ``reset`` gives one rollout.
+
+        A batched evaluation keeps one per rollout, so each rollout draws the same noise as it
+        would alone (``infer_batch``).
+        """
+        return torch.Generator().manual_seed(self.seed)
+
+    def _images(self, observation: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        images = observation.get("images", observation.get("cameras"))
+        if not isinstance(images, Mapping):
+            raise BadObservation(f"observation lacks camera images for {list(self.config.cameras)}")
+        out = {}
+        for cam in self.config.cameras:
+            if cam not in images:
+                raise BadObservation(f"observation lacks camera {cam!r}", camera=cam)
+            img = np.asarray(images[cam])
+            if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
+                raise BadObservation(
+                    f"camera {cam!r} must be uint8 (H, W, 3), got {img.dtype} {img.shape}", camera=cam
+                )
+            out[cam] = np.ascontiguousarray(img)
+        return out
+
+    def _batch(self, observations: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         cfg, norm = self.config, self.normalizer
-        state = torch.from_numpy(_vector(observation, "state", cfg.state_dim))[None]
-        batch: dict[str, Any] = {"state": drop_state_features(norm.normalize("state", state), cfg).to(self.device)}
+        to = {"device": self.device, "dtype": self._dtype}
+        state = torch.from_numpy(np.stack([_vector(o, "state", cfg.state_dim) for o in observations]))
+        batch: dict[str, Any] = {"state": drop_state_features(norm.normalize("state", state), cfg).to(**to)}
         if cfg.privileged_dim:
-            priv = torch.from_numpy(_vector(observation, "privileged", cfg.privileged_dim))[None]
-            batch["privileged"] = norm.normalize("privileged", priv).to(self.device)
+            priv = torch.from_numpy(np.stack([_vector(o, "privileged", cfg.privileged_dim) for o in observations]))
+            batch["privileged"] = norm.normalize("privileged", priv).to(**to)
         if cfg.cameras:
-            images = observation.get("images", observation.get("cameras"))
-            if not isinstance(images, Mapping):
-                raise BadObservation(f"observation lacks camera images for {list(cfg.cameras)}")
-            batch["images"] = {}
-            for cam in cfg.cameras:
-                if cam not in images:
-                    raise BadObservation(f"observation lacks camera {cam!r}", camera=cam)
-                img = np.asarray(images[cam])
-                if img.dtype != np.uint8 or img.ndim != 3 or img.shape[-1] != 3:
-                    raise BadObservation(
-                        f"camera {cam!r} must be uint8 (H, W, 3), got {img.dtype} {img.shape}", camera=cam
-                    )
-                batch["images"][cam] = torch.from_numpy(np.ascontiguousarray(img))[None].to(self.device)
+            images = [self._images(o) for o in observations]
+            batch["images"] = {
+                cam: torch.from_numpy(np.stack([im[cam] for im in images])).to(self.device) for cam in cfg.cameras
+            }
         return batch
 
     @torch.inference_mode()
     def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
         """One action chunk ``(H, action_dim)`` float32 in the robot's action units."""
-        batch = self._batch(observation)
+        return self.infer_batch([observation], [self._generator])[0]
+
+    @torch.inference_mode()
+    def infer_batch(self, observations: Sequence[Mapping[str, Any]],
+                    streams: Sequence[torch.Generator]) -> np.ndarray:
+        """One chunk per observation, ``(N, H, action_dim)`` float32, in one network call.
+
+        ``streams[i]`` is the noise generator of observation ``i``'s rollout (see
+        ``new_noise_stream``). Under ``precision="float64"`` row ``i`` of the result does not
+        depend on the other rows: float32 matrix products sum in an order that depends on the
+        batch size, float64 ones round to the same float32 chunk, so a rollout gives the same
+        chunks alone or in a batch of any size.
+        """
+        if len(observations) != len(streams) or not observations:
+            raise InvalidInput(f"need one noise stream per observation, got {len(streams)} for {len(observations)}")
+        batch = self._batch(observations)
         cfg = self.config
-        noise = torch.randn((1, cfg.chunk, cfg.action_dim), generator=self._generator, dtype=torch.float32)
+        noise = torch.cat([torch.randn((1, cfg.chunk, cfg.action_dim), generator=g, dtype=torch.float32)
+                           for g in streams])
         chunk = sample_chunk(self.model, batch, steps=self.steps, noise=noise * self.noise_scale)
-        actions = self.normalizer.unnormalize("actions", chunk.float().cpu())[0].numpy()
+        actions = self.normalizer.unnormalize("actions", chunk.float().cpu()).numpy()
         if self.config.action_frame != "absolute":  # offsets from the current tool pose -> targets
-            state = _vector(observation, "state", self.config.state_dim)
+            state = np.stack([_vector(o, "state", cfg.state_dim) for o in observations])
             actions = actions_from_policy_frame(actions, state, self.config)
         return actions.astype(np.float32, copy=False)

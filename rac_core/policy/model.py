@@ -64,6 +64,39 @@ def timestep_embedding(tau: Tensor, frequencies: int, max_period: float = 10_000
     return emb
 
 
+def observation_inputs(config: PolicyConfig, observation: Mapping[str, object]) -> list[Tensor]:
+    """The checked ``state`` ``(B, S)`` and, when configured, ``privileged`` ``(B, P)`` tensors of a
+    normalised observation batch; also checks that every configured camera is there."""
+    state = observation.get("state")
+    if not isinstance(state, Tensor) or state.ndim != 2 or state.shape[1] != config.state_dim:
+        raise BadObservation(
+            f"observation 'state' must be a (B, {config.state_dim}) tensor, got "
+            f"{getattr(state, 'shape', type(state).__name__)}"
+        )
+    out = [state]
+    if config.privileged_dim:
+        priv = observation.get("privileged")
+        if not isinstance(priv, Tensor) or priv.ndim != 2 or priv.shape[1] != config.privileged_dim:
+            raise BadObservation(
+                f"observation 'privileged' must be a (B, {config.privileged_dim}) tensor, got "
+                f"{getattr(priv, 'shape', type(priv).__name__)}"
+            )
+        out.append(priv)
+    images = observation.get("images") or {}
+    for cam in config.cameras:
+        if cam not in images:
+            raise BadObservation(f"observation lacks camera {cam!r}; has {sorted(images)}", camera=cam)
+    return out
+
+
+def check_noised_chunk(config: PolicyConfig, x_tau: Tensor) -> None:
+    """Refuse a noised chunk that is not ``(B, chunk, action_dim)``."""
+    if x_tau.ndim != 3 or tuple(x_tau.shape[1:]) != (config.chunk, config.action_dim):
+        raise BadObservation(
+            f"noised chunk must be (B, {config.chunk}, {config.action_dim}), got {tuple(x_tau.shape)}"
+        )
+
+
 def _modulate(x: Tensor, shift: Tensor, scale: Tensor) -> Tensor:
     return x * (1.0 + scale[:, None, :]) + shift[:, None, :]
 
@@ -272,38 +305,19 @@ class FlowMMDiT(nn.Module):
 
     def encode_observation(self, observation: Mapping[str, object]) -> Tensor:
         """Observation tokens ``(B, observation_tokens, hidden)`` before the transformer."""
-        cfg = self.config
-        state = observation.get("state")
-        if not isinstance(state, Tensor) or state.ndim != 2 or state.shape[1] != cfg.state_dim:
-            raise BadObservation(
-                f"observation 'state' must be a (B, {cfg.state_dim}) tensor, got "
-                f"{getattr(state, 'shape', type(state).__name__)}"
-            )
-        tokens = []
+        vectors = observation_inputs(self.config, observation)
         images = observation.get("images") or {}
-        for cam, encoder in self.encoders.items():
-            if cam not in images:
-                raise BadObservation(f"observation lacks camera {cam!r}; has {sorted(images)}", camera=cam)
-            tokens.append(encoder(images[cam]))
-        tokens.append(self.proprio(state))
+        tokens = [encoder(images[cam]) for cam, encoder in self.encoders.items()]
+        tokens.append(self.proprio(vectors[0]))
         if self.privileged is not None:
-            priv = observation.get("privileged")
-            if not isinstance(priv, Tensor) or priv.ndim != 2 or priv.shape[1] != cfg.privileged_dim:
-                raise BadObservation(
-                    f"observation 'privileged' must be a (B, {cfg.privileged_dim}) tensor, got "
-                    f"{getattr(priv, 'shape', type(priv).__name__)}"
-                )
-            tokens.append(self.privileged(priv))
+            tokens.append(self.privileged(vectors[1]))
         return torch.stack(tokens, dim=1) + self.obs_pos
 
     def velocity(self, obs_tokens: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
         """Velocity ``(B, H, action_dim)`` at the noised chunk ``x_tau`` and flow time ``tau``."""
         cfg = self.config
-        if x_tau.ndim != 3 or tuple(x_tau.shape[1:]) != (cfg.chunk, cfg.action_dim):
-            raise BadObservation(
-                f"noised chunk must be (B, {cfg.chunk}, {cfg.action_dim}), got {tuple(x_tau.shape)}"
-            )
-        c = self.time_embed(timestep_embedding(tau, cfg.time_frequencies))
+        check_noised_chunk(cfg, x_tau)
+        c = self.time_embed(timestep_embedding(tau, cfg.time_frequencies).to(x_tau.dtype))
         obs = obs_tokens
         act = self.action_in(x_tau) + self.action_pos
         for block in self.blocks:
@@ -314,6 +328,11 @@ class FlowMMDiT(nn.Module):
         return self.velocity(self.encode_observation(observation), x_tau, tau)
 
 
-def build_model(config: PolicyConfig) -> FlowMMDiT:
-    """The network of ``config`` with fresh (or locally loaded encoder) weights."""
+def build_model(config: PolicyConfig) -> nn.Module:
+    """The network of ``config`` (``FlowMMDiT``, or ``FlowMLP`` for ``action_head="mlp"``) with
+    fresh (or locally loaded encoder) weights."""
+    if config.action_head == "mlp":
+        from rac_core.policy.mlp_head import FlowMLP  # imports this module's parts
+
+        return FlowMLP(config)
     return FlowMMDiT(config)

@@ -42,7 +42,8 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, Sampler
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.policy.config import PolicyConfig
 from rac_core.policy.flow import flow_matching_loss
-from rac_core.policy.model import FlowMMDiT
+from rac_core.policy.lowdim_cache import CachedRows, LowDimBatches
+from rac_core.policy.model import build_model
 from rac_core.policy.normalize import (
     Normalizer,
     actions_to_policy_frame,
@@ -366,7 +367,7 @@ def _step_generator(seed: int, step: int, rank: int) -> torch.Generator:
 
 
 class Trainer:
-    """Trains a ``FlowMMDiT`` on a dataset of action-chunk samples; see the module docstring.
+    """Trains a ``FlowMMDiT`` (or ``FlowMLP``) on a dataset of action-chunk samples; see the module docstring.
 
     ``progress`` is called on rank 0 every ``log_every`` steps and at the end;
     ``should_stop`` is polled after every step: when it returns true the trainer writes a
@@ -395,13 +396,17 @@ class Trainer:
         self.train_config = train_config
         if policy_config.action_frame != "absolute":
             dataset = PolicyFrameDataset(dataset, policy_config)
+        if not policy_config.cameras and train_config.num_workers == 0 and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+            # One process, no images: read every sample once, for the statistics and for batches
+            # held in memory (under DDP each rank reads only its share through a DataLoader).
+            dataset = CachedRows(dataset)
         self.dataset = dataset
         self.checkpoint_dir = Path(checkpoint_dir)
         self.normalizer = normalizer
         self.progress = progress
         self.should_stop = should_stop
         self.resume = resume
-        self.model: FlowMMDiT | None = None  # the trained network once ``fit`` returns
+        self.model: nn.Module | None = None  # the trained network (FlowMMDiT or FlowMLP) once ``fit`` returns
 
     @property
     def last_checkpoint(self) -> Path:
@@ -432,6 +437,21 @@ class Trainer:
         if ctx.active:
             dist.broadcast_object_list(box, src=0)
         return Normalizer.from_dict(box[0])
+
+    def _batches(self, sampler: StepBatchSampler, device: torch.device) -> Iterator[dict[str, Any]]:
+        """The normalised batches of the sampler's steps: from tensors in memory for a camera-free
+        policy trained by one process, else through a DataLoader (worker processes decode images)."""
+        if isinstance(self.dataset, CachedRows):
+            cache = LowDimBatches(self.dataset, self.normalizer, self.policy_config)
+            return (cache.batch(indices) for indices in sampler)
+        loader = DataLoader(
+            self.dataset,
+            batch_sampler=sampler,
+            collate_fn=NormalizingCollate(self.normalizer, self.policy_config),
+            num_workers=self.train_config.num_workers,
+            pin_memory=device.type == "cuda",
+        )
+        return iter(loader)
 
     def fit(self) -> TrainResult:
         """Run (or resume) training up to ``train_config.steps``; returns the last checkpoint."""
@@ -467,7 +487,7 @@ class Trainer:
         build_config = self.policy_config if state is None else self.policy_config.replace(vision_weights=None)
         with torch.random.fork_rng(devices=[]):  # seed the initial weights without touching the caller's RNG
             torch.manual_seed(tc.seed)
-            model = FlowMMDiT(build_config)
+            model = build_model(build_config)
         model = model.to(device)
         optimizer = torch.optim.AdamW(
             model.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay
@@ -502,13 +522,7 @@ class Trainer:
             start_step=start_step,
             steps=tc.steps,
         )
-        loader = DataLoader(
-            self.dataset,
-            batch_sampler=sampler,
-            collate_fn=NormalizingCollate(self.normalizer, self.policy_config),
-            num_workers=tc.num_workers,
-            pin_memory=device.type == "cuda",
-        )
+        batches = self._batches(sampler, device)
         autocast = device.type == "cuda" and tc.bf16
 
         window_loss = torch.zeros((), device=device)
@@ -517,7 +531,6 @@ class Trainer:
         window_start = time.perf_counter()
         step = start_step
         checkpoint = self.last_checkpoint
-        batches = iter(loader)
         while step < tc.steps:
             wait_start = time.perf_counter()
             batch = next(batches)

@@ -136,7 +136,7 @@ def test_paper_configuration_lands_within_ten_percent_of_the_papers_parameter_co
 
 
 def test_presets_and_config_validation():
-    assert set(PRESET_NAMES) == {"paper", "sim-small", "tiny"}
+    assert set(PRESET_NAMES) == {"paper", "sim-small", "sim-cpu", "tiny"}
     from rac_core.sim import PRIVILEGED_NAMES, STATE_NAMES
 
     small = named_config("sim-small")

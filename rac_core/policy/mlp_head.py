@@ -1,0 +1,92 @@
+"""``FlowMLP``: the flow-matching velocity network with one MLP over the whole chunk (CPU preset).
+
+The same objective as ``FlowMMDiT`` (conditional flow matching on an action chunk, Euler
+sampling from noise), with a network shaped for a CPU: the observation (normalised state,
+privileged state and, when configured, one ResNet feature per camera) is embedded once; the
+noised chunk ``x_tau`` is flattened into one vector; the embedding of the observation, of the
+chunk and of the flow time are summed and passed through ``depth`` pre-norm residual MLP
+blocks; a linear head returns the velocity of every step of the chunk at once, plus a learned,
+tau-dependent gain per feature times ``x_tau`` (the velocity is linear in ``x_tau`` given the chunk).
+
+One token per chunk instead of one per step is what makes it fast: an MM-DiT at
+``sim-small`` size spends its time on 30-60 action tokens per sample, this network on one
+vector, so it trains at thousands of samples per second on one core (``bench/bench_policy.py``).
+
+``encode_observation`` / ``velocity`` / ``forward`` have the signatures of ``FlowMMDiT``, so the
+loss, the sampler, the trainer and ``FlowPolicy`` take either network.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import torch
+from torch import Tensor, nn
+
+from rac_core.policy.config import PolicyConfig
+from rac_core.policy.model import CameraEncoder, check_noised_chunk, observation_inputs, timestep_embedding
+
+
+class _ResidualBlock(nn.Module):
+    """``x + W2 gelu(W1 layernorm(x))``; zero-initialised output so each block starts as the identity."""
+
+    def __init__(self, hidden: int, ratio: float):
+        super().__init__()
+        inner = int(round(hidden * ratio))
+        self.norm = nn.LayerNorm(hidden)
+        self.up = nn.Linear(hidden, inner)
+        self.down = nn.Linear(inner, hidden)
+        nn.init.zeros_(self.down.weight)
+        nn.init.zeros_(self.down.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.down(nn.functional.gelu(self.up(self.norm(x)), approximate="tanh"))
+
+
+class FlowMLP(nn.Module):
+    """Velocity field ``v(tau, o, x_tau)`` as one residual MLP over the flattened chunk."""
+
+    def __init__(self, config: PolicyConfig):
+        super().__init__()
+        self.config = config
+        h = config.hidden
+        self.encoders = nn.ModuleDict(
+            {
+                cam: CameraEncoder(config.vision_backbone, h, config.image_size, config.vision_weights)
+                for cam in config.cameras
+            }
+        )
+        features = config.state_dim + config.privileged_dim + h * len(config.cameras)
+        self.obs_in = nn.Linear(features, h)
+        self.action_in = nn.Linear(config.chunk * config.action_dim, h)
+        self.time_embed = nn.Sequential(nn.Linear(config.time_frequencies, h), nn.SiLU(), nn.Linear(h, h))
+        self.blocks = nn.ModuleList(_ResidualBlock(h, config.mlp_ratio) for _ in range(config.depth))
+        self.norm = nn.LayerNorm(h)
+        self.out = nn.Linear(h, config.chunk * config.action_dim)
+        # Per-feature gains on x_tau as a function of tau: the target velocity (A - x_tau) / (1 - tau)
+        # is linear in x_tau, so the MLP itself only has to carry the chunk A, not the noise.
+        self.skip = nn.Linear(h, config.chunk * config.action_dim)
+        for layer in (self.out, self.skip):  # starts at zero velocity, as FlowMMDiT's head does
+            nn.init.zeros_(layer.weight)
+            nn.init.zeros_(layer.bias)
+
+    def encode_observation(self, observation: Mapping[str, object]) -> Tensor:
+        """The observation's embedding ``(B, hidden)``, computed once per sampled chunk."""
+        parts = observation_inputs(self.config, observation)
+        images = observation.get("images") or {}
+        parts += [encoder(images[cam]) for cam, encoder in self.encoders.items()]
+        return self.obs_in(torch.cat(parts, dim=-1))
+
+    def velocity(self, obs_embedding: Tensor, x_tau: Tensor, tau: Tensor) -> Tensor:
+        """Velocity ``(B, H, action_dim)`` at the noised chunk ``x_tau`` and flow time ``tau``."""
+        cfg = self.config
+        check_noised_chunk(cfg, x_tau)
+        t = self.time_embed(timestep_embedding(tau, cfg.time_frequencies).to(x_tau.dtype))
+        flat = x_tau.flatten(1)
+        x = obs_embedding + self.action_in(flat) + t
+        for block in self.blocks:
+            x = block(x)
+        return (self.out(self.norm(x)) + self.skip(t) * flat).view(x_tau.shape)
+
+    def forward(self, observation: Mapping[str, object], x_tau: Tensor, tau: Tensor) -> Tensor:
+        return self.velocity(self.encode_observation(observation), x_tau, tau)

@@ -1,0 +1,95 @@
+"""``FlowMLP`` (the ``sim-cpu`` preset's network) and the in-memory batches of camera-free training."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from _policy_data import SyntheticChunks
+
+from rac_core.errors import InvalidInput
+from rac_core.policy.config import named_config
+from rac_core.policy.flow import flow_matching_loss, sample_chunk
+from rac_core.policy.inference import FlowPolicy
+from rac_core.policy.lowdim_cache import CachedRows, LowDimBatches
+from rac_core.policy.mlp_head import FlowMLP
+from rac_core.policy.model import BadObservation, build_model
+from rac_core.policy.normalize import compute_stats_from_dataset
+from rac_core.policy.trainer import NormalizingCollate, TrainConfig, Trainer
+
+
+def _small(**kw):
+    return named_config("sim-cpu", state_dim=6, privileged_dim=4, pose_index=(0, 0), state_dropped=(), hidden=32,
+                        depth=2, chunk=8, **kw)
+
+
+def _obs(cfg, b=3):
+    obs = {"state": torch.randn(b, cfg.state_dim), "privileged": torch.randn(b, cfg.privileged_dim)}
+    if cfg.cameras:
+        obs["images"] = {c: torch.randint(0, 256, (b, 32, 32, 3), dtype=torch.uint8) for c in cfg.cameras}
+    return obs
+
+
+def test_the_preset_builds_a_flow_mlp_that_starts_at_zero_velocity():
+    cfg = named_config("sim-cpu")
+    model = build_model(cfg)
+    assert isinstance(model, FlowMLP)
+    v = model(_obs(cfg), torch.randn(3, cfg.chunk, cfg.action_dim), torch.rand(3))
+    assert v.shape == (3, cfg.chunk, cfg.action_dim) and torch.count_nonzero(v) == 0
+    with pytest.raises(BadObservation, match="state"):
+        model({"state": torch.randn(3, 5), "privileged": torch.randn(3, 60)}, torch.randn(3, 16, 14), torch.rand(3))
+    with pytest.raises(InvalidInput, match="action_head"):
+        named_config("sim-cpu", action_head="lstm")
+
+
+def test_every_parameter_takes_part_in_the_loss_cameras_included():
+    cfg = _small(cameras=("overhead",), image_size=(32, 32))
+    model = build_model(cfg)
+    for p in model.out.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    flow_matching_loss(model, _obs(cfg), torch.randn(3, cfg.chunk, cfg.action_dim)).backward()
+    assert [n for n, p in model.named_parameters() if p.grad is None] == []
+
+
+def test_training_fits_a_chunk_that_depends_on_the_observation(tmp_path):
+    cfg = _small(action_frame="absolute")
+    data = SyntheticChunks(cfg, 64, seed=1)
+    trainer = Trainer(cfg, TrainConfig(steps=400, batch_size=32, lr=3e-3, log_every=50, seed=0), data, tmp_path)
+    trainer.fit()
+    policy = FlowPolicy(trainer.last_checkpoint, seed=0)
+    errors = [np.abs(policy.infer({"state": data.state[i], "privileged": data.privileged[i]}) - data.actions[i]).mean()
+              for i in range(8)]
+    spread = np.abs(data.actions - data.actions.mean(0)).mean()
+    assert np.mean(errors) < 0.25 * spread  # far closer than the mean chunk: it learned the mapping
+
+
+def test_in_memory_batches_equal_the_data_loader_batches():
+    cfg = _small(action_frame="relative")
+    from rac_core.policy.trainer import PolicyFrameDataset
+
+    data = PolicyFrameDataset(SyntheticChunks(cfg, 20, seed=2, pad=3), cfg)
+    norm = compute_stats_from_dataset(data)
+    cached = CachedRows(data)
+    batches = LowDimBatches(cached, norm, cfg)
+    indices = [3, 0, 17, 9]
+    got = batches.batch(indices)
+    want = NormalizingCollate(norm, cfg)([data[i] for i in indices])
+    assert torch.equal(got["actions"], want["actions"]) and torch.equal(got["action_mask"], want["action_mask"])
+    for key in ("state", "privileged"):
+        assert torch.equal(got["observation"][key], want["observation"][key])
+    with pytest.raises(InvalidInput):
+        LowDimBatches(cached, norm, _small(cameras=("overhead",)))
+
+
+def test_sampling_in_float64_matches_float32_closely():
+    cfg = _small()
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    for p in model.out.parameters():
+        torch.nn.init.normal_(p, std=0.1)
+    obs = _obs(cfg)
+    noise = torch.randn(3, cfg.chunk, cfg.action_dim)
+    single = sample_chunk(model, obs, noise=noise)
+    double = sample_chunk(model.double(), {k: v.double() for k, v in obs.items()}, noise=noise)
+    assert double.dtype == torch.float64
+    assert torch.allclose(single, double.float(), atol=1e-4)
