@@ -1,10 +1,13 @@
 """Seeded policy evaluation in the simulator (``rac eval``), written to the DB with its trials.
 
 Each trial resets the sim from seed ``seed + i`` and runs the policy alone (``eval`` mode: no
-human) on the station loop's virtual clock, faster than real time. Per trial it records
-progress, success, rollout length and the policy's own recoveries (see
-``rac_core.evaluation.RecoveryCounter``); the evaluation row gets the summary with a 95% Wilson
-interval for success and a 95% interval for mean progress.
+human), faster than real time. ``evaluate_checkpoint`` rolls the trials out in lock-step batches
+over the machine's cores (``rac_core.sim.batch_eval``); ``run_trials`` is the one-at-a-time loop
+through the station loop's virtual clock, which the batched evaluator reproduces seed for seed.
+Per trial it records progress, success, rollout length, the policy's own recoveries (see
+``rac_core.evaluation.RecoveryCounter``) and the furthest milestone; the evaluation row gets the
+summary with a 95% Wilson interval for success, a 95% interval for mean progress and the rate
+of every milestone.
 """
 
 from __future__ import annotations
@@ -14,24 +17,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rac_core.arbitration import ArbitrationMode
-from rac_core.evaluation import EvaluationSummary, RecoveryCounter, summarize
+from rac_core.evaluation import EvaluationSummary, RecoveryCounter, milestone_rates, summarize
 from rac_core.runtime import ChunkRunnerConfig, Policy
+from rac_core.sim.batch_eval import CheckpointSource, RolloutSettings, TrialResult, run_parallel
+from rac_core.sim.milestones import MILESTONES, MilestoneSubscriber
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EvaluationStatus, Outcome
 from storage.db import Database
 from storage.repositories import checkpoints, evaluations
 
-
-@dataclass(frozen=True)
-class TrialResult:
-    """One evaluation rollout."""
-
-    seed: int
-    success: bool
-    progress: int
-    length: int
-    recoveries: int
-    failure_reason: str | None
+__all__ = ["TrialResult", "checkpoint_file", "evaluate_checkpoint", "run_trials", "summary_dict"]
 
 
 class _Recoveries(Subscriber):
@@ -63,16 +58,17 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
         backend.connect()
     judge = ScriptedExpert(backend)  # only its start-region test is used, never its actions
     counter = RecoveryCounter(lambda k, obs: judge.in_start_region(min(k, 2), obs))
+    milestones = MilestoneSubscriber(backend)
     loop = StationLoop(backend, policy=policy, config=StationConfig(control_hz=backend.control_hz, realtime=False,
                                                                     max_episode_s=max_episode_s,
                                                                     runner=runner),
-                       subscribers=[_Recoveries(counter)])
+                       subscribers=[_Recoveries(counter), milestones])
     results = []
     try:
         for i in range(trials):
             summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=seed + i))
             result = TrialResult(seed + i, summary.outcome == Outcome.SUCCESS, summary.progress, summary.length,
-                                 counter.recoveries, summary.failure_reason)
+                                 counter.recoveries, summary.failure_reason, milestones.furthest)
             results.append(result)
             if on_trial is not None:
                 on_trial(result)
@@ -83,42 +79,58 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
     return results
 
 
+def checkpoint_file(db: Database, artifacts_dir: Path, checkpoint_id: int) -> Path:
+    """The file of a registered checkpoint (a relative path lies in the artifacts folder)."""
+    with db.session() as session:
+        path = Path(checkpoints.get_checkpoint(session, checkpoint_id).path)
+    return path if path.is_absolute() else Path(artifacts_dir) / path
+
+
+def summary_dict(results: list[TrialResult]) -> tuple[EvaluationSummary, dict]:
+    """The summary of a list of trials, and its flat form with the milestone rates (name ->
+    {"rate", "low", "high"}, 95% Wilson) as stored with an evaluation."""
+    summary = summarize([r.success for r in results], [r.progress for r in results],
+                        [r.recoveries for r in results], [r.length for r in results])
+    rates = milestone_rates([r.milestone for r in results], MILESTONES)
+    flat = {**summary.as_dict(),
+            "milestones": {name: {"rate": i.estimate, "low": i.low, "high": i.high} for name, i in rates.items()}}
+    return summary, flat
+
+
 def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *, trials: int, seed: int = 0,
                         max_episode_s: float = 60.0, device: str = "cpu",
                         on_trial: Callable[[TrialResult], None] | None = None,
-                        request_at: int | None = None, noise_scale: float = 1.0) -> tuple[int, EvaluationSummary]:
-    """Evaluate a registered checkpoint; returns the evaluation id and its summary.
+                        request_at: int | None = None, noise_scale: float = 1.0,
+                        workers: int | None = None) -> tuple[int, EvaluationSummary, dict]:
+    """Evaluate a registered checkpoint in lock-step batches; returns the evaluation id, its
+    summary and the stored flat summary (with milestone rates).
 
     ``noise_scale`` scales the sampler's initial Gaussian noise (1: the trained distribution;
-    smaller values sample closer to its mode).
+    smaller values sample closer to its mode). ``workers``: processes (default: one per core).
     """
-    from rac_core.policy.inference import FlowPolicy
-
+    settings = RolloutSettings(max_episode_s=max_episode_s, request_at=request_at)
+    path = checkpoint_file(db, artifacts_dir, checkpoint_id)
     with db.session() as session:
-        ckpt = checkpoints.get_checkpoint(session, checkpoint_id)
-        path = Path(ckpt.path)
         evaluation_id = evaluations.create_evaluation(session, num_trials=trials, checkpoint_id=checkpoint_id,
                                                       seed=seed).id
-    policy = FlowPolicy(path if path.is_absolute() else Path(artifacts_dir) / path, device=device, seed=seed,
-                        noise_scale=noise_scale)
+    source = CheckpointSource(str(path), seed=seed, noise_scale=noise_scale, device=device)
     try:
         def record(result: TrialResult) -> None:
             with db.session() as session:
                 evaluations.add_trial(session, evaluation_id, seed=result.seed, progress=result.progress,
-                                      success=result.success, length=result.length, recoveries=result.recoveries)
+                                      success=result.success, length=result.length, recoveries=result.recoveries,
+                                      milestone=result.milestone)
             if on_trial is not None:
                 on_trial(result)
 
-        results = run_trials(policy, trials=trials, seed=seed, max_episode_s=max_episode_s, on_trial=record,
-                             request_at=request_at)
+        results = run_parallel(source, range(seed, seed + trials), settings, workers=workers, on_trial=record)
     except BaseException:
         with db.session() as session:
             evaluations.finish_evaluation(session, evaluation_id, summary={"error": "interrupted"},
                                           status=EvaluationStatus.FAILED)
         raise
-    summary = summarize([r.success for r in results], [r.progress for r in results],
-                        [r.recoveries for r in results], [r.length for r in results])
+    summary, flat = summary_dict(results)
     with db.session() as session:
-        settings = {"max_episode_s": max_episode_s, "request_at": request_at, "noise_scale": noise_scale}
-        evaluations.finish_evaluation(session, evaluation_id, summary={**summary.as_dict(), "settings": settings})
-    return evaluation_id, summary
+        settings_row = {"max_episode_s": max_episode_s, "request_at": request_at, "noise_scale": noise_scale}
+        evaluations.finish_evaluation(session, evaluation_id, summary={**flat, "settings": settings_row})
+    return evaluation_id, summary, flat

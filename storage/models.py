@@ -309,7 +309,7 @@ class Evaluation(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
 
     trials: Mapped[list[EvaluationTrial]] = relationship(
-        back_populates="evaluation", order_by="EvaluationTrial.id", cascade="all, delete-orphan"
+        back_populates="evaluation", order_by="EvaluationTrial.seed", cascade="all, delete-orphan"
     )
 
 

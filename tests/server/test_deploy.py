@@ -20,6 +20,7 @@ from rac_core.policy.model import FlowMMDiT
 from rac_core.policy.normalize import compute_stats
 from rac_core.policy.trainer import save_checkpoint
 from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES, SimBackend, SimConfig
+from rac_core.sim.milestones import MILESTONES
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EpisodeMode, EvaluationStatus, Protocol
 from server.remote_policy import PolicyServer, RemotePolicy, RemotePolicyError
@@ -153,12 +154,14 @@ def test_evaluation_writes_trials_and_a_wilson_summary(tmp_path, sqlite_url):
         exp = experiments.create_experiment(s, name="e", task_id=task.id, protocol=Protocol.RAC, round_budget=10,
                                             num_rounds=1)
         ckpt_id = checkpoints.create_checkpoint(s, experiment_id=exp.id, path="c.pt").id
-    evaluation_id, summary = evaluate_checkpoint(db, artifacts, ckpt_id, trials=3, seed=7, max_episode_s=1.0,
-                                                 noise_scale=0.5)
+    evaluation_id, summary, flat = evaluate_checkpoint(db, artifacts, ckpt_id, trials=3, seed=7, max_episode_s=1.0,
+                                                       noise_scale=0.5, workers=2)
     assert summary.trials == 3 and summary.length_mean == 60
+    assert set(flat["milestones"]) == set(MILESTONES)
     with db.session() as s:
         ev = s.get(Evaluation, evaluation_id)
-        assert ev.status == EvaluationStatus.COMPLETE and [t.seed for t in ev.trials] == [7, 8, 9]
+        assert ev.status == EvaluationStatus.COMPLETE and sorted(t.seed for t in ev.trials) == [7, 8, 9]
+        assert ev.summary["milestones"] == flat["milestones"]
         expected = wilson_interval(sum(t.success for t in ev.trials), 3)
         assert ev.summary["success_high"] == pytest.approx(expected.high)
         # the rollout settings are kept with the figures, so two evaluations can be compared
