@@ -241,8 +241,11 @@ class TrainingWorker:
             ckpt_dir = self.artifacts_dir / "checkpoints" / f"job-{job.id:06d}"
             history: list[list[float]] = list(progress.get("loss_curve", []))
 
+            rates: list[float] = []  # samples/s of every report: their mean is the run's training throughput
+
             def on_progress(p: TrainProgress) -> None:
                 history.append([p.step, round(p.loss, 6)])
+                rates.append(p.samples_per_s)
                 beat({"step": p.step, "steps": p.steps, "loss": p.loss, "samples_per_s": p.samples_per_s,
                       "data_wait_share": p.data_wait_share, "epoch": p.epoch, "loss_curve": history[-500:]})
                 if self.on_progress is not None:
@@ -264,7 +267,8 @@ class TrainingWorker:
                     path=str(result.checkpoint.relative_to(self.artifacts_dir)),
                     config={"policy": policy_config.to_dict(), "train": train_config.to_dict()},
                     metrics={"final_loss": result.loss, "steps": result.step, "wall_s": result.wall_s,
-                             "snapshot_frames": frames, "resumed_from": result.resumed_from},
+                             "snapshot_frames": frames, "resumed_from": result.resumed_from,
+                             "samples_per_s": sum(rates) / len(rates) if rates else None},
                 )
                 job_queue.succeed(session, job.id, worker_id, checkpoint_id=ckpt.id)
                 if job.round_id is not None:

@@ -26,6 +26,9 @@ def register(app: typer.Typer) -> None:
         seed: Annotated[int, typer.Option("--seed", help="Episode i uses seed + i.")] = 0,
         failure_rate: Annotated[float, typer.Option("--failure-rate", min=0.0, max=1.0, help="Mistakes per sub-task of the weak baseline policy.")] = 0.3,
         max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Episode time limit (s).")] = 60.0,
+        checkpoint: Annotated[int | None, typer.Option(
+            "--checkpoint", help="Checkpoint id of the policy the operator watches in rounds k >= 1 "
+                                 "(default: the weak scripted baseline).")] = None,
         as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
     ) -> None:
         """Run a headless collection into round K of an experiment and print the round's ledger."""
@@ -46,6 +49,12 @@ def register(app: typer.Typer) -> None:
                            protocol=protocol, seed=seed, failure_rate=failure_rate, max_episode_s=max_seconds)
         rows = []
         try:
+            policy = None
+            if checkpoint is not None:
+                from rac_core.policy.inference import FlowPolicy
+                from server.evaluate import checkpoint_file
+
+                policy = FlowPolicy(checkpoint_file(db, settings.artifacts_dir, checkpoint), seed=0)
             # with --json the console is stderr's: the bar never mixes into the JSON on stdout
             with progress_bar(console, unit="episode", speed_estimate_period=3600.0) as bar:
                 task = bar.add_task("collecting episodes", total=episodes)
@@ -53,7 +62,7 @@ def register(app: typer.Typer) -> None:
                 def tick(result) -> None:
                     bar.advance(task)
 
-                report = run_collection(db, store, plan, on_episode=tick)
+                report = run_collection(db, store, plan, on_episode=tick, policy=policy)
         except RacError as exc:
             console.print(f"[red]{exc}[/red]")
             raise typer.Exit(1) from None

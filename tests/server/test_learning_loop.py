@@ -1,0 +1,58 @@
+"""The learning loop end to end on small data: demos, training, a RaC round, retraining, evaluation."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from rac_core.sim.milestones import MILESTONES
+from rac_core.vocabulary import RoundStatus
+from server.cli import app as rac
+from server.learning_loop import LearningLoop, LoopPlan
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.models import Checkpoint, DatasetSnapshot, Round
+
+pytestmark = pytest.mark.slow
+
+
+def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url, tmp_path, monkeypatch):
+    training = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 40,
+                "batch_size": 32, "lr": 1e-3, "log_every": 20, "checkpoint_every": 1000, "device": "cpu"}
+    plan = LoopPlan(demos=2, rounds=1, round_budget=1500, max_round_episodes=3, trials=2, eval_episode_s=3.0,
+                    training=training, workers=1)
+    db = Database(sqlite_url)
+    said: list[str] = []
+    loop = LearningLoop(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", plan, say=said.append)
+    reports = loop.run("loop-test")
+
+    assert [r.round for r in reports] == [0, 1]
+    first, second = reports
+    assert first.checkpoint_id != second.checkpoint_id
+    assert first.intervention_frames == 0 and second.intervention_frames > 0
+    assert second.dataset_frames > first.dataset_frames  # D_0..1 holds the round's human frames too
+    assert second.human_frames == first.human_frames + second.intervention_frames
+    for r in reports:
+        assert r.trials == 2
+        assert set(r.milestones) == set(MILESTONES)
+        assert 0.0 <= r.success <= 1.0 and len(r.subtask_success) == 3
+        assert r.eval_realtime_factor > 0 and r.train_samples_per_s > 0
+    with db.session() as s:
+        rounds = s.query(Round).order_by(Round.index).all()
+        assert [r.status for r in rounds] == [RoundStatus.TRAINED, RoundStatus.TRAINED]
+        snap = s.get(DatasetSnapshot, s.get(Checkpoint, second.checkpoint_id).snapshot_id)
+        assert snap.num_frames == second.dataset_frames
+    assert any("round 1:" in line and "human frames" in line for line in said)
+    db.dispose()
+
+    # `rac eval` on the retrained checkpoint: clean JSON on stdout, with the milestone rates
+    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
+    run = CliRunner().invoke(rac, ["eval", "--checkpoint", str(second.checkpoint_id), "--trials", "2",
+                                   "--seed", str(plan.eval_seed), "--max-seconds", "3", "--workers", "1", "--json"])
+    assert run.exit_code == 0, run.output
+    out = json.loads(run.stdout)
+    assert out["trials"] == 2 and set(out["milestones"]) == set(MILESTONES)
+    assert out["success_rate"] == second.success and out["progress_mean"] == second.progress  # same seeds, same trials
