@@ -26,7 +26,7 @@ import numpy as np
 
 from rac_core.backend import ACTION_DIM, ARM_ACTION_DIM, ARMS
 from rac_core.errors import Conflict, InvalidInput
-from rac_core.se3 import SO3
+from rac_core.se3 import SO3, vector_norm
 from rac_core.vocabulary import Actor
 
 
@@ -125,6 +125,7 @@ class SafetyFilter:
         self._low = np.asarray(self.config.workspace_low, dtype=np.float64)
         self._high = np.asarray(self.config.workspace_high, dtype=np.float64)
         self._last: np.ndarray | None = None
+        self._last_rot: list[SO3 | None] = [None] * len(ARMS)  # SO3.exp of each arm's rotvec in _last, once known
         self._last_actor: Actor | None = None
         self.counters = SafetyCounters()
 
@@ -141,6 +142,7 @@ class SafetyFilter:
         if not np.all(np.isfinite(action)):
             raise InvalidInput("the initial action must be finite")
         self._last = self._clip_workspace(action.copy())[0]
+        self._last_rot = [None] * len(ARMS)
         self._last_actor = None
         self.counters = SafetyCounters()
 
@@ -152,27 +154,28 @@ class SafetyFilter:
         limits: set[SafetyLimit] = set()
         handover = self._last_actor is not None and actor != self._last_actor
         self._last_actor = actor
-        if not np.all(np.isfinite(proposed)):
+        if not np.isfinite(proposed).all():
             return self._finish(self._last.copy(), {SafetyLimit.NON_FINITE})
         out = proposed.copy()
         cfg = self.config
+        rotations: list[SO3 | None] = []  # SO3.exp of each arm's rotvec in out, where it is r
         for a in range(len(ARMS)):
             i = a * ARM_ACTION_DIM
-            last_p, last_r = self._last[i : i + 3], SO3.exp(self._last[i + 3 : i + 6])
+            last_p, last_r = self._last[i : i + 3], self._last_rotation(a)
             p, r = out[i : i + 3].copy(), SO3.exp(out[i + 3 : i + 6])
             rotation_changed = handed_over = False
             if handover:
-                gap_p = float(np.linalg.norm(p - last_p))
+                gap_p = vector_norm(p - last_p)
                 gap_r = (last_r.inverse() @ r).angle()
                 if gap_p > cfg.handover_translation or gap_r > cfg.handover_rotation:
                     limits.add(SafetyLimit.HANDOVER)
                     p, r, rotation_changed, handed_over = last_p.copy(), last_r, True, True
             clipped = np.clip(p, self._low[a], self._high[a])
-            if not np.array_equal(clipped, p):
+            if not (clipped == p).all():
                 limits.add(SafetyLimit.WORKSPACE)
                 p = clipped
             step = p - last_p
-            dist = float(np.linalg.norm(step))
+            dist = vector_norm(step)
             if dist > cfg.max_translation:
                 limits.add(SafetyLimit.TRANSLATION_RATE)
                 p = last_p + step * (cfg.max_translation / dist)
@@ -188,12 +191,21 @@ class SafetyFilter:
                 g = last_g + float(np.sign(g - last_g)) * cfg.max_gripper
             if not 0.0 <= g <= 1.0:
                 limits.add(SafetyLimit.GRIPPER_RANGE)
-                g = float(np.clip(g, 0.0, 1.0))
+                g = min(max(g, 0.0), 1.0)
             out[i : i + 3] = p
             if rotation_changed:
                 out[i + 3 : i + 6] = r.log()
             out[i + 6] = g
+            rotations.append(None if rotation_changed else r)  # exp(log(r)) need not be r to the bit
+        self._last_rot = rotations
         return self._finish(out, limits)
+
+    def _last_rotation(self, arm: int) -> SO3:
+        """``SO3.exp`` of arm ``arm``'s rotation vector in the last safe action."""
+        if self._last_rot[arm] is None:
+            i = arm * ARM_ACTION_DIM
+            self._last_rot[arm] = SO3.exp(self._last[i + 3 : i + 6])
+        return self._last_rot[arm]
 
     def _finish(self, action: np.ndarray, limits: set[SafetyLimit]) -> SafetyResult:
         self._last = action

@@ -37,6 +37,12 @@ def _finite_vector(value: object, size: int, name: str) -> np.ndarray:
     return array
 
 
+def vector_norm(v: np.ndarray) -> float:
+    """Euclidean length of a 1-D float64 array: ``np.linalg.norm(v)``'s own arithmetic
+    (``sqrt(v.dot(v))``, the same bits) without its per-call overhead, for small hot-path vectors."""
+    return math.sqrt(v.dot(v))
+
+
 def skew(v: np.ndarray) -> np.ndarray:
     """The matrix ``[v]x`` with ``[v]x @ u == cross(v, u)``."""
     x, y, z = v

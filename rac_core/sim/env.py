@@ -29,6 +29,7 @@ observations carry ``object_to_eef`` differences for the same reason).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
@@ -48,13 +49,15 @@ from rac_core.backend import (
     validate_action,
 )
 from rac_core.errors import InvalidInput
+from rac_core.se3 import vector_norm
 from rac_core.sim import scene
 from rac_core.sim.ik import ArmIK
 from rac_core.sim.physics import OBJECTS, Physics
-from rac_core.sim.task import BimanualAssemblyTask, Randomization
+from rac_core.sim.task import PLATFORM_TOP, BimanualAssemblyTask, Randomization
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool pointing down: its z axis is world -z
 SHOULDER_HEIGHT = scene.XARM7_MDH[0][2]  # height of joint 2's axis above the base (m)
+_SHOULDER = np.array([0.0, 0.0, SHOULDER_HEIGHT])  # joint 2's axis in the base frame (m)
 
 
 def rotvec_to_mat(r: np.ndarray) -> np.ndarray:
@@ -75,16 +78,19 @@ class Workspace:
     high: tuple[float, float, float] = (0.75, 0.75, 0.60)  # box upper corner (m)
     reach: float = scene.ARM_REACH  # largest distance from the shoulder (joint 2 axis) (m)
 
+    @cached_property
+    def _box(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.array(self.low), np.array(self.high)
+
     def clip(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
         """``p`` moved into the workspace, and whether it had to be moved."""
-        q = np.clip(p, self.low, self.high)
-        shoulder = np.array([0.0, 0.0, SHOULDER_HEIGHT])
-        d = q - shoulder
-        n = float(np.linalg.norm(d))
+        low, high = self._box
+        q = np.clip(p, low, high)
+        d = q - _SHOULDER
+        n = vector_norm(d)
         if n > self.reach:
-            q = shoulder + d * (self.reach / n)
-            q = np.clip(q, self.low, self.high)
-        return q, bool(np.any(np.abs(q - p) > 1e-12))
+            q = np.clip(_SHOULDER + d * (self.reach / n), low, high)
+        return q, max(map(abs, (q - p).tolist())) > 1e-12
 
 
 @dataclass(frozen=True)
@@ -133,6 +139,7 @@ def _privileged_names() -> tuple[str, ...]:
 
 STATE_NAMES = _state_names()
 PRIVILEGED_NAMES = _privileged_names()
+PLATFORM_TOP_CENTRE = np.array([scene.PLATFORM_POS[0], scene.PLATFORM_POS[1], PLATFORM_TOP])  # world (m)
 
 
 class SimBackend(Backend):
@@ -311,36 +318,33 @@ class SimBackend(Backend):
         """The 39-D proprioceptive state (``STATE_NAMES``), float32."""
         ph = self.physics
         parts = []
-        poses = {}
+        poses = {arm: ph.tcp_pose(arm) for arm in ARMS}
         for arm in ARMS:
-            p, r = ph.tcp_pose_base(arm)
-            poses[arm] = ph.tcp_pose(arm)
+            p, r = poses[arm]
             v, w = ph.tcp_velocity(arm)
-            parts += [p, mat_to_rotvec(r), v, w]
-            parts.append([ph.gripper_opening(arm), ph.gripper_opening_velocity(arm),
-                          ph.gripper_force(arm), self._gripper_cmd[arm]])
+            parts += [p - scene.ARM_BASES[arm], mat_to_rotvec(r), v, w,  # = ph.tcp_pose_base(arm)
+                      (ph.gripper_opening(arm), ph.gripper_opening_velocity(arm), ph.gripper_force(arm),
+                       self._gripper_cmd[arm])]
         (pl, rl), (pr, rr) = poses["left"], poses["right"]
         rel = pr - pl
-        parts += [rel, pin.log3(rl.T @ rr), [np.linalg.norm(rel)]]
-        return np.concatenate([np.ravel(x) for x in parts]).astype(np.float32)
+        parts += [rel, pin.log3(rl.T @ rr), (vector_norm(rel),)]
+        return np.concatenate(parts).astype(np.float32)
 
     def privileged_vector(self) -> np.ndarray:
         """The 60-D privileged state (``PRIVILEGED_NAMES``): object poses, velocities and the
         position differences the task turns on, float32."""
         ph = self.physics
+        where = {obj: ph.object_position(obj) for obj in OBJECTS}
+        where["platform"] = PLATFORM_TOP_CENTRE
         parts = []
-        where = {}
         for obj in OBJECTS:
-            p, _ = ph.object_pose(obj)
-            where[obj] = np.asarray(p, dtype=np.float64)
-            parts += [p, ph.object_quat(obj), ph.object_velocity(obj)]
-        where["platform"] = np.array([scene.PLATFORM_POS[0], scene.PLATFORM_POS[1], 2 * scene.PLATFORM_HALF[2]])
-        parts.append(where["platform"])
-        tools = {arm: ph.tcp_pose(arm)[0] for arm in ARMS}
+            parts += [where[obj], ph.object_quat(obj), ph.object_velocity(obj)]
+        parts.append(PLATFORM_TOP_CENTRE)
+        tools = ph.gripper_sites()  # world positions, in ARMS order
         for obj in OBJECTS:
-            parts += [where[obj] - tools[arm] for arm in ARMS]
+            parts += list(where[obj] - tools)
         parts += [where[obj] - where[ref] for obj, ref in RELATIVE_PAIRS]
-        return np.concatenate([np.ravel(x) for x in parts]).astype(np.float32)
+        return np.concatenate(parts).astype(np.float32)
 
     def current_action(self) -> np.ndarray:
         """The action that holds the current tool poses and gripper commands (14-D, float64)."""
@@ -358,8 +362,9 @@ class SimBackend(Backend):
         for i, _arm in enumerate(ARMS):
             s = 7 * i
             out[s : s + 3], pc = self.config.workspace.clip(a[s : s + 3])
-            g = float(np.clip(a[s + 6], 0.0, 1.0))
-            grip_clipped.append(g != a[s + 6])
+            requested = float(a[s + 6])
+            g = min(max(requested, 0.0), 1.0)  # = np.clip, signed zeros included
+            grip_clipped.append(g != requested)
             out[s + 6] = g
             pos_clipped.append(pc)
         return AppliedAction(

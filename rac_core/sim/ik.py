@@ -19,7 +19,18 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
+from rac_core.se3 import vector_norm
 from rac_core.sim import scene
+
+try:  # the LAPACK kernel behind np.linalg.inv (same result), without its error-state set-up per call
+    from numpy.linalg._umath_linalg import inv as _lapack_inv
+except ImportError:  # pragma: no cover - a numpy without that private module
+    _lapack_inv = None
+
+
+def _inv(a: np.ndarray) -> np.ndarray:
+    """``np.linalg.inv(a)`` of a well-conditioned float64 matrix (the damped ``J J^T``)."""
+    return np.linalg.inv(a) if _lapack_inv is None else _lapack_inv(a, signature="d->d")
 
 
 @dataclass(frozen=True)
@@ -53,6 +64,7 @@ class ArmIK:
         self.lower = np.asarray(self.model.lowerPositionLimit) + m
         self.upper = np.asarray(self.model.upperPositionLimit) - m
         self.q_home = np.asarray(scene.HOME_Q, dtype=float)
+        self._damping = (self.config.damping**2) * np.eye(6)  # lambda^2 I
 
     def fk(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Tool centre point (position, rotation matrix) in the base frame for joints ``q``."""
@@ -74,9 +86,11 @@ class ArmIK:
         which the controller uses as a joint speed limit per control period.
         """
         c = self.config
-        q = np.clip(np.asarray(q0, dtype=float).copy(), self.lower, self.upper)
-        q_start = q.copy()
-        eye6 = np.eye(6)
+        q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
+        lower, upper = self.lower, self.upper
+        if max_total_step is not None:  # q lies in both boxes, so one clip to their overlap does both
+            lower = np.maximum(lower, q - max_total_step)
+            upper = np.minimum(upper, q + max_total_step)
         converged = False
         for _ in range(max_iters):
             pin.computeJointJacobians(self.model, self.data, q)
@@ -84,20 +98,18 @@ class ArmIK:
             t = self.data.oMf[self.frame_id]
             e_pos = pos - t.translation
             e_rot = pin.log3(rot @ t.rotation.T)
-            if np.linalg.norm(e_pos) < c.tol_pos and np.linalg.norm(e_rot) < c.tol_rot:
+            if vector_norm(e_pos) < c.tol_pos and vector_norm(e_rot) < c.tol_rot:
                 converged = True
                 break
             jac = pin.getFrameJacobian(self.model, self.data, self.frame_id, pin.LOCAL_WORLD_ALIGNED)
             e = np.concatenate([e_pos, e_rot])
-            j_pinv = jac.T @ np.linalg.inv(jac @ jac.T + (c.damping**2) * eye6)
+            j_pinv = jac.T @ _inv(jac @ jac.T + self._damping)
             null = c.null_gain * (self.q_home - q)
             dq = j_pinv @ (e - jac @ null) + null  # = J+ e + (I - J+ J) null
-            n = np.abs(dq).max()
+            n = max(map(abs, dq.tolist()))
             if n > c.max_step:
                 dq *= c.max_step / n
-            q = np.clip(q + dq, self.lower, self.upper)
-            if max_total_step is not None:
-                q = np.clip(q, q_start - max_total_step, q_start + max_total_step)
+            q = np.clip(q + dq, lower, upper)
         return q, converged
 
     def pose_error(self, q: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> tuple[float, float]:

@@ -11,6 +11,11 @@ OBJECTS = ("white_block", "blue_socket", "pink_cap")  # free task objects
 PAD_OFFSET = 0.002  # pad gap at zero finger travel (m): opening = 2 x finger travel + this
 
 
+def _sum2(a: float, b: float) -> float:
+    """``np.sum`` of two floats, bit for bit: numpy's sum starts from 0.0, so -0.0 + -0.0 gives 0.0."""
+    return 0.0 + a + b
+
+
 def quat_to_mat(quat: np.ndarray) -> np.ndarray:
     """3x3 rotation matrix of a MuJoCo (w, x, y, z) quaternion."""
     out = np.empty(9)
@@ -78,6 +83,7 @@ class Physics:
             name: {g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == self.object_body[name]} for name in OBJECTS
         }
         self.camera_id = {name: m.camera(name).id for name in scene.CAMERAS}
+        self._tcp_sites = np.array([self.tcp_site[arm] for arm in scene.ARMS])
         self._vel = np.zeros(6)
 
     def _is_descendant(self, body: int, ancestor: int) -> bool:
@@ -151,16 +157,17 @@ class Physics:
 
     def gripper_opening(self, arm: str) -> float:
         """Distance between the two pads (m)."""
-        return float(self.data.qpos[self.finger_qpos[arm]].sum() + PAD_OFFSET)
+        a, b = self.data.qpos[self.finger_qpos[arm]].tolist()
+        return float(_sum2(a, b) + PAD_OFFSET)
 
     def gripper_opening_velocity(self, arm: str) -> float:
         """Rate of change of the pad distance (m/s)."""
-        return float(self.data.qvel[self.finger_dof[arm]].sum())
+        return _sum2(*self.data.qvel[self.finger_dof[arm]].tolist())
 
     def gripper_force(self, arm: str) -> float:
         """Mean finger actuator force as a fraction of its limit (0 free, about 1 squeezing hard)."""
-        f = self.data.actuator_force[self.finger_act[arm]]
-        return float(-f.mean() / scene.FINGER_FORCE)
+        mean = _sum2(*self.data.actuator_force[self.finger_act[arm]].tolist()) / 2
+        return -mean / scene.FINGER_FORCE
 
     def tcp_pose(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
         """Tool centre point (world position, rotation matrix)."""
@@ -179,13 +186,17 @@ class Physics:
 
     def gripper_sites(self) -> np.ndarray:
         """World positions (2, 3) of the left and right tool centre points."""
-        return np.stack([self.data.site_xpos[self.tcp_site[arm]] for arm in scene.ARMS]).copy()
+        return self.data.site_xpos[self._tcp_sites]  # a copy (fancy indexing)
 
     # --- objects -----------------------------------------------------------------------------
     def object_pose(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """World position and rotation matrix of an object's body frame."""
         b = self.object_body[name]
         return self.data.xpos[b].copy(), self.data.xmat[b].reshape(3, 3).copy()
+
+    def object_position(self, name: str) -> np.ndarray:
+        """World position of an object's body frame (``object_pose``'s first half)."""
+        return self.data.xpos[self.object_body[name]].copy()
 
     def object_quat(self, name: str) -> np.ndarray:
         """World (w, x, y, z) quaternion of an object."""

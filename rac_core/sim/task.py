@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rac_core.backend import TaskState
+from rac_core.se3 import vector_norm
 from rac_core.sim import scene
 from rac_core.sim.physics import OBJECTS, Physics, yaw_quat
 
@@ -110,7 +111,7 @@ def socket_on_platform(phys: Physics) -> bool:
 
 def at_rest(phys: Physics, *names: str) -> bool:
     """All the named objects move slower than ``REST_SPEED``."""
-    return all(np.linalg.norm(phys.object_velocity(n)) < REST_SPEED for n in names)
+    return all(vector_norm(phys.object_velocity(n)) < REST_SPEED for n in names)
 
 
 def subtask_success(phys: Physics, k: int) -> bool:
@@ -138,7 +139,7 @@ def subtask_success(phys: Physics, k: int) -> bool:
 
 
 def _horizontal_distance(p: np.ndarray, arm: str) -> float:
-    return float(np.linalg.norm(p[:2] - scene.ARM_BASES[arm][:2]))
+    return vector_norm(p[:2] - scene.ARM_BASES[arm][:2])
 
 
 def failure_reason(phys: Physics, lock_time: float = 0.0) -> str | None:
@@ -149,12 +150,12 @@ def failure_reason(phys: Physics, lock_time: float = 0.0) -> str | None:
     cx, cy = scene.TABLE_CENTER
     tx, ty = scene.TABLE_HALF
     reach = scene.ARM_REACH + REACH_MARGIN
-    for name in OBJECTS:
-        p, _ = phys.object_pose(name)
-        if p[2] < OFF_TABLE_Z or abs(p[0] - cx) > tx or abs(p[1] - cy) > ty:
+    positions = {name: phys.object_position(name) for name in OBJECTS}
+    for name, p in positions.items():
+        x, y, z = p.tolist()
+        if z < OFF_TABLE_Z or abs(x - cx) > tx or abs(y - cy) > ty:
             return f"{name} fell off the table"
-    for name in OBJECTS:
-        p, _ = phys.object_pose(name)
+    for name, p in positions.items():
         if name == "blue_socket":
             if _horizontal_distance(p, "left") > reach:
                 return "blue_socket is out of the left arm's reach"
