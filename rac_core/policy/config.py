@@ -65,12 +65,13 @@ class PolicyConfig:
     normalization: str = "mean_std"  # per-feature normalisation of state, privileged and actions
     action_frame: str = "absolute"  # "absolute": the network predicts the robot's targets; "relative": per arm, position and rotation vector as offsets from the tool pose in the chunk's state (rotation offsets wrapped to (-pi, pi]), gripper absolute; "relative_topdown": position offsets, the tool-down target yaw as (cos 2yaw, sin 2yaw) (a parallel gripper is symmetric under a half turn; tilt is not modelled), gripper absolute
     state_dropped: tuple[int, ...] = ()  # state features the network never sees (zero after normalisation), e.g. the last gripper command, which invites copying the policy's own past actions
+    privileged_dropped: tuple[int, ...] = ()  # privileged features the network never sees (zero after normalisation)
     pose_index: tuple[int, ...] = ()  # per arm, index in the state of its tool position (3 features) followed by its rotation vector (3); needed by action_frame "relative"
 
     def __post_init__(self) -> None:
         # Sequences given as lists (JSON, job configs) are stored as tuples, so that a config built
         # from overrides equals the one read back from a checkpoint (resume compares them).
-        for name in ("cameras", "image_size", "state_dropped", "pose_index"):
+        for name in ("cameras", "image_size", "state_dropped", "privileged_dropped", "pose_index"):
             value = getattr(self, name)
             if not isinstance(value, tuple):
                 object.__setattr__(self, name, tuple(value))
@@ -106,6 +107,11 @@ class PolicyConfig:
         if self.action_head not in ACTION_HEADS:
             raise InvalidInput(f"action_head must be one of {ACTION_HEADS}, got {self.action_head!r}",
                                field="action_head")
+        if any(i < 0 or i >= self.privileged_dim for i in self.privileged_dropped):
+            raise InvalidInput(
+                f"privileged_dropped {self.privileged_dropped} points outside the {self.privileged_dim}-D "
+                "privileged state", field="privileged_dropped"
+            )
         if self.mlp not in MLP_KINDS:
             raise InvalidInput(f"mlp must be one of {MLP_KINDS}, got {self.mlp!r}", field="mlp")
         if self.hidden % self.heads:
@@ -134,6 +140,7 @@ class PolicyConfig:
         out["image_size"] = list(self.image_size)
         out["pose_index"] = list(self.pose_index)
         out["state_dropped"] = list(self.state_dropped)
+        out["privileged_dropped"] = list(self.privileged_dropped)
         return out
 
     @classmethod
@@ -186,13 +193,19 @@ _PRESETS: dict[str, PolicyConfig] = {
         action_dim=14,
         chunk=16,
         cameras=(),
-        hidden=384,
-        depth=3,
+        hidden=256,
+        depth=4,
         heads=8,  # unused by the MLP head
         mlp_ratio=1.0,
         time_frequencies=64,
         action_frame="relative",
-        state_dropped=(15, 31),  # left and right gripper_cmd: the policy's own last command invites copying it
+        # Velocities and the last gripper command are hidden: in demos they predict the next action
+        # (the commanded target leads the tool along its velocity), so a network that reads them
+        # copies its own motion, and in closed loop a small drift feeds itself (the arms flew off).
+        # Per arm: ee_linvel 6-8, ee_angvel 9-11, gripper_opening_vel 13, gripper_cmd 15 (+16 right);
+        # per object (10 each): linvel 7-9.
+        state_dropped=(6, 7, 8, 9, 10, 11, 13, 15, 22, 23, 24, 25, 26, 27, 29, 31),
+        privileged_dropped=(7, 8, 9, 17, 18, 19, 27, 28, 29),
         pose_index=(0, 16),
     ),
     "tiny": PolicyConfig(

@@ -189,7 +189,7 @@ class FlowPolicy(Policy):
         batch: dict[str, Any] = {"state": drop_state_features(norm.normalize("state", state), cfg).to(**to)}
         if cfg.privileged_dim:
             priv = torch.from_numpy(np.stack([_vector(o, "privileged", cfg.privileged_dim) for o in observations]))
-            batch["privileged"] = norm.normalize("privileged", priv).to(**to)
+            batch["privileged"] = drop_state_features(norm.normalize("privileged", priv), cfg, "privileged").to(**to)
         if cfg.cameras:
             images = [self._images(o) for o in observations]
             batch["images"] = {

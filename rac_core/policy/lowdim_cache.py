@@ -70,7 +70,8 @@ class LowDimBatches:
             "state": drop_state_features(normalizer.normalize("state", state), config)
         }
         if config.privileged_dim:
-            self.observation["privileged"] = normalizer.normalize("privileged", _stack(rows, "privileged"))
+            self.observation["privileged"] = drop_state_features(
+                normalizer.normalize("privileged", _stack(rows, "privileged")), config, "privileged")
         actions = _stack(rows, "actions")
         self.actions = normalizer.normalize("actions", actions)
         if any(r.get("action_mask") is None for r in rows):

@@ -264,10 +264,12 @@ def actions_from_policy_frame(actions: np.ndarray, state: np.ndarray, config: An
     return out
 
 
-def drop_state_features(state: Any, config: Any) -> Any:
-    """The normalised state ``(..., S)`` with ``config.state_dropped`` features set to zero."""
-    if not config.state_dropped:
+def drop_state_features(state: Any, config: Any, key: str = "state") -> Any:
+    """The normalised ``state`` ``(..., S)`` (or ``privileged`` with ``key="privileged"``) with the
+    features of ``config.state_dropped`` (``config.privileged_dropped``) set to zero."""
+    dropped = config.privileged_dropped if key == "privileged" else config.state_dropped
+    if not dropped:
         return state
     state = state.clone() if isinstance(state, torch.Tensor) else np.array(state, copy=True)
-    state[..., list(config.state_dropped)] = 0
+    state[..., list(dropped)] = 0
     return state

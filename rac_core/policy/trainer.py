@@ -301,7 +301,7 @@ class NormalizingCollate:
         obs: dict[str, Any] = {"state": drop_state_features(norm.normalize("state", state), self.config)}
         if self.privileged:
             priv = torch.stack([_as_tensor(s["privileged"], torch.float32) for s in samples])
-            obs["privileged"] = norm.normalize("privileged", priv)
+            obs["privileged"] = drop_state_features(norm.normalize("privileged", priv), self.config, "privileged")
         if self.cameras:
             obs["images"] = {
                 cam: torch.stack([_as_tensor(s["images"][cam], torch.uint8) for s in samples])
