@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from rac_core.policy.config import PolicyConfig
-from rac_core.policy.model import CameraEncoder, check_noised_chunk, observation_inputs, timestep_embedding
+from rac_core.policy.model import camera_encoders, check_noised_chunk, observation_inputs, timestep_embedding
 
 
 class _ResidualBlock(nn.Module):
@@ -50,12 +50,7 @@ class FlowMLP(nn.Module):
         super().__init__()
         self.config = config
         h = config.hidden
-        self.encoders = nn.ModuleDict(
-            {
-                cam: CameraEncoder(config.vision_backbone, h, config.image_size, config.vision_weights)
-                for cam in config.cameras
-            }
-        )
+        self.encoders = camera_encoders(config)
         features = config.state_dim + config.privileged_dim + h * len(config.cameras)
         self.obs_in = nn.Linear(features, h)
         self.action_in = nn.Linear(config.chunk * config.action_dim, h)

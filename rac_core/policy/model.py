@@ -144,6 +144,16 @@ class CameraEncoder(nn.Module):
         return self.proj(self.trunk(x))
 
 
+def camera_encoders(config: PolicyConfig) -> nn.ModuleDict:
+    """One ``CameraEncoder`` per configured camera, each giving a ``hidden``-wide feature."""
+    return nn.ModuleDict(
+        {
+            cam: CameraEncoder(config.vision_backbone, config.hidden, config.image_size, config.vision_weights)
+            for cam in config.cameras
+        }
+    )
+
+
 class _GeGLU(nn.Module):
     def __init__(self, hidden: int, inner: int):
         super().__init__()
@@ -259,12 +269,7 @@ class FlowMMDiT(nn.Module):
         super().__init__()
         self.config = config
         h = config.hidden
-        self.encoders = nn.ModuleDict(
-            {
-                cam: CameraEncoder(config.vision_backbone, h, config.image_size, config.vision_weights)
-                for cam in config.cameras
-            }
-        )
+        self.encoders = camera_encoders(config)
         self.proprio = _mlp2(config.state_dim, h)
         self.privileged = _mlp2(config.privileged_dim, h) if config.privileged_dim else None
         self.time_embed = _mlp2(config.time_frequencies, h)
