@@ -19,8 +19,9 @@ from rac_core.policy.trainer import NormalizingCollate, TrainConfig, Trainer
 
 
 def _small(**kw):
-    return named_config("sim-cpu", state_dim=6, privileged_dim=4, pose_index=(0, 0), state_dropped=(), hidden=32,
-                        depth=2, chunk=8, **kw)
+    base = {"state_dim": 6, "privileged_dim": 4, "pose_index": (0, 0), "state_dropped": (), "privileged_dropped": (),
+            "hidden": 32, "depth": 2, "chunk": 8}
+    return named_config("sim-cpu", **{**base, **kw})
 
 
 def _obs(cfg, b=3):
@@ -93,3 +94,20 @@ def test_sampling_in_float64_matches_float32_closely():
     double = sample_chunk(model.double(), {k: v.double() for k, v in obs.items()}, noise=noise)
     assert double.dtype == torch.float64
     assert torch.allclose(single, double.float(), atol=1e-4)
+
+
+def test_dropped_privileged_features_never_reach_the_network(tmp_path):
+    """The sim-cpu preset hides object velocities: changing them changes no chunk."""
+    cfg = _small(privileged_dropped=(1, 3), action_frame="absolute")
+    data = SyntheticChunks(cfg, 32, seed=3)
+    trainer = Trainer(cfg, TrainConfig(steps=20, batch_size=16, log_every=10, seed=0), data, tmp_path)
+    trainer.fit()
+    policy = FlowPolicy(trainer.last_checkpoint, seed=0)
+    obs = {"state": data.state[0], "privileged": data.privileged[0].copy()}
+    before = policy.infer_batch([obs], [policy.new_noise_stream()])
+    obs["privileged"][[1, 3]] += 5.0
+    assert np.array_equal(policy.infer_batch([obs], [policy.new_noise_stream()]), before)
+    obs["privileged"][0] += 5.0
+    assert not np.array_equal(policy.infer_batch([obs], [policy.new_noise_stream()]), before)
+    with pytest.raises(InvalidInput, match="privileged_dropped"):
+        _small(privileged_dropped=(4,))
