@@ -125,7 +125,6 @@ class SafetyFilter:
         self._low = np.asarray(self.config.workspace_low, dtype=np.float64)
         self._high = np.asarray(self.config.workspace_high, dtype=np.float64)
         self._last: np.ndarray | None = None
-        self._last_rot: list[SO3 | None] = [None] * len(ARMS)  # SO3.exp of each arm's rotvec in _last, once known
         self._last_actor: Actor | None = None
         self.counters = SafetyCounters()
 
@@ -142,7 +141,6 @@ class SafetyFilter:
         if not np.all(np.isfinite(action)):
             raise InvalidInput("the initial action must be finite")
         self._last = self._clip_workspace(action.copy())[0]
-        self._last_rot = [None] * len(ARMS)
         self._last_actor = None
         self.counters = SafetyCounters()
 
@@ -158,10 +156,9 @@ class SafetyFilter:
             return self._finish(self._last.copy(), {SafetyLimit.NON_FINITE})
         out = proposed.copy()
         cfg = self.config
-        rotations: list[SO3 | None] = []  # SO3.exp of each arm's rotvec in out, where it is r
         for a in range(len(ARMS)):
             i = a * ARM_ACTION_DIM
-            last_p, last_r = self._last[i : i + 3], self._last_rotation(a)
+            last_p, last_r = self._last[i : i + 3], SO3.exp(self._last[i + 3 : i + 6])
             p, r = out[i : i + 3].copy(), SO3.exp(out[i + 3 : i + 6])
             rotation_changed = handed_over = False
             if handover:
@@ -196,16 +193,7 @@ class SafetyFilter:
             if rotation_changed:
                 out[i + 3 : i + 6] = r.log()
             out[i + 6] = g
-            rotations.append(None if rotation_changed else r)  # exp(log(r)) need not be r to the bit
-        self._last_rot = rotations
         return self._finish(out, limits)
-
-    def _last_rotation(self, arm: int) -> SO3:
-        """``SO3.exp`` of arm ``arm``'s rotation vector in the last safe action."""
-        if self._last_rot[arm] is None:
-            i = arm * ARM_ACTION_DIM
-            self._last_rot[arm] = SO3.exp(self._last[i + 3 : i + 6])
-        return self._last_rot[arm]
 
     def _finish(self, action: np.ndarray, limits: set[SafetyLimit]) -> SafetyResult:
         self._last = action

@@ -83,6 +83,7 @@ class TrainConfig:
     seed: int = 0  # seeds the initial weights, the sample order and the flow noise
     device: str = "auto"  # "auto" (CUDA if available), "cpu", "cuda" or "cuda:N"
     bf16: bool = False  # bfloat16 autocast on CUDA (ignored on the CPU)
+    in_memory: bool = True  # a camera-free dataset trained by one process is read once and batched from memory
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "log_every", "checkpoint_every"):
@@ -396,7 +397,8 @@ class Trainer:
         self.train_config = train_config
         if policy_config.action_frame != "absolute":
             dataset = PolicyFrameDataset(dataset, policy_config)
-        if not policy_config.cameras and train_config.num_workers == 0 and int(os.environ.get("WORLD_SIZE", "1")) == 1:
+        single = int(os.environ.get("WORLD_SIZE", "1")) == 1
+        if train_config.in_memory and not policy_config.cameras and train_config.num_workers == 0 and single:
             # One process, no images: read every sample once, for the statistics and for batches
             # held in memory (under DDP each rank reads only its share through a DataLoader).
             dataset = CachedRows(dataset)

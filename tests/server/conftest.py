@@ -267,3 +267,34 @@ def supervisor(api, callers) -> Api:
 def admin(api, callers) -> Api:
     return api.as_(callers.tokens["admin"])
 
+
+
+@pytest.fixture
+def rac_cli(tmp_path, sqlite_url, monkeypatch):
+    """Run ``rac`` commands (typer's CliRunner) against this test's SQLite DB and ``tmp_path/data``.
+
+    ``invoke(args, terminal=True)`` makes rich draw progress bars as on a terminal. The settings
+    cache is cleared around each call, so no earlier test's settings leak in.
+    """
+    from typer.testing import CliRunner
+
+    from server import settings as settings_module
+    from server.cli import app as rac
+
+    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
+    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
+
+    def invoke(args, *, terminal: bool = False):
+        if terminal:
+            monkeypatch.setenv("TTY_COMPATIBLE", "1")
+            monkeypatch.setenv("COLUMNS", "120")
+        else:
+            for name in ("TTY_COMPATIBLE", "FORCE_COLOR"):
+                monkeypatch.delenv(name, raising=False)
+        settings_module.get_settings.cache_clear()
+        try:
+            return CliRunner().invoke(rac, [str(a) for a in args])
+        finally:
+            settings_module.get_settings.cache_clear()
+
+    return invoke

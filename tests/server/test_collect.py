@@ -169,25 +169,12 @@ def test_rac_collect_cli_prints_the_ledger(tmp_path):
 
 
 
-def test_rac_collect_json_stays_clean_while_the_progress_bar_draws_on_stderr(tmp_path, sqlite_url, monkeypatch):
-    from typer.testing import CliRunner
-
-    from server import settings as settings_module
-    from server.cli import app as rac
-
+def test_rac_collect_json_stays_clean_while_the_progress_bar_draws_on_stderr(sqlite_url, rac_cli):
     db = Database(sqlite_url)
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     db.dispose()
-    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
-    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
-    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich draws the bar as on a terminal
-    monkeypatch.setenv("COLUMNS", "120")
-    settings_module.get_settings.cache_clear()
-    try:
-        result = CliRunner().invoke(rac, ["collect", "--experiment", str(exp_id), "--round", "1", "--episodes", "2",
-                                          "--failure-rate", "1.0", "--max-seconds", "1", "--json"])
-    finally:
-        settings_module.get_settings.cache_clear()
+    result = rac_cli(["collect", "--experiment", exp_id, "--round", "1", "--episodes", "2",
+                      "--failure-rate", "1.0", "--max-seconds", "1", "--json"], terminal=True)
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert len(doc["episodes"]) == 2 and doc["ledger"]["stopped_because"] == "ran 2 episodes"

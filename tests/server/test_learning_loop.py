@@ -5,11 +5,9 @@ from __future__ import annotations
 import json
 
 import pytest
-from typer.testing import CliRunner
 
 from rac_core.sim.milestones import MILESTONES
 from rac_core.vocabulary import RoundStatus
-from server.cli import app as rac
 from server.learning_loop import LearningLoop, LoopPlan
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -18,14 +16,15 @@ from storage.models import Checkpoint, DatasetSnapshot, Round
 pytestmark = pytest.mark.slow
 
 
-def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url, tmp_path, monkeypatch):
+def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url, tmp_path, rac_cli):
     training = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 40,
                 "batch_size": 32, "lr": 1e-3, "log_every": 20, "checkpoint_every": 1000, "device": "cpu"}
     plan = LoopPlan(demos=2, rounds=1, round_budget=1500, max_round_episodes=3, trials=2, eval_episode_s=3.0,
                     training=training, workers=1)
     db = Database(sqlite_url)
     said: list[str] = []
-    loop = LearningLoop(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", plan, say=said.append)
+    data = tmp_path / "data"  # where rac_cli's settings look
+    loop = LearningLoop(db, FrameStore(data / "frames"), data / "artifacts", plan, say=said.append)
     reports = loop.run("loop-test")
 
     assert [r.round for r in reports] == [0, 1]
@@ -48,10 +47,8 @@ def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url,
     db.dispose()
 
     # `rac eval` on the retrained checkpoint: clean JSON on stdout, with the milestone rates
-    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path))
-    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
-    run = CliRunner().invoke(rac, ["eval", "--checkpoint", str(second.checkpoint_id), "--trials", "2",
-                                   "--seed", str(plan.eval_seed), "--max-seconds", "3", "--workers", "1", "--json"])
+    run = rac_cli(["eval", "--checkpoint", second.checkpoint_id, "--trials", 2, "--seed", plan.eval_seed,
+                   "--max-seconds", 3, "--workers", 1, "--json"])
     assert run.exit_code == 0, run.output
     out = json.loads(run.stdout)
     assert out["trials"] == 2 and set(out["milestones"]) == set(MILESTONES)

@@ -286,23 +286,10 @@ def test_the_worker_reports_each_training_progress_to_its_callback(tmp_path, sql
     assert all(total == 6 and np.isfinite(loss) for _, _, total, loss in seen)
 
 
-def test_rac_worker_shows_a_progress_bar_with_loss_and_samples_per_second(tmp_path, sqlite_url, monkeypatch):
-    from typer.testing import CliRunner
-
-    from server import settings as settings_module
-    from server.cli import app as rac
-
+def test_rac_worker_shows_a_progress_bar_with_loss_and_samples_per_second(tmp_path, sqlite_url, rac_cli):
     db = Database(sqlite_url)
     _demo_round(db, FrameStore(tmp_path / "data" / "frames"), steps=6)
-    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
-    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
-    monkeypatch.setenv("TTY_COMPATIBLE", "1")  # rich draws the bar as on a terminal
-    monkeypatch.setenv("COLUMNS", "120")
-    settings_module.get_settings.cache_clear()
-    try:
-        result = CliRunner().invoke(rac, ["worker", "--once", "--device", "cpu", "--heartbeat", "0.5"])
-    finally:
-        settings_module.get_settings.cache_clear()
+    result = rac_cli(["worker", "--once", "--device", "cpu", "--heartbeat", "0.5"], terminal=True)
     assert result.exit_code == 0, result.output
     assert "job 1: succeeded, 6 steps" in result.stdout
     assert "6/6" in result.stdout and "samples/s" in result.stdout and "loss " in result.stdout
@@ -310,23 +297,10 @@ def test_rac_worker_shows_a_progress_bar_with_loss_and_samples_per_second(tmp_pa
         assert s.query(TrainingJob).one().status == JobStatus.SUCCEEDED
 
 
-def test_rac_worker_draws_no_bar_when_stdout_is_not_a_terminal(tmp_path, sqlite_url, monkeypatch):
-    from typer.testing import CliRunner
-
-    from server import settings as settings_module
-    from server.cli import app as rac
-
+def test_rac_worker_draws_no_bar_when_stdout_is_not_a_terminal(tmp_path, sqlite_url, rac_cli):
     db = Database(sqlite_url)
     _demo_round(db, FrameStore(tmp_path / "data" / "frames"), steps=4)
-    monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
-    monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)
-    for name in ("TTY_COMPATIBLE", "FORCE_COLOR"):
-        monkeypatch.delenv(name, raising=False)
-    settings_module.get_settings.cache_clear()
-    try:
-        result = CliRunner().invoke(rac, ["worker", "--once", "--device", "cpu", "--heartbeat", "0.5"])
-    finally:
-        settings_module.get_settings.cache_clear()
+    result = rac_cli(["worker", "--once", "--device", "cpu", "--heartbeat", "0.5"])
     assert result.exit_code == 0, result.output
     assert "samples/s" not in result.output and "\x1b" not in result.output  # a log file gets no redraws
     assert result.stdout.splitlines()[-1].startswith("job 1: succeeded, 4 steps")

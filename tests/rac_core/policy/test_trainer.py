@@ -126,15 +126,30 @@ def test_padded_steps_stay_out_of_statistics_and_loss(tmp_path):
     assert result.loss < 10.0  # normalised 1000s in the loss would give values around 1e5
 
 
+def test_a_camera_free_dataset_is_read_once_then_batched_from_memory(tmp_path):
+    class Counting(SyntheticChunks):
+        def lowdim(self, i):
+            self.lowdim_reads.append(i)
+            return super().lowdim(i)
+
+    data = Counting(CFG, 16)
+    data.lowdim_reads = []
+    reports = []
+    _train(tmp_path, "memory", 6, batch_size=8, progress=reports.append, dataset=data)
+    # statistics and all six batches (three epochs) from one read of each sample
+    assert sorted(data.lowdim_reads) == list(range(16)) and data.reads == []
+    assert [p.step for p in reports] == [1, 2, 3, 4, 5, 6]
+
+
 def test_progress_reports_throughput_and_time_waiting_on_data(tmp_path):
     class Slow(SyntheticChunks):
         def __getitem__(self, i):
             time.sleep(0.01)
             return super().__getitem__(i)
 
-    fast, slow = [], []
-    _train(tmp_path, "fast", 4, batch_size=8, progress=fast.append, dataset=SyntheticChunks(CFG, 16))
-    _train(tmp_path, "slow", 4, batch_size=8, progress=slow.append, dataset=Slow(CFG, 16))
+    fast, slow = [], []  # through the DataLoader, which loads the samples of each step
+    _train(tmp_path, "fast", 4, batch_size=8, progress=fast.append, dataset=SyntheticChunks(CFG, 16), in_memory=False)
+    _train(tmp_path, "slow", 4, batch_size=8, progress=slow.append, dataset=Slow(CFG, 16), in_memory=False)
     for reports in (fast, slow):
         assert [p.step for p in reports] == [1, 2, 3, 4]
         assert all(p.samples_per_s > 0 and 0.0 <= p.data_wait_share <= 1.0 for p in reports)
