@@ -7,6 +7,8 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
+
 import pytest
 
 from tests.webui.conftest import SwayPolicy, gui_input, sign_in
@@ -260,8 +262,7 @@ def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifa
         stack.service.start_episode(stack.world.round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
         press(page, "Engage gizmo clutch")  # the arms hold: frames with and without the overlay compare
         wait_for_phase(stack, stack.world.supervisor_token, "recovery")
-        page.wait_for_timeout(1000)
-        plain = overhead_image(page).astype(int)
+        plain = _steady_overhead_image(page)  # the episode's frames, not the idle ones before it
         checkbox = page.locator(
             "xpath=//label[normalize-space()='Heatmap overlay']/ancestor::*[.//input][1]//input").first
         checkbox.click(force=True)
@@ -281,6 +282,19 @@ def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifa
     finally:
         stack.console.heatmap = None
         page.close()
+
+
+def _steady_overhead_image(page, timeout_s: float = 30.0):
+    """The overhead view once two frames 0.3 s apart agree (the held arms stand still in it)."""
+    deadline = time.monotonic() + timeout_s
+    previous = overhead_image(page).astype(int)
+    while True:
+        time.sleep(0.3)
+        current = overhead_image(page).astype(int)
+        if previous.shape == current.shape and np.abs(current - previous).mean() < 2.0:
+            return current
+        assert time.monotonic() < deadline, "the overhead view never stood still"
+        previous = current
 
 
 def choose(page, label: str, option: str) -> None:
