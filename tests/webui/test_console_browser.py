@@ -285,13 +285,15 @@ def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifa
 
 
 def _steady_overhead_image(page, timeout_s: float = 30.0):
-    """The overhead view once two frames 0.3 s apart agree (the held arms stand still in it)."""
+    """The overhead view once it shows the scene and two frames 0.3 s apart agree (the held arms
+    stand still in it)."""
     deadline = time.monotonic() + timeout_s
     previous = overhead_image(page).astype(int)
     while True:
         time.sleep(0.3)
         current = overhead_image(page).astype(int)
-        if previous.shape == current.shape and np.abs(current - previous).mean() < 2.0:
+        shows_scene = current.std() > 5.0  # not the blank image shown before the first frame
+        if shows_scene and previous.shape == current.shape and np.abs(current - previous).mean() < 2.0:
             return current
         assert time.monotonic() < deadline, "the overhead view never stood still"
         previous = current
