@@ -30,6 +30,7 @@ import numpy as np
 from rac_core.backend import ACTION_DIM
 from rac_core.errors import Conflict, InvalidInput
 from rac_core.realtime import priority_as_process
+from rac_core.tally import INFERENCE_BOUNDS_S, Tally
 
 
 @dataclass(frozen=True)
@@ -129,6 +130,8 @@ class ChunkRunner:
         self._policy = policy
         self._pending_policy: Policy | None = None
         self._check_config(policy)
+        # every inference's wall time over the runner's life, all episodes (s); read by /metrics
+        self.inference_latency = Tally(INFERENCE_BOUNDS_S)
         self._worker = threading.Thread(target=self._work, name="chunk-runner", daemon=True)
         self._worker.start()
         self._start_episode(None)
@@ -257,6 +260,7 @@ class ChunkRunner:
         self._request_tick = None
         self.stats.last_latency_s = latency
         self.stats.latencies_s.append(latency)
+        self.inference_latency.observe(latency)
         if chunk is None:
             self.stats.failures += 1
             self.stats.last_error = error

@@ -41,6 +41,7 @@ from rac_core.errors import Conflict, RacError
 from rac_core.realtime import raise_thread_priority
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
 from rac_core.safety import SafetyConfig, SafetyFilter
+from rac_core.tally import INFERENCE_BOUNDS_S, LATENESS_BOUNDS_MS, TELEOP_BOUNDS_S, Tally
 from rac_core.teleop import StaleInputGuard, TeleopDevice, TeleopSample
 from rac_core.vocabulary import Actor, Outcome, SegmentKind
 
@@ -93,13 +94,15 @@ class TickRecord:
 
 @dataclass
 class LoopStats:
-    """Timing counters of the loop (for the whole run of the station, and per episode)."""
+    """Timing counters of the loop over the whole run of the station, kept up to date every tick
+    (a metrics scrape reads them from another thread; the loop only increments them)."""
 
     ticks: int = 0
     late_ticks: int = 0  # ticks that started more than LATE_TOLERANCE_S after their nominal time
     dropped_ticks: int = 0  # nominal tick slots skipped because the loop fell behind
     stall_ticks: int = 0  # policy ticks held because the next chunk was late
     late_ms: list[float] = field(default_factory=list)  # lateness of every tick (ms), real-time mode
+    lateness: Tally = field(default_factory=lambda: Tally(LATENESS_BOUNDS_MS))  # late_ms bucketed (ms)
 
 
 LATE_TOLERANCE_S = 0.002  # a tick starting this much after its nominal time counts as late (s)
@@ -181,6 +184,8 @@ class TeleopInput(HumanInput):
         self._b_count = 0
         self._need_regrip = False
         self._source = ""  # the input stream of the last sample (TeleopSample.source)
+        # age of the sample each human action was computed from, receipt to action (s)
+        self.message_to_action = Tally(TELEOP_BOUNDS_S)
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
         self.clutch.release()
@@ -246,7 +251,10 @@ class TeleopInput(HumanInput):
         if self._need_regrip or self.guard.tripped:
             self.clutch.release()
             return None
-        return self.clutch.command(self.device.latest(), commanded)
+        sample = self.device.latest()
+        if sample is not None:
+            self.message_to_action.observe(now - sample.t_received)
+        return self.clutch.command(sample, commanded)
 
     def end_episode(self) -> None:
         self.clutch.release()
@@ -278,6 +286,7 @@ class VirtualTimeRunner:
         self._chunk: np.ndarray | None = None
         self._index = 0
         self.chunks = 0
+        self.inference_latency = Tally(INFERENCE_BOUNDS_S)  # wall time of every inference (s)
 
     @property
     def policy(self) -> Policy:
@@ -311,7 +320,9 @@ class VirtualTimeRunner:
             if self._index >= max(1, due):
                 self._chunk = None
         if self._chunk is None:
+            started = time.perf_counter()
             chunk = np.asarray(self._policy.infer(observation), dtype=np.float64)
+            self.inference_latency.observe(time.perf_counter() - started)
             if chunk.ndim != 2 or chunk.shape[1] != 14 or not np.all(np.isfinite(chunk)):
                 raise InvalidChunk(f"policy returned a chunk of shape {chunk.shape} or with non-finite entries")
             self._chunk, self._index = chunk, 0
@@ -399,6 +410,11 @@ class StationLoop:
         if self.config.realtime:
             return ChunkRunner(policy, self.config.runner)
         return VirtualTimeRunner(policy, self.config.runner)
+
+    @property
+    def runner(self) -> ChunkRunner | VirtualTimeRunner | None:
+        """What serves the policy's actions (None before a policy is installed)."""
+        return self._runner
 
     @property
     def policy_name(self) -> str | None:
@@ -572,11 +588,14 @@ class StationLoop:
                 if late_s > dt:  # fell behind: drop the missed slots instead of bursting
                     missed = int(late_s // dt)
                     dropped += missed
+                    self.stats.dropped_ticks += missed
                     slot += missed
                     late_s -= missed * dt
                 if late_s > LATE_TOLERANCE_S:
                     late_ticks += 1
+                    self.stats.late_ticks += 1
                 self.stats.late_ms.append(late_s * 1000.0)
+                self.stats.lateness.observe(late_s * 1000.0)
             else:
                 now = started + slot * dt  # virtual clock
             slot += 1
@@ -640,6 +659,7 @@ class StationLoop:
             frames += 1
             human_frames += decision.actor == Actor.HUMAN
             stall_ticks += stalled
+            self.stats.stall_ticks += stalled
             obs = self.backend.observe()
             with self._lock:
                 self._snapshot = replace(
@@ -657,9 +677,6 @@ class StationLoop:
                 )
 
         self.human.end_episode()
-        self.stats.late_ticks += late_ticks
-        self.stats.dropped_ticks += dropped
-        self.stats.stall_ticks += stall_ticks
         task = self.backend.task_state()
         aborted = end_event == Event.OPERATOR_ABORT
         failure_reason = task.failure_reason or ("time limit" if time_up else None)

@@ -36,6 +36,9 @@ class Settings(BaseSettings):
     port: int = Field(8000, ge=1, le=65535, description="API port")
     viser_port: int = Field(8080, ge=1, le=65535, description="Port of the viser operator console")
     admin_token: str = Field(DEFAULT_ADMIN_TOKEN, description="Bootstrap admin bearer token")
+    metrics_token: str | None = Field(
+        None, min_length=16, description="Bearer token that may only scrape GET /metrics (for Prometheus); "
+                                         "unset: scrapers use a user's token")
     control_hz: float = Field(60.0, gt=0, le=1000, description="Control loop rate (Hz)")
     camera_width: int = Field(224, ge=16, le=1920, description="Camera image width (pixels)")
     camera_height: int = Field(224, ge=16, le=1080, description="Camera image height (pixels)")
@@ -45,6 +48,9 @@ class Settings(BaseSettings):
     sim_station: bool = Field(True, description="`rac serve` runs a simulated station (sim-1) with the API")
     max_episode_s: float = Field(120.0, gt=0, le=3600, description="Episode time limit on a live station (s)")
     frame_chunk_size: int = Field(60, ge=1, le=10_000, description="Frames per fsync'd frame-store chunk")
+    max_body_bytes: int = Field(
+        1024 * 1024, ge=1024, le=2**31 - 1,
+        description="Largest HTTP request body accepted (bytes); a larger one, chunked or not, gets 413")
     sam2_checkpoint: Path | None = Field(None, description="Local SAM2 checkpoint file (never downloaded)")
     sam2_config: str = Field("configs/sam2.1/sam2.1_hiera_t.yaml", description="SAM2 model config name")
 

@@ -159,6 +159,12 @@ class EpisodeRecorder(Subscriber):
         self._writer = None
         self._jobs.put(job)
 
+    @property
+    def recording_committed_frames(self) -> int:
+        """Committed frames of the episode being recorded (0 between episodes); safe from any thread."""
+        writer = self._writer
+        return writer.committed_frames if writer is not None else 0
+
     # -- finisher thread -------------------------------------------------------------------------
     def wait_idle(self, timeout: float | None = None) -> bool:
         """Block until every ended episode is filed (headless runs, tests, shutdown)."""
