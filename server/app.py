@@ -7,17 +7,17 @@ The schema must already be at the migrations' head (``rac serve`` takes care of 
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
-from contextlib import asynccontextmanager
+from collections.abc import AsyncIterator, Callable, Sequence
+from contextlib import AbstractContextManager, ExitStack, asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 
 from server.errors import install_error_handlers
-from server.routes import api_router, station_control
+from server.routes import api_router, station_control, vr
 from server.routes.health import VERSION
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
-from webui.vr import router as vr_router
 from storage.db import Database
 from storage.framestore import FrameStore
 
@@ -33,11 +33,21 @@ Errors carry a readable `message`: 401 no/unknown token, 403 wrong role, 404 unk
 """
 
 
-def create_app(settings: Settings | None = None, *, start_stations: bool = False) -> FastAPI:
+# something that runs beside the app while it serves: given the app, a context manager entered once
+# the stations are up and left before they stop (the composition root adds the operator console)
+AppService = Callable[[FastAPI], AbstractContextManager[Any]]
+
+
+def create_app(
+    settings: Settings | None = None, *, start_stations: bool = False, services: Sequence[AppService] = ()
+) -> FastAPI:
     """Build the API app for ``settings`` (default: from the environment).
 
-    ``start_stations``: bring up the simulated station (``sim-1``) when the app starts, as
-    ``rac serve`` does when ``RAC_SIM_STATION`` is on. Live stations stop with the app.
+    ``start_stations``: bring up the simulated station (``sim-1``, with the desktop gizmo as an
+    extra teleop device) when the app starts, as ``rac serve`` does when ``RAC_SIM_STATION`` is
+    on. ``services`` run for the app's lifetime, after the stations start and stopped before them
+    (``rac_app`` passes the viser console; the server itself knows no UI). Live stations stop with
+    the app.
     """
     settings = settings or get_settings()
     db = Database(settings.resolved_database_url)
@@ -45,21 +55,19 @@ def create_app(settings: Settings | None = None, *, start_stations: bool = False
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        console = None
-        if start_stations:
-            from server.station.bootstrap import start_console, start_sim_station
-            from webui.gizmo import GizmoTeleopDevice
-            from server.station.bootstrap import WEBXR_TO_BASE
-            from rac_core.se3 import SO3
-
-            gizmo = GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
-            start_sim_station(settings, db, app.state.frames, stations, gizmo=gizmo)
-            console = start_console(settings, db, app.state.frames, stations, gizmo)
         try:
-            yield
+            with ExitStack() as running:
+                if start_stations:
+                    from rac_core.gizmo import GizmoTeleopDevice
+                    from rac_core.se3 import SO3
+                    from server.station.bootstrap import WEBXR_TO_BASE, start_sim_station
+
+                    gizmo = GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
+                    start_sim_station(settings, db, app.state.frames, stations, gizmo=gizmo)
+                for service in services:
+                    running.enter_context(service(app))
+                yield
         finally:
-            if console is not None:
-                console.stop()
             stations.stop_all()
             db.dispose()
 
@@ -76,5 +84,5 @@ def create_app(settings: Settings | None = None, *, start_stations: bool = False
     install_error_handlers(app)
     app.include_router(api_router())
     app.include_router(station_control.ws_router)
-    app.include_router(vr_router)
+    app.include_router(vr.router)
     return app

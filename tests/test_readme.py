@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer.main
 
-from server.cli import app
+from rac_app.cli import app
 from server.settings import Settings
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()

@@ -56,6 +56,7 @@ import numpy as np
 
 from rac_core.arbitration import Event
 from rac_core.errors import InvalidInput, RacError
+from rac_core.gizmo import GizmoTeleopDevice
 from rac_core.realtime import raise_thread_priority
 from rac_core.teleop import Hand
 from rac_core.vocabulary import EpisodeMode, Protocol, RoundStatus, Role
@@ -67,7 +68,6 @@ from storage.repositories import budget as budget_repo
 from storage.repositories import experiments as experiments_repo
 from storage.repositories import stations as stations_repo
 from storage.repositories import users as users_repo
-from webui.gizmo import GizmoTeleopDevice
 from webui.scene3d import RobotScene
 
 log = logging.getLogger(__name__)
@@ -812,7 +812,7 @@ class OperatorConsole:
                 self._check_gizmo_held(view, self._gizmo_of(service), service.loop.snapshot())
 
     def _heartbeat_loop(self) -> None:
-        # the gizmo's "still here" while a connected browser holds its clutch (see webui.gizmo). Its
+        # the gizmo's "still here" while a connected browser holds its clutch (see rac_core.gizmo). Its
         # work is tiny but its timing is a safety timeout's: ahead of the console's other threads
         # and the browser, a busy machine does not make the station drop the clutch (refused
         # without CAP_SYS_NICE: logged, and it runs at the process's level)

@@ -1,9 +1,9 @@
 """One process with everything a browser talks to: the API (uvicorn), a sim station and the console.
 
-``LiveStack`` is what the browser tests and ``bench/bench_console.py`` run, and a reference for
-``rac serve``'s wiring: the FastAPI app with the ``/vr`` router, a ``StationManager`` holding a
-``StationService`` on the MuJoCo sim (three cameras) with the desktop gizmo as an extra teleop
-device, and the ``OperatorConsole`` on its own port. ``seed_world`` adds the users, the station
+``LiveStack`` is what the browser tests and ``bench/bench_console.py`` run, wired like ``rac
+serve`` (``rac_app.serve``): the FastAPI app (the ``/vr`` page included), a ``StationManager``
+holding a ``StationService`` on the MuJoCo sim (three cameras) with the desktop gizmo as an extra
+teleop device, and the ``OperatorConsole`` on its own port. ``seed_world`` adds the users, the station
 and a collecting intervention round it needs.
 """
 
@@ -102,19 +102,17 @@ class LiveStack:
         import httpx
         import uvicorn
 
+        from rac_core.gizmo import GizmoTeleopDevice
         from rac_core.policies import WeakExpertPolicy
         from rac_core.sim import SimBackend, SimConfig
         from server.app import create_app
         from server.station.service import StationManager, StationService
         from storage import migrate
         from webui.console import OperatorConsole
-        from webui.gizmo import GizmoTeleopDevice
-        from webui.vr import router as vr_router
 
         self.settings.data_dir.mkdir(parents=True, exist_ok=True)
         migrate.upgrade(self.settings.resolved_database_url)
         self.app = create_app(self.settings)
-        self._mount_missing_routes(vr_router)
         self.db: Database = self.app.state.db
         self.store: FrameStore = self.app.state.frames
         self.world = seed_world(self.db)
@@ -145,18 +143,6 @@ class LiveStack:
         self.console = OperatorConsole(self.manager, self.db, self.store, self.settings, **self.console_kwargs)
         self.console.start()
         return self
-
-    def _mount_missing_routes(self, vr_router: Any) -> None:
-        # the lead mounts these in create_app; until then (or if not) the stack adds them itself
-        from server.routes import API_PREFIX, station_control
-
-        paths = {getattr(r, "path", "") for r in self.app.routes}
-        if f"{API_PREFIX}/stations/{{station_id}}/state" not in paths:
-            self.app.include_router(station_control.router, prefix=API_PREFIX)
-        if "/ws/teleop/{station_id}" not in paths:
-            self.app.include_router(station_control.ws_router)
-        if "/vr" not in paths:
-            self.app.include_router(vr_router)
 
     def stop(self) -> None:
         """Stop the console, the API and the station."""

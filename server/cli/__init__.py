@@ -1,10 +1,13 @@
-"""The ``rac`` command line: one typer sub-application per area, each in its own module."""
+"""The ``rac`` command line: one typer sub-application per area, each in its own module.
+
+``rac serve`` is added by the composition root (``rac_app.cli``, the ``rac`` entry point).
+"""
 
 from __future__ import annotations
 
 import typer
 
-from server.cli import collect, db, eval as eval_cmd, heatmap, policy, serve, sim, users, worker
+from server.cli import collect, db, eval as eval_cmd, heatmap, policy, sim, users, worker
 
 app = typer.Typer(help="RaC console: collection service, simulator, training and evaluation.", no_args_is_help=True)
 app.add_typer(db.app, name="db", help="Database migrations, checks and crash recovery.")
@@ -13,7 +16,6 @@ app.add_typer(users.token_app, name="token", help="Manage API tokens (admin).")
 app.add_typer(sim.app, name="sim", help="Run the MuJoCo simulator headless: scripted expert, renders.")
 app.add_typer(heatmap.app, name="heatmap", help="Build and show guidance heatmaps.")
 app.add_typer(policy.app, name="policy", help="Serve a policy checkpoint over a websocket.")
-serve.register(app)
 collect.register(app)
 worker.register(app)
 eval_cmd.register(app)

@@ -1,4 +1,4 @@
-"""``python -m server.cli`` is the same as the ``rac`` command."""
+"""``python -m server.cli``: the ``rac`` command without ``serve`` (``python -m rac_app`` has it all)."""
 
 from server.cli import app
 

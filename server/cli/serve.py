@@ -1,8 +1,11 @@
-"""``rac serve``: migrate the embedded database if needed, recover crashed episodes, run the API."""
+"""What ``rac serve`` does before it serves: settings, migrating the embedded database, crash recovery.
+
+The command itself is in ``rac_app.cli`` (it starts the console too, which the server does not know).
+"""
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
 import typer
 from pydantic import ValidationError
@@ -64,23 +67,3 @@ def recover_crashed_episodes(settings: Settings) -> None:
         db.dispose()
     for r in recovered:
         err.print(f"recovered episode {r.episode_id}: incomplete, {r.committed_frames} committed frames kept")
-
-
-def register(app: typer.Typer) -> None:
-    """Add ``rac serve`` to the top-level ``rac`` app."""
-
-    @app.command("serve")
-    def serve(
-        host: Annotated[str | None, typer.Option(help="Address to bind (default RAC_HOST, 127.0.0.1).", show_default=False)] = None,
-        port: Annotated[int | None, typer.Option(help="Port to bind (default RAC_PORT, 8000).", show_default=False)] = None,
-    ) -> None:
-        """Run the REST API (docs at /docs); migrates the embedded SQLite database first."""
-        import uvicorn
-
-        from server.app import create_app
-
-        settings = load_settings(host=host, port=port)
-        prepare_database(settings)
-        recover_crashed_episodes(settings)
-        err.print(f"RaC API on http://{settings.host}:{settings.port}/api/v1 (docs: /docs), data in {settings.data_dir}")
-        uvicorn.run(create_app(settings, start_stations=settings.sim_station), host=settings.host, port=settings.port, log_level="info")

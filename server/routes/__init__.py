@@ -1,4 +1,7 @@
-"""One APIRouter per resource, all mounted under ``/api/v1`` by ``server.app``."""
+"""One APIRouter per resource, all mounted under ``/api/v1`` by ``server.app``.
+
+Outside the prefix: ``station_control.ws_router`` (the websockets) and ``vr.router`` (the WebXR page).
+"""
 
 from __future__ import annotations
 

@@ -68,7 +68,8 @@ def start_sim_station(
 ) -> StationService:
     """Create (or reuse) the ``sim-1`` station row and start a live simulated station for it.
 
-    ``gizmo``: the console's desktop teleop device, added beside the WebXR device.
+    ``gizmo``: the desktop teleop device (``rac_core.gizmo``) the console drives, added beside the
+    WebXR device.
     """
     from rac_core.clutch import ClutchConfig
     from rac_core.policies import WeakExpertPolicy
@@ -93,28 +94,3 @@ def start_sim_station(
     manager.add(service)
     log.info("simulated station %s (id %s) is live", SIM_STATION_NAME, station_id)
     return service
-
-
-def start_console(settings: Settings, db: Database, store: FrameStore, manager: StationManager, gizmo: Any):
-    """Start the viser operator console and dashboard on ``settings.viser_port``.
-
-    The overhead overlay shows the newest heatmap built for any experiment (``rac heatmap build``).
-    """
-    from rac_core.heatmap import Heatmap
-    from storage.repositories import heatmaps
-    from webui.console import ConsoleConfig, OperatorConsole
-
-    heatmap = None
-    with db.session() as session:
-        row = heatmaps.newest_of_any_experiment(session)
-        path = settings.artifacts_dir / row.path if row is not None else None
-    if path is not None and path.is_file():
-        try:
-            heatmap = Heatmap.load(path)
-        except Exception:  # a broken artifact must not keep the console from starting
-            log.exception("could not load heatmap %s", path)
-    console = OperatorConsole(manager, db, store, settings, heatmap=heatmap,
-                              config=ConsoleConfig(view_3d=settings.console_view_3d))
-    console.start()
-    log.info("operator console on http://%s:%s", settings.host, settings.viser_port)
-    return console

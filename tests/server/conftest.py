@@ -279,7 +279,7 @@ def rac_cli(tmp_path, sqlite_url, monkeypatch):
     from typer.testing import CliRunner
 
     from server import settings as settings_module
-    from server.cli import app as rac
+    from rac_app.cli import app as rac
 
     monkeypatch.setenv("RAC_DATA_DIR", str(tmp_path / "data"))
     monkeypatch.setenv("RAC_DATABASE_URL", sqlite_url)

@@ -6,7 +6,7 @@ import pytest
 from sqlalchemy import select
 from typer.testing import CliRunner
 
-from server.cli import app as rac
+from rac_app.cli import app as rac
 from storage.models import ApiToken
 from tests.server.conftest import Api
 

@@ -24,7 +24,7 @@ def _free_port() -> int:
 
 
 def _rac(*args: str) -> list[str]:
-    return [sys.executable, "-c", "from server.cli import app; app()", *args]
+    return [sys.executable, "-c", "from rac_app.cli import app; app()", *args]
 
 
 @pytest.mark.slow

@@ -8,7 +8,7 @@ from rac_core.arbitration import Event, Phase
 from rac_core.station import TeleopInput
 from rac_core.teleop import Hand, WebXRTeleopDevice
 from server.station.service import _AnyDevice
-from webui.gizmo import GizmoTeleopDevice
+from rac_core.gizmo import GizmoTeleopDevice
 
 
 COMMANDED = np.array([0.4, 0.2, 0.2, 0, 0, 0, 0.0, 0.4, -0.2, 0.2, 0, 0, 0, 0.0])
@@ -50,7 +50,7 @@ def test_the_gizmo_outlives_a_hiccup_of_its_heartbeat_but_a_headset_does_not():
     # the gizmo's heartbeat is a thread in the console's process, which a busy machine holds up
     # now and then; its samples say how long they stay valid, a headset's keep the 100 ms
     from rac_core.teleop import STALE_AFTER_S
-    from webui.gizmo import HEARTBEAT_TIMEOUT_S
+    from rac_core.gizmo import HEARTBEAT_TIMEOUT_S
 
     clock = [0.0]
     gizmo = GizmoTeleopDevice(clock=lambda: clock[0])

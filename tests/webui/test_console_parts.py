@@ -225,7 +225,7 @@ class _Browser:
 def _gizmo_station():
     from types import SimpleNamespace
 
-    from webui.gizmo import GizmoTeleopDevice
+    from rac_core.gizmo import GizmoTeleopDevice
 
     gizmo = GizmoTeleopDevice()
     gizmo.connect()

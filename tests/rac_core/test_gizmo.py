@@ -9,7 +9,7 @@ from rac_core.clutch import BimanualClutch, ClutchConfig, arm_pose
 from rac_core.errors import InvalidInput
 from rac_core.se3 import SO3
 from rac_core.teleop import Hand
-from webui.gizmo import GizmoTeleopDevice, InvalidGizmoPose
+from rac_core.gizmo import GizmoTeleopDevice, InvalidGizmoPose
 
 # WebXR local-floor axes (x right, y up, z back) in the robot base (x forward, y left, z up)
 WEBXR_TO_BASE = SO3.from_matrix(np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]))

@@ -27,7 +27,7 @@ from pathlib import Path
 from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
-STATIC_DIR = Path(__file__).resolve().parent / "static"  # vr.html and vr.js
+STATIC_DIR = Path(__file__).resolve().parents[1] / "static"  # server/static: vr.html and vr.js
 
 router = APIRouter(tags=["webxr"])
 

@@ -1,0 +1,60 @@
+"""What ``rac serve`` runs: the API app, the simulated station and the viser console, in one process."""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from fastapi import FastAPI
+
+from server.app import create_app as create_api_app
+from server.settings import Settings, get_settings
+from server.station.service import StationManager
+from storage.db import Database
+from storage.framestore import FrameStore
+
+log = logging.getLogger(__name__)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API app for ``settings``; with ``RAC_SIM_STATION`` on, the sim station and the console too."""
+    settings = settings or get_settings()
+    services = (console_service,) if settings.sim_station else ()
+    return create_api_app(settings, start_stations=settings.sim_station, services=services)
+
+
+@contextmanager
+def console_service(app: FastAPI) -> Iterator[object]:
+    """Run the operator console over ``app``'s stations while the app serves."""
+    state = app.state
+    console = start_console(state.settings, state.db, state.frames, state.stations)
+    try:
+        yield console
+    finally:
+        console.stop()
+
+
+def start_console(settings: Settings, db: Database, store: FrameStore, manager: StationManager):
+    """Start the viser operator console and dashboard on ``settings.viser_port``.
+
+    The overhead overlay shows the newest heatmap built for any experiment (``rac heatmap build``).
+    """
+    from rac_core.heatmap import Heatmap
+    from storage.repositories import heatmaps
+    from webui.console import ConsoleConfig, OperatorConsole
+
+    heatmap = None
+    with db.session() as session:
+        row = heatmaps.newest_of_any_experiment(session)
+        path = settings.artifacts_dir / row.path if row is not None else None
+    if path is not None and path.is_file():
+        try:
+            heatmap = Heatmap.load(path)
+        except Exception:  # a broken artifact must not keep the console from starting
+            log.exception("could not load heatmap %s", path)
+    console = OperatorConsole(manager, db, store, settings, heatmap=heatmap,
+                              config=ConsoleConfig(view_3d=settings.console_view_3d))
+    console.start()
+    log.info("operator console on http://%s:%s", settings.host, settings.viser_port)
+    return console
