@@ -14,6 +14,7 @@ from typing import Any
 from fastapi import FastAPI
 
 from server.errors import install_error_handlers
+from server.metrics import install_metrics
 from server.routes import api_router, station_control, vr
 from server.routes.health import VERSION
 from server.settings import Settings, get_settings
@@ -85,4 +86,5 @@ def create_app(
     app.include_router(api_router())
     app.include_router(station_control.ws_router)
     app.include_router(vr.router)
+    install_metrics(app)  # GET /metrics and the HTTP latency middleware
     return app

@@ -26,6 +26,7 @@ above: every role may read the service's state).
 from __future__ import annotations
 
 import hmac
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -38,6 +39,7 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram,
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
+from starlette.routing import compile_path
 
 from rac_core.tally import TallyReading
 from server.auth import hash_token, unauthorized
@@ -238,12 +240,34 @@ class RacCollector(Collector):
         return [by_state, heartbeat, rate, step]
 
 
+class RouteTemplates:
+    """Raw request path -> the route template it matched (``/api/v1/episodes/{episode_id}``).
+
+    The templates are the app's OpenAPI paths, which carry every router's prefix whatever the
+    FastAPI version does with ``scope["route"]``; literal paths are tried before templated ones.
+    """
+
+    def __init__(self) -> None:
+        self._patterns: list[tuple[re.Pattern[str], str]] | None = None
+
+    def resolve(self, app: Any, path: str) -> str:
+        """The template ``path`` matches, or :data:`UNMATCHED_ROUTE`."""
+        if self._patterns is None:
+            paths = sorted(app.openapi().get("paths", {}), key=lambda p: (p.count("{"), p))
+            self._patterns = [(compile_path(p)[0], p) for p in paths]
+        for pattern, template in self._patterns:
+            if pattern.match(path):
+                return template
+        return UNMATCHED_ROUTE
+
+
 class HttpMetricsMiddleware:
     """ASGI middleware timing every HTTP request by method, route template and status class."""
 
     def __init__(self, app: Any, histogram: Histogram) -> None:
         self.app = app
         self.histogram = histogram
+        self.routes = RouteTemplates()
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -260,8 +284,7 @@ class HttpMetricsMiddleware:
         try:
             await self.app(scope, receive, send_timed)
         finally:
-            route = scope.get("route")
-            template = getattr(route, "path", None) or UNMATCHED_ROUTE
+            template = self.routes.resolve(scope["app"], scope.get("path", ""))
             self.histogram.labels(scope.get("method", ""), template, f"{status['code'] // 100}xx").observe(
                 time.perf_counter() - started)
 
