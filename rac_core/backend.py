@@ -199,6 +199,44 @@ class Backend(abc.ABC):
     def control_hz(self) -> float:
         """Control rate (Hz): one ``act`` call advances time by ``1 / control_hz``."""
 
+    @abc.abstractmethod
+    def current_action(self) -> np.ndarray:
+        """The 14-D action that holds the tools where they are now, with the current gripper commands.
+
+        The station starts each episode from it (no jump when the first command is applied) and
+        shows the tools with it before the first episode.
+        """
+
+
+@dataclass(frozen=True)
+class ToolPose:
+    """A tool (end effector) pose in the world frame, as a 3D view draws it."""
+
+    position: tuple[float, float, float]  # world position (m)
+    wxyz: tuple[float, float, float, float]  # world orientation, unit quaternion, scalar first
+
+
+class RobotView(abc.ABC):
+    """What a view of the robot needs beyond the observation: its model, joints and tool poses.
+
+    The station loop reads it on the control thread and puts what it returns into its snapshot
+    (``rac_core.station.StationSnapshot``), so a UI draws the robot from snapshots and never
+    touches the backend. A backend without a 3D model has no view (the snapshot then carries none).
+    """
+
+    @property
+    @abc.abstractmethod
+    def model(self) -> Any:
+        """The scene model a 3D view draws (a ``mujoco.MjModel``); ``joint_positions`` index it."""
+
+    @abc.abstractmethod
+    def joint_positions(self) -> np.ndarray:
+        """The model's generalized positions now (``qpos``: joint angles in rad, free bodies' poses)."""
+
+    @abc.abstractmethod
+    def tool_poses(self, action: np.ndarray) -> tuple[ToolPose, ...]:
+        """World poses of the end-effector targets of a 14-D ``action``, one per arm in ``ARMS`` order."""
+
 
 def validate_action(action: Any) -> np.ndarray:
     """The action as a float64 (14,) array, or ``InvalidAction`` saying what was expected."""

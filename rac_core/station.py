@@ -35,7 +35,7 @@ from typing import Any
 import numpy as np
 
 from rac_core.arbitration import Arbiter, ArbitrationMode, Event, Phase, TickDecision
-from rac_core.backend import Backend, Observation, TaskState
+from rac_core.backend import Backend, Observation, RobotView, TaskState, ToolPose
 from rac_core.clutch import BimanualClutch, ClutchConfig
 from rac_core.errors import Conflict, RacError
 from rac_core.realtime import raise_thread_priority
@@ -354,6 +354,11 @@ class StationSnapshot:
     policy: str | None  # name of the policy that drives (or will drive the next episode)
     last_outcome: str | None  # outcome of the last finished episode
     last_error: str | None  # the last error the loop hit (an episode that crashed)
+    # world poses of the tools' targets, per arm (the last applied action; before the first
+    # episode, where the tools stand); empty when the loop has no RobotView
+    tool_poses: tuple[ToolPose, ...] = ()
+    # the robot model's qpos after the last tick (a read-only copy); None without a RobotView
+    joint_positions: np.ndarray | None = None
 
 
 class StationLoop:
@@ -374,8 +379,10 @@ class StationLoop:
         subscribers: Sequence[Subscriber] = (),
         clock: Callable[[], float] = time.monotonic,
         wall_clock: Callable[[], float] = time.time,
+        view: RobotView | None = None,
     ) -> None:
         self.backend = backend
+        self.view = view  # the robot's model, joints and tool poses, for the snapshot (None: not shown)
         self.config = config or StationConfig(control_hz=backend.control_hz)
         if abs(self.config.control_hz - backend.control_hz) > 1e-9:
             raise Conflict(
@@ -402,7 +409,11 @@ class StationLoop:
             initial_task = backend.task_state()
         except RacError:
             initial_task = None
-        self._snapshot = self._idle_snapshot(None, initial_task)
+        try:  # and the robot as it stands
+            robot = self._robot_state(backend.current_action())
+        except RacError:
+            robot = {}
+        self._snapshot = replace(self._idle_snapshot(None, initial_task), **robot)
         self.on_policy_swap: list[Callable[[str], None]] = []  # told the new policy's name at each swap
 
     # -- policy --------------------------------------------------------------------------------
@@ -538,6 +549,14 @@ class StationLoop:
             last_error=None,
         )
 
+    def _robot_state(self, action: np.ndarray) -> dict[str, Any]:
+        """The snapshot's tool poses (targets of ``action``) and joint positions, read now."""
+        if self.view is None:
+            return {}
+        joints = np.array(self.view.joint_positions(), dtype=np.float64)
+        joints.flags.writeable = False  # the snapshot is shared with other threads
+        return {"tool_poses": self.view.tool_poses(action), "joint_positions": joints}
+
     def _publish(self, method: str, *args: Any) -> None:
         for sub in self.subscribers:
             getattr(sub, method)(*args)
@@ -550,9 +569,7 @@ class StationLoop:
         if mode != ArbitrationMode.DEMO and self._runner is None:
             raise Conflict(f"a {mode.value} episode needs a policy, and the station has none")
         obs = self.backend.reset(spec.seed)
-        commanded = np.asarray(self.backend.current_action(), dtype=np.float64) if hasattr(
-            self.backend, "current_action"
-        ) else np.zeros(14)
+        commanded = np.asarray(self.backend.current_action(), dtype=np.float64)
         self.arbiter.start_episode(mode)
         self.safety.reset(commanded)
         if self._runner is not None:
@@ -572,7 +589,8 @@ class StationLoop:
         policy_name = self._runner.policy.metadata.name if self._runner is not None and mode != ArbitrationMode.DEMO else None
         with self._lock:
             self._snapshot = replace(
-                self._idle_snapshot(spec, task), running=True, phase=self.arbiter.phase.value, policy=policy_name
+                self._idle_snapshot(spec, task), running=True, phase=self.arbiter.phase.value, policy=policy_name,
+                **self._robot_state(commanded),
             )
         time_up = False
         while True:
@@ -661,9 +679,11 @@ class StationLoop:
             stall_ticks += stalled
             self.stats.stall_ticks += stalled
             obs = self.backend.observe()
+            robot = self._robot_state(commanded)
             with self._lock:
                 self._snapshot = replace(
                     self._snapshot,
+                    **robot,
                     phase=decision.phase.value,
                     clutch=decision.clutch_engaged,
                     subtask=task.subtask,

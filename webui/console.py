@@ -25,7 +25,8 @@ GUI-only message, so the page renders its 3D canvas for each one (a 250 ms settl
 a software-WebGL browser that costs more than the queue it saves (``bench/bench_console.py
 --compare``).
 
-A status thread reads ``StationLoop.snapshot()`` and the 3D pose of the sim at a modest rate.
+A status thread reads ``StationLoop.snapshot()`` at a modest rate: the status, and the robot's joint
+positions and tool poses for the 3D view (the console never touches the backend itself).
 Button callbacks only post commands (``StationService.request`` / ``start_episode``), on viser's
 callback threads.
 
@@ -55,6 +56,7 @@ from typing import Any
 import numpy as np
 
 from rac_core.arbitration import Event
+from rac_core.backend import ToolPose
 from rac_core.errors import InvalidInput, RacError
 from rac_core.gizmo import GizmoTeleopDevice
 from rac_core.realtime import raise_thread_priority
@@ -436,8 +438,8 @@ class OperatorConsole:
             fail.on_click(lambda e: self._post(view, Event.TASK_FAILURE))
             abort.on_click(lambda e: self._post(view, Event.OPERATOR_ABORT))
         service = self._service(view.station_id)
-        if service is not None and hasattr(service.backend, "physics"):
-            view.robot = RobotScene(client.scene, service.backend.physics.model)
+        if service is not None and service.view is not None:
+            view.robot = RobotScene(client.scene, service.view.model)
         gizmo = self._gizmo_of(service)
         if view.robot is not None or gizmo is not None:
             view.view_3d = gui.add_dropdown(
@@ -878,26 +880,19 @@ class OperatorConsole:
         return now - view.scene_at >= (1.0 / rate if rate > 0 else float("inf"))
 
     def _refresh_scene(self, view: _ClientView, service: StationService, gizmo: Any) -> None:
+        # everything drawn comes from the loop's snapshot (copies made on the control thread)
         view.scene_at = time.monotonic()
         view.scene_pending = False
-        record = service.latest.record
-        if view.robot is not None:
-            view.robot.update(service.backend.physics.data.qpos)
-        if not view.targets:
-            return
-        action = record.action if record is not None else _idle_action(service)
-        if action is not None:
-            self._update_targets(view, service, action, gizmo)
+        snap = service.loop.snapshot()
+        if view.robot is not None and snap.joint_positions is not None:
+            view.robot.update(snap.joint_positions)
+        if view.targets and snap.tool_poses:
+            self._update_targets(view, snap.tool_poses, gizmo)
 
-    def _update_targets(self, view: _ClientView, service: StationService, action: np.ndarray, gizmo: Any) -> None:
-        """Put the target frames (and released gizmos) at the end-effector targets of a 14-D ``action``."""
-        from rac_core.se3 import SE3
-
-        bases = _arm_bases(service)
-        for i, hand in enumerate(Hand):
-            target = SE3.from_pos_rotvec(np.asarray(action[7 * i: 7 * i + 6], dtype=np.float64))
-            rot = _tool_rotation(target)
-            pos = target.translation + bases[i]
+    def _update_targets(self, view: _ClientView, poses: tuple[ToolPose, ...], gizmo: Any) -> None:
+        """Put the target frames (and released gizmos) at the tools' target ``poses`` (one per hand)."""
+        for hand, pose in zip(Hand, poses, strict=True):
+            pos, rot = np.asarray(pose.position), np.asarray(pose.wxyz)
             view.targets[hand].position = pos
             view.targets[hand].wxyz = rot
             # a released gizmo sits on its end effector, ready to be grabbed
@@ -975,37 +970,3 @@ def page_round_trip(client: Any, timeout_s: float) -> bool:
     except (TimeoutError, RuntimeError):
         return False
     return True
-
-
-def _idle_action(service: StationService) -> np.ndarray | None:
-    """Before a station's first episode: the action that holds its tools where they are (None if unknown).
-
-    Read only while no episode runs, when the control thread leaves the backend alone (and only
-    read: the tool poses MuJoCo computed last).
-    """
-    current = getattr(service.backend, "current_action", None)
-    if current is None or service.loop.busy or service.loop.snapshot().running:
-        return None  # (busy: an episode is queued, and its reset may be rewriting the sim's state)
-    try:
-        return np.asarray(current(), dtype=np.float64)
-    except RacError:
-        return None
-
-
-def _arm_bases(service: StationService) -> list[np.ndarray]:
-    """World positions of the arm bases (the sim's; zero for a backend that does not say)."""
-    try:
-        from rac_core.sim import scene
-
-        return [np.asarray(scene.ARM_BASES[arm], dtype=np.float64) for arm in ("left", "right")]
-    except ImportError:  # pragma: no cover - the sim is part of rac_core
-        return [np.zeros(3), np.zeros(3)]
-
-
-def _tool_rotation(target: Any) -> np.ndarray:
-    """wxyz of the tool frame of an action target (``R = exp(r) @ R_DOWN``, see rac_core.sim.env)."""
-    from rac_core.se3 import SO3
-    from rac_core.sim.env import R_DOWN
-
-    rot = target.rotation.as_matrix() @ R_DOWN
-    return SO3.from_matrix(rot).wxyz

@@ -105,6 +105,7 @@ class LiveStack:
         from rac_core.gizmo import GizmoTeleopDevice
         from rac_core.policies import WeakExpertPolicy
         from rac_core.sim import SimBackend, SimConfig
+        from rac_core.sim_view import SimRobotView
         from server.app import create_app
         from server.station.service import StationManager, StationService
         from storage import migrate
@@ -122,7 +123,7 @@ class LiveStack:
         policy = (self.policy_factory or (lambda b: WeakExpertPolicy(b, failure_rate=0.0, seed=0)))(backend)
         self.service = StationService(self.world.station_id, self.db, self.store, backend,
                                       policy_for=lambda _exp: policy, max_episode_s=120.0,
-                                      extra_devices={"gizmo": self.gizmo})
+                                      extra_devices={"gizmo": self.gizmo}, view=SimRobotView(backend))
         self.manager = StationManager()
         self.manager.add(self.service)
         self.app.state.stations = self.manager

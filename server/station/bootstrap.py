@@ -75,6 +75,7 @@ def start_sim_station(
     from rac_core.policies import WeakExpertPolicy
     from rac_core.se3 import SO3
     from rac_core.sim.env import SimBackend, SimConfig
+    from rac_core.sim_view import SimRobotView
 
     with db.session() as session:
         existing = [s for s in stations.list_stations(session, offset=0, limit=500).items if s.name == SIM_STATION_NAME]
@@ -90,7 +91,8 @@ def start_sim_station(
     service = StationService(station_id, db, store, backend, policy_for=policies,
                              max_episode_s=settings.max_episode_s,
                              extra_devices={"gizmo": gizmo} if gizmo is not None else None,
-                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)))
+                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)),
+                             view=SimRobotView(backend))
     manager.add(service)
     log.info("simulated station %s (id %s) is live", SIM_STATION_NAME, station_id)
     return service

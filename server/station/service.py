@@ -11,13 +11,13 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import numpy as np
 
 from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
-from rac_core.backend import Backend, Observation
+from rac_core.backend import Backend, Observation, RobotView
 from rac_core.clutch import ClutchConfig
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
 from rac_core.runtime import Policy
@@ -39,6 +39,7 @@ from storage.repositories import budget
 
 EVENT_WAIT_S = 1.0  # how long an API call waits for the loop to consume its event (s)
 IDLE_FRAME_WAIT_S = 10.0  # how long start() waits for the cameras' first frame of the idle scene (s)
+VIEW_FIELDS = ("tool_poses", "joint_positions")  # snapshot fields only a 3D view draws: not in the API's station state
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +104,7 @@ class StationService:
         max_episode_s: float = 120.0,
         extra_devices: dict[str, TeleopDevice] | None = None,
         clutch: ClutchConfig | None = None,
+        view: RobotView | None = None,
     ) -> None:
         self.station_id = station_id
         self.db = db
@@ -121,6 +123,7 @@ class StationService:
             human=self.human,
             config=StationConfig(control_hz=hz, realtime=True, max_episode_s=max_episode_s),
             subscribers=[self.recorder, self.latest],
+            view=view,  # the loop's snapshots then carry the robot's joints and tool poses
         )
         self._lock = threading.Lock()
         self._round_id: int | None = None
@@ -163,6 +166,11 @@ class StationService:
         self.loop.stop()
         self.recorder.wait_idle(30)
         self.backend.close()
+
+    @property
+    def view(self) -> RobotView | None:
+        """The robot's model for a 3D view (its joints and tool poses are in the loop's snapshots)."""
+        return self.loop.view
 
     @property
     def round_id(self) -> int | None:
@@ -251,7 +259,7 @@ class StationService:
             }
         return StationState(
             station_id=self.station_id,
-            snapshot=asdict(snap),
+            snapshot={f.name: getattr(snap, f.name) for f in fields(snap) if f.name not in VIEW_FIELDS},
             round_id=self._round_id,
             budget=summary,
             teleop={"connected": self.teleop.is_connected, "accepted": self.teleop.accepted,

@@ -194,3 +194,35 @@ def test_a_thread_the_control_thread_starts_goes_back_to_the_process_priority():
     t.start()
     t.join()
     assert seen == {"control": process - 5, "inherited": process - 5, "helper": process}
+
+
+def test_the_snapshot_carries_the_tools_and_joints_a_3d_view_draws(backend):
+    from rac_core.se3 import SO3
+    from rac_core.sim import scene
+    from rac_core.sim.env import R_DOWN
+    from rac_core.sim_view import SimRobotView
+
+    backend.reset(seed=4)
+    sub = Collect()
+    loop = StationLoop(backend, policy=WeakExpertPolicy(backend, failure_rate=0.0, seed=1), subscribers=[sub],
+                       config=StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=0.5),
+                       view=SimRobotView(backend))
+    before = loop.snapshot()
+    np.testing.assert_allclose([p.position for p in before.tool_poses], backend.gripper_sites(), atol=1e-9)
+    np.testing.assert_array_equal(before.joint_positions, backend.physics.data.qpos)
+
+    loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=5))
+    after = loop.snapshot()
+    last = sub.records[-1].action.astype(np.float64)
+    for i, arm in enumerate(("left", "right")):
+        pose = after.tool_poses[i]
+        np.testing.assert_allclose(pose.position, last[7 * i: 7 * i + 3] + scene.ARM_BASES[arm], atol=1e-6)
+        want = SO3.exp(last[7 * i + 3: 7 * i + 6]).as_matrix() @ R_DOWN  # the sim's tool rotation convention
+        np.testing.assert_allclose(SO3(np.asarray(pose.wxyz)).as_matrix(), want, atol=1e-6)
+    np.testing.assert_array_equal(after.joint_positions, backend.physics.data.qpos)
+    assert not np.array_equal(after.joint_positions, before.joint_positions)  # the arms moved
+    with pytest.raises(ValueError):
+        after.joint_positions[0] = 1.0  # shared with other threads: read-only
+
+    plain = StationLoop(backend, config=StationConfig(control_hz=backend.control_hz, realtime=False))
+    assert plain.snapshot().tool_poses == () and plain.snapshot().joint_positions is None

@@ -273,3 +273,20 @@ def test_the_cameras_show_the_scene_before_the_first_episode(tmp_path, sqlite_ur
     finally:
         service.stop()
         db.dispose()
+
+
+def test_the_api_state_leaves_out_what_only_the_3d_view_draws(tmp_path, sqlite_url):
+    from rac_core.sim_view import SimRobotView
+    from storage.framestore import FrameStore
+
+    backend = SimBackend(SimConfig(cameras=()))
+    db = Database(sqlite_url)
+    try:
+        service = StationService(1, db, FrameStore(tmp_path / "frames"), backend, view=SimRobotView(backend))
+        snap = service.loop.snapshot()
+        assert len(snap.tool_poses) == 2 and snap.joint_positions is not None  # for the console
+        state = service.state().snapshot
+        assert "tool_poses" not in state and "joint_positions" not in state
+        json.dumps(state)  # what the API and the state stream send
+    finally:
+        db.dispose()

@@ -142,23 +142,23 @@ def test_the_3d_view_mode_sets_how_often_the_robot_is_redrawn():
 
 
 def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
-    # before any episode there is no tick record to read the targets from: the gizmos must still
-    # start on the end effectors (where an operator grabs them), not at the world origin
+    # before any episode there is no tick yet: the loop's first snapshot must still put the gizmos
+    # on the end effectors (where an operator grabs them), not at the world origin
     from types import SimpleNamespace
 
     import viser
 
     from rac_core.sim import SimBackend, SimConfig
+    from rac_core.sim_view import SimRobotView
+    from rac_core.station import StationLoop
     from rac_core.teleop import Hand
     from server.auth import Principal
-    from webui.console import ConsoleConfig, OperatorConsole, _ClientView, _idle_action
+    from webui.console import ConsoleConfig, OperatorConsole, _ClientView
 
     backend = SimBackend(SimConfig())
     backend.connect()
     backend.reset(seed=3)
-    snapshot = SimpleNamespace(running=False)
-    loop = SimpleNamespace(snapshot=lambda: snapshot, busy=False)
-    service = SimpleNamespace(backend=backend, latest=SimpleNamespace(record=None), loop=loop)
+    service = SimpleNamespace(loop=StationLoop(backend, view=SimRobotView(backend)))  # all the console reads
     server = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
     try:
         console = OperatorConsole(None, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
@@ -172,12 +172,8 @@ def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
         for hand in Hand:
             tool = physics.data.site_xpos[physics.tcp_site[hand.value]]
             assert np.linalg.norm(np.asarray(view.gizmos[hand].position) - tool) < 1e-6, hand
+            assert np.linalg.norm(np.asarray(view.targets[hand].position) - tool) < 1e-6, hand
             assert np.linalg.norm(tool) > 0.1  # (the origin would have passed for a tool there)
-
-        loop.busy = True  # an episode is queued: its reset may be rewriting the sim's state
-        assert _idle_action(service) is None
-        loop.busy, snapshot.running = False, True  # while an episode runs the backend is the loop's
-        assert _idle_action(service) is None
     finally:
         server.stop()
         backend.close()
