@@ -12,7 +12,9 @@ from contextlib import AbstractContextManager, ExitStack, asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi_offline import FastAPIOffline
 
+from server.body_guard import BodyGuard
 from server.errors import install_error_handlers
 from server.metrics import install_metrics
 from server.routes import api_router, station_control, vr
@@ -72,7 +74,10 @@ def create_app(
             stations.stop_all()
             db.dispose()
 
-    app = FastAPI(
+    # /docs and /redoc load Swagger UI and ReDoc from files of an installed package, not a CDN,
+    # and Swagger UI asks no online validator: they work on a machine without internet
+    app = FastAPIOffline(
+        swagger_ui_parameters={"validatorUrl": None},
         title="RaC console API",
         version=VERSION,
         description=DESCRIPTION,
@@ -83,6 +88,7 @@ def create_app(
     app.state.frames = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
     app.state.stations = stations
     install_error_handlers(app)
+    app.add_middleware(BodyGuard, max_bytes=settings.max_body_bytes)
     app.include_router(api_router())
     app.include_router(station_control.ws_router)
     app.include_router(vr.router)

@@ -18,6 +18,7 @@ from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from rac_core.errors import Conflict, InvalidInput, NotFound, PermissionDenied, RacError
+from server.schemas.common import encodable
 
 STATUS_OF: dict[type[RacError], int] = {
     NotFound: 404,
@@ -30,7 +31,7 @@ STATUS_OF: dict[type[RacError], int] = {
 class ErrorBody(BaseModel):
     """What every error response carries."""
 
-    message: str = Field(description="What went wrong, in words", examples=["round 3 is closed, not collecting"])
+    message: str = Field(description="What went wrong, in words", examples=["round 1 (id 4) of experiment 2 is closed, not collecting"])
     error: str = Field(description="Error type", examples=["Conflict"])
     detail: Any = Field(None, description="Field-level details (validation errors) or the message again")
 
@@ -47,25 +48,36 @@ def json_safe(value: Any) -> Any:
     """``value`` made renderable as strict JSON.
 
     Error bodies echo the offending input, which may be 1e999 parsed as infinity, raw
-    bytes that are not UTF-8, or an exception object; rendering them must not turn a 422
-    into a 500. Non-finite floats and unknown objects become strings, bytes are decoded
-    with replacement characters.
+    bytes that are not UTF-8, text with a lone UTF-16 surrogate, or an exception object;
+    rendering them must not turn a 422 into a 500. Non-finite floats and unknown objects
+    become strings, bytes are decoded with replacement characters, and a surrogate is
+    written as its escape (``"\\ud800"``).
     """
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
-    if value is None or isinstance(value, str | int | float | bool):
+    if isinstance(value, str):
+        return value if encodable(value) else value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if value is None or isinstance(value, int | float | bool):
         return value
     if isinstance(value, bytes | bytearray):
         return bytes(value[:1000]).decode("utf-8", "replace")
     if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
+        return {json_safe(str(k)): json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple | set | frozenset):
         return [json_safe(v) for v in value]
     return str(value)
 
 
-def _body(message: str, error: str, detail: Any = None) -> dict[str, Any]:
+def error_body(message: str, error: str, detail: Any = None) -> dict[str, Any]:
+    """The JSON body of an error answer (the :class:`ErrorBody` shape), safe to render."""
     return json_safe({"message": message, "error": error, "detail": detail if detail is not None else message})
+
+
+def validation_body(errors: list[dict[str, Any]]) -> dict[str, Any]:
+    """The 422 body for field errors in pydantic's shape (``loc``, ``msg``, ``type``, ``input``)."""
+    errors = json_safe(errors)
+    message = "; ".join(f"{_loc(e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in errors) or "invalid request"
+    return error_body(f"invalid request: {message}", "ValidationError", errors)
 
 
 def _context(exc: RacError) -> dict[str, Any]:
@@ -74,7 +86,7 @@ def _context(exc: RacError) -> dict[str, Any]:
 
 async def _rac_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RacError)
-    body = _body(exc.message, type(exc).__name__)
+    body = error_body(exc.message, type(exc).__name__)
     if exc.context:
         body["context"] = _context(exc)
     return JSONResponse(body, status_code=status_for(exc))
@@ -86,9 +98,7 @@ def _loc(loc: Any) -> str:
 
 async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, RequestValidationError)
-    errors = json_safe(exc.errors())
-    message = "; ".join(f"{_loc(e.get('loc', ()))}: {e.get('msg', 'invalid')}" for e in errors) or "invalid request"
-    return JSONResponse(_body(f"invalid request: {message}", "ValidationError", errors), status_code=422)
+    return JSONResponse(validation_body(list(exc.errors())), status_code=422)
 
 
 async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
@@ -99,7 +109,7 @@ async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
     except ValueError:
         name = "HTTPError"
     return JSONResponse(
-        _body(message, name), status_code=exc.status_code, headers=getattr(exc, "headers", None)
+        error_body(message, name), status_code=exc.status_code, headers=getattr(exc, "headers", None)
     )
 
 
@@ -112,9 +122,11 @@ def install_error_handlers(app: FastAPI) -> None:
 
 # Responses every authenticated route may give, for the OpenAPI document.
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    400: {"model": ErrorBody, "description": "The body could not be read (e.g. JSON nested too deeply to parse)"},
     401: {"model": ErrorBody, "description": "No or unknown bearer token"},
     403: {"model": ErrorBody, "description": "The token's role does not allow this"},
     404: {"model": ErrorBody, "description": "An id in the path or body does not exist"},
     409: {"model": ErrorBody, "description": "The request conflicts with the current state"},
+    413: {"model": ErrorBody, "description": "The request body is larger than the server's limit (RAC_MAX_BODY_BYTES)"},
     422: {"model": ErrorBody, "description": "Invalid input; the message names the field"},
 }

@@ -17,7 +17,7 @@ from server.deps import AnyUser, FilterId, PageDep, PathId, SessionDep, Supervis
 from server.errors import ERROR_RESPONSES
 from server.heatmaps import BuildRequest, HeatmapService
 from server.routes._pages import to_page
-from server.schemas.common import Id, Page, PublicModel
+from server.schemas.common import Id, Page, PublicModel, StrictFloat, StrictInt
 from storage.repositories import heatmaps as repo
 
 router = APIRouter(prefix="/experiments", tags=["heatmaps"], responses=ERROR_RESPONSES)
@@ -66,10 +66,10 @@ class HeatmapBuild(BaseModel):
         extra="forbid",
         json_schema_extra={"examples": [{"round_index": 0, "tracker": "sim", "stride": 2, "sigma_px": 6.0}]},
     )
-    round_index: int = Field(0, ge=0, le=2**31 - 1, description="Round k whose demo episodes are used")
+    round_index: StrictInt = Field(0, ge=0, le=2**31 - 1, description="Round k whose demo episodes are used")
     tracker: HeatmapTracker = Field(HeatmapTracker.SIM, description="sim: exact projection; sam2: SAM2 video tracking")
-    stride: int = Field(1, ge=1, le=MAX_STRIDE, description="Track every stride-th frame (sam2: stored image)")
-    sigma_px: float = Field(HeatmapParams.sigma_px, ge=0.0, le=MAX_SIGMA_PX, description="Gaussian smoothing (pixels)")
+    stride: StrictInt = Field(1, ge=1, le=MAX_STRIDE, description="Track every stride-th frame (sam2: stored image)")
+    sigma_px: StrictFloat = Field(HeatmapParams.sigma_px, ge=0.0, le=MAX_SIGMA_PX, description="Gaussian smoothing (pixels)")
     episode_ids: list[Id] | None = Field(
         None, min_length=1, max_length=MAX_EPISODES, description="A subset of the round's demo episodes (default all)"
     )

@@ -23,6 +23,7 @@ from rac_core.vocabulary import EpisodeMode, Outcome, Role
 from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
 from server.deps import AnyUser, PathId, current_principal
 from server.errors import ERROR_RESPONSES
+from server.schemas.common import Id, StrictInt
 from server.station.service import StationManager, StationService, validate_event_name
 from storage.repositories import stations as stations_repo
 from storage.repositories import users as users_repo
@@ -38,9 +39,9 @@ class EpisodeStart(BaseModel):
     """Start an episode on this station in a collecting round."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"round_id": 2, "mode": "intervention"}]})
-    round_id: int = Field(ge=1, le=2**31 - 1, description="Round to record into (must be collecting)")
+    round_id: Id = Field(description="Round to record into (must be collecting)")
     mode: EpisodeMode = Field(EpisodeMode.INTERVENTION, description="demo | intervention | eval")
-    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="Initial-configuration seed (random if absent)")
+    seed: StrictInt | None = Field(None, ge=0, le=2**31 - 1, description="Initial-configuration seed (random if absent)")
 
 
 class EpisodeStarted(BaseModel):

@@ -2,41 +2,106 @@
 
 from __future__ import annotations
 
+import json
 import math
+from collections.abc import Iterator
 from typing import Annotated, Any, Generic, TypeVar
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
 MAX_INT32 = 2**31 - 1  # largest value of an INTEGER column on PostgreSQL
+MAX_JSON_DEPTH = 32  # levels of nested objects/arrays a free-form JSON field may have
+MAX_JSON_CHARS = 64 * 1024  # characters a free-form JSON field may take as compact JSON
 
-# A name: 1-128 printable characters after trimming (no control characters).
-Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128, pattern=r"^[^\x00-\x1f\x7f]+$")]
+# A name: 1-128 printable characters after trimming (no control characters), not all spaces
+# (the pattern says so too, so a client reading the schema knows that " " is no name).
+Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128,
+                                        pattern=r"^[^\x00-\x1f\x7f]*[^\x00-\x1f\x7f\s][^\x00-\x1f\x7f]*$")]
 # Free text without NUL bytes (PostgreSQL refuses them), at most 10 000 characters.
 Text = Annotated[str, StringConstraints(max_length=10_000, pattern=r"^[^\x00]*$")]
 # A non-empty free text.
-NonEmptyText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=10_000, pattern=r"^[^\x00]+$")]
-Id = Annotated[int, Field(ge=1, le=MAX_INT32)]  # ids are INTEGER columns
-FrameIndex = Annotated[int, Field(ge=0, le=MAX_INT32, description="Frame index, 0-based")]
+NonEmptyText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=10_000,
+                                                pattern=r"^[^\x00]*[^\x00\s][^\x00]*$")]
+# Numbers and flags in request bodies are strict: JSON's own type only (no "3" or true for a
+# number, no 0 or "yes" for a flag; an integer is still a valid float).
+Id = Annotated[int, Field(strict=True, ge=1, le=MAX_INT32)]  # ids are INTEGER columns
+FrameIndex = Annotated[int, Field(strict=True, ge=0, le=MAX_INT32, description="Frame index, 0-based")]
+StrictInt = Annotated[int, Field(strict=True)]
+StrictFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]  # finite
+StrictBool = Annotated[bool, Field(strict=True)]
+
+JsonPath = tuple[str | int, ...]
 
 
-def _finite(value: Any, path: str = "") -> None:
-    if isinstance(value, float) and not math.isfinite(value):
-        raise ValueError(f"{path or 'value'} must be a finite number, got {value}")
-    if isinstance(value, dict):
-        for k, v in value.items():
-            _finite(v, f"{path}.{k}" if path else str(k))
-    elif isinstance(value, list):
-        for i, v in enumerate(value):
-            _finite(v, f"{path}[{i}]")
+def _walk(value: Any) -> Iterator[tuple[JsonPath, Any, int]]:
+    """Every key and value of a parsed JSON value with its path and nesting depth (iterative: a
+    deeply nested body must not exhaust the interpreter's stack)."""
+    stack: list[tuple[JsonPath, Any, int]] = [((), value, 0)]
+    while stack:
+        path, item, depth = stack.pop()
+        yield path, item, depth
+        if isinstance(item, dict):
+            for k, v in item.items():
+                yield (*path, k), k, depth + 1  # the key itself, as text
+                stack.append(((*path, k), v, depth + 1))
+        elif isinstance(item, list | tuple):
+            stack.extend(((*path, i), v, depth + 1) for i, v in enumerate(item))
 
 
-def _finite_json(value: dict[str, Any]) -> dict[str, Any]:
-    _finite(value)
+def encodable(text: str) -> bool:
+    """Whether ``text`` can be written as UTF-8: JSON can spell lone UTF-16 surrogates
+    (``"\\ud800"``), which are no characters and can be neither stored nor echoed back."""
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
+def first_unencodable(value: Any) -> tuple[JsonPath, str] | None:
+    """``(path, text)`` of the first key or string in a parsed JSON value that :func:`encodable`
+    refuses (a key has the path of its value)."""
+    for path, item, _ in _walk(value):
+        if isinstance(item, str) and not encodable(item):
+            return path, item
+    return None
+
+
+def format_path(path: JsonPath) -> str:
+    """``a.b[2].c`` for a JSON path."""
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "value"
+
+
+def _check_json(value: dict[str, Any]) -> dict[str, Any]:
+    """Refuse a free-form JSON field that would not store or read back well."""
+    for path, item, depth in _walk(value):
+        where = format_path(path).encode("utf-8", "backslashreplace").decode()
+        if depth > MAX_JSON_DEPTH:
+            raise ValueError(f"nests deeper than {MAX_JSON_DEPTH} levels (at {where})")
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ValueError(f"{where} must be a finite number, got {item}")
+        if isinstance(item, str):
+            if not encodable(item):
+                raise ValueError(f"{where} holds text that is not valid Unicode (a lone UTF-16 surrogate)")
+            if "\x00" in item:
+                raise ValueError(f"{where} holds a NUL character")
+    chars = len(json.dumps(value, separators=(",", ":"), ensure_ascii=False))
+    if chars > MAX_JSON_CHARS:
+        raise ValueError(f"takes {chars} characters as JSON; at most {MAX_JSON_CHARS}")
     return value
 
 
-# A JSON object whose numbers are all finite (JSON has no NaN or infinity).
-JsonObject = Annotated[dict[str, Any], AfterValidator(_finite_json)]
+# A free-form JSON object (configs, metrics): finite numbers, storable text, at most
+# MAX_JSON_DEPTH levels deep and MAX_JSON_CHARS characters long.
+JsonObject = Annotated[
+    dict[str, Any],
+    AfterValidator(_check_json),
+    Field(description=f"Free-form JSON object: at most {MAX_JSON_DEPTH} levels deep and "
+                      f"{MAX_JSON_CHARS} characters as compact JSON; finite numbers only"),
+]
 
 T = TypeVar("T")
 

@@ -8,7 +8,7 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.vocabulary import ExperimentStatus, Protocol
-from server.schemas.common import MAX_INT32, Id, JsonObject, Name, PublicModel
+from server.schemas.common import MAX_INT32, Id, JsonObject, Name, PublicModel, StrictInt
 
 
 class ExperimentCreate(BaseModel):
@@ -31,8 +31,8 @@ class ExperimentCreate(BaseModel):
     name: Name
     task_id: Id
     protocol: Protocol
-    round_budget: int = Field(ge=1, le=MAX_INT32, description="Frames each round may charge (B)")
-    num_rounds: int = Field(ge=1, le=10_000, description="Intervention rounds after round 0 (K)")
+    round_budget: StrictInt = Field(ge=1, le=MAX_INT32, description="Frames each round may charge (B)")
+    num_rounds: StrictInt = Field(ge=1, le=10_000, description="Intervention rounds after round 0 (K)")
     config: JsonObject = Field(default_factory=dict)
 
 

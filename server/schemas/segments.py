@@ -7,7 +7,7 @@ import datetime as dt
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.vocabulary import LabeledBy, SegmentKind
-from server.schemas.common import FrameIndex, PublicModel
+from server.schemas.common import FrameIndex, PublicModel, StrictFloat
 
 
 class SegmentCreate(BaseModel):
@@ -20,7 +20,7 @@ class SegmentCreate(BaseModel):
     first_frame: FrameIndex
     last_frame: FrameIndex
     labeled_by: LabeledBy = LabeledBy.OPERATOR
-    score: float | None = Field(None, allow_inf_nan=False, description="Labeller's score of the split (finite)")
+    score: StrictFloat | None = Field(None, description="Labeller's score of the split (finite)")
 
 
 class SegmentUpdate(BaseModel):
@@ -30,7 +30,7 @@ class SegmentUpdate(BaseModel):
     kind: SegmentKind | None = None
     first_frame: FrameIndex | None = None
     last_frame: FrameIndex | None = None
-    score: float | None = Field(None, allow_inf_nan=False)
+    score: StrictFloat | None = None
 
 
 class SegmentPublic(PublicModel):

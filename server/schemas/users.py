@@ -8,7 +8,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints
 
 from rac_core.vocabulary import Role
-from server.schemas.common import Name, PublicModel
+from server.schemas.common import Name, PublicModel, StrictBool
 
 TokenName = Annotated[str, StringConstraints(strip_whitespace=True, max_length=128, pattern=r"^[^\x00-\x1f\x7f]*$")]
 
@@ -26,7 +26,7 @@ class UserUpdate(BaseModel):
 
     model_config = ConfigDict(json_schema_extra={"examples": [{"role": "supervisor"}, {"is_active": False}]})
     role: Role | None = None
-    is_active: bool | None = None
+    is_active: StrictBool | None = None
 
 
 class UserPublic(PublicModel):
