@@ -26,7 +26,6 @@ above: every role may read the service's state).
 from __future__ import annotations
 
 import hmac
-import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
@@ -39,7 +38,6 @@ from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Histogram,
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, HistogramMetricFamily, Metric
 from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
-from starlette.routing import compile_path
 
 from rac_core.tally import TallyReading
 from server.auth import hash_token, unauthorized
@@ -240,25 +238,25 @@ class RacCollector(Collector):
         return [by_state, heartbeat, rate, step]
 
 
-class RouteTemplates:
-    """Raw request path -> the route template it matched (``/api/v1/episodes/{episode_id}``).
+def route_template(scope: dict[str, Any]) -> str:
+    """The template of the route a request matched (``/api/v1/episodes/{episode_id}``).
 
-    The templates are the app's OpenAPI paths, which carry every router's prefix whatever the
-    FastAPI version does with ``scope["route"]``; literal paths are tried before templated ones.
+    ``scope["route"]`` is the matched route; in an included router its ``path`` may lack the
+    router's prefix, so the prefix is recovered as the part of the raw path in front of what the
+    route's own pattern matches (prefixes are literal). A request no route took is
+    :data:`UNMATCHED_ROUTE`, so raw paths never become label values.
     """
-
-    def __init__(self) -> None:
-        self._patterns: list[tuple[re.Pattern[str], str]] | None = None
-
-    def resolve(self, app: Any, path: str) -> str:
-        """The template ``path`` matches, or :data:`UNMATCHED_ROUTE`."""
-        if self._patterns is None:
-            paths = sorted(app.openapi().get("paths", {}), key=lambda p: (p.count("{"), p))
-            self._patterns = [(compile_path(p)[0], p) for p in paths]
-        for pattern, template in self._patterns:
-            if pattern.match(path):
-                return template
+    route = scope.get("route")
+    template = getattr(route, "path", None)
+    if not template:
         return UNMATCHED_ROUTE
+    pattern = getattr(route, "path_regex", None)
+    path = scope.get("path", "")
+    if pattern is not None:
+        for i in range(len(path)):
+            if (i == 0 or path[i] == "/") and pattern.fullmatch(path[i:]):
+                return path[:i] + template
+    return template
 
 
 class HttpMetricsMiddleware:
@@ -267,7 +265,6 @@ class HttpMetricsMiddleware:
     def __init__(self, app: Any, histogram: Histogram) -> None:
         self.app = app
         self.histogram = histogram
-        self.routes = RouteTemplates()
 
     async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
         if scope["type"] != "http":
@@ -284,7 +281,7 @@ class HttpMetricsMiddleware:
         try:
             await self.app(scope, receive, send_timed)
         finally:
-            template = self.routes.resolve(scope["app"], scope.get("path", ""))
+            template = route_template(scope)
             self.histogram.labels(scope.get("method", ""), template, f"{status['code'] // 100}xx").observe(
                 time.perf_counter() - started)
 

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import json
+import re
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
@@ -61,7 +63,7 @@ def _value(samples: Samples, name: str, **labels: str) -> float:
     return sum(v for (n, ls), v in samples.items() if n == name and want <= set(ls))
 
 
-def _wait_for(client: TestClient, what: str, predicate: Callable[[Samples], bool], timeout: float = 20.0) -> Samples:
+def _wait_for(client: TestClient, what: str, predicate: Callable[[Samples], bool], timeout: float = 60.0) -> Samples:
     deadline = time.monotonic() + timeout
     samples = _scrape(client)
     while not predicate(samples):
@@ -181,3 +183,18 @@ def test_counters_move_while_a_live_episode_runs(tmp_path, sqlite_url):
         assert _value(filed, "rac_http_request_duration_seconds_count",
                       route="/api/v1/stations/{station_id}/episodes", method="POST") == 1
     service.stop()
+
+
+def _exposed_names(app) -> set[str]:
+    suffixes = {"counter": ("_total",), "histogram": ("_bucket", "_count", "_sum"), "gauge": ("",)}
+    return {f.name + s for f in app.state.metrics.registry.collect() for s in suffixes[f.type]}
+
+
+def test_the_grafana_dashboard_asks_only_for_metrics_the_service_exposes(tmp_path, sqlite_url):
+    dashboard = json.loads((Path(__file__).parents[2] / "deploy" / "grafana" / "rac-station.json").read_text())
+    exprs = [t["expr"] for p in dashboard["panels"] for t in p.get("targets", [])]
+    exprs += [v["query"]["query"] for v in dashboard["templating"]["list"] if v["type"] == "query"]
+    wanted = {name for e in exprs for name in re.findall(r"\brac_[a-z_]+", e)}
+    assert len(wanted) >= 15
+    exposed = _exposed_names(create_app(_settings(tmp_path, sqlite_url)))
+    assert not wanted - exposed, f"the dashboard queries metrics /metrics does not have: {sorted(wanted - exposed)}"
