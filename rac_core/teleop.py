@@ -16,6 +16,20 @@ Poses are in the headset's reference space (metres; quaternion scalar-last, as W
 Buttons: ``grip`` held = clutch engaged (the human drives that arm); ``trigger`` in [0, 1] =
 gripper command (0 open, 1 closed); ``a_x`` = "recovered, now correcting"; ``b_y`` = "end
 intervention". The JSON schema is :func:`teleop_message_schema`.
+
+Limits (each refusal names one, :class:`TeleopLimit`, and changes nothing: the station keeps the
+last accepted sample, so an engaged clutch holds that pose, and releases as for any silence after
+``STALE_AFTER_S`` without a valid message):
+
+- every number finite (``NaN``, ``Infinity`` and ``1e400``, which JSON readers turn into infinity,
+  are refused); a controller position within the controller workspace, a box of
+  ``CONTROLLER_WORKSPACE_M`` metres either way of the reference space's origin on every axis (room
+  scale; ``1e300`` is no place a hand can be); a unit quaternion; a trigger in [0, 1];
+- ``seq`` an int64, ``0 <= seq <= MAX_SEQ`` (2^63 - 1), strictly increasing per connection.
+  There is no wrap-around (at 90 messages a second int64 lasts 3 billion years): a number past
+  ``MAX_SEQ`` is refused and leaves the last accepted number as it was, so the connection goes on.
+  A sender that starts counting again (a reloaded page, a counter reset) opens a new connection:
+  numbers start over with each connection, and on the same one a lower number is refused.
 """
 
 from __future__ import annotations
@@ -33,6 +47,7 @@ from enum import StrEnum
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 from rac_core.arbitration import Event
 from rac_core.errors import Conflict, InvalidInput
@@ -41,6 +56,8 @@ from rac_core.se3 import SE3, SO3
 STALE_AFTER_S = 0.100  # seconds without a message while engaged before the robot holds
 QUATERNION_NORM_TOLERANCE = 0.05  # accepted deviation of |q| from 1 before a pose is refused
 MAX_MESSAGE_CHARS = 64 * 1024  # a controller message is about 400 characters; anything this long is refused unread
+CONTROLLER_WORKSPACE_M = 10.0  # metres from the reference space's origin a controller may be, per axis
+MAX_SEQ = 2**63 - 1  # sequence numbers are int64
 
 
 class Hand(StrEnum):
@@ -50,8 +67,25 @@ class Hand(StrEnum):
     RIGHT = "right"
 
 
+class TeleopLimit(StrEnum):
+    """Which rule a refused ``/ws/teleop`` message broke (named in its error frame)."""
+
+    SCHEMA = "schema"  # not JSON, wrong shape or type, unknown field, no controller
+    MESSAGE_SIZE = "message_size"  # longer than MAX_MESSAGE_CHARS
+    FINITE = "finite"  # NaN or infinity
+    WORKSPACE = "workspace"  # a controller position outside CONTROLLER_WORKSPACE_M
+    UNIT_QUATERNION = "unit_quaternion"  # |q| not within QUATERNION_NORM_TOLERANCE of 1
+    TRIGGER_RANGE = "trigger_range"  # trigger outside [0, 1]
+    SEQ_RANGE = "seq_range"  # seq outside [0, MAX_SEQ] (int64)
+    SEQ_ORDER = "seq_order"  # seq not above the connection's last accepted one
+    NOT_CONNECTED = "not_connected"  # the device takes no input
+
+
 class MalformedTeleopMessage(InvalidInput):
-    """A ``/ws/teleop`` message that does not follow the schema; it changes nothing."""
+    """A ``/ws/teleop`` message that does not follow the schema; it changes nothing.
+
+    ``context["limit"]`` is the :class:`TeleopLimit` it broke, ``context["field"]`` where (if a field).
+    """
 
 
 class OutOfOrderTeleopMessage(InvalidInput):
@@ -79,12 +113,24 @@ class PoseMessage(BaseModel):
         description="orientation as (x, y, z, w), unit norm"
     )
 
+    @field_validator("position")
+    @classmethod
+    def _in_workspace(cls, p: tuple[float, float, float]) -> tuple[float, float, float]:
+        if any(abs(c) > CONTROLLER_WORKSPACE_M for c in p):
+            raise PydanticCustomError(
+                TeleopLimit.WORKSPACE.value,
+                "position ({p}) m is outside the controller workspace: at most {limit} m from the origin per axis",
+                {"p": ", ".join(f"{c:.4g}" for c in p), "limit": CONTROLLER_WORKSPACE_M},
+            )
+        return p
+
     @field_validator("quaternion")
     @classmethod
     def _unit_norm(cls, q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-        norm = math.sqrt(sum(c * c for c in q))
+        norm = math.hypot(*q)  # no overflow to inf for large components
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise ValueError(f"quaternion must have unit norm (|q| = {norm:.4g})")
+            raise PydanticCustomError(TeleopLimit.UNIT_QUATERNION.value,
+                                      "quaternion must have unit norm (|q| = {norm})", {"norm": f"{norm:.4g}"})
         return q
 
     def to_se3(self) -> SE3:
@@ -118,7 +164,9 @@ class TeleopMessage(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     type: Literal["teleop"] = "teleop"
-    seq: int = Field(strict=True, ge=0, description="sequence number, strictly increasing per connection")
+    seq: int = Field(strict=True, ge=0, le=MAX_SEQ,
+                     description="sequence number: int64, strictly increasing per connection (a new connection "
+                                 "starts over; no wrap-around)")
     t_client: FiniteFloat = Field(ge=0.0, description="sender's clock when the poses were sampled, seconds")
     left: ControllerMessage | None = None
     right: ControllerMessage | None = None
@@ -147,6 +195,20 @@ def _describe(error: ValidationError) -> str:
     return "; ".join(parts)
 
 
+def _limit_of(item: Any) -> TeleopLimit:
+    """The limit one pydantic error item stands for."""
+    kind, loc = item["type"], item["loc"]
+    if kind in {limit.value for limit in TeleopLimit}:
+        return TeleopLimit(kind)
+    if kind in ("finite_number", "float_parsing"):
+        return TeleopLimit.FINITE
+    if loc[-1:] == ("seq",) and kind in ("less_than_equal", "greater_than_equal"):
+        return TeleopLimit.SEQ_RANGE
+    if loc[-1:] == ("trigger",) and kind in ("less_than_equal", "greater_than_equal"):
+        return TeleopLimit.TRIGGER_RANGE
+    return TeleopLimit.SCHEMA
+
+
 def parse_teleop_message(raw: str | bytes | Mapping[str, Any]) -> TeleopMessage:
     """Validate one message; raise :class:`MalformedTeleopMessage` saying what was wrong.
 
@@ -155,19 +217,47 @@ def parse_teleop_message(raw: str | bytes | Mapping[str, Any]) -> TeleopMessage:
     """
     if isinstance(raw, (str, bytes, bytearray)):
         if len(raw) > MAX_MESSAGE_CHARS:
-            raise MalformedTeleopMessage(f"message is {len(raw)} characters long; at most {MAX_MESSAGE_CHARS}")
+            raise MalformedTeleopMessage(f"message is {len(raw)} characters long; at most {MAX_MESSAGE_CHARS}",
+                                         limit=TeleopLimit.MESSAGE_SIZE)
         try:
             data = json.loads(raw)
         except (ValueError, UnicodeDecodeError, RecursionError) as exc:
-            raise MalformedTeleopMessage(f"message is not valid JSON: {type(exc).__name__}: {exc}") from None
+            raise MalformedTeleopMessage(f"message is not valid JSON: {type(exc).__name__}: {exc}",
+                                         limit=TeleopLimit.SCHEMA) from None
     else:
         data = raw
     if not isinstance(data, Mapping):
-        raise MalformedTeleopMessage(f"message must be a JSON object, got {type(data).__name__}")
+        raise MalformedTeleopMessage(f"message must be a JSON object, got {type(data).__name__}",
+                                     limit=TeleopLimit.SCHEMA)
     try:
         return TeleopMessage.model_validate(data)
     except ValidationError as exc:
-        raise MalformedTeleopMessage(f"invalid teleop message: {_describe(exc)}") from None
+        first = exc.errors()[0]
+        raise MalformedTeleopMessage(f"invalid teleop message: {_describe(exc)}", limit=_limit_of(first),
+                                     field=".".join(str(p) for p in first["loc"]) or None) from None
+
+
+def refusal_frame(
+    error: InvalidInput, *, clutch_engaged: bool, phase: str | None, last_seq: int | None
+) -> dict[str, Any]:
+    """The ``/ws/teleop`` error frame for a refused message: what was wrong, which limit, and the
+    state the refusal left the station in (the message changed nothing)."""
+    limit = error.context.get("limit", TeleopLimit.SCHEMA)
+    if clutch_engaged:
+        left = (f"the clutch stays engaged, holding the last accepted pose (released after "
+                f"{STALE_AFTER_S * 1000:.0f} ms without a valid message)")
+    else:
+        left = "the clutch stays released"
+    return {
+        "type": "error",
+        "status": 422,
+        "limit": str(limit),
+        "field": error.context.get("field"),
+        "message": f"{error.message}. Nothing changed: {left}",
+        "clutch": "engaged" if clutch_engaged else "released",
+        "phase": phase,
+        "last_seq": last_seq,
+    }
 
 
 # -- domain samples and the device interface -------------------------------------------------
@@ -264,6 +354,7 @@ class WebXRTeleopDevice(TeleopDevice):
         self.accepted = 0  # messages accepted
         self.rejected = 0  # messages refused (malformed or out of order)
         self._connection = 0  # number of the newest connection
+        self._last_seq: int | None = None  # the newest connection's last accepted seq
 
     def connect(self) -> int:
         """Accept messages from a new connection, which replaces any earlier one; returns its number.
@@ -273,7 +364,7 @@ class WebXRTeleopDevice(TeleopDevice):
         """
         with self._lock:
             self._connected = True
-            self._last_seq: int | None = None
+            self._last_seq = None
             self._held_buttons = (False, False)
             self._connection += 1
             return self._connection
@@ -288,6 +379,12 @@ class WebXRTeleopDevice(TeleopDevice):
         """Whether a client is connected."""
         return self._connected
 
+    @property
+    def last_seq(self) -> int | None:
+        """The newest connection's last accepted sequence number (None before its first message)."""
+        with self._lock:
+            return self._last_seq
+
     def submit(self, raw: str | bytes | Mapping[str, Any], connection: int | None = None) -> TeleopSample:
         """Validate and store one message of ``connection`` (None: the newest); return the sample it became."""
         try:
@@ -299,14 +396,17 @@ class WebXRTeleopDevice(TeleopDevice):
         with self._lock:
             if not self._connected:
                 self.rejected += 1
-                raise MalformedTeleopMessage("teleop device is not connected")
+                raise MalformedTeleopMessage("teleop device is not connected", limit=TeleopLimit.NOT_CONNECTED)
             if connection is not None and connection != self._connection:
                 self.rejected += 1
                 raise SupersededTeleopConnection("a newer connection to this station's teleop took over")
             if self._last_seq is not None and message.seq <= self._last_seq:
                 self.rejected += 1
                 raise OutOfOrderTeleopMessage(
-                    f"seq must be greater than {self._last_seq}, got {message.seq}",
+                    f"seq must be greater than {self._last_seq}, got {message.seq} (numbers start over only "
+                    "on a new connection)",
+                    limit=TeleopLimit.SEQ_ORDER,
+                    field="seq",
                     seq=message.seq,
                     last_seq=self._last_seq,
                 )

@@ -17,8 +17,8 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.arbitration import Event
-from rac_core.errors import Conflict, PermissionDenied, RacError
-from rac_core.teleop import SupersededTeleopConnection, teleop_message_schema
+from rac_core.errors import Conflict, InvalidInput, PermissionDenied, RacError
+from rac_core.teleop import SupersededTeleopConnection, refusal_frame, teleop_message_schema
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
 from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
 from server.deps import AnyUser, PathId, current_principal
@@ -290,6 +290,11 @@ async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
                 await websocket.send_json({"type": "error", "status": 409, "message": str(exc)})
                 await websocket.close(code=4409)
                 return
+            except InvalidInput as exc:
+                snap = service.loop.snapshot()
+                await websocket.send_json(refusal_frame(exc, clutch_engaged=bool(snap.clutch), phase=snap.phase,
+                                                        last_seq=device.last_seq))
+                continue
             except RacError as exc:
                 await websocket.send_json({"type": "error", "message": str(exc)})
                 continue

@@ -256,3 +256,74 @@ def test_a_newer_connection_replaces_the_older_and_its_grip_is_not_a_continuatio
     device.submit(_vr(3, 0.3, grip=True), second)
     assert human.events(Phase.RECOVERY, None, None, now=0.0) == [Event.CLUTCH_ENGAGE]
     assert np.allclose(human.action(Phase.RECOVERY, None, command, now=0.0), command)  # no jump: latched afresh
+
+
+# -- limits: each refusal names the rule it broke ------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "limit", "field"),
+    [
+        (["left", "pose", "position"], [1e300, 0.0, 0.0], "workspace", "left.pose.position"),
+        (["left", "pose", "position"], [0.0, -10.5, 0.0], "workspace", "left.pose.position"),
+        (["left", "pose", "position"], [float("nan"), 0.0, 0.0], "finite", "left.pose.position.0"),
+        (["left", "pose", "quaternion"], [1e300, 0.0, 0.0, 1.0], "unit_quaternion", "left.pose.quaternion"),
+        (["left", "buttons", "trigger"], 1.5, "trigger_range", "left.buttons.trigger"),
+        (["seq"], 2**63, "seq_range", "seq"),
+        (["seq"], 2**70, "seq_range", "seq"),
+        (["seq"], -1, "seq_range", "seq"),
+        (["seq"], "7", "schema", "seq"),
+    ],
+)
+def test_a_refused_message_names_the_limit_and_the_field(path, value, limit, field) -> None:
+    with pytest.raises(MalformedTeleopMessage) as err:
+        parse_teleop_message(json.dumps(with_change(path, value)))
+    assert err.value.context["limit"] == limit and err.value.context["field"] == field, err.value.message
+
+
+def test_infinity_spelled_as_a_huge_literal_is_refused_as_non_finite() -> None:
+    raw = json.dumps(GOOD).replace("0.1, 1.2, -0.3", "1e400, 1.2, -0.3")  # Python reads 1e400 as inf
+    with pytest.raises(MalformedTeleopMessage) as err:
+        parse_teleop_message(raw)
+    assert err.value.context["limit"] == "finite"
+
+
+def test_a_position_just_inside_the_workspace_is_accepted() -> None:
+    from rac_core.teleop import CONTROLLER_WORKSPACE_M
+
+    edge = [CONTROLLER_WORKSPACE_M, -CONTROLLER_WORKSPACE_M, 0.0]
+    assert parse_teleop_message(with_change(["left", "pose", "position"], edge)).left.pose.position == tuple(edge)
+
+
+def test_sequence_numbers_are_int64_and_an_out_of_range_one_does_not_poison_the_connection() -> None:
+    from rac_core.teleop import MAX_SEQ
+
+    device = WebXRTeleopDevice()
+    device.connect()
+    device.submit(with_change(["seq"], 5))
+    with pytest.raises(MalformedTeleopMessage, match="seq"):
+        device.submit(with_change(["seq"], 2**70))
+    assert device.last_seq == 5
+    assert device.submit(with_change(["seq"], 6)).seq == 6  # normal numbers go on being accepted
+    assert device.submit(with_change(["seq"], MAX_SEQ)).seq == MAX_SEQ  # the largest one is fine
+    with pytest.raises(OutOfOrderTeleopMessage) as err:  # no wrap-around on a connection ...
+        device.submit(with_change(["seq"], 0))
+    assert err.value.context["limit"] == "seq_order" and "new connection" in err.value.message
+    device.connect()  # ... a new connection starts over
+    assert device.last_seq is None and device.submit(with_change(["seq"], 0)).seq == 0
+
+
+def test_the_refusal_frame_says_what_the_clutch_was_left_doing() -> None:
+    from rac_core.teleop import refusal_frame
+
+    with pytest.raises(MalformedTeleopMessage) as err:
+        parse_teleop_message(with_change(["left", "pose", "position"], [1e300, 0.0, 0.0]))
+    engaged = refusal_frame(err.value, clutch_engaged=True, phase="recovery", last_seq=41)
+    assert engaged["type"] == "error" and engaged["status"] == 422
+    assert (engaged["limit"], engaged["field"], engaged["clutch"], engaged["phase"], engaged["last_seq"]) == (
+        "workspace", "left.pose.position", "engaged", "recovery", 41)
+    assert "outside the controller workspace" in engaged["message"]
+    assert "clutch stays engaged, holding the last accepted pose" in engaged["message"]
+    released = refusal_frame(err.value, clutch_engaged=False, phase="policy", last_seq=None)
+    assert released["clutch"] == "released" and "clutch stays released" in released["message"]
+    json.dumps(engaged, allow_nan=False)  # a strict JSON frame
