@@ -16,6 +16,7 @@ One job, start to end:
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import logging
 import os
@@ -33,16 +34,16 @@ import numpy as np
 from rac_core.errors import Conflict, InvalidInput, RacError
 from rac_core.policy.config import PolicyConfig, named_config
 from rac_core.policy.trainer import TrainConfig, Trainer, TrainProgress
-from rac_core.vocabulary import RoundStatus
 from storage.db import Database
 from storage.framestore import FrameStore
-from storage.models import Round, TrainingJob
-from storage.repositories import checkpoints, job_queue, snapshots
+from storage.models import TrainingJob
+from storage.repositories import budget, checkpoints, job_queue, snapshots
 from storage.training_data import SnapshotWindows
 
 log = logging.getLogger(__name__)
 
 DEFAULT_POLICY = "sim-small"  # policy preset when neither the job nor the experiment names one
+WORKER_KEYS = ("policy", "policy_overrides")  # job config keys the worker reads; the others are TrainConfig's
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,12 @@ def fit_sizes_to_data(
     return config.replace(**changes) if changes else config
 
 
+def _as_field_types(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Numbers and strings of a JSON job config as TrainConfig's fields take them (``"steps": 2.0`` -> 2)."""
+    kinds = {f.name: type(f.default) for f in dataclasses.fields(TrainConfig)}
+    return {k: kinds[k](v) if kinds.get(k) in (int, float, str) else v for k, v in values.items()}
+
+
 class TrainingWorker:
     """Claims and runs training jobs against one database and frame store."""
 
@@ -167,19 +174,12 @@ class TrainingWorker:
         cfg = {**exp_config.get("training", {}), **(job.config or {})}
         preset = cfg.get("policy", exp_config.get("policy", DEFAULT_POLICY))
         policy_config = named_config(preset, **cfg.get("policy_overrides", {}))
-        train = TrainConfig(
-            steps=int(cfg.get("steps", self.config.default_steps)),
-            batch_size=int(cfg.get("batch_size", self.config.default_batch_size)),
-            lr=float(cfg.get("lr", 1e-4)),
-            lr_schedule=str(cfg.get("lr_schedule", "constant")),
-            warmup_steps=int(cfg.get("warmup_steps", 0)),
-            lr_min_ratio=float(cfg.get("lr_min_ratio", 0.05)),
-            seed=int(cfg.get("seed", 0)),
-            checkpoint_every=int(cfg.get("checkpoint_every", 200)),
-            log_every=int(cfg.get("log_every", 10)),
-            num_workers=int(cfg.get("num_workers", 0)),
-            device=str(cfg.get("device", self.config.device)),
-        )
+        # the rest is TrainConfig's (unknown keys refused by name); where the job and the experiment
+        # say nothing, the worker's own defaults, then TrainConfig's
+        values = {"steps": self.config.default_steps, "batch_size": self.config.default_batch_size,
+                  "device": self.config.device}
+        values.update({k: v for k, v in cfg.items() if k not in WORKER_KEYS})
+        train = TrainConfig.from_dict(_as_field_types(values))
         return policy_config, train, preset
 
     def _snapshot(self, job: TrainingJob) -> tuple[int, list[dict[str, Any]], int]:
@@ -188,9 +188,7 @@ class TrainingWorker:
         with self.db.session() as session:
             snap_id = (job.progress or {}).get("snapshot_id")
             snap = snapshots.get_snapshot(session, snap_id) if snap_id else snapshots.create_snapshot(session, job.round_id)
-            rnd = session.get(Round, job.round_id)
-            if rnd is not None and rnd.status == RoundStatus.CLOSED:
-                rnd.status = RoundStatus.TRAINING
+            budget.mark_training(session, job.round_id)
             job_queue.heartbeat(session, job.id, self.config.worker_id,
                                 {**(job.progress or {}), "snapshot_id": snap.id, "snapshot_frames": snap.num_frames})
             return snap.id, list(snap.episodes), snap.num_frames
@@ -272,9 +270,7 @@ class TrainingWorker:
                 )
                 job_queue.succeed(session, job.id, worker_id, checkpoint_id=ckpt.id)
                 if job.round_id is not None:
-                    rnd = session.get(Round, job.round_id)
-                    if rnd is not None and rnd.status in (RoundStatus.CLOSED, RoundStatus.TRAINING):
-                        rnd.status = RoundStatus.TRAINED
+                    budget.mark_trained(session, job.round_id)
                 ckpt_id = ckpt.id
             return JobOutcome(job.id, "succeeded", checkpoint_id=ckpt_id, steps=result.step, loss=result.loss,
                               wall_s=time.perf_counter() - started)

@@ -116,7 +116,13 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
-        values = {k: v for k, v in data.items() if k in {f.name for f in dataclasses.fields(cls)}}
+        """Inverse of ``to_dict``; unknown keys are refused, so a misspelt setting fails loudly."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise InvalidInput(f"unknown training config keys: {sorted(unknown)}; known: {sorted(known)}",
+                               keys=sorted(unknown))
+        values = dict(data)
         if "betas" in values:
             values["betas"] = tuple(values["betas"])
         return cls(**values)

@@ -19,7 +19,7 @@ from typing import Any
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from rac_core.budget import allowed_modes, default_round_budget, episode_accounting, max_round_index
+from rac_core.budget import allowed_modes, default_round_budget, episode_accounting, max_round_index, round_label
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, RoundStatus
 from storage.models import BudgetEntry, Episode, Experiment, Round, utcnow
@@ -41,15 +41,24 @@ class BudgetSummary:
     recording_episodes: int
 
 
-def _lock_round(session: Session, round_id: int) -> Round:
+def _label(rnd: Round) -> str:
+    """``round 0 (id 3) of experiment 1``: how messages name a round."""
+    return round_label(rnd.index, rnd.id, rnd.experiment_id)
+
+
+def _lock_round_if_any(session: Session, round_id: int) -> Round | None:
     # populate_existing: if the caller already holds this Round in the session, its attributes
     # were read before the lock; without a refresh, ``charged += frames`` would overwrite
     # charges other stations committed meanwhile (a lost update on PostgreSQL).
-    rnd = session.execute(
+    return session.execute(
         select(Round).where(Round.id == round_id).with_for_update().execution_options(populate_existing=True)
     ).scalar_one_or_none()
+
+
+def _lock_round(session: Session, round_id: int) -> Round:
+    rnd = _lock_round_if_any(session, round_id)
     if rnd is None:
-        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+        raise NotFound(f"no round has id {round_id}", round_id=round_id)
     return rnd
 
 
@@ -57,7 +66,7 @@ def get_round(session: Session, round_id: int) -> Round:
     """The round with this id, or NotFound."""
     rnd = session.get(Round, round_id)
     if rnd is None:
-        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+        raise NotFound(f"no round has id {round_id}", round_id=round_id)
     return rnd
 
 
@@ -76,7 +85,7 @@ def open_round(session: Session, experiment_id: int, *, budget: int | None = Non
     ).scalar_one_or_none()
     if last is not None and last.status == RoundStatus.COLLECTING:
         raise Conflict(
-            f"round {last.index} of experiment {experiment_id} is still collecting; close it first",
+            f"{round_label(last.index, last.id, experiment_id)} is still collecting; close it first",
             round_id=last.id,
         )
     index = 0 if last is None else last.index + 1
@@ -113,7 +122,7 @@ def close_round(session: Session, round_id: int) -> Round:
     """Close a collecting round by hand (queues its training job). Conflict if it is not collecting."""
     rnd = _lock_round(session, round_id)
     if rnd.status != RoundStatus.COLLECTING:
-        raise Conflict(f"round {round_id} is {rnd.status.value}, not collecting", round_id=round_id)
+        raise Conflict(f"{_label(rnd)} is {rnd.status.value}, not collecting", round_id=round_id, index=rnd.index)
     _closed(session, rnd)
     return rnd
 
@@ -123,10 +132,34 @@ def set_round_status(session: Session, round_id: int, status: RoundStatus, *, ex
     rnd = _lock_round(session, round_id)
     if rnd.status != expect:
         raise Conflict(
-            f"round {round_id} is {rnd.status.value}, expected {expect.value}", round_id=round_id
+            f"{_label(rnd)} is {rnd.status.value}, expected {expect.value}", round_id=round_id, index=rnd.index
         )
     rnd.status = status
     session.flush()
+    return rnd
+
+
+def mark_training(session: Session, round_id: int) -> Round | None:
+    """A worker starts training on the round's snapshot: a ``closed`` round becomes ``training``.
+
+    Any other status stays (a round trained again keeps ``trained``); None for an unknown round.
+    """
+    rnd = _lock_round_if_any(session, round_id)
+    if rnd is not None and rnd.status == RoundStatus.CLOSED:
+        rnd.status = RoundStatus.TRAINING
+        session.flush()
+    return rnd
+
+
+def mark_trained(session: Session, round_id: int) -> Round | None:
+    """A checkpoint trained on the round was registered: ``closed`` or ``training`` becomes ``trained``.
+
+    Any other status stays; None for an unknown round.
+    """
+    rnd = _lock_round_if_any(session, round_id)
+    if rnd is not None and rnd.status in (RoundStatus.CLOSED, RoundStatus.TRAINING):
+        rnd.status = RoundStatus.TRAINED
+        session.flush()
     return rnd
 
 
@@ -168,14 +201,14 @@ def start_episode(
     rnd = _lock_round(session, round_id)
     if rnd.status != RoundStatus.COLLECTING:
         raise Conflict(
-            f"round {round_id} is {rnd.status.value}: no episode may start in it", round_id=round_id
+            f"{_label(rnd)} is {rnd.status.value}: no episode may start in it", round_id=round_id, index=rnd.index
         )
     exp = session.get(Experiment, rnd.experiment_id)
     assert exp is not None
     modes = allowed_modes(exp.protocol, rnd.index)
     if mode not in modes:
         raise Conflict(
-            f"round {rnd.index} of a {exp.protocol.value} experiment takes modes "
+            f"{_label(rnd)} ({exp.protocol.value}) takes modes "
             f"{sorted(m.value for m in modes)}, not {mode.value}",
             round_id=round_id,
         )

@@ -304,3 +304,54 @@ def test_rac_worker_draws_no_bar_when_stdout_is_not_a_terminal(tmp_path, sqlite_
     assert result.exit_code == 0, result.output
     assert "samples/s" not in result.output and "\x1b" not in result.output  # a log file gets no redraws
     assert result.stdout.splitlines()[-1].startswith("job 1: succeeded, 4 steps")
+
+
+def _settings_of(tmp_path, sqlite_url, training, job_config, **worker):
+    """TrainConfig (and policy preset) the worker derives for a job of an experiment with ``training``."""
+    from types import SimpleNamespace
+
+    db = Database(sqlite_url)
+    with db.session() as s:
+        task = tasks.create_task(s, name=f"t{time.time_ns()}", subtasks=["a"])
+        exp = experiments.create_experiment(s, name=f"e{time.time_ns()}", task_id=task.id, protocol=Protocol.RAC,
+                                            round_budget=10, num_rounds=1, config={"training": training})
+        exp_id = exp.id
+    worker = TrainingWorker(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", WorkerConfig(**worker))
+    try:
+        _policy, train, preset = worker._job_settings(SimpleNamespace(experiment_id=exp_id, config=job_config))
+    finally:
+        db.dispose()
+    return train, preset
+
+
+def test_job_settings_take_every_train_config_field_and_the_worker_defaults(tmp_path, sqlite_url):
+    from rac_core.policy.trainer import TrainConfig
+
+    train, preset = _settings_of(
+        tmp_path, sqlite_url, {"policy": "tiny", "lr": 3e-4, "steps": 50, "grad_clip": 0.5},
+        {"steps": "40", "weight_decay": 0.1, "bf16": True, "betas": [0.8, 0.9]},
+        default_steps=123, default_batch_size=7, device="cpu",
+    )
+    assert preset == "tiny"
+    assert train.steps == 40 and train.lr == 3e-4  # the job over the experiment; numbers as the fields take them
+    assert train.weight_decay == 0.1 and train.grad_clip == 0.5 and train.bf16 and train.betas == (0.8, 0.9)
+    assert train.batch_size == 7 and train.device == "cpu"  # the worker's defaults
+    assert train.checkpoint_every == TrainConfig().checkpoint_every  # TrainConfig's own default
+    omitted, _ = _settings_of(tmp_path, sqlite_url, {}, {}, default_steps=123)
+    assert omitted.steps == 123 and omitted.lr == TrainConfig().lr
+
+
+def test_a_job_with_an_unknown_training_key_fails_and_says_which(tmp_path, sqlite_url):
+    from rac_core.errors import InvalidInput
+
+    with pytest.raises(InvalidInput, match=r"unknown training config keys: \['stpes'\]"):
+        _settings_of(tmp_path, sqlite_url, {"policy": "tiny"}, {"stpes": 10})
+    db = Database(sqlite_url)
+    with db.session() as s:
+        exp_id = s.query(Experiment).one().id
+        job_queue.enqueue(s, exp_id, config={"stpes": 10})
+    outcome = TrainingWorker(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts").run_once()
+    assert outcome is not None and outcome.status == "failed" and "stpes" in outcome.error
+    with db.session() as s:
+        job = s.query(TrainingJob).one()
+        assert job.status == JobStatus.FAILED and "unknown training config keys" in job.error

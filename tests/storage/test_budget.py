@@ -117,3 +117,27 @@ def test_closing_a_round_queues_its_training_job_once(db):
     with db.session() as s:
         jobs = s.query(TrainingJob).order_by(TrainingJob.id).all()
         assert [(j.round_id, j.status) for j in jobs] == [(r0_id, JobStatus.QUEUED), (r1_id, JobStatus.QUEUED)]
+
+
+def test_training_moves_a_closed_round_to_training_then_trained_and_nothing_else(db):
+    with db.session() as s:
+        exp = _experiment(s)
+        rnd = budget.open_round(s, exp.id)
+        collecting = rnd.id
+        assert budget.mark_training(s, collecting).status == RoundStatus.COLLECTING  # not closed: stays
+        assert budget.mark_trained(s, collecting).status == RoundStatus.COLLECTING
+        budget.close_round(s, collecting)
+        assert budget.mark_training(s, collecting).status == RoundStatus.TRAINING
+        assert budget.mark_trained(s, collecting).status == RoundStatus.TRAINED
+        assert budget.mark_training(s, collecting).status == RoundStatus.TRAINED  # trained again: stays trained
+        assert budget.mark_training(s, 10**6) is None and budget.mark_trained(s, 10**6) is None
+    with db.session() as s:
+        assert budget.get_round(s, collecting).status == RoundStatus.TRAINED
+
+
+def test_a_round_trained_straight_from_closed_is_trained(db):
+    with db.session() as s:
+        exp = _experiment(s)
+        rnd = budget.open_round(s, exp.id)
+        budget.close_round(s, rnd.id)
+        assert budget.mark_trained(s, rnd.id).status == RoundStatus.TRAINED

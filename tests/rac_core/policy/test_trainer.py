@@ -214,3 +214,10 @@ def test_a_run_configured_from_json_lists_resumes_from_its_checkpoint(tmp_path):
     _train(tmp_path, "run", 3, policy_config=listed, checkpoint_every=1)
     resumed = _train(tmp_path, "run", 5, policy_config=named_config("tiny", state_dropped=[0, 2]))
     assert resumed.resumed_from == 3 and resumed.step == 5
+
+
+def test_train_config_from_dict_round_trips_and_refuses_unknown_keys():
+    config = TrainConfig(steps=30, grad_clip=1.0, betas=(0.8, 0.95), bf16=True)
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(InvalidInput, match=r"unknown training config keys: \['lr_shedule'\]"):
+        TrainConfig.from_dict({"steps": 30, "lr_shedule": "cosine"})
