@@ -1,7 +1,7 @@
 """The supervisor dashboard: rounds and budgets, training losses, learning curves, curation.
 
 The figures follow the paper's analyses: per round, the success rate (95% Wilson interval) and the
-mean progress (95% normal interval) of the round's evaluated policy against the cumulative human
+mean progress (95% Student-t interval) of the round's evaluated policy against the cumulative human
 frames collected up to that round; the recovery / correction composition of each round's
 intervention data; the scatter of self-recoveries per rollout against success (test-time
 scaling); and, per evaluation, its milestone rates: the share of trials that got at least as far
@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from rac_core.errors import RacError
-from rac_core.evaluation import Interval, milestone_rates
+from rac_core.evaluation import Interval, mean_interval, milestone_rates, wilson_interval
 from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, LabeledBy, SegmentKind
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -37,32 +37,8 @@ from storage.repositories import experiments as experiments_repo
 from storage.repositories import jobs as jobs_repo
 from storage.repositories import segments as segments_repo
 
-Z95 = 1.959963984540054  # two-sided 95% normal quantile
 MAX_ROWS = 500  # largest page read from a repository list
 MILESTONE_COLUMNS = 8  # evaluations shown side by side in the milestone table (the newest)
-
-
-def wilson_interval(successes: int, n: int, z: float = Z95) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (``(0, 1)`` when ``n`` is 0)."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    denom = 1.0 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
-
-
-def mean_interval(values: list[float], z: float = Z95) -> tuple[float, float, float]:
-    """Mean and its 95% normal interval (``mean +- z * sd / sqrt(n)``); a single value has width 0."""
-    if not values:
-        return float("nan"), float("nan"), float("nan")
-    a = np.asarray(values, dtype=np.float64)
-    m = float(a.mean())
-    if len(a) < 2:
-        return m, m, m
-    half = z * float(a.std(ddof=1)) / math.sqrt(len(a))
-    return m, m - half, m + half
 
 
 @dataclass(frozen=True)
@@ -122,9 +98,10 @@ def learning_curve(session, experiment_id: int) -> list[CurvePoint]:
         if not trials:
             continue
         k = sum(bool(t.success) for t in trials)
-        lo, hi = wilson_interval(k, len(trials))
-        m, plo, phi = mean_interval([float(t.progress) for t in trials])
-        points.append(CurvePoint(index, frames.get(index, 0), len(trials), k / len(trials), lo, hi, m, plo, phi))
+        success = wilson_interval(k, len(trials))
+        progress = mean_interval([float(t.progress) for t in trials])  # Student-t, as the evaluator reports it
+        points.append(CurvePoint(index, frames.get(index, 0), len(trials), success.estimate, success.low, success.high,
+                                 progress.estimate, progress.low, progress.high))
     return points
 
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from pathlib import Path
@@ -19,17 +18,6 @@ def _console() -> Console:
     return Console(highlight=False, soft_wrap=True)
 
 
-def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    d = 1 + z * z / n
-    c = (p + z * z / (2 * n)) / d
-    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
-    return (max(0.0, c - h), min(1.0, c + h))
-
-
 @app.command("expert")
 def expert(
     episodes: Annotated[int, typer.Option("--episodes", min=1, help="Number of episodes.")] = 10,
@@ -40,6 +28,7 @@ def expert(
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
     """Run the scripted expert headless; print per-episode progress, success, length and the aggregate."""
+    from rac_core.evaluation import wilson_interval
     from rac_core.sim import SimBackend, SimConfig, run_episode
 
     console = _console()
@@ -61,13 +50,13 @@ def expert(
         backend.close()
     wall = time.perf_counter() - t0
     n_ok = sum(r.success for r in results)
-    lo, hi = wilson_interval(n_ok, len(results))
+    success = wilson_interval(n_ok, len(results))
     summary = {
         "episodes": len(results),
         "seed": seed,
         "noise": noise,
         "success_rate": n_ok / len(results),
-        "success_ci95": [round(lo, 6), round(hi, 6)],
+        "success_ci95": [round(success.low, 6), round(success.high, 6)],
         "mean_progress": sum(r.progress for r in results) / len(results),
         "mean_ticks": sum(r.ticks for r in results) / len(results),
         "episodes_per_minute": 60.0 * len(results) / wall if wall > 0 else None,
@@ -82,7 +71,8 @@ def expert(
         typer.echo(json.dumps(summary))
     else:
         console.print(
-            f"success {n_ok}/{len(results)} = {summary['success_rate']:.1%} (95% CI {lo:.1%}-{hi:.1%}), "
+            f"success {n_ok}/{len(results)} = {summary['success_rate']:.1%} "
+            f"(95% CI {success.low:.1%}-{success.high:.1%}), "
             f"mean progress {summary['mean_progress']:.2f}/3, mean length {summary['mean_ticks']:.0f} ticks, "
             f"{summary['episodes_per_minute']:.1f} episodes/min"
         )

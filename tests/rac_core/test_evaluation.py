@@ -19,11 +19,25 @@ def test_wilson_interval_matches_known_values():
         wilson_interval(3, 2)
 
 
+def test_wilson_interval_matches_the_textbook_values():
+    # (moved here from the dashboard's and the sim CLI's tests: they now call this implementation)
+    five = wilson_interval(5, 10)
+    assert (five.low, five.high) == pytest.approx((0.2366, 0.7634), abs=1e-4)
+    none = wilson_interval(0, 10)
+    assert none.low == 0.0 and none.high == pytest.approx(0.2775, abs=1e-4)  # never zero-width at 0/n
+    assert wilson_interval(10, 10).high == 1.0
+    most = wilson_interval(95, 100)
+    assert most.low == pytest.approx(0.888, abs=1e-3) and most.high == pytest.approx(0.978, abs=1e-3)
+    with pytest.raises(InvalidInput):
+        wilson_interval(0, 0)  # no trials: no rate, and no interval either
+
+
 def test_mean_interval_uses_student_t():
     iv = mean_interval([1.0, 2.0, 3.0, 4.0])
     assert iv.estimate == 2.5
     # t(0.975, 3) = 3.1824, s = 1.291, s/sqrt(4) = 0.6455
     assert iv.high - iv.estimate == pytest.approx(3.1824 * 0.6455, rel=1e-3)
+    assert mean_interval([2.0]) == type(iv)(2.0, 2.0, 2.0)  # a single value: zero width
     s = summarize([True, False, True], [3, 1, 3], [1, 0, 2], [100, 200, 300])
     assert s.success.estimate == pytest.approx(2 / 3) and s.recoveries_mean == 1 and s.length_mean == 200
 

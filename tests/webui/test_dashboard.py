@@ -7,10 +7,10 @@ import pytest
 
 from rac_core.vocabulary import EpisodeMode, Outcome
 from tests.webui.history import DEMO_FRAMES, HUMAN, SUCCESSES, TRIALS, build_history
+from rac_core.evaluation import mean_interval, wilson_interval
 from webui.dashboard import (
     learning_curve,
     loss_points,
-    mean_interval,
     plot_composition,
     plot_learning_curve,
     plot_losses,
@@ -18,23 +18,7 @@ from webui.dashboard import (
     png_to_rgb,
     recovery_scatter,
     segment_composition,
-    wilson_interval,
 )
-
-
-def test_wilson_interval_matches_the_textbook_values():
-    lo, hi = wilson_interval(5, 10)
-    assert (lo, hi) == pytest.approx((0.2366, 0.7634), abs=1e-4)
-    lo, hi = wilson_interval(0, 10)
-    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)  # never a zero-width interval at 0/n
-    assert wilson_interval(10, 10)[1] == pytest.approx(1.0)
-    assert wilson_interval(0, 0) == (0.0, 1.0)
-
-
-def test_mean_interval():
-    m, lo, hi = mean_interval([1.0, 2.0, 3.0])
-    assert m == 2.0 and (lo, hi) == pytest.approx((2 - 1.96 / np.sqrt(3), 2 + 1.96 / np.sqrt(3)), abs=1e-3)
-    assert mean_interval([2.0]) == (2.0, 2.0, 2.0)
 
 
 def test_learning_curve_counts_cumulative_human_frames_and_leaves_excluded_episodes_out(sqlite_db):
@@ -47,9 +31,28 @@ def test_learning_curve_counts_cumulative_human_frames_and_leaves_excluded_episo
     for p in points:
         k = SUCCESSES[p.round_index]
         assert p.trials == TRIALS and p.success_rate == k / TRIALS
-        assert (p.success_lo, p.success_hi) == pytest.approx(wilson_interval(k, TRIALS))
+        success = wilson_interval(k, TRIALS)
+        assert (p.success_lo, p.success_hi) == pytest.approx((success.low, success.high))
         assert p.progress_lo <= p.mean_progress <= p.progress_hi
 
+
+def test_the_curve_shows_the_intervals_the_evaluator_reports(sqlite_db):
+    # one implementation: the dashboard's progress interval is the evaluator's Student-t one (the
+    # dashboard once drew a normal-z interval, narrower for the same trials)
+    from storage.repositories import evaluations
+
+    h = build_history(sqlite_db)
+    with sqlite_db.session() as s:
+        points = learning_curve(s, h.experiment_id)
+        evs = sorted(evaluations.list_evaluations(s, offset=0, limit=500, experiment_id=h.experiment_id).items,
+                     key=lambda ev: ev.id)  # one per round, in round order
+        progress = [[float(t.progress) for t in evaluations.get_evaluation(s, ev.id).trials] for ev in evs]
+    assert len(points) == len(progress) == 2
+    for p, values in zip(points, progress, strict=True):
+        want = mean_interval(values)
+        assert (p.mean_progress, p.progress_lo, p.progress_hi) == pytest.approx((want.estimate, want.low, want.high))
+        normal_half = 1.96 * np.std(values, ddof=1) / np.sqrt(len(values))
+        assert p.progress_hi - p.mean_progress >= normal_half  # t is wider than z at small n
 
 def test_segment_composition_prefers_the_operators_labels(sqlite_db):
     h = build_history(sqlite_db)

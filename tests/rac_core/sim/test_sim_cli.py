@@ -9,7 +9,6 @@ import pytest
 from typer.testing import CliRunner
 
 from server.cli import app
-from server.cli.sim import wilson_interval
 
 runner = CliRunner()
 
@@ -48,9 +47,3 @@ def test_sim_render_writes_a_strip_of_the_three_cameras(tmp_path) -> None:
     img = cv2.imread(str(out))
     assert img.shape == (3 * 64, 3 * 64, 3)
     assert img.std() > 10
-
-
-def test_wilson_interval() -> None:
-    lo, hi = wilson_interval(95, 100)
-    assert lo == pytest.approx(0.888, abs=1e-3) and hi == pytest.approx(0.978, abs=1e-3)
-    assert wilson_interval(0, 0) == (0.0, 1.0)
