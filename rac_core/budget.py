@@ -45,6 +45,13 @@ def episode_accounting(
     return Accounting(charged=0, contributed=0, contributes_human_only=False)
 
 
+def round_label(index: int, round_id: int, experiment_id: int | None = None) -> str:
+    """How every message names a round: by its index k (what operators and the paper count) and its
+    id (what the API takes), e.g. ``round 0 (id 3) of experiment 1``."""
+    where = f" of experiment {experiment_id}" if experiment_id is not None else ""
+    return f"round {index} (id {round_id}){where}"
+
+
 def default_round_budget(protocol: Protocol, round_index: int, per_round_budget: int, num_rounds: int) -> int:
     """Frames a round may charge: B per round; ``batched_demos`` spends K*B in its single round 1."""
     if protocol == Protocol.BATCHED_DEMOS and round_index >= 1:

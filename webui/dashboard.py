@@ -24,9 +24,10 @@ from typing import Any
 
 import numpy as np
 
+from rac_core.budget import round_label
 from rac_core.errors import RacError
 from rac_core.evaluation import Interval, mean_interval, milestone_rates, wilson_interval
-from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, LabeledBy, SegmentKind
+from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, JobStatus, LabeledBy, SegmentKind
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import budget as budget_repo
@@ -423,7 +424,8 @@ class DashboardView:
                 for job in jobs:
                     for step, loss in loss_points(job.progress or {}):
                         self._losses.setdefault(job.id, {})[step] = loss
-                job_lines = [f"job {j.id}: {j.status.value} {_job_progress(j.progress)}" for j in jobs]
+                index_of_round = {r.id: r.index for r in exp.rounds}
+                job_lines = [job_line(j, index_of_round) for j in jobs]
                 data = {
                     "learning_curve": learning_curve(session, exp_id),
                     "composition": segment_composition(session, exp_id),
@@ -440,7 +442,8 @@ class DashboardView:
             for index, status, summary in rounds:
                 frac = 0.0 if not summary.budget else min(1.0, summary.charged / summary.budget)
                 bar = "█" * int(round(20 * frac)) + "░" * (20 - int(round(20 * frac)))
-                lines.append(f"round {index} · {status} · `{bar}` {summary.charged}/{summary.budget}")
+                lines.append(f"{round_label(index, summary.round_id)} · {status} · `{bar}` "
+                             f"{summary.charged}/{summary.budget}")
             self.overview.content = "\n\n".join(lines)
             self.bars.content = "\n\n".join(job_lines) if job_lines else "no training jobs"
             if self.milestones.content != milestones:
@@ -549,6 +552,23 @@ def _milestone_text(index: int | None) -> str:
         return ", no milestone"
     names = milestone_names()
     return f", milestone {html.escape(names[index]) if index < len(names) else index}"
+
+
+JOB_ERROR_CHARS = 300  # characters of a failed job's error shown in its line (the API has all of it)
+
+
+def job_line(job: Any, index_of_round: dict[int, int]) -> str:
+    """A training job as the dashboard lists it: its round, status and progress, and for a failed
+    job the error it failed with (markup escaped: viser's markdown passes raw HTML through)."""
+    rnd = job.round_id
+    where = f" · {round_label(index_of_round[rnd], rnd)}" if rnd in index_of_round else ""
+    line = f"job {job.id}{where}: {job.status.value} {_job_progress(job.progress)}".rstrip()
+    if job.status == JobStatus.FAILED:
+        error = " ".join((job.error or "no error was recorded").split())
+        if len(error) > JOB_ERROR_CHARS:
+            error = error[: JOB_ERROR_CHARS - 1] + "…"
+        line += f" · error: {html.escape(error)}"
+    return line
 
 
 def _job_progress(progress: dict[str, Any] | None) -> str:

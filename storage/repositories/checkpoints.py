@@ -7,6 +7,7 @@ from typing import Any
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from rac_core.budget import round_label
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from storage.models import Checkpoint, DatasetSnapshot, Round
 from storage.repositories.common import Page, flush, paginate
@@ -19,10 +20,11 @@ def check_round_of_experiment(session: Session, experiment_id: int, round_id: in
         return
     rnd = session.get(Round, round_id)
     if rnd is None:
-        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+        raise NotFound(f"no round has id {round_id}", round_id=round_id)
     if rnd.experiment_id != experiment_id:
         raise Conflict(
-            f"round {round_id} belongs to experiment {rnd.experiment_id}, not {experiment_id}", round_id=round_id
+            f"{round_label(rnd.index, rnd.id, rnd.experiment_id)} is not a round of experiment {experiment_id}",
+            round_id=round_id,
         )
 
 

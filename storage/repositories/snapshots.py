@@ -78,7 +78,7 @@ def create_snapshot(session: Session, round_id: int) -> DatasetSnapshot:
     """Record the snapshot D_0..k for the round with this id."""
     rnd = session.get(Round, round_id)
     if rnd is None:
-        raise NotFound(f"round {round_id} does not exist", round_id=round_id)
+        raise NotFound(f"no round has id {round_id}", round_id=round_id)
     episodes = compute_snapshot(session, rnd.experiment_id, rnd.index)
     num_frames = sum(last - first + 1 for e in episodes for first, last in e["ranges"])
     snapshot = DatasetSnapshot(
