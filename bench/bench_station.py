@@ -24,6 +24,7 @@ import numpy as np
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from rac_core.arbitration import ArbitrationMode, Event  # noqa: E402
+from rac_core.backend import CAMERA_NAMES  # noqa: E402
 from rac_core.operators import OperatorConfig, RacOperator  # noqa: E402
 from rac_core.policies import WeakExpertPolicy  # noqa: E402
 from rac_core.sim.env import SimBackend, SimConfig  # noqa: E402
@@ -63,7 +64,7 @@ class _Recorder(Subscriber):
 
 
 def realtime_lateness(seconds: float) -> None:
-    backend = SimBackend(SimConfig(cameras=("overhead", "left_wrist", "right_wrist"), image_size=(224, 224)))
+    backend = SimBackend(SimConfig(cameras=CAMERA_NAMES, image_size=(224, 224)))
     backend.connect()
     with tempfile.TemporaryDirectory() as tmp:
         rec = _Recorder(Path(tmp))

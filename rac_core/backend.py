@@ -29,6 +29,7 @@ from rac_core.errors import InvalidInput, RacError
 ARMS = ("left", "right")  # order of the arms in actions and states
 ACTION_DIM = 14  # 2 arms x (position 3 + rotation vector 3 + gripper 1)
 ARM_ACTION_DIM = 7  # per-arm block of the action
+CAMERA_NAMES = ("overhead", "left_wrist", "right_wrist")  # a station's cameras, in display order
 
 
 class InvalidAction(InvalidInput):

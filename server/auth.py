@@ -10,12 +10,16 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
+from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
 from fastapi import HTTPException, status
 
 from rac_core.errors import PermissionDenied
 from rac_core.vocabulary import ROLE_RANK, Role
+from storage.db import Session
+from storage.repositories import users as users_repo
 
 TOKEN_PREFIX = "rac_"  # makes tokens recognisable in logs and secret scanners
 TOKEN_BYTES = 32  # random bytes per token (256 bits)
@@ -48,6 +52,29 @@ def hash_token(token: str) -> str:
 def is_bootstrap_token(token: str, admin_token: str) -> bool:
     """Constant-time comparison with the configured bootstrap admin token."""
     return hmac.compare_digest(hash_token(token), hash_token(admin_token))
+
+
+def principal_for_token(
+    token: str, admin_token: str, session_scope: Callable[[], AbstractContextManager[Session]], *, touch: bool = False
+) -> Principal | None:
+    """Who a bearer token acts as: the bootstrap admin, the active user holding it, or None.
+
+    The one place a token becomes a principal (the API, the websockets, the console's sign-in).
+    None for an empty, unknown or revoked token and for a deactivated user's. ``session_scope``
+    opens the transaction the lookup runs in (``Database.session``; the bootstrap token needs
+    none); ``touch`` records the use on the token row (the API does, at most once a minute).
+    """
+    if not token:
+        return None
+    if is_bootstrap_token(token, admin_token):
+        return Principal(user_id=None, name=BOOTSTRAP_NAME, role=Role.ADMIN)
+    with session_scope() as session:
+        row = users_repo.find_active_token(session, hash_token(token))
+        if row is None:
+            return None
+        if touch:
+            users_repo.touch_token(session, row)
+        return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
 
 
 def unauthorized(message: str) -> HTTPException:

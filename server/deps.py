@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from contextlib import nullcontext
 from dataclasses import dataclass
 from typing import Annotated
 
@@ -10,10 +11,9 @@ from fastapi import Depends, Path, Query, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from rac_core.vocabulary import Role
-from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token, require_role, unauthorized
+from server.auth import Principal, principal_for_token, require_role, unauthorized
 from server.settings import Settings
 from storage.db import Database, Session
-from storage.repositories import users as users_repo
 
 MAX_PAGE = 500  # the largest page a list route returns (items)
 DEFAULT_PAGE = 50  # page size when ``limit`` is not given (items)
@@ -52,14 +52,11 @@ def current_principal(
     """The caller named by the ``Authorization: Bearer`` header; 401 when missing or unknown."""
     if credentials is None or not credentials.credentials:
         raise unauthorized("missing bearer token: send 'Authorization: Bearer <token>'")
-    token = credentials.credentials
-    if is_bootstrap_token(token, settings.admin_token):
-        return Principal(user_id=None, name=BOOTSTRAP_NAME, role=Role.ADMIN)
-    row = users_repo.find_active_token(session, hash_token(token))
-    if row is None:
+    principal = principal_for_token(credentials.credentials, settings.admin_token, lambda: nullcontext(session),
+                                    touch=True)
+    if principal is None:
         raise unauthorized("unknown, revoked or deactivated token")
-    users_repo.touch_token(session, row)
-    return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
+    return principal
 
 
 def require(role: Role) -> Callable[[Principal], Principal]:

@@ -58,12 +58,11 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from rac_core.backend import ACTION_DIM, CAMERA_NAMES
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
 from rac_core.vocabulary import Actor, SegmentKind
 
 FORMAT_VERSION = 1  # version of the manifest / chunk layout
-ACTION_DIM = 14  # two arms: 7 numbers each (position, rotation vector, gripper)
-CAMERA_NAMES = ("overhead", "left_wrist", "right_wrist")
 JPEG_QUALITY = 90  # OpenCV JPEG quality (0-100) of stored camera frames
 READER_CACHE_CHUNKS = 16  # chunks a reader keeps decoded per-frame columns of
 

@@ -56,13 +56,13 @@ from typing import Any
 import numpy as np
 
 from rac_core.arbitration import Event
-from rac_core.backend import ToolPose
+from rac_core.backend import CAMERA_NAMES, ToolPose
 from rac_core.errors import InvalidInput, RacError
 from rac_core.gizmo import GizmoTeleopDevice
 from rac_core.realtime import raise_thread_priority
 from rac_core.teleop import Hand
 from rac_core.vocabulary import EpisodeMode, Protocol, RoundStatus, Role
-from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
+from server.auth import Principal, hash_token, is_bootstrap_token, principal_for_token
 from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -74,7 +74,7 @@ from webui.scene3d import RobotScene
 
 log = logging.getLogger(__name__)
 
-CAMERAS = ("overhead", "left_wrist", "right_wrist")  # the views, in display order
+CAMERAS = CAMERA_NAMES  # the views, in display order
 ACK_KEY = "rac-console-frame-ack"  # localStorage key the delivery round trip reads (its value is unused)
 BUDGET_REFRESH_S = 1.0  # how often the console re-reads a round's budget (s)
 SESSION_CHECK_S = 3.0  # how often signed-in tokens, station assignments and the collecting rounds are re-read (s)
@@ -108,20 +108,6 @@ class ConsoleConfig:
     frames_in_flight: int = 0  # > 0: frame sets a page may not have taken in yet (round trips); 0: off, see above
     ack_timeout_s: float = 2.0  # a frame set whose round trip has not come back after this is written off (s)
     dashboard_refresh_s: float = 3.0  # how often the dashboard re-reads the database (s)
-
-
-def authenticate(db: Database, admin_token: str, token: str) -> Principal | None:
-    """The principal of a bearer token, exactly as the API checks it (None: unknown or revoked)."""
-    token = token.strip()
-    if not token:
-        return None
-    if is_bootstrap_token(token, admin_token):
-        return Principal(user_id=None, name=BOOTSTRAP_NAME, role=Role.ADMIN)
-    with db.session() as session:
-        row = users_repo.find_active_token(session, hash_token(token))
-        if row is None or not row.user.is_active:
-            return None
-        return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
 
 
 def drivable_stations(db: Database, principal: Principal, live: list[int]) -> list[int]:
@@ -346,7 +332,8 @@ class OperatorConsole:
         def _(_event: Any) -> None:
             if not signing_in.acquire(blocking=False):
                 return
-            principal = authenticate(self.db, self.settings.admin_token, token.value)
+            # the API's own check (server.auth): the same tokens, roles and deactivations
+            principal = principal_for_token(token.value.strip(), self.settings.admin_token, self.db.session)
             if principal is None:
                 signing_in.release()
                 client.add_notification("Sign-in failed", "Unknown or revoked token.", color="red",

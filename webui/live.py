@@ -102,6 +102,7 @@ class LiveStack:
         import httpx
         import uvicorn
 
+        from rac_core.backend import CAMERA_NAMES
         from rac_core.gizmo import GizmoTeleopDevice
         from rac_core.policies import WeakExpertPolicy
         from rac_core.sim import SimBackend, SimConfig
@@ -117,7 +118,7 @@ class LiveStack:
         self.db: Database = self.app.state.db
         self.store: FrameStore = self.app.state.frames
         self.world = seed_world(self.db)
-        backend = SimBackend(SimConfig(cameras=("overhead", "left_wrist", "right_wrist"),
+        backend = SimBackend(SimConfig(cameras=CAMERA_NAMES,
                                        image_size=(self.camera_size, self.camera_size)))
         self.gizmo = GizmoTeleopDevice()
         policy = (self.policy_factory or (lambda b: WeakExpertPolicy(b, failure_rate=0.0, seed=0)))(backend)

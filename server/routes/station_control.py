@@ -20,13 +20,12 @@ from rac_core.arbitration import Event
 from rac_core.errors import Conflict, InvalidInput, PermissionDenied, RacError
 from rac_core.teleop import SupersededTeleopConnection, refusal_frame, teleop_message_schema
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
-from server.auth import BOOTSTRAP_NAME, Principal, hash_token, is_bootstrap_token
+from server.auth import Principal, principal_for_token
 from server.deps import AnyUser, PathId, current_principal
 from server.errors import ERROR_RESPONSES
 from server.schemas.common import Id, StrictInt
 from server.station.service import StationManager, StationService, validate_event_name
 from storage.repositories import stations as stations_repo
-from storage.repositories import users as users_repo
 
 router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR_RESPONSES)
 ws_router = APIRouter(tags=["station control"])
@@ -209,14 +208,7 @@ def _ws_principal(websocket: WebSocket) -> Principal | None:
         token = auth[7:]
     if not token:
         return None
-    settings = websocket.app.state.settings
-    if is_bootstrap_token(token, settings.admin_token):
-        return Principal(user_id=None, name=BOOTSTRAP_NAME, role=Role.ADMIN)
-    with websocket.app.state.db.session() as session:
-        row = users_repo.find_active_token(session, hash_token(token))
-        if row is None:
-            return None
-        return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
+    return principal_for_token(token, websocket.app.state.settings.admin_token, websocket.app.state.db.session)
 
 
 async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> StationService | None:

@@ -71,6 +71,7 @@ def start_sim_station(
     ``gizmo``: the desktop teleop device (``rac_core.gizmo``) the console drives, added beside the
     WebXR device.
     """
+    from rac_core.backend import CAMERA_NAMES
     from rac_core.clutch import ClutchConfig
     from rac_core.policies import WeakExpertPolicy
     from rac_core.se3 import SO3
@@ -83,7 +84,7 @@ def start_sim_station(
         station_id = station.id
     backend = SimBackend(SimConfig(
         control_hz=settings.control_hz,
-        cameras=("overhead", "left_wrist", "right_wrist"),
+        cameras=CAMERA_NAMES,
         image_size=(settings.camera_height, settings.camera_width),
         episode_seconds=settings.max_episode_s,
     ))

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import pytest
 from sqlalchemy import select
 
 from rac_core.vocabulary import Role
-from server.auth import hash_token
+from server.auth import hash_token, new_token, principal_for_token
 from storage.models import ApiToken
+from storage.repositories import users
 from tests.server.conftest import ADMIN_TOKEN
 
 
@@ -72,3 +74,24 @@ def test_forbidden_request_changes_nothing(operator, supervisor):
     assert "supervisor" in r.json()["message"] and r.json()["error"] == "PermissionDenied"
     assert supervisor.get("/tasks").json()["total"] == 0
     assert supervisor.get("/users").status_code == 403
+
+
+def test_one_function_turns_a_token_into_a_principal_for_api_websockets_and_console(sqlite_db):
+    # (moved from the console's sign-in test: the console, the API and the websockets all call it)
+    token = new_token()
+    with sqlite_db.session() as s:
+        uid = users.create_user(s, name="alice", role=Role.OPERATOR).id
+        users.create_token(s, uid, token_hash=hash_token(token), name="t")
+    principal = principal_for_token(token, ADMIN_TOKEN, sqlite_db.session)
+    assert principal is not None and principal.user_id == uid and principal.role == Role.OPERATOR
+    admin = principal_for_token(ADMIN_TOKEN, ADMIN_TOKEN, lambda: pytest.fail("the bootstrap token needs no lookup"))
+    assert admin.role == Role.ADMIN and admin.user_id is None
+    assert principal_for_token("rac_unknown", ADMIN_TOKEN, sqlite_db.session) is None
+    assert principal_for_token("", ADMIN_TOKEN, sqlite_db.session) is None
+    with sqlite_db.session() as s:
+        assert users.find_active_token(s, hash_token(token)).last_used_at is None  # looked up, not touched
+    assert principal_for_token(token, ADMIN_TOKEN, sqlite_db.session, touch=True) is not None
+    with sqlite_db.session() as s:
+        assert users.find_active_token(s, hash_token(token)).last_used_at is not None
+        users.update_user(s, uid, is_active=False)
+    assert principal_for_token(token, ADMIN_TOKEN, sqlite_db.session) is None  # a deactivated user

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from rac_core.vocabulary import EpisodeMode, Protocol, Role
-from server.auth import hash_token, new_token
+from server.auth import hash_token, new_token, principal_for_token
 from storage.repositories import stations, users
-from webui.console import authenticate, clutch_html, drivable_stations, episode_mode_for, phase_html
+from webui.console import clutch_html, drivable_stations, episode_mode_for, phase_html
 from webui.live import free_port
 from webui.scene3d import RobotScene, capsule_mesh, cylinder_mesh
 
@@ -23,18 +23,6 @@ def make_user(db, name: str, role: Role) -> tuple[int, str]:
         return user.id, token
 
 
-def test_sign_in_uses_the_api_tokens(sqlite_db):
-    uid, token = make_user(sqlite_db, "alice", Role.OPERATOR)
-    principal = authenticate(sqlite_db, ADMIN, token)
-    assert principal is not None and principal.user_id == uid and principal.role == Role.OPERATOR
-    assert authenticate(sqlite_db, ADMIN, ADMIN).role == Role.ADMIN  # the bootstrap token
-    assert authenticate(sqlite_db, ADMIN, "rac_unknown") is None
-    assert authenticate(sqlite_db, ADMIN, "   ") is None
-    with sqlite_db.session() as s:
-        users.update_user(s, uid, is_active=False)
-    assert authenticate(sqlite_db, ADMIN, token) is None  # a deactivated user cannot sign in
-
-
 def test_operators_drive_only_their_station(sqlite_db):
     op, _ = make_user(sqlite_db, "op", Role.OPERATOR)
     sup, _ = make_user(sqlite_db, "sup", Role.SUPERVISOR)
@@ -42,7 +30,7 @@ def test_operators_drive_only_their_station(sqlite_db):
         mine = stations.create_station(s, name="a").id
         other = stations.create_station(s, name="b").id
         stations.assign_operator(s, mine, op)
-    op_p = authenticate(sqlite_db, ADMIN, make_user(sqlite_db, "op-token-holder", Role.OPERATOR)[1])
+    op_p = principal_for_token(make_user(sqlite_db, "op-token-holder", Role.OPERATOR)[1], ADMIN, sqlite_db.session)
     assert drivable_stations(sqlite_db, op_p, [mine, other]) == []
     from server.auth import Principal
 
