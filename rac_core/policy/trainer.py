@@ -41,6 +41,7 @@ from torch.utils.data import DataLoader, Dataset, IterableDataset, Sampler
 
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.policy.config import PolicyConfig
+from rac_core.policy.ema import WeightAverage
 from rac_core.policy.flow import flow_matching_loss
 from rac_core.policy.lowdim_cache import CachedRows, LowDimBatches
 from rac_core.policy.model import build_model
@@ -83,6 +84,7 @@ class TrainConfig:
     seed: int = 0  # seeds the initial weights, the sample order and the flow noise
     device: str = "auto"  # "auto" (CUDA if available), "cpu", "cuda" or "cuda:N"
     bf16: bool = False  # bfloat16 autocast on CUDA (ignored on the CPU)
+    ema_decay: float = 0.0  # > 0: the checkpoint deploys a moving average of the weights (rac_core.policy.ema); 0: the last weights (the paper)
     in_memory: bool = True  # a camera-free dataset trained by one process is read once and batched from memory
 
     def __post_init__(self) -> None:
@@ -97,6 +99,8 @@ class TrainConfig:
             )
         if self.warmup_steps < 0 or not 0.0 <= self.lr_min_ratio <= 1.0:
             raise InvalidInput("warmup_steps must be >= 0 and lr_min_ratio in [0, 1]", field="warmup_steps")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise InvalidInput(f"ema_decay must be in [0, 1), got {self.ema_decay}", field="ema_decay")
 
     def lr_at(self, step: int) -> float:
         """Learning rate of optimizer step ``step`` (0-based): a pure function of the step, so a
@@ -421,14 +425,21 @@ class Trainer:
         return self.checkpoint_dir / LAST_CHECKPOINT
 
     def _payload(
-        self, model: nn.Module, optimizer: torch.optim.Optimizer, step: int, loss: float | None
+        self, model: nn.Module, optimizer: torch.optim.Optimizer, step: int, loss: float | None,
+        ema: WeightAverage | None = None,
     ) -> dict[str, Any]:
+        """The checkpoint: ``model`` holds the weights a policy deploys (the average when there is
+        one); with an average, ``train_model`` and ``ema_updates`` let a resumed run go on."""
+        extra: dict[str, Any] = {}
+        if ema is not None:
+            extra = {"train_model": model.state_dict(), "ema_updates": ema.updates}
         return {
             "format": CHECKPOINT_FORMAT,
             "policy_config": self.policy_config.to_dict(),
             "train_config": self.train_config.to_dict(),
             "normalizer": self.normalizer.to_dict(),
-            "model": model.state_dict(),
+            "model": (ema.model if ema is not None else model).state_dict(),
+            **extra,
             "optimizer": optimizer.state_dict(),
             "step": step,
             "loss": loss,
@@ -501,15 +512,20 @@ class Trainer:
             model.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay
         )
         start_step = 0
+        ema: WeightAverage | None = None
         if state is not None:
-            model.load_state_dict(state["model"])
+            model.load_state_dict(state.get("train_model", state["model"]))
             optimizer.load_state_dict(state["optimizer"])
             for group in optimizer.param_groups:  # a resumed run follows its own optimiser settings
                 group.update(lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay)
             start_step = int(state["step"])
+        if tc.ema_decay > 0:
+            ema = WeightAverage(model, tc.ema_decay)
+            if state is not None and "ema_updates" in state:
+                ema.load_state_dict({"model": state["model"], "updates": state["ema_updates"]})
         last_loss: float | None = state.get("loss") if state else None
         if start_step >= tc.steps:
-            self.model = model
+            self.model = ema.model if ema is not None else model
             return TrainResult(
                 self.last_checkpoint, start_step, last_loss, start_step, time.perf_counter() - started, ctx.world
             )
@@ -559,6 +575,8 @@ class Trainer:
             if tc.grad_clip > 0:
                 nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
             optimizer.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             window_loss += loss.detach()
             window_steps += 1
@@ -593,11 +611,11 @@ class Trainer:
                 window_steps, window_wait, window_start = 0, 0.0, time.perf_counter()
             if step % tc.checkpoint_every == 0 or final:
                 if ctx.rank == 0:
-                    checkpoint = save_checkpoint(self.last_checkpoint, self._payload(model, optimizer, step, last_loss))
+                    checkpoint = save_checkpoint(self.last_checkpoint, self._payload(model, optimizer, step, last_loss, ema))
                 ctx.barrier()
                 if window_steps == 0:  # the checkpoint's write time is not training time
                     window_start = time.perf_counter()
             if stop:
                 break
-        self.model = model
+        self.model = ema.model if ema is not None else model
         return TrainResult(checkpoint, step, last_loss, start_step, time.perf_counter() - started, ctx.world)
