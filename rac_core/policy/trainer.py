@@ -84,6 +84,7 @@ class TrainConfig:
     seed: int = 0  # seeds the initial weights, the sample order and the flow noise
     device: str = "auto"  # "auto" (CUDA if available), "cpu", "cuda" or "cuda:N"
     bf16: bool = False  # bfloat16 autocast on CUDA (ignored on the CPU)
+    observation_noise: float = 0.0  # std of Gaussian noise added to the normalised state and privileged inputs of each training sample (targets unchanged); 0: none (the paper)
     ema_decay: float = 0.0  # > 0: the checkpoint deploys a moving average of the weights (rac_core.policy.ema); 0: the last weights (the paper)
     in_memory: bool = True  # a camera-free dataset trained by one process is read once and batched from memory
 
@@ -99,6 +100,8 @@ class TrainConfig:
             )
         if self.warmup_steps < 0 or not 0.0 <= self.lr_min_ratio <= 1.0:
             raise InvalidInput("warmup_steps must be >= 0 and lr_min_ratio in [0, 1]", field="warmup_steps")
+        if not self.observation_noise >= 0.0:
+            raise InvalidInput(f"observation_noise must be >= 0, got {self.observation_noise}", field="observation_noise")
         if not 0.0 <= self.ema_decay < 1.0:
             raise InvalidInput(f"ema_decay must be in [0, 1), got {self.ema_decay}", field="ema_decay")
 
@@ -377,6 +380,25 @@ def _step_generator(seed: int, step: int, rank: int) -> torch.Generator:
 # trainer
 
 
+LOWDIM_KEYS = ("state", "privileged")  # observation vectors that observation_noise perturbs
+
+
+def _jitter_lowdim(observation: dict[str, Any], std: float, generator: torch.Generator) -> dict[str, Any]:
+    """``observation`` with Gaussian noise of ``std`` (normalised units) on its low-dimensional vectors.
+
+    A network that must give the demonstrated chunk for any state near a demonstrated one cannot
+    key on the exact values of 50 trajectories; it learns a smoother map, which is what a closed
+    loop that never revisits a training state needs. Images are left alone.
+    """
+    out = dict(observation)
+    for key in LOWDIM_KEYS:
+        if key in out:
+            x = out[key]
+            noise = torch.randn(x.shape, generator=generator, dtype=x.dtype, device=generator.device)
+            out[key] = x + std * noise.to(x.device)
+    return out
+
+
 class Trainer:
     """Trains a ``FlowMMDiT`` (or ``FlowMLP``) on a dataset of action-chunk samples; see the module docstring.
 
@@ -560,13 +582,16 @@ class Trainer:
             batch = next(batches)
             window_wait += time.perf_counter() - wait_start
             batch = _to_device(batch, device)
+            generator = _step_generator(tc.seed, step, ctx.rank)
+            if tc.observation_noise > 0:
+                batch["observation"] = _jitter_lowdim(batch["observation"], tc.observation_noise, generator)
             with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=autocast):
                 loss = flow_matching_loss(
                     net,
                     batch["observation"],
                     batch["actions"],
                     batch["action_mask"],
-                    generator=_step_generator(tc.seed, step, ctx.rank),
+                    generator=generator,
                 )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()

@@ -221,3 +221,26 @@ def test_train_config_from_dict_round_trips_and_refuses_unknown_keys():
     assert TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(InvalidInput, match=r"unknown training config keys: \['lr_shedule'\]"):
         TrainConfig.from_dict({"steps": 30, "lr_shedule": "cosine"})
+
+
+def test_observation_noise_trains_differently_and_resumes_exactly(tmp_path):
+    plain = load_checkpoint(_train(tmp_path, "plain", 6, checkpoint_every=3, lr=1e-2).checkpoint)["model"]
+    noisy = _train(tmp_path, "noisy", 6, checkpoint_every=3, lr=1e-2, observation_noise=0.5)
+    noisy_w = load_checkpoint(noisy.checkpoint)["model"]
+    assert any(not torch.equal(plain[k], noisy_w[k]) for k in plain)
+
+    class Crash(RuntimeError):
+        pass
+
+    def crash_at_5(p):
+        if p.step == 5:
+            raise Crash
+
+    with pytest.raises(Crash):
+        _train(tmp_path, "again", 6, checkpoint_every=3, lr=1e-2, observation_noise=0.5, progress=crash_at_5)
+    resumed = load_checkpoint(_train(tmp_path, "again", 6, checkpoint_every=3, lr=1e-2,
+                                     observation_noise=0.5).checkpoint)["model"]
+    for key in noisy_w:  # the noise is a function of the step: a resumed run draws the same
+        assert torch.equal(noisy_w[key], resumed[key]), key
+    with pytest.raises(InvalidInput, match="observation_noise"):
+        TrainConfig(observation_noise=-1.0)
