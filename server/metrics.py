@@ -40,11 +40,10 @@ from prometheus_client.registry import Collector
 from prometheus_client.utils import floatToGoString
 
 from rac_core.tally import TallyReading
-from server.auth import hash_token, unauthorized
+from server.auth import hash_token, principal_for_token, unauthorized
 from server.settings import Settings
 from storage.db import Database
 from storage.repositories import metrics as metrics_repo
-from storage.repositories import users as users_repo
 
 DB_CACHE_S = 2.0  # how long the database aggregates of one scrape are reused (s)
 # Upper bounds of the HTTP request latency buckets (s)
@@ -307,13 +306,10 @@ def scraper(request: Request,
     settings: Settings = request.app.state.settings
     if settings.metrics_token and hmac.compare_digest(hash_token(token), hash_token(settings.metrics_token)):
         return "metrics"
-    if hmac.compare_digest(hash_token(token), hash_token(settings.admin_token)):
-        return "bootstrap-admin"
-    with request.app.state.db.session() as session:
-        row = users_repo.find_active_token(session, hash_token(token))
-        if row is None:
-            raise unauthorized("unknown, revoked or deactivated token")
-        return row.user.name  # every role (operator and above) may read the service's state
+    principal = principal_for_token(token, settings.admin_token, request.app.state.db.session)
+    if principal is None:
+        raise unauthorized("unknown, revoked or deactivated token")
+    return principal.name  # every role (operator and above) may read the service's state
 
 
 router = APIRouter(tags=["metrics"])

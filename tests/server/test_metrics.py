@@ -68,7 +68,9 @@ def _wait_for(client: TestClient, what: str, predicate: Callable[[Samples], bool
     samples = _scrape(client)
     while not predicate(samples):
         if time.monotonic() > deadline:
-            raise AssertionError(f"/metrics never showed {what}")
+            shown = {n: v for (n, _), v in samples.items() if n.startswith(("rac_station_", "rac_teleop_messages"))
+                     or n == "rac_control_ticks_total"}
+            raise AssertionError(f"/metrics never showed {what}; it showed {shown}")
         time.sleep(0.05)
         samples = _scrape(client)
     return samples
