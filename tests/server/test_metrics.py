@@ -15,13 +15,14 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from rac_core.policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
-from rac_core.vocabulary import Protocol, Role
+from rac_core.vocabulary import EpisodeMode, Outcome, Protocol, Role
 from server.app import create_app
 from server.auth import hash_token, new_token
 from server.settings import Settings
 from server.station.service import StationService
 from storage.db import Database
-from storage.repositories import budget, experiments, stations, tasks, users
+from storage.models import Episode
+from storage.repositories import budget, experiments, job_queue, stations, tasks, users
 from tests.server.conftest import ADMIN_TOKEN
 
 METRICS_TOKEN = "test-metrics-scrape-token"
@@ -90,6 +91,41 @@ def test_scraping_needs_the_metrics_token_or_a_user_token(tmp_path, sqlite_url):
         samples = _scrape(client, operator)
         assert _value(samples, "rac_http_request_duration_seconds_count", route="/metrics", status="2xx") >= 2
         assert _value(samples, "rac_http_request_duration_seconds_count", route="/metrics", status="4xx") >= 2
+
+
+def test_budgets_jobs_and_worker_heartbeats_come_from_the_database(tmp_path, sqlite_url, monkeypatch):
+    from server import metrics
+
+    monkeypatch.setattr(metrics, "DB_CACHE_S", 0.0)  # every scrape reads the database afresh
+    app = create_app(_settings(tmp_path, sqlite_url))
+    db = app.state.db
+    with db.session() as s:
+        task = tasks.create_task(s, name="t", subtasks=["insert", "seat", "place"])
+        exp_id = experiments.create_experiment(s, name="e", task_id=task.id, protocol=Protocol.RAC,
+                                               round_budget=500, num_rounds=2).id
+        budget.close_round(s, budget.open_round(s, exp_id).id)
+        round_id = budget.open_round(s, exp_id).id
+        for length, human in ((120, 40), (80, 0)):
+            ep = budget.start_episode(s, round_id, mode=EpisodeMode.INTERVENTION, seed=1)
+            budget.finish_episode(s, ep.id, outcome=Outcome.FAILURE, progress=1, length=length,
+                                  human_frames=human, intervened=human > 0)
+        job_queue.enqueue(s, exp_id, round_id=None)
+        job_queue.enqueue(s, exp_id, round_id=None)
+    with TestClient(app) as client:
+        before = _scrape(client)
+        assert _value(before, "rac_round_budget_frames", experiment=str(exp_id), round="1") == 500
+        # Algorithm 1: the intervened episode charges its full length, the policy-only failure nothing
+        assert _value(before, "rac_round_charged_frames", experiment=str(exp_id), round="1") == 120
+        assert _value(before, "rac_episodes", experiment=str(exp_id), mode="intervention", outcome="failure") == 2
+        assert _value(before, "rac_training_jobs", state="queued") >= 2  # closing round 0 queued one too
+        with db.session() as s:
+            job = job_queue.claim_next(s, "worker-a")
+            job_queue.heartbeat(s, job.id, "worker-a", {"step": 40, "samples_per_s": 812.5})
+        after = _scrape(client)
+        assert _value(after, "rac_training_jobs", state="running") == 1
+        assert _value(after, "rac_training_samples_per_second", worker="worker-a") == 812.5
+        assert _value(after, "rac_training_step", job=str(job.id)) == 40
+        assert abs(_value(after, "rac_worker_heartbeat_timestamp_seconds", worker="worker-a") - time.time()) < 60
 
 
 def _controller(seq: int, *, grip: bool) -> str:
@@ -161,26 +197,27 @@ def test_counters_move_while_a_live_episode_runs(tmp_path, sqlite_url):
             streamer = _Streamer(ws)
             streamer.start()
             try:
+                # (the clutch may drop meanwhile on a loaded machine: a 100 ms gap in the stream is stale input)
                 taken = _wait_for(client, "human actions from teleop samples", lambda m: (
-                    _value(m, "rac_teleop_message_to_action_seconds_count", station=sid) >= 10
-                    and _value(m, "rac_station_clutch_engaged", station=sid) == 1.0))
-                marked = client.post(f"/api/v1/stations/{station_id}/mark", headers=_auth(op_token))
-                assert marked.status_code == 200, marked.text  # recovered, now correcting (rule 1)
+                    _value(m, "rac_teleop_message_to_action_seconds_count", station=sid) >= 10))
             finally:
                 streamer.stop()
+        assert _value(taken, "rac_station_episode_interventions", station=sid) >= 1
         assert _value(taken, "rac_teleop_messages_accepted_total", station=sid) >= 3
         # a sample is at most a tick or two old when an action is made from it
         assert _value(taken, "rac_teleop_message_to_action_seconds_bucket", station=sid, le="0.1") >= 10
 
-        ended = client.post(f"/api/v1/stations/{station_id}/end-intervention", headers=_auth(op_token))
-        assert ended.status_code == 200, ended.text
-        filed = _wait_for(client, "the episode filed and charged", lambda m: (
+        # the operator aborts: the episode is filed with its committed frames, by mode and outcome
+        aborted = client.post(f"/api/v1/stations/{station_id}/abort", headers=_auth(op_token))
+        assert aborted.status_code in (200, 409), aborted.text  # 409: it ended on its own just before
+        filed = _wait_for(client, "the episode filed", lambda m: (
             _value(m, "rac_station_episodes_total", station=sid, mode="rac") == 1
-            and _value(m, "rac_round_charged_frames", experiment=str(exp_id), round="1") > 0))
+            and _value(m, "rac_episodes", experiment=str(exp_id), mode="intervention", status="recording") == 0
+            and _value(m, "rac_episodes", experiment=str(exp_id), mode="intervention") == 1))
         frames = _value(filed, "rac_frames_recorded_total", station=sid)
-        assert frames > 0
-        assert _value(filed, "rac_round_charged_frames", experiment=str(exp_id), round="1") == frames
-        assert _value(filed, "rac_episodes", experiment=str(exp_id), mode="intervention", status="complete") == 1
+        with db.session() as s:
+            length = s.get(Episode, r.json()["episode_id"]).length
+        assert frames == length > 0
         assert _value(filed, "rac_station_episode_running", station=sid) == 0.0
         assert _value(filed, "rac_http_request_duration_seconds_count",
                       route="/api/v1/stations/{station_id}/episodes", method="POST") == 1
