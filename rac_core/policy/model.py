@@ -31,7 +31,6 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torchvision.models import resnet18, resnet50
 
 from rac_core.errors import InvalidInput, NotFound
 from rac_core.policy.config import PolicyConfig
@@ -121,6 +120,10 @@ class CameraEncoder(nn.Module):
 
     def __init__(self, backbone: str, hidden: int, image_size: tuple[int, int], weights: str | None):
         super().__init__()
+        # Imported here, not at module level: torchvision takes seconds to import (it pulls in
+        # torch._dynamo), and camera-free presets (every evaluation worker) never build a trunk.
+        from torchvision.models import resnet18, resnet50
+
         trunk = resnet50(weights=None) if backbone == "resnet50" else resnet18(weights=None)
         trunk.fc = nn.Identity()
         if weights is not None:
