@@ -125,6 +125,7 @@ class SafetyFilter:
         self._low = np.asarray(self.config.workspace_low, dtype=np.float64)
         self._high = np.asarray(self.config.workspace_high, dtype=np.float64)
         self._last: np.ndarray | None = None
+        self._last_rotations: list[SO3 | None] = [None] * len(ARMS)  # SO3 of _last's rotations, when known
         self._last_actor: Actor | None = None
         self.counters = SafetyCounters()
 
@@ -141,6 +142,7 @@ class SafetyFilter:
         if not np.all(np.isfinite(action)):
             raise InvalidInput("the initial action must be finite")
         self._last = self._clip_workspace(action.copy())[0]
+        self._last_rotations = [None] * len(ARMS)
         self._last_actor = None
         self.counters = SafetyCounters()
 
@@ -153,47 +155,69 @@ class SafetyFilter:
         handover = self._last_actor is not None and actor != self._last_actor
         self._last_actor = actor
         if not np.isfinite(proposed).all():
-            return self._finish(self._last.copy(), {SafetyLimit.NON_FINITE})
+            return self._finish(self._last.copy(), {SafetyLimit.NON_FINITE})  # same values: rotations stay
         out = proposed.copy()
+        rotations = [self._filter_arm(a, out, handover, limits) for a in range(len(ARMS))]
+        result = self._finish(out, limits)
+        self._last_rotations = rotations
+        return result
+
+    def _filter_arm(self, a: int, out: np.ndarray, handover: bool, limits: set[SafetyLimit]) -> SO3 | None:
+        """Steps 2-5 for arm ``a``, in place on ``out``; the limits that acted go into ``limits``.
+
+        Returns the rotation of the command written when it is ``SO3.exp`` of the rotation vector
+        written (the proposed one passed), so the next tick need not recompute it; else ``None``.
+        """
         cfg = self.config
-        for a in range(len(ARMS)):
-            i = a * ARM_ACTION_DIM
-            last_p, last_r = self._last[i : i + 3], SO3.exp(self._last[i + 3 : i + 6])
-            p, r = out[i : i + 3].copy(), SO3.exp(out[i + 3 : i + 6])
-            rotation_changed = handed_over = False
-            if handover:
-                gap_p = vector_norm(p - last_p)
-                gap_r = (last_r.inverse() @ r).angle()
-                if gap_p > cfg.handover_translation or gap_r > cfg.handover_rotation:
-                    limits.add(SafetyLimit.HANDOVER)
-                    p, r, rotation_changed, handed_over = last_p.copy(), last_r, True, True
-            clipped = np.clip(p, self._low[a], self._high[a])
-            if not (clipped == p).all():
-                limits.add(SafetyLimit.WORKSPACE)
-                p = clipped
-            step = p - last_p
-            dist = vector_norm(step)
-            if dist > cfg.max_translation:
-                limits.add(SafetyLimit.TRANSLATION_RATE)
-                p = last_p + step * (cfg.max_translation / dist)
-            turn = (last_r.inverse() @ r).angle()
-            if turn > cfg.max_rotation:
-                limits.add(SafetyLimit.ROTATION_RATE)
-                r, rotation_changed = last_r.interpolate(r, cfg.max_rotation / turn), True
-            g, last_g = float(out[i + 6]), float(self._last[i + 6])
-            if handed_over:
-                g = last_g  # the whole arm command starts from the commanded one
-            if abs(g - last_g) > cfg.max_gripper:
-                limits.add(SafetyLimit.GRIPPER_RATE)
-                g = last_g + float(np.sign(g - last_g)) * cfg.max_gripper
-            if not 0.0 <= g <= 1.0:
-                limits.add(SafetyLimit.GRIPPER_RANGE)
-                g = min(max(g, 0.0), 1.0)
-            out[i : i + 3] = p
-            if rotation_changed:
-                out[i + 3 : i + 6] = r.log()
-            out[i + 6] = g
-        return self._finish(out, limits)
+        i = a * ARM_ACTION_DIM
+        last_p, last_r = self._last[i : i + 3], self._last_rotation(a)
+        p, r = out[i : i + 3].copy(), SO3.exp(out[i + 3 : i + 6])
+        rotation_changed = handed_over = False
+        if handover:
+            gap_p = vector_norm(p - last_p)
+            gap_r = (last_r.inverse() @ r).angle()
+            if gap_p > cfg.handover_translation or gap_r > cfg.handover_rotation:
+                limits.add(SafetyLimit.HANDOVER)
+                p, r, rotation_changed, handed_over = last_p.copy(), last_r, True, True
+        clipped = p.clip(self._low[a], self._high[a])  # = np.clip, without its dispatch
+        if not (clipped == p).all():
+            limits.add(SafetyLimit.WORKSPACE)
+            p = clipped
+        step = p - last_p
+        dist = vector_norm(step)
+        if dist > cfg.max_translation:
+            limits.add(SafetyLimit.TRANSLATION_RATE)
+            p = last_p + step * (cfg.max_translation / dist)
+        turn = (last_r.inverse() @ r).angle()
+        if turn > cfg.max_rotation:
+            limits.add(SafetyLimit.ROTATION_RATE)
+            r, rotation_changed = last_r.interpolate(r, cfg.max_rotation / turn), True
+        out[i : i + 3] = p
+        if rotation_changed:
+            out[i + 3 : i + 6] = r.log()
+        out[i + 6] = self._filter_gripper(float(out[i + 6]), float(self._last[i + 6]), handed_over, limits)
+        return None if rotation_changed else r
+
+    def _filter_gripper(self, g: float, last_g: float, handed_over: bool, limits: set[SafetyLimit]) -> float:
+        """The gripper command after the hand-over, rate and range limits."""
+        cfg = self.config
+        if handed_over:
+            g = last_g  # the whole arm command starts from the commanded one
+        if abs(g - last_g) > cfg.max_gripper:
+            limits.add(SafetyLimit.GRIPPER_RATE)
+            g = last_g + float(np.sign(g - last_g)) * cfg.max_gripper
+        if not 0.0 <= g <= 1.0:
+            limits.add(SafetyLimit.GRIPPER_RANGE)
+            g = min(max(g, 0.0), 1.0)
+        return g
+
+    def _last_rotation(self, a: int) -> SO3:
+        """``SO3.exp`` of arm ``a``'s last commanded rotation vector (the same bits whether cached or not)."""
+        cached = self._last_rotations[a]
+        if cached is not None:
+            return cached
+        i = a * ARM_ACTION_DIM
+        return SO3.exp(self._last[i + 3 : i + 6])
 
     def _finish(self, action: np.ndarray, limits: set[SafetyLimit]) -> SafetyResult:
         self._last = action

@@ -165,3 +165,23 @@ def test_any_sequence_of_inputs_yields_safe_actions(inputs, humans) -> None:
             assert 0.0 <= arm_gripper(out, arm) <= 1.0
             assert abs(arm_gripper(out, arm) - arm_gripper(previous, arm)) <= CFG.max_gripper + 1e-12
         previous = out
+
+
+nudge = st.one_of(st.floats(-0.04, 0.04), wild)  # mostly steps within the rates, some past them or broken
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    st.lists(st.lists(nudge, min_size=14, max_size=14), min_size=1, max_size=20),
+    st.lists(st.booleans(), min_size=20, max_size=20),
+)
+def test_the_remembered_last_rotation_gives_the_same_actions_bit_for_bit(nudges, humans) -> None:
+    """The filter reuses last tick's rotation instead of recomputing it: a filter that forgets it
+    every tick (recomputes it from the last action) sends exactly the same actions and flags."""
+    cached, forgetful = fresh(), fresh()
+    for nudge_, human in zip(nudges, humans[: len(nudges)], strict=True):
+        raw = cached.last_action + np.array(nudge_)
+        actor = Actor.HUMAN if human else Actor.POLICY
+        forgetful._last_rotations = [None, None]
+        a, b = cached.filter(raw, actor), forgetful.filter(raw, actor)
+        assert a.action.tobytes() == b.action.tobytes() and a.limits == b.limits
