@@ -17,6 +17,7 @@ seed gives the same trial whatever ``N`` is and whichever process runs it.
 
 from __future__ import annotations
 
+import inspect
 import multiprocessing as mp
 import os
 import queue
@@ -27,12 +28,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from rac_core.backend import ARMS, Observation
 from rac_core.errors import InvalidInput
 from rac_core.evaluation import RecoveryCounter
 from rac_core.runtime import ChunkRunnerConfig, InvalidChunk, Policy
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.sim.env import SimBackend, SimConfig
-from rac_core.sim.expert import ScriptedExpert
+from rac_core.se3 import vector_norm
+from rac_core.sim import scene
+from rac_core.sim.expert import HOME_TCP, S, ScriptedExpert
 from rac_core.sim.milestones import MilestoneTracker
 from rac_core.vocabulary import Actor
 
@@ -106,6 +110,34 @@ class _Trial:
     task: Any = field(default=None, repr=False)
 
 
+class StartRegionTest:
+    """``judge.in_start_region(min(subtask, 2), obs)`` (a ``ScriptedExpert``'s), with the same answer
+    on every tick but without building the expert's ``WorldView`` on most of them.
+
+    The expert's test asks both tools to be within ``pos_tol`` of their start positions. The right
+    tool starts every sub-task at home, the left one sub-task 0; those homes are constants. When
+    such a tool is further than ``pos_tol`` from home (nearly every tick of a rollout), the answer
+    is ``False``: the distance is computed from the observation exactly as the expert computes it
+    (float64 state plus base, minus home, Euclidean norm), so the two tests never disagree.
+    """
+
+    def __init__(self, judge: ScriptedExpert) -> None:
+        self.judge = judge
+        self.pos_tol = inspect.signature(judge.in_start_region).parameters["pos_tol"].default  # the expert's own
+        self._home = {arm: HOME_TCP + scene.ARM_BASES[arm] for arm in ARMS}  # = ScriptedExpert.start_poses
+        self._pos_index = {arm: S[f"{arm}.ee_pos.x"] for arm in ARMS}
+
+    def __call__(self, subtask: int, obs: Observation) -> bool:
+        k = min(subtask, 2)
+        state = obs.state
+        for arm in ARMS if k == 0 else ("right",):
+            i = self._pos_index[arm]
+            tool = np.asarray(state[i : i + 3], dtype=float) + scene.ARM_BASES[arm]
+            if vector_norm(tool - self._home[arm]) > self.pos_tol:
+                return False
+        return self.judge.in_start_region(k, obs)
+
+
 def _batches(policy: Policy) -> bool:
     return hasattr(policy, "infer_batch") and hasattr(policy, "new_noise_stream")
 
@@ -136,7 +168,7 @@ class LockstepEvaluator:
             seed=seed,
             backend=backend,
             safety=SafetyFilter(SafetyConfig.from_bounds(spec.low, spec.high)),
-            recoveries=RecoveryCounter(lambda k, obs, j=judge: j.in_start_region(min(k, 2), obs)),
+            recoveries=RecoveryCounter(StartRegionTest(judge)),
             milestones=MilestoneTracker(),
             policy=self._policy_for(backend),
         )

@@ -15,8 +15,15 @@ from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.model import build_model
 from rac_core.policy.normalize import compute_stats
 from rac_core.policy.trainer import save_checkpoint
-from rac_core.sim.batch_eval import CheckpointSource, LockstepEvaluator, RolloutSettings, run_parallel
+from rac_core.sim.batch_eval import (
+    CheckpointSource,
+    LockstepEvaluator,
+    RolloutSettings,
+    StartRegionTest,
+    run_parallel,
+)
 from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES, SimBackend
+from rac_core.sim.expert import ScriptedExpert
 from server.evaluate import run_trials
 
 pytestmark = pytest.mark.slow
@@ -97,3 +104,25 @@ def test_bad_settings_are_refused_before_anything_runs():
         RolloutSettings(request_at=0)
     with pytest.raises(InvalidInput):
         run_parallel(WeakExpertSource(), [], RolloutSettings())
+
+
+def test_the_start_region_precheck_answers_as_the_expert_over_a_rollout():
+    """The recovery count's start-region test skips the expert's view when a tool is far from home:
+    on every tick of an expert rollout that leaves home, works and retreats, for every sub-task,
+    it answers exactly as ``ScriptedExpert.in_start_region``."""
+    backend = SimBackend()
+    backend.connect()
+    obs = backend.reset(11)
+    expert, judge = ScriptedExpert(backend), ScriptedExpert(backend)
+    fast = StartRegionTest(judge)
+    answers = []
+    for tick in range(540):
+        retreat = 300 <= tick < 420  # back towards the start poses for a while
+        backend.act(expert.recover_action(obs) if retreat else expert.act(obs))
+        obs = backend.observe()
+        for k in range(4):
+            answer = fast(k, obs)
+            assert answer == judge.in_start_region(min(k, 2), obs), (tick, k)
+            answers.append(answer)
+    backend.close()
+    assert True in answers and False in answers
