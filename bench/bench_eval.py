@@ -13,6 +13,7 @@ trials all run to the time limit: the slowest case.
 Usage:
     python bench/bench_eval.py --trials 20 --episode-s 20
     python bench/bench_eval.py --checkpoint W/artifacts/checkpoints/job-000001/last.pt --trials 50
+    python bench/bench_eval.py --checkpoint ... --trials 16 --episode-s 10 --batched-only
 """
 
 from __future__ import annotations
@@ -58,6 +59,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=10_000)
     ap.add_argument("--episode-s", type=float, default=20.0)
     ap.add_argument("--workers", type=int, default=None, help="processes of the batched run (default: cores)")
+    ap.add_argument("--batched-only", action="store_true",
+                    help="skip the one-at-a-time run (it takes about as long as the trials' simulated time)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     console = Console(stderr=True)
@@ -68,12 +71,14 @@ def main() -> None:
 
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True) as bar:
-        task = bar.add_task("one at a time", total=len(seeds))
-        policy = FlowPolicy(ckpt, seed=0, precision="float64")
-        t0 = time.perf_counter()
-        alone = run_trials(policy, trials=len(seeds), seed=seeds[0], max_episode_s=args.episode_s,
-                           on_trial=lambda _r: bar.advance(task))
-        alone_wall = time.perf_counter() - t0
+        alone, alone_wall = None, None
+        if not args.batched_only:
+            task = bar.add_task("one at a time", total=len(seeds))
+            policy = FlowPolicy(ckpt, seed=0, precision="float64")
+            t0 = time.perf_counter()
+            alone = run_trials(policy, trials=len(seeds), seed=seeds[0], max_episode_s=args.episode_s,
+                               on_trial=lambda _r: bar.advance(task))
+            alone_wall = time.perf_counter() - t0
         task = bar.add_task(f"batched, {workers} processes", total=len(seeds))
         t0 = time.perf_counter()
         batched = run_parallel(CheckpointSource(ckpt, seed=0), seeds, settings, workers=workers,
@@ -81,13 +86,16 @@ def main() -> None:
         batched_wall = time.perf_counter() - t0
 
     sim_s = sum(r.length for r in batched) / 60.0
-    alone_rt, batched_rt = sim_s / alone_wall, sim_s / batched_wall
-    same = sum(a == b for a, b in zip(alone, batched))
+    batched_rt = sim_s / batched_wall
     print(f"checkpoint: {ckpt if args.checkpoint else 'untrained sim-cpu'}; {len(seeds)} trials of at most "
           f"{args.episode_s:g} s, {sim_s:.0f} simulated s in all")
-    print(f"one at a time: {alone_wall:.1f} s wall, {alone_rt:.1f}x real time")
+    if alone is not None:
+        print(f"one at a time: {alone_wall:.1f} s wall, {sim_s / alone_wall:.1f}x real time")
     print(f"batched ({workers} processes): {batched_wall:.1f} s wall, {batched_rt:.1f}x real time")
-    print(f"speed-up {batched_rt / alone_rt:.2f}x; same trial both ways for {same}/{len(seeds)} seeds")
+    if alone is not None:
+        alone_rt = sim_s / alone_wall
+        same = sum(a == b for a, b in zip(alone, batched))
+        print(f"speed-up {batched_rt / alone_rt:.2f}x; same trial both ways for {same}/{len(seeds)} seeds")
 
 
 if __name__ == "__main__":
