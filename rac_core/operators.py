@@ -4,7 +4,8 @@ They stand in for a teleoperator behind the same :class:`~rac_core.station.Human
 the VR clutch uses, and follow the protocols' rules the way a trained operator would:
 
 - :class:`RacOperator` watches the privileged state; when failure looks imminent (the current
-  sub-task stagnates, an object falls, the policy stalls) it engages the clutch, *recovers* to the
+  sub-task stagnates, no milestone of it has been reached for a while, a gripper closed on
+  nothing, an object falls, the policy stalls) it engages the clutch, *recovers* to the
   start region of the current sub-task with the expert's ``recover_action``, marks "recovered,
   now correcting", *corrects* with the expert's "correct from here" until the sub-task is done,
   then ends the intervention (rule 2 ends the episode).
@@ -33,6 +34,8 @@ class OperatorConfig:
     """When a scripted operator steps in and how long it tries."""
 
     patience_s: float = 12.0  # a sub-task taking longer than this under the policy is failing (s)
+    milestone_patience_s: float = 6.0  # no new milestone for this long is failing (s; the expert's longest gap is about 3 s)
+    empty_grasp_s: float = 0.25  # a gripper commanded closed with nothing between its pads this long has missed (s)
     fall_speed: float = 0.35  # an object falling faster than this is being dropped (m/s)
     stall_s: float = 0.5  # the policy holding the robot this long counts as stalled (s)
     recover_timeout_s: float = 8.0  # give up reaching the start region after this long (s)
@@ -66,6 +69,12 @@ class _ExpertOperator(HumanInput):
         self.dt = 1.0 / backend.control_hz
         self.interventions: list[Intervention] = []
         self._tick = 0
+        from rac_core.sim.milestones import MilestoneTracker
+
+        self._milestones = MilestoneTracker()
+        names = backend.observation_spec.state_names
+        self._grip_index = {arm: (names.index(f"{arm}.gripper_cmd"), names.index(f"{arm}.gripper_opening"))
+                            for arm in ("left", "right")}
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
         self.expert.reset(None if spec.seed is None else spec.seed + 7_919 + self.config.seed)
@@ -77,6 +86,9 @@ class _ExpertOperator(HumanInput):
         self._last_action: np.ndarray | None = None
         self._engaged_progress = 0
         self._phase_since = 0
+        self._milestones.reset()
+        self._milestone_since = 0
+        self._empty_since = {arm: None for arm in self._grip_index}
 
     @property
     def current(self) -> Intervention | None:
@@ -90,6 +102,9 @@ class _ExpertOperator(HumanInput):
             self._subtask, self._subtask_since = task.subtask, self._tick
         if (self._tick - self._subtask_since) * self.dt > self.config.patience_s:
             return f"sub-task {task.subtask} stagnates"
+        reason = self._milestone_stalled(task) or self._empty_grasp(obs)
+        if reason is not None:
+            return reason
         speeds = self._object_fall_speeds(obs)
         if speeds.size and float(speeds.max()) > self.config.fall_speed:
             return "an object is falling"
@@ -99,6 +114,28 @@ class _ExpertOperator(HumanInput):
                 return "the policy stalls"
         else:
             self._held_since = None
+        return None
+
+    def _milestone_stalled(self, task: TaskState) -> str | None:
+        before = self._milestones.furthest
+        if self._milestones.update(self.backend.physics, task.progress) != before:
+            self._milestone_since = self._tick
+        if (self._tick - self._milestone_since) * self.dt > self.config.milestone_patience_s:
+            return f"no milestone for {self.config.milestone_patience_s:g} s"
+        return None
+
+    def _empty_grasp(self, obs: Observation) -> str | None:
+        """A gripper commanded closed whose pads met nothing: closed narrower than the thinnest part."""
+        from rac_core.sim import scene
+
+        thinnest = 2 * min(scene.HANDLE_HALF[0], scene.BLOCK_HALF[0]) - 0.012  # the expert's in_gripper slack
+        for arm, (cmd, opening) in self._grip_index.items():
+            if obs.state[cmd] > 0.5 and obs.state[opening] < thinnest:
+                since = self._empty_since[arm] = self._tick if self._empty_since[arm] is None else self._empty_since[arm]
+                if (self._tick - since) * self.dt > self.config.empty_grasp_s:
+                    return f"the {arm} gripper closed on nothing"
+            else:
+                self._empty_since[arm] = None
         return None
 
     def _object_fall_speeds(self, obs: Observation) -> np.ndarray:
@@ -178,6 +215,7 @@ class HgDaggerOperator(_ExpertOperator):
             if task.progress > self._engaged_progress or timed_out:
                 self.current.end = self._tick
                 self._subtask, self._subtask_since = task.subtask, self._tick
+                self._milestone_since = self._tick
                 out.append(Event.CLUTCH_RELEASE)
         return out
 

@@ -11,6 +11,7 @@ from rac_core.arbitration import ArbitrationMode, Event
 from rac_core.errors import Conflict
 from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
 from rac_core.policies import WeakExpertPolicy
+from rac_core.runtime import Policy, PolicyMetadata
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import Actor, Outcome
@@ -226,3 +227,53 @@ def test_the_snapshot_carries_the_tools_and_joints_a_3d_view_draws(backend):
 
     plain = StationLoop(backend, config=StationConfig(control_hz=backend.control_hz, realtime=False))
     assert plain.snapshot().tool_poses == () and plain.snapshot().joint_positions is None
+
+
+class _Scripted(Policy):
+    """Chunks of ``motion(state, tick)``: the tool poses of the state moved by a scripted offset."""
+
+    def __init__(self, motion):
+        self.motion, self.tick = motion, 0
+
+    @property
+    def metadata(self):
+        return PolicyMetadata(name="scripted", chunk_size=8)
+
+    def infer(self, observation):
+        s = np.asarray(observation["state"], dtype=np.float64)
+        out = []
+        for _ in range(8):
+            self.tick += 1
+            out.append(self.motion(s, self.tick))
+        return np.asarray(out)
+
+
+def _hold_pose(state, right_grip=0.0, lift=0.0):
+    left = np.r_[state[0:3], state[3:6], 0.0]
+    right = np.r_[state[16:19] + [0.0, 0.0, lift], state[19:22], right_grip]
+    return np.r_[left, right]
+
+
+def _engage_reason(backend, policy, seed):
+    op = RacOperator(backend, OperatorConfig())
+    loop, sub = _loop(backend, op, policy)
+    loop.run_episode(EpisodeSpec(mode=ArbitrationMode.RAC, seed=seed))
+    assert op.interventions, "the operator never stepped in"
+    return op.interventions[0]
+
+
+def test_rac_operator_steps_in_when_a_gripper_closes_on_nothing(backend):
+    # The right arm closes its gripper in the air while moving: a missed grasp, seen at once,
+    # long before the sub-task's 12 s patience or the 0.5 s stall test.
+    policy = _Scripted(lambda s, t: _hold_pose(s, right_grip=1.0, lift=0.002 * np.sin(t / 20)))
+    iv = _engage_reason(backend, policy, seed=8)
+    assert iv.reason == "the right gripper closed on nothing"
+    assert iv.start < 60  # within a second of the close
+
+
+def test_rac_operator_steps_in_when_no_milestone_comes_for_its_patience(backend):
+    # Arms that keep moving (no stall) but reach nothing: the milestone clock fires at ~6 s.
+    policy = _Scripted(lambda s, t: _hold_pose(s, lift=0.004 * np.sin(t / 15)))
+    iv = _engage_reason(backend, policy, seed=9)
+    assert iv.reason == "no milestone for 6 s"
+    assert 6 * 60 <= iv.start < 7 * 60
