@@ -170,6 +170,9 @@ def test_counters_move_while_a_live_episode_runs(tmp_path, sqlite_url):
     backend = SimBackend(SimConfig())
     service = StationService(station_id, db, app.state.frames, backend,
                              policy_for=lambda _exp: WeakExpertPolicy(backend, failure_rate=0.0), max_episode_s=30)
+    # a loaded test machine can hold the streaming thread up past the headset's 100 ms stale-input
+    # timeout, which drops the clutch until the grip is released; that rule has its own tests
+    service.human.guard.timeout_s = 2.0
     app.state.stations.add(service)
     sid = str(station_id)
     with TestClient(app) as client:
@@ -197,7 +200,6 @@ def test_counters_move_while_a_live_episode_runs(tmp_path, sqlite_url):
             streamer = _Streamer(ws)
             streamer.start()
             try:
-                # (the clutch may drop meanwhile on a loaded machine: a 100 ms gap in the stream is stale input)
                 taken = _wait_for(client, "human actions from teleop samples", lambda m: (
                     _value(m, "rac_teleop_message_to_action_seconds_count", station=sid) >= 10))
             finally:
