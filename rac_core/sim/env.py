@@ -85,11 +85,11 @@ class Workspace:
     def clip(self, p: np.ndarray) -> tuple[np.ndarray, bool]:
         """``p`` moved into the workspace, and whether it had to be moved."""
         low, high = self._box
-        q = np.clip(p, low, high)
+        q = p.clip(low, high)  # = np.clip(p, low, high), without its dispatch
         d = q - _SHOULDER
         n = vector_norm(d)
         if n > self.reach:
-            q = np.clip(_SHOULDER + d * (self.reach / n), low, high)
+            q = (_SHOULDER + d * (self.reach / n)).clip(low, high)
         return q, max(map(abs, (q - p).tolist())) > 1e-12
 
 
@@ -138,6 +138,7 @@ def _privileged_names() -> tuple[str, ...]:
 
 
 STATE_NAMES = _state_names()
+_ARM_STATE = sum(n.startswith(f"{ARMS[0]}.") for n in STATE_NAMES)  # entries per arm (16); 7 relative ones follow
 PRIVILEGED_NAMES = _privileged_names()
 PLATFORM_TOP_CENTRE = np.array([scene.PLATFORM_POS[0], scene.PLATFORM_POS[1], PLATFORM_TOP])  # world (m)
 
@@ -317,34 +318,49 @@ class SimBackend(Backend):
     def state_vector(self) -> np.ndarray:
         """The 39-D proprioceptive state (``STATE_NAMES``), float32."""
         ph = self.physics
-        parts = []
+        out = np.empty(len(STATE_NAMES))  # float64, filled in place (the values a concatenation would give)
         poses = {arm: ph.tcp_pose(arm) for arm in ARMS}
-        for arm in ARMS:
+        for k, arm in enumerate(ARMS):
             p, r = poses[arm]
             v, w = ph.tcp_velocity(arm)
-            parts += [p - scene.ARM_BASES[arm], mat_to_rotvec(r), v, w,  # = ph.tcp_pose_base(arm)
-                      (ph.gripper_opening(arm), ph.gripper_opening_velocity(arm), ph.gripper_force(arm),
-                       self._gripper_cmd[arm])]
+            s = _ARM_STATE * k
+            out[s : s + 3] = p - scene.ARM_BASES[arm]  # = ph.tcp_pose_base(arm)
+            out[s + 3 : s + 6] = mat_to_rotvec(r)
+            out[s + 6 : s + 9] = v
+            out[s + 9 : s + 12] = w
+            out[s + 12 : s + 16] = (ph.gripper_opening(arm), ph.gripper_opening_velocity(arm), ph.gripper_force(arm),
+                                    self._gripper_cmd[arm])
         (pl, rl), (pr, rr) = poses["left"], poses["right"]
         rel = pr - pl
-        parts += [rel, pin.log3(rl.T @ rr), (vector_norm(rel),)]
-        return np.concatenate(parts).astype(np.float32)
+        s = _ARM_STATE * len(ARMS)
+        out[s : s + 3] = rel
+        out[s + 3 : s + 6] = pin.log3(rl.T @ rr)
+        out[s + 6] = vector_norm(rel)
+        return out.astype(np.float32)
 
     def privileged_vector(self) -> np.ndarray:
         """The 60-D privileged state (``PRIVILEGED_NAMES``): object poses, velocities and the
         position differences the task turns on, float32."""
         ph = self.physics
+        out = np.empty(len(PRIVILEGED_NAMES))  # float64, filled in place in PRIVILEGED_NAMES order
         where = {obj: ph.object_position(obj) for obj in OBJECTS}
         where["platform"] = PLATFORM_TOP_CENTRE
-        parts = []
-        for obj in OBJECTS:
-            parts += [where[obj], ph.object_quat(obj), ph.object_velocity(obj)]
-        parts.append(PLATFORM_TOP_CENTRE)
+        for k, obj in enumerate(OBJECTS):
+            s = 10 * k
+            out[s : s + 3] = where[obj]
+            out[s + 3 : s + 7] = ph.object_quat(obj)
+            out[s + 7 : s + 10] = ph.object_velocity(obj)
+        s = 10 * len(OBJECTS)
+        out[s : s + 3] = PLATFORM_TOP_CENTRE
+        s += 3
         tools = ph.gripper_sites()  # world positions, in ARMS order
         for obj in OBJECTS:
-            parts += list(where[obj] - tools)
-        parts += [where[obj] - where[ref] for obj, ref in RELATIVE_PAIRS]
-        return np.concatenate(parts).astype(np.float32)
+            out[s : s + 3 * len(ARMS)] = (where[obj] - tools).ravel()
+            s += 3 * len(ARMS)
+        for obj, ref in RELATIVE_PAIRS:
+            out[s : s + 3] = where[obj] - where[ref]
+            s += 3
+        return out.astype(np.float32)
 
     def current_action(self) -> np.ndarray:
         """The action that holds the current tool poses and gripper commands (14-D, float64)."""

@@ -86,7 +86,7 @@ class ArmIK:
         which the controller uses as a joint speed limit per control period.
         """
         c = self.config
-        q = np.clip(np.asarray(q0, dtype=float), self.lower, self.upper)
+        q = np.asarray(q0, dtype=float).clip(self.lower, self.upper)  # ndarray.clip = np.clip, without its dispatch
         lower, upper = self.lower, self.upper
         if max_total_step is not None:  # q lies in both boxes, so one clip to their overlap does both
             lower = np.maximum(lower, q - max_total_step)
@@ -94,8 +94,7 @@ class ArmIK:
         converged = False
         for _ in range(max_iters):
             pin.computeJointJacobians(self.model, self.data, q)
-            pin.updateFramePlacement(self.model, self.data, self.frame_id)
-            t = self.data.oMf[self.frame_id]
+            t = pin.updateFramePlacement(self.model, self.data, self.frame_id)  # = data.oMf[frame_id], updated
             e_pos = pos - t.translation
             e_rot = pin.log3(rot @ t.rotation.T)
             if vector_norm(e_pos) < c.tol_pos and vector_norm(e_rot) < c.tol_rot:
@@ -109,7 +108,7 @@ class ArmIK:
             n = max(map(abs, dq.tolist()))
             if n > c.max_step:
                 dq *= c.max_step / n
-            q = np.clip(q + dq, lower, upper)
+            q = (q + dq).clip(lower, upper)
         return q, converged
 
     def pose_error(self, q: np.ndarray, pos: np.ndarray, rot: np.ndarray) -> tuple[float, float]:
