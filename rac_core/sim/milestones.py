@@ -93,6 +93,13 @@ class PhysicsView(WorldView):
             self._memo[detector] = bool(detector(self.phys))
         return self._memo[detector]
 
+    def shared(self, test: Callable[[PhysicsView], bool]) -> bool:
+        """``test(view)`` of a test that several milestones ask for, computed once per view."""
+        key = ("shared", test)
+        if key not in self._memo:
+            self._memo[key] = bool(test(self))
+        return self._memo[key]
+
 
 def _view(state: Physics | PhysicsView) -> PhysicsView:
     return state if isinstance(state, PhysicsView) else PhysicsView(state)
@@ -144,7 +151,7 @@ def _axis_offset(view: PhysicsView, part: str, ref: str) -> float:
 # --- the milestones: each takes a Physics (or a PhysicsView of one) -------------------------------
 def socket_held(state: Physics | PhysicsView) -> bool:
     """``insert_block`` 1: the left gripper holds the socket by its handle."""
-    return holds_socket(state)
+    return _view(state).shared(holds_socket)
 
 
 def socket_at_assembly(state: Physics | PhysicsView) -> bool:
@@ -160,13 +167,13 @@ def block_held(state: Physics | PhysicsView) -> bool:
     """``insert_block`` 3: the right gripper holds the white block while the socket stands at the
     assembly point (the arms work in parallel; this is where their work meets)."""
     view = _view(state)
-    return socket_at_assembly(view) and holds_block(view)
+    return view.shared(socket_at_assembly) and view.shared(holds_block)
 
 
 def block_over_socket(state: Physics | PhysicsView) -> bool:
     """``insert_block`` 4: the held block is centred over (or in) the socket within ``OVER_TOL_XY``."""
     view = _view(state)
-    return _axis_offset(view, "white_block", "blue_socket") < OVER_TOL_XY and holds_block(view)
+    return _axis_offset(view, "white_block", "blue_socket") < OVER_TOL_XY and view.shared(holds_block)
 
 
 def block_seated(state: Physics | PhysicsView) -> bool:
@@ -182,13 +189,13 @@ def block_released(state: Physics | PhysicsView) -> bool:
 
 def cap_held(state: Physics | PhysicsView) -> bool:
     """``seat_cap`` 1: the right gripper holds the pink cap."""
-    return holds_cap(state)
+    return _view(state).shared(holds_cap)
 
 
 def cap_over_block(state: Physics | PhysicsView) -> bool:
     """``seat_cap`` 2: the held cap is centred over (or on) the block within ``OVER_TOL_XY``."""
     view = _view(state)
-    return _axis_offset(view, "pink_cap", "white_block") < OVER_TOL_XY and holds_cap(view)
+    return _axis_offset(view, "pink_cap", "white_block") < OVER_TOL_XY and view.shared(holds_cap)
 
 
 def cap_seated(state: Physics | PhysicsView) -> bool:
@@ -206,7 +213,8 @@ def workpiece_lifted(state: Physics | PhysicsView) -> bool:
     """``place_on_platform`` 1: the left gripper holds the assembled workpiece, the socket's base
     more than ``LIFT_Z`` above the table."""
     view = _view(state)
-    return bool(view.obj_pos["blue_socket"][2] > LIFT_Z) and held_together(view) and holds_socket(view)
+    return (bool(view.obj_pos["blue_socket"][2] > LIFT_Z) and view.shared(held_together)
+            and view.shared(holds_socket))
 
 
 def workpiece_over_platform(state: Physics | PhysicsView) -> bool:
@@ -214,7 +222,7 @@ def workpiece_over_platform(state: Physics | PhysicsView) -> bool:
     face in x and y and not below it."""
     view = _view(state)
     return (bool(view.obj_pos["blue_socket"][2] > PLATFORM_TOP - SEAT_TOL_Z)
-            and view.once(task.socket_over_platform) and held_together(view) and holds_socket(view))
+            and view.once(task.socket_over_platform) and view.shared(held_together) and view.shared(holds_socket))
 
 
 def workpiece_on_platform(state: Physics | PhysicsView) -> bool:
