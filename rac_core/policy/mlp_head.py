@@ -64,6 +64,34 @@ class FlowMLP(nn.Module):
         for layer in (self.out, self.skip):  # starts at zero velocity, as FlowMMDiT's head does
             nn.init.zeros_(layer.weight)
             nn.init.zeros_(layer.bias)
+        self._time_memo: dict | None = None  # see memoize_time_features
+
+    def memoize_time_features(self) -> None:
+        """From now on, compute the flow-time features once per flow time instead of once per call.
+
+        A sampler evaluates the velocity at the same flow times (``i / steps``) for every chunk,
+        and the time embedding and the skip gains depend on nothing else but the weights: a
+        network that only samples (an evaluation) computes them once per (flow times, dtype,
+        device, threads) and reuses the very tensors. Only for weights that no longer change: the
+        memo is not told of updates. Calls with gradients enabled never use it.
+        """
+        self._time_memo = {}
+
+    def _time_features(self, tau: Tensor, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+        """The flow-time embedding ``(B, hidden)`` and the skip gains ``(B, H * action_dim)`` at ``tau``."""
+        memo = self._time_memo
+        key = None
+        if memo is not None and not torch.is_grad_enabled():
+            key = (dtype, tau.dtype, tau.device, torch.get_num_threads(), tuple(tau.tolist()))
+            if key in memo:
+                return memo[key]
+        t = self.time_embed(timestep_embedding(tau, self.config.time_frequencies).to(dtype))
+        features = (t, self.skip(t))
+        if key is not None:
+            if len(memo) >= 1024:  # a bound for callers that vary the flow times (never the sampler)
+                memo.clear()
+            memo[key] = features
+        return features
 
     def encode_observation(self, observation: Mapping[str, object]) -> Tensor:
         """The observation's embedding ``(B, hidden)``, computed once per sampled chunk."""
@@ -76,12 +104,12 @@ class FlowMLP(nn.Module):
         """Velocity ``(B, H, action_dim)`` at the noised chunk ``x_tau`` and flow time ``tau``."""
         cfg = self.config
         check_noised_chunk(cfg, x_tau)
-        t = self.time_embed(timestep_embedding(tau, cfg.time_frequencies).to(x_tau.dtype))
+        t, gains = self._time_features(tau, x_tau.dtype)
         flat = x_tau.flatten(1)
         x = obs_embedding + self.action_in(flat) + t
         for block in self.blocks:
             x = block(x)
-        return (self.out(self.norm(x)) + self.skip(t) * flat).view(x_tau.shape)
+        return (self.out(self.norm(x)) + gains * flat).view(x_tau.shape)
 
     def forward(self, observation: Mapping[str, object], x_tau: Tensor, tau: Tensor) -> Tensor:
         return self.velocity(self.encode_observation(observation), x_tau, tau)

@@ -86,9 +86,13 @@ class CheckpointSource:
 
     def build(self, backend: SimBackend) -> Policy:
         from rac_core.policy.inference import FlowPolicy
+        from rac_core.policy.mlp_head import FlowMLP
 
-        return FlowPolicy(self.checkpoint, seed=self.seed, noise_scale=self.noise_scale, device=self.device,
-                          precision=self.precision)
+        policy = FlowPolicy(self.checkpoint, seed=self.seed, noise_scale=self.noise_scale, device=self.device,
+                            precision=self.precision)
+        if isinstance(policy.model, FlowMLP):
+            policy.model.memoize_time_features()  # weights loaded for an evaluation never change
+        return policy
 
 
 @dataclass

@@ -111,3 +111,29 @@ def test_dropped_privileged_features_never_reach_the_network(tmp_path):
     assert not np.array_equal(policy.infer_batch([obs], [policy.new_noise_stream()]), before)
     with pytest.raises(InvalidInput, match="privileged_dropped"):
         _small(privileged_dropped=(4,))
+
+
+def test_memoized_time_features_sample_the_same_chunks_bit_for_bit():
+    """An evaluation reuses the flow-time features between chunks: the chunks of a memoizing
+    network equal those of a plain one exactly, for every batch size and repeated calls; with
+    gradients on (training) the memo is never used."""
+    cfg = _small()
+    torch.manual_seed(0)
+    plain = build_model(cfg).double().eval()
+    for p in plain.parameters():  # away from the zero-initialised head, so time features matter
+        torch.nn.init.normal_(p, std=0.2)
+    memo = build_model(cfg).double().eval()
+    memo.load_state_dict(plain.state_dict())
+    memo.memoize_time_features()
+    for b in (4, 3, 4, 1, 3):
+        obs = {k: v.double() for k, v in _obs(cfg, b).items()}
+        noise = torch.randn(b, cfg.chunk, cfg.action_dim, dtype=torch.float64)
+        a, m = sample_chunk(plain, obs, noise=noise), sample_chunk(memo, obs, noise=noise)
+        assert torch.equal(a, m)
+    assert memo._time_memo, "the sampler's flow times were memoized"
+    filled = set(memo._time_memo)
+    obs = {k: v.double() for k, v in _obs(cfg, 2).items()}
+    x, tau = torch.randn(2, cfg.chunk, cfg.action_dim, dtype=torch.float64), torch.full((2,), 0.5, dtype=torch.float64)
+    v = memo(obs, x, tau)  # gradients on: computed afresh, not memoized
+    assert v.requires_grad and set(memo._time_memo) == filled
+    assert torch.equal(v.detach(), plain(obs, x, tau).detach())
