@@ -54,8 +54,11 @@ from storage.repositories import exports
 
 VideoCodec = Literal["h264", "av1"]
 ENCODERS = {"h264": "libx264", "av1": "libsvtav1"}  # PyAV encoder per --video-codec
-ENCODER_OPTIONS = {  # lerobot's recording defaults: a keyframe every 2 frames (fast random access), CRF 30
-    "h264": {"crf": "30", "g": "2", "preset": "veryfast"},
+# lerobot's recording defaults: a keyframe every 2 frames (fast random access), CRF 30. h264 is
+# "ultrafast": the libx264 in PyAV's wheel encodes 224x224 at about 560 frames/s so and at 17 with
+# "veryfast" on this project's 2-core machine (bench/bench_export.py); the files come out larger
+ENCODER_OPTIONS = {
+    "h264": {"crf": "30", "g": "2", "preset": "ultrafast"},
     "av1": {"crf": "30", "g": "2", "preset": "10"},
 }
 STATS_IMAGE_EVERY = 10  # per-episode image stats from every 10th video frame ...
