@@ -123,8 +123,7 @@ class Physics:
 
     def step(self, n: int = 1) -> None:
         """Advance the physics by ``n`` steps with the current controls."""
-        for _ in range(n):
-            mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(self.model, self.data, n)  # n mj_step calls, looped in C
 
     def get_state(self) -> np.ndarray:
         """Full physics state (time, qpos, qvel, act, ctrl ...) as one vector."""
