@@ -76,7 +76,7 @@ def _experiment(db: Database, name: str) -> int:
 @pytest.fixture
 def recorded(sqlite_db, tmp_path):
     """Round 0: two demos; round 1: an intervened episode (policy 0-19, recovery 20-39, correction 40-59)."""
-    store = FrameStore(tmp_path / "frames", chunk_size=16)
+    store = FrameStore(tmp_path / "data" / "frames", chunk_size=16)  # where `rac` (rac_cli) looks
     exp_id = _experiment(sqlite_db, "source")
     with sqlite_db.session() as s:
         r0 = budget.open_round(s, exp_id).id
@@ -229,3 +229,23 @@ def test_lerobot_loads_the_export_with_its_own_dataset_class(recorded):
     assert tuple(item["observation.state"].shape) == (40,) and tuple(item["action"].shape) == (14,)
     assert item["task"] == "insert the block, seat the cap, place the workpiece"
     assert int(item["rac.frame_index"]) == 25 and int(item["episode_index"]) == 2
+
+
+def test_the_commands_export_and_import_with_a_progress_bar(recorded, rac_cli):
+    out = recorded["tmp"] / "cli-export"
+    result = rac_cli(["export", "lerobot", "--experiment", recorded["experiment"], "--rounds", "0..1",
+                      "--out", out, "--json"], terminal=True)
+    assert result.exit_code == 0, result.output
+    body = json.loads(result.stdout.strip().splitlines()[-1])
+    assert (body["episodes"], body["frames"], body["fps"]) == (3, 110, 60)  # Algorithm 1, as the snapshot
+    assert body["cameras"] == list(CAMERAS) and body["frames_per_s"] > 0
+    target = _experiment(recorded["db"], "cli-target")
+    with recorded["db"].session() as s:
+        budget.open_round(s, target)
+    result = rac_cli(["import", "lerobot", "--dir", out, "--experiment", target, "--round", 0, "--json"])
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["frames"] == 110
+    again = rac_cli(["export", "lerobot", "--experiment", recorded["experiment"], "--out", out])
+    assert again.exit_code == 1 and "not an empty folder" in again.output
+    bad = rac_cli(["export", "lerobot", "--experiment", recorded["experiment"], "--fps", 7, "--out", out / "x"])
+    assert bad.exit_code == 1 and "--fps must divide" in bad.output
