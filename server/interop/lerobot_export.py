@@ -24,7 +24,7 @@ is always kept in ``rac.t_wall``.
 Cameras run slower than the control loop (15 Hz against 60 Hz): a row's video frame is the newest
 image recorded at or before it (before the first one, the first one). Videos are encoded with
 PyAV (h264 or AV1, yuv420p, a keyframe every 2 frames and CRF 30 as lerobot records), one frame at
-a time as the frames are read: nothing holds an episode's images in memory.
+a time as the frames are read, a thread per camera: nothing holds an episode's images in memory.
 
 The dataset is written to ``<out>.partial`` and renamed to ``out`` when complete, so a failed or
 interrupted export leaves no half dataset under ``out``.
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -299,6 +300,7 @@ class LeRobotExporter:
         pools: dict[str, _StatsPool] = {k: _StatsPool() for k, f in features.items() if f["dtype"] != "string"}
         episode_rows: list[dict[str, Any]] = []
         done = grid_episodes = 0
+        encoders = ThreadPoolExecutor(max_workers=max(1, len(videos)), thread_name_prefix="lerobot-video")
         try:
             for item in selection:
                 reader = readers[item.episode_id]
@@ -323,10 +325,14 @@ class LeRobotExporter:
                                             "dataset_from_index": done, "dataset_to_index": done + len(rows)}
                     chunk, file = data.add_episode(row)
                     meta.update({"data/chunk_index": chunk, "data/file_index": file})
+                    # one thread per camera: PyAV encodes (and OpenCV decodes the JPEGs) outside the GIL
+                    starts = {cam: writer.begin_episode() for cam, writer in videos.items()}
+                    jobs = {cam: encoders.submit(self._encode, reader, cam, latest[cam], rows, writer, cameras[cam])
+                            for cam, writer in videos.items()}
                     for cam, writer in videos.items():
                         key = image_key(cam)
-                        v_chunk, v_file, from_ts = writer.begin_episode()
-                        samples = self._encode(reader, cam, latest[cam], rows, writer, cameras[cam])
+                        v_chunk, v_file, from_ts = starts[cam]
+                        samples = jobs[cam].result()
                         pools[key].add(samples)
                         ep_stats[key] = fmt.feature_stats(samples, image=True)
                         meta.update({f"videos/{key}/chunk_index": v_chunk, f"videos/{key}/file_index": v_file,
@@ -342,6 +348,7 @@ class LeRobotExporter:
                     if progress is not None:
                         progress(done, total)
         finally:
+            encoders.shutdown(wait=True)
             data.close()
             for writer in videos.values():
                 writer.close()

@@ -313,9 +313,11 @@ def _column(array) -> Any:
     """A parquet column as numpy (vectors 2-D) or, for strings, a list."""
     import pyarrow as pa
 
-    if pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
-        rows = array.to_pylist()
-        return np.asarray(rows, dtype=np.float64)
+    if pa.types.is_fixed_size_list(array.type):
+        flat = array.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+        return flat.astype(np.float64).reshape(len(array), array.type.list_size)
+    if pa.types.is_list(array.type):
+        return np.asarray(array.to_pylist(), dtype=np.float64)
     if pa.types.is_string(array.type) or pa.types.is_large_string(array.type):
         return array.to_pylist()
     return array.to_numpy()
