@@ -52,6 +52,7 @@ class Intervention:
     mark: int | None = None  # first correction frame (the operator's true recovery/correction split)
     end: int | None = None  # one past the last human frame
     reason: str = ""  # why the operator stepped in
+    completed: bool | None = None  # the correction finished the sub-task (False: it timed out); None while running
 
 
 class _ExpertOperator(HumanInput):
@@ -186,6 +187,7 @@ class RacOperator(_ExpertOperator):
         elif phase == Phase.CORRECTION:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.correct_timeout_s
             if task.progress > self._engaged_progress or timed_out:
+                self.current.completed = task.progress > self._engaged_progress
                 out.append(Event.END_INTERVENTION)
         return out
 
@@ -213,6 +215,7 @@ class HgDaggerOperator(_ExpertOperator):
         elif phase == Phase.CORRECTION:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.correct_timeout_s
             if task.progress > self._engaged_progress or timed_out:
+                self.current.completed = task.progress > self._engaged_progress
                 self.current.end = self._tick
                 self._subtask, self._subtask_since = task.subtask, self._tick
                 self._milestone_since = self._tick

@@ -20,6 +20,9 @@ from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import budget, experiments
+from storage.repositories import episodes as episode_repo
+
+FAILED_CORRECTION = "the scripted operator's correction timed out before the sub-task was done"
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,7 @@ class CollectPlan:
     failure_rate: float = 0.3  # the weak baseline policy's mistakes per sub-task
     max_episode_s: float = 60.0  # episode time limit (s)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
+    exclude_failed_corrections: bool = True  # leave out of training an episode whose correction timed out
 
 
 @dataclass
@@ -119,6 +123,9 @@ def run_collection(
             result = recorder.finished[-1]
             finished.append(result)
             interventions.append([vars(iv).copy() for iv in operator.interventions])
+            if plan.exclude_failed_corrections and any(iv.completed is False for iv in operator.interventions):
+                with db.session() as session:
+                    episode_repo.exclude_episode(session, episode_id, reason=FAILED_CORRECTION)
             if on_episode is not None:
                 on_episode(result)
     finally:

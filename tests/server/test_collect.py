@@ -234,3 +234,30 @@ def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
     assert reader.column("frame_index").tolist() == list(range(committed))
     assert recover(db, store) == []  # a second recovery changes nothing
     db.dispose()
+
+
+def test_an_episode_whose_correction_timed_out_is_charged_but_left_out_of_training(tmp_path, sqlite_url):
+    from rac_core.operators import OperatorConfig
+    from server.station.collect import FAILED_CORRECTION
+
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
+    # A correction given half a second cannot finish a sub-task: every intervened episode fails it.
+    hasty = OperatorConfig(patience_s=4.0, correct_timeout_s=0.5)
+    report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=1, episodes=2, failure_rate=1.0,
+                                                   seed=200, max_episode_s=30, operator=hasty))
+    assert all(iv["completed"] is False for ivs in report.interventions for iv in ivs)
+    with db.session() as s:
+        eps = [s.get(Episode, r.episode_id) for r in report.episodes]
+        assert [e.intervened for e in eps] == [True, True]
+        assert all(e.excluded and e.exclude_reason == FAILED_CORRECTION for e in eps)
+    assert report.charged == sum(r.summary.length for r in report.episodes)  # charged all the same
+    # With time to finish, the same operator's corrections complete and stay in the dataset.
+    patient = OperatorConfig(patience_s=4.0)
+    report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=1, episodes=1, failure_rate=1.0,
+                                                   seed=300, max_episode_s=40, operator=patient))
+    (ivs,) = report.interventions
+    assert ivs and ivs[0]["completed"] is True
+    with db.session() as s:
+        assert not s.get(Episode, report.episodes[0].episode_id).excluded
