@@ -14,8 +14,6 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from scipy import stats
-
 from rac_core.errors import InvalidInput
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
@@ -51,6 +49,8 @@ def mean_interval(values: Sequence[float], confidence: float = 0.95) -> Interval
     mean = sum(values) / n
     if n == 1:
         return Interval(mean, mean, mean)
+    from scipy import stats  # imported here: it takes about a second, and evaluation workers never need it
+
     var = sum((v - mean) ** 2 for v in values) / (n - 1)
     half = float(stats.t.ppf(0.5 + confidence / 2, n - 1)) * math.sqrt(var / n)
     return Interval(mean, mean - half, mean + half)
