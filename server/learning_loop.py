@@ -140,7 +140,9 @@ class LearningLoop:
             if budget.get_round(s, round_id).status == RoundStatus.COLLECTING:
                 budget.close_round(s, round_id)  # queues the round's training job
         human = sum(e.summary.human_frames for e in report.episodes)
-        self.say(f"round {index}: {len(report.episodes)} episodes, {human} human frames, "
+        failed = sum(any(iv.get("completed") is False for iv in ivs) for ivs in report.interventions)
+        self.say(f"round {index}: {len(report.episodes)} episodes ({failed} left out: correction timed out), "
+                 f"{human} human frames, "
                  f"{report.charged} of {report.budget} budget frames charged, "
                  f"{time.perf_counter() - started:.0f} s ({report.stopped_because})")
 
