@@ -27,11 +27,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 @contextmanager
 def console_service(app: FastAPI) -> Iterator[object]:
     """Run the operator console over ``app``'s stations while the app serves."""
+    from webui.metrics import ConsoleCollector
+
     state = app.state
     console = start_console(state.settings, state.db, state.frames, state.stations)
+    collector = ConsoleCollector(console)  # per-client camera publishing in GET /metrics
+    state.metrics.registry.register(collector)
     try:
         yield console
     finally:
+        state.metrics.registry.unregister(collector)
         console.stop()
 
 

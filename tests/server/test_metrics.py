@@ -8,6 +8,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 from fastapi.testclient import TestClient
@@ -237,5 +238,9 @@ def test_the_grafana_dashboard_asks_only_for_metrics_the_service_exposes(tmp_pat
     exprs += [v["query"]["query"] for v in dashboard["templating"]["list"] if v["type"] == "query"]
     wanted = {name for e in exprs for name in re.findall(r"\brac_[a-z_]+", e)}
     assert len(wanted) >= 15
-    exposed = _exposed_names(create_app(_settings(tmp_path, sqlite_url)))
+    from webui.metrics import ConsoleCollector  # what rac serve registers beside the console
+
+    app = create_app(_settings(tmp_path, sqlite_url))
+    app.state.metrics.registry.register(ConsoleCollector(SimpleNamespace(views=lambda: [])))
+    exposed = _exposed_names(app)
     assert not wanted - exposed, f"the dashboard queries metrics /metrics does not have: {sorted(wanted - exposed)}"
