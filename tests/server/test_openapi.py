@@ -17,6 +17,9 @@ def test_openapi_document_describes_auth_examples_and_responses(app):
     doc = app.openapi()
     assert doc["info"]["title"] == "RaC console API"
     assert any(s.get("scheme", "").lower() == "bearer" for s in doc["components"]["securitySchemes"].values())
+    scrape = doc["paths"].pop("/metrics")["get"]  # Prometheus' conventional path, outside the versioned API
+    assert scrape.get("security") and "401" in scrape["responses"]
+    assert "text/plain" in next(iter(scrape["responses"]["200"]["content"]))
     for path, operations in doc["paths"].items():
         assert path.startswith(API)
         for method, op in operations.items():
