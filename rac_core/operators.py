@@ -8,7 +8,9 @@ the VR clutch uses, and follow the protocols' rules the way a trained operator w
   nothing, an object falls, the policy stalls) it engages the clutch, *recovers* to the
   start region of the current sub-task with the expert's ``recover_action``, marks "recovered,
   now correcting", *corrects* with the expert's "correct from here" until the sub-task is done,
-  then ends the intervention (rule 2 ends the episode).
+  then ends the intervention (rule 2 ends the episode). With ``OperatorConfig(recover=False)``
+  it skips the recovery and corrects from the current state, still ending the episode after the
+  intervention: the paper's "RaC without rule 1" ablation (``rac_rule2_only`` in ``rac study``).
 - :class:`HgDaggerOperator` engages on the same signals, corrects from the current state and
   releases the clutch when the sub-task is done: the policy resumes.
 - :class:`DemoOperator` drives the whole episode with the expert (round-0 demonstrations).
@@ -41,6 +43,7 @@ class OperatorConfig:
     recover_timeout_s: float = 8.0  # give up reaching the start region after this long (s)
     correct_timeout_s: float = 25.0  # give up correcting after this long (s)
     noise: float = 0.0  # expert noise of the operator's own motions
+    recover: bool = True  # RaC rule 1: recover to the sub-task's start region first (False: "rule 2 only")
     seed: int = 0  # seeds the expert's noise
 
 
@@ -177,6 +180,11 @@ class RacOperator(_ExpertOperator):
                 self._engaged_progress = task.progress
                 self._phase_since = self._tick
                 out.append(Event.CLUTCH_ENGAGE)
+                if not self.config.recover:
+                    # rule 2 only: both events apply in this tick, so no frame is labelled recovery
+                    self.current.mark = self._tick
+                    self.expert.correct_from_here()
+                    out.append(Event.MARK_CORRECTING)
         elif phase == Phase.RECOVERY:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.recover_timeout_s
             if self.expert.in_start_region(task.subtask, observation) or timed_out:

@@ -80,6 +80,19 @@ def test_rac_intervention_is_recovery_then_correction_and_ends_the_episode(backe
     assert summary.human_frames == len(sub.records) - iv.start
 
 
+def test_rule2_only_operator_corrects_from_where_it_is_and_ends_the_episode(backend):
+    policy = WeakExpertPolicy(backend, failure_rate=1.0, seed=3)
+    op = RacOperator(backend, OperatorConfig(patience_s=6.0, recover=False))
+    loop, sub = _loop(backend, op, policy)
+    summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.RAC, seed=4))
+    runs = [k for k, _ in _runs(sub.records)]
+    assert runs == ["policy", "correction"], runs  # no recovery frame at all
+    assert summary.intervened and summary.interventions == 1
+    assert sub.records[-1].actor == Actor.HUMAN  # rule 2 still ends the episode
+    iv = op.interventions[0]
+    assert iv.mark == iv.start and sub.records[iv.start].segment.value == "correction"
+
+
 def test_hg_dagger_policy_resumes_after_hand_back(backend):
     policy = WeakExpertPolicy(backend, failure_rate=1.0, seed=5)
     op = HgDaggerOperator(backend, OperatorConfig(patience_s=6.0))
