@@ -1,0 +1,408 @@
+"""``XArmBackend``: two UFACTORY xArm 7 arms behind the ``Backend`` interface (xarm-python-sdk).
+
+One SDK connection (``XArmAPI``) per arm, in servo (streaming) Cartesian mode: every ``act`` sends
+each arm's tool target with ``set_servo_cartesian_aa`` once. The 14-D action means what it means
+in the simulator: per arm, the tool centre point position (m) and rotation vector ``r`` with the
+tool orientation ``exp(r) @ R_DOWN``, both in the arm's *action frame* (origin at the arm's base,
+axes of the world, as the simulator's base frames are), then the gripper in ``[0, 1]``. The robot
+config gives each base's pose in the world; the controller's own frame is the base rotated by
+``base_rotvec``, so ``p_ctrl = R_base^T p`` and ``R_ctrl = R_base^T R``.
+
+Safety, in the order the controller expects it:
+
+* ``connect`` sets the TCP offset, the collision sensitivity, the TCP acceleration limit and the
+  reduced-mode TCP speed limit from the config; it neither clears errors nor enables motion.
+* Nothing moves until ``resume()`` (the operator's button): it clears errors and warnings, enables
+  motion, enters servo mode (``set_mode(1)``, ``set_state(0)``) and starts from where the tools are.
+* Every action passes a ``SafetyFilter`` built from the config's workspace and speed limits.
+* A controller error or warning code, the emergency stop, state 4, an SDK call that fails or a
+  lost connection on either arm *holds* both arms (``set_state(4)`` on every connected arm, no
+  more commands) and ``act`` raises ``ControllerFault`` (a ``RobotHeld``) with the arm, the SDK's
+  code and its message until ``resume()`` succeeds; at start-up it raises a plain ``RobotHeld``.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+
+from rac_core.backend import (
+    ACTION_DIM,
+    ARM_ACTION_DIM,
+    ARMS,
+    ActionSpec,
+    AppliedAction,
+    Backend,
+    CameraIntrinsics,
+    NotConnected,
+    Observation,
+    ObservationSpec,
+    TaskState,
+    UnknownCamera,
+    validate_action,
+)
+from rac_core.errors import Conflict
+from rac_core.robot.config import RobotConfig
+from rac_core.safety import SafetyConfig, SafetyFilter
+from rac_core.sim.env import R_DOWN, STATE_NAMES
+from rac_core.sim.task import SUBTASKS
+from rac_core.vocabulary import Actor
+
+_ARM_STATE = sum(n.startswith(f"{ARMS[0]}.") for n in STATE_NAMES)  # state entries per arm
+GRIPPER_DEADBAND = 0.02  # a gripper command closer than this to the last one sent is not resent (0..1 units)
+
+# Messages for the codes the backend meets most; the SDK's own tables are used when installed.
+_ERRORS = {2: "Emergency IO of the control box triggered (emergency stop)", 22: "Self-collision error",
+           23: "Joint angle exceeds limit", 24: "Speed exceeds limit", 31: "Collision caused abnormal current"}
+_WARNINGS = {11: "Controller command cache is full", 12: "User instruction parameter error"}
+_API = {-1: "not connected", 1: "uncleared controller error", 2: "uncleared controller warning",
+        3: "response timeout", 9: "state not ready to move"}
+
+
+class RobotHeld(Conflict):
+    """The arms are held (start-up or after a fault); nothing moves until ``resume()``."""
+
+
+class ControllerFault(RobotHeld):
+    """A controller or connection fault on one arm; both arms are held until ``resume()``.
+
+    ``kind`` is ``error`` or ``warning`` (controller codes), ``emergency_stop``, ``stopped``
+    (state 4), ``connection`` (lost) or ``api`` (an SDK call returned a non-zero code).
+    """
+
+    def __init__(self, arm: str, kind: str, code: int, message: str) -> None:
+        super().__init__(f"{arm} arm: {kind} {code}: {message}", arm=arm, kind=kind, code=code)
+        self.arm, self.kind, self.code, self.sdk_message = arm, kind, code, message
+
+
+def controller_message(kind: str, code: int) -> str:
+    """The SDK's text for a controller error/warning code (its tables when installed)."""
+    try:
+        from xarm.core.config.x_code import ControllerErrorCodeMap, ControllerWarnCodeMap
+
+        table = ControllerErrorCodeMap if kind in ("error", "emergency_stop") else ControllerWarnCodeMap
+        entry = table.get(code, {}).get("en", {})
+        if entry.get("title"):
+            return entry["title"]
+    except ImportError:
+        pass
+    if kind == "api":
+        return _API.get(code, "SDK call failed")
+    return (_ERRORS if kind in ("error", "emergency_stop") else _WARNINGS).get(code, f"controller {kind} code")
+
+
+def sdk_api_factory(ip: str) -> Any:
+    """A real ``XArmAPI`` connection to the controller at ``ip`` (needs ``xarm-python-sdk``)."""
+    from xarm.wrapper import XArmAPI
+
+    return XArmAPI(ip, is_radian=True)
+
+
+class XArmBackend(Backend):
+    """Two xArm 7 controllers driven in servo Cartesian mode at ``config.control_hz``."""
+
+    def __init__(self, config: RobotConfig, api_factory: Callable[[str], Any] = sdk_api_factory) -> None:
+        self.config = config
+        self._factory = api_factory
+        self.apis: dict[str, Any] = {}
+        self._connected = False
+        self._lock = threading.Lock()
+        self._fault: ControllerFault | None = None  # the first fault since the last resume
+        self._held = True  # start-up: no motion until resume()
+        self._gripper_cmd = {arm: 0.0 for arm in ARMS}
+        self._gripper_sent: dict[str, float | None] = {arm: None for arm in ARMS}
+        self._t0 = time.monotonic()
+        self._last_report: dict[str, tuple[float, np.ndarray, np.ndarray, float]] = {}
+        self._base_rot = {arm: pin.exp3(np.asarray(config.arm(arm).base_rotvec, float)) for arm in ARMS}
+        self._base_pos = {arm: np.asarray(config.arm(arm).base_position, float) for arm in ARMS}
+        lows, highs = [], []
+        for arm in ARMS:
+            ws = config.arm(arm).workspace
+            lows.append(np.concatenate([ws.low, [-np.pi] * 3, [0.0]]))
+            highs.append(np.concatenate([ws.high, [np.pi] * 3, [1.0]]))
+        self._action_spec = ActionSpec(
+            shape=(ACTION_DIM,),
+            low=np.concatenate(lows).astype(np.float32),
+            high=np.concatenate(highs).astype(np.float32),
+            names=tuple(f"{arm}.{n}" for arm in ARMS for n in ("x", "y", "z", "rx", "ry", "rz", "gripper")),
+        )
+        max_step = min(config.arm(arm).max_tcp_speed for arm in ARMS) / config.control_hz
+        self.safety = SafetyFilter(SafetyConfig.from_bounds(self._action_spec.low, self._action_spec.high,
+                                                            max_translation=max_step))
+
+    # --- lifecycle ---------------------------------------------------------------------------
+    def connect(self) -> None:
+        """Open both connections and set the controller's limits; the arms stay held."""
+        if self._connected:
+            return
+        for arm in ARMS:
+            api = self._factory(self.config.arm(arm).ip)
+            self.apis[arm] = api
+            api.register_connect_changed_callback(lambda d, arm=arm: self._on_connect_changed(arm, d))
+            api.register_error_warn_changed_callback(lambda d, arm=arm: self._on_error_warn(arm, d))
+            api.register_state_changed_callback(lambda d, arm=arm: self._on_state(arm, d))
+            if not api.connected:
+                raise ControllerFault(arm, "connection", -1, f"cannot connect to {self.config.arm(arm).ip}")
+            self._configure(arm, api)
+        self._connected = True
+        self._held = True
+
+    def _configure(self, arm: str, api: Any) -> None:
+        c = self.config.arm(arm)
+        offset = [v * 1000.0 for v in c.tcp_offset[:3]] + list(c.tcp_offset[3:])
+        self._check(arm, api.set_tcp_offset(offset, is_radian=True, wait=True))
+        self._check(arm, api.set_collision_sensitivity(c.collision_sensitivity))
+        self._check(arm, api.set_tcp_maxacc(c.max_tcp_acc * 1000.0))
+        if c.reduced_mode:
+            self._check(arm, api.set_reduced_max_tcp_speed(c.max_tcp_speed * 1000.0))
+            self._check(arm, api.set_reduced_mode(True))
+        self._check(arm, api.set_gripper_mode(0))
+        self._check(arm, api.set_gripper_enable(True))
+        self._check(arm, api.set_gripper_speed(c.gripper.speed))
+
+    def close(self) -> None:
+        """Stop both arms where they are and disconnect; safe to call twice."""
+        for api in self.apis.values():
+            if api.connected:
+                api.set_state(4)
+                api.disconnect()
+        self.apis = {}
+        self._connected = False
+        self._held = True
+
+    @property
+    def is_connected(self) -> bool:
+        """True between ``connect()`` and ``close()``."""
+        return self._connected
+
+    def _require(self) -> None:
+        if not self._connected:
+            raise NotConnected("the xArm backend is not connected; call connect() first")
+
+    # --- faults and holding ------------------------------------------------------------------
+    def _on_connect_changed(self, arm: str, data: dict) -> None:
+        if not data.get("connected", True):
+            self._record_fault(ControllerFault(arm, "connection", -1, "connection to the controller lost"))
+
+    def _on_error_warn(self, arm: str, data: dict) -> None:
+        fault = self._code_fault(arm, int(data.get("error_code", 0)), int(data.get("warn_code", 0)))
+        if fault is not None:
+            self._record_fault(fault)
+
+    def _on_state(self, arm: str, data: dict) -> None:
+        if data.get("state") == 4 and not self._held:
+            self._record_fault(ControllerFault(arm, "stopped", 4, "controller stopped the arm (state 4)"))
+
+    @staticmethod
+    def _code_fault(arm: str, error: int, warn: int) -> ControllerFault | None:
+        if error:
+            kind = "emergency_stop" if error == 2 else "error"
+            return ControllerFault(arm, kind, error, controller_message(kind, error))
+        if warn:
+            return ControllerFault(arm, "warning", warn, controller_message("warning", warn))
+        return None
+
+    def _record_fault(self, fault: ControllerFault) -> None:
+        """Hold both arms now (also from SDK callback threads) and keep the first fault."""
+        with self._lock:
+            # a code says more than "stopped": the controller may report state 4 before its code
+            if self._fault is None or (self._fault.kind == "stopped" and fault.kind != "stopped"):
+                self._fault = fault
+            was_held, self._held = self._held, True
+        if not was_held:
+            for api in self.apis.values():
+                if api.connected:
+                    api.set_state(4)  # stop and drop the controller's command cache
+
+    def _poll(self) -> None:
+        """Check what the SDK's report thread keeps current (no round trip) on both arms."""
+        for arm, api in self.apis.items():
+            if not api.connected:
+                self._record_fault(ControllerFault(arm, "connection", -1, "connection to the controller lost"))
+            fault = self._code_fault(arm, api.error_code, api.warn_code)
+            if fault is not None:
+                self._record_fault(fault)
+            elif api.state == 4 and not self._held:
+                self._record_fault(ControllerFault(arm, "stopped", 4, "controller stopped the arm (state 4)"))
+
+    def _check(self, arm: str, code: int) -> None:
+        if code != 0:
+            api = self.apis.get(arm)
+            fault = None
+            if api is not None and api.connected:
+                fault = self._code_fault(arm, api.error_code, api.warn_code)
+            if fault is None:
+                kind = "connection" if code == -1 else "api"
+                fault = ControllerFault(arm, kind, code, controller_message("api", code))
+            self._record_fault(fault)
+            raise self._fault or fault
+
+    @property
+    def held(self) -> bool:
+        """True while the arms are held (start-up or after a fault) and ``act`` refuses to move."""
+        return self._held
+
+    @property
+    def fault(self) -> ControllerFault | None:
+        """The fault that holds the arms, or None (start-up hold or running)."""
+        return self._fault
+
+    def resume(self) -> None:
+        """The operator's button: clear errors, enable motion, enter servo mode, start from here.
+
+        Raises ``ControllerFault`` when a controller refuses (e.g. the emergency stop still pressed).
+        """
+        self._require()
+        with self._lock:
+            self._fault = None
+        for arm, api in self.apis.items():
+            if not api.connected:
+                raise ControllerFault(arm, "connection", -1, "connection to the controller lost")
+            self._check(arm, api.clean_error())
+            self._check(arm, api.clean_warn())
+            self._check(arm, api.motion_enable(True))
+            self._check(arm, api.set_mode(1))
+            self._check(arm, api.set_state(0))
+            fault = self._code_fault(arm, api.error_code, api.warn_code)
+            if fault is not None:
+                self._record_fault(fault)
+                raise fault
+        self._gripper_sent = {arm: None for arm in ARMS}
+        self.safety.reset(self.current_action())
+        with self._lock:
+            self._held = False
+
+    # --- frames ------------------------------------------------------------------------------
+    def _read_tool(self, arm: str) -> tuple[np.ndarray, np.ndarray]:
+        """Tool position (m) and rotation in the arm's action frame, from the controller's report."""
+        api = self.apis[arm]
+        code, pose = api.get_position_aa(is_radian=True)
+        self._check(arm, code)
+        rb = self._base_rot[arm]
+        return rb @ (np.asarray(pose[:3], float) / 1000.0), rb @ pin.exp3(np.asarray(pose[3:6], float))
+
+    def _gripper_opening(self, arm: str) -> float:
+        g = self.config.arm(arm).gripper
+        code, pos = self.apis[arm].get_gripper_position()
+        self._check(arm, code)
+        frac = (float(pos) - g.closed_position) / (g.open_position - g.closed_position)
+        return float(np.clip(frac, 0.0, 1.0) * g.max_opening)
+
+    # --- Backend -----------------------------------------------------------------------------
+    @property
+    def observation_spec(self) -> ObservationSpec:
+        """The simulator's state names; no privileged state; no cameras yet."""
+        return ObservationSpec(state_names=STATE_NAMES, privileged_names=(), cameras={})
+
+    @property
+    def action_spec(self) -> ActionSpec:
+        """Per arm: the config's workspace box, rotation vector in [-pi, pi], gripper in [0, 1]."""
+        return self._action_spec
+
+    @property
+    def camera_names(self) -> tuple[str, ...]:
+        """No cameras yet: the Camera interface is not wired into this backend."""
+        return ()
+
+    def camera_intrinsics(self, name: str) -> CameraIntrinsics:
+        """No cameras yet; always ``UnknownCamera``."""
+        raise UnknownCamera(name, ())
+
+    @property
+    def control_hz(self) -> float:
+        """The servo command rate from the config (Hz)."""
+        return self.config.control_hz
+
+    def task_state(self) -> TaskState:
+        """A real station has no task detectors: progress is labelled by the operator; a fault fails."""
+        fault = self._fault
+        return TaskState(subtask=0, progress=0, n_subtasks=len(SUBTASKS), subtask_names=SUBTASKS, success=False,
+                         failed=fault is not None, failure_reason=None if fault is None else str(fault))
+
+    def reset(self, seed: int | None = None) -> Observation:
+        """A new episode on the real arms: nothing is randomised or moved; the current observation."""
+        self._require()
+        return self.observe()
+
+    def observe(self) -> Observation:
+        """Tool poses, velocities (from successive reports) and gripper openings, as the sim's state."""
+        self._require()
+        out = np.zeros(len(STATE_NAMES))
+        now = time.monotonic()
+        world = {}
+        for k, arm in enumerate(ARMS):
+            p, rot = self._read_tool(arm)
+            opening = self._gripper_opening(arm)
+            prev = self._last_report.get(arm)
+            v = w = np.zeros(3)
+            dop = 0.0
+            if prev is not None and now - prev[0] > 1e-4:
+                dt = now - prev[0]
+                v, w = (p - prev[1]) / dt, pin.log3(rot @ prev[2].T) / dt
+                dop = (opening - prev[3]) / dt
+            self._last_report[arm] = (now, p, rot, opening)
+            s = _ARM_STATE * k
+            out[s : s + 3] = p
+            out[s + 3 : s + 6] = pin.log3(rot @ R_DOWN.T)
+            out[s + 6 : s + 9] = v
+            out[s + 9 : s + 12] = w
+            out[s + 12 : s + 16] = (opening, dop, 0.0, self._gripper_cmd[arm])  # no finger force on the xArm Gripper
+            world[arm] = (self._base_pos[arm] + p, rot)
+        (pl, rl), (pr, rr) = world["left"], world["right"]
+        s = _ARM_STATE * len(ARMS)
+        out[s : s + 3] = pr - pl
+        out[s + 3 : s + 6] = pin.log3(rl.T @ rr)
+        out[s + 6] = float(np.linalg.norm(pr - pl))
+        return Observation(state=out.astype(np.float32), privileged=np.zeros(0, np.float32), t_sim=now - self._t0)
+
+    def current_action(self) -> np.ndarray:
+        """The action that holds both tools where the controllers report them."""
+        self._require()
+        parts = []
+        for arm in ARMS:
+            p, rot = self._read_tool(arm)
+            parts += [p, pin.log3(rot @ R_DOWN.T), [self._gripper_cmd[arm]]]
+        return np.concatenate(parts)
+
+    def act(self, action: np.ndarray) -> AppliedAction:
+        """Send one servo target per arm after the safety filter.
+
+        Raises ``RobotHeld`` while held (nothing is sent) and ``ControllerFault`` on the tick a fault
+        is found (both arms are then held).
+        """
+        self._require()
+        requested = validate_action(action)
+        self._poll()
+        if self._held:
+            raise self._fault or RobotHeld("the arms are held until the operator presses resume")
+        safe = self.safety.filter(requested, Actor.POLICY).action
+        pos_clipped, grip_clipped = [], []
+        for k, arm in enumerate(ARMS):
+            s = ARM_ACTION_DIM * k
+            lo, hi = self._action_spec.low[s : s + 3], self._action_spec.high[s : s + 3]
+            pos_clipped.append(bool(np.any(requested[s : s + 3] < lo) or np.any(requested[s : s + 3] > hi)))
+            grip_clipped.append(not 0.0 <= requested[s + 6] <= 1.0)
+            self._send(arm, safe[s : s + ARM_ACTION_DIM])
+        return AppliedAction(action=safe.astype(np.float32), position_clipped=tuple(pos_clipped),
+                             gripper_clipped=tuple(grip_clipped), requested=requested.astype(np.float32))
+
+    def _send(self, arm: str, a: np.ndarray) -> None:
+        c = self.config.arm(arm)
+        rb = self._base_rot[arm]
+        pos = rb.T @ a[:3] * 1000.0
+        aa = pin.log3(rb.T @ pin.exp3(a[3:6]) @ R_DOWN)
+        api = self.apis[arm]
+        self._check(arm, api.set_servo_cartesian_aa([*pos.tolist(), *aa.tolist()], speed=c.max_tcp_speed * 1000.0,
+                                                    mvacc=c.max_tcp_acc * 1000.0, is_radian=True))
+        g = float(a[6])
+        self._gripper_cmd[arm] = g
+        sent = self._gripper_sent[arm]
+        if sent is None or abs(g - sent) >= GRIPPER_DEADBAND:
+            pulses = c.gripper.open_position + g * (c.gripper.closed_position - c.gripper.open_position)
+            self._check(arm, api.set_gripper_position(pulses, wait=False, speed=c.gripper.speed))
+            self._gripper_sent[arm] = g
