@@ -26,6 +26,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -62,6 +63,24 @@ _ERRORS = {2: "Emergency IO of the control box triggered (emergency stop)", 22: 
 _WARNINGS = {11: "Controller command cache is full", 12: "User instruction parameter error"}
 _API = {-1: "not connected", 1: "uncleared controller error", 2: "uncleared controller warning",
         3: "response timeout", 9: "state not ready to move"}
+
+
+@dataclass(frozen=True)
+class ArmStatus:
+    """What one controller reports, read without moving anything (``rac robot check``)."""
+
+    arm: str  # "left" or "right"
+    ip: str  # controller address
+    connected: bool  # the SDK connection is up
+    state: int  # controller state: 1 moving, 2 ready, 3 paused, 4 stopped
+    mode: int  # controller mode: 0 position, 1 servo
+    error_code: int  # controller error code (0 none)
+    warn_code: int  # controller warning code (0 none)
+    message: str  # the SDK's text for the error or warning; "" when none
+    joints: tuple[float, ...]  # joint angles (rad)
+    tool_position: tuple[float, float, float]  # TCP position, action frame (m)
+    tool_rotvec: tuple[float, float, float]  # TCP rotation vector about R_DOWN, action frame (rad)
+    gripper_opening: float  # pad gap (m)
 
 
 class RobotHeld(Conflict):
@@ -276,6 +295,25 @@ class XArmBackend(Backend):
         self.safety.reset(self.current_action())
         with self._lock:
             self._held = False
+
+    def arm_status(self, arm: str) -> ArmStatus:
+        """Read one controller's state, codes, joints, tool pose and gripper; sends no motion."""
+        self._require()
+        api = self.apis[arm]
+        error, warn = api.error_code, api.warn_code
+        fault = self._code_fault(arm, error, warn)
+        if not api.connected:
+            return ArmStatus(arm, self.config.arm(arm).ip, False, api.state, api.mode, error, warn,
+                             "not connected", (), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0)
+        code, joints = api.get_servo_angle(is_radian=True)
+        self._check(arm, code)
+        p, rot = self._read_tool(arm)
+        return ArmStatus(
+            arm=arm, ip=self.config.arm(arm).ip, connected=True, state=api.state, mode=api.mode,
+            error_code=error, warn_code=warn, message=fault.sdk_message if fault else "",
+            joints=tuple(float(q) for q in joints[:7]), tool_position=tuple(float(v) for v in p),
+            tool_rotvec=tuple(float(v) for v in pin.log3(rot @ R_DOWN.T)), gripper_opening=self._gripper_opening(arm),
+        )
 
     # --- frames ------------------------------------------------------------------------------
     def _read_tool(self, arm: str) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,107 @@
+"""``rac robot``: check the real station's arms against the robot config without moving them."""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import typer
+from rich.console import Console
+
+app = typer.Typer(no_args_is_help=True)
+
+
+def workspace_reach(config, arm: str) -> dict:
+    """How much of the arm's workspace box its reach covers: corners beyond reach, farthest corner."""
+    from rac_core.sim.env import SHOULDER_HEIGHT
+
+    c = config.arm(arm)
+    shoulder = np.array([0.0, 0.0, SHOULDER_HEIGHT])  # joint 2's axis in the arm's frame (m)
+    corners = np.array(list(itertools.product(*zip(c.workspace.low, c.workspace.high, strict=True))))
+    dist = np.linalg.norm(corners - shoulder, axis=1)
+    return {
+        "reach": c.reach,
+        "corners_beyond_reach": int((dist > c.reach).sum()),
+        "farthest_corner": float(dist.max()),
+        "nearest_point": float(np.linalg.norm(np.clip(shoulder, c.workspace.low, c.workspace.high) - shoulder)),
+    }
+
+
+@app.command("check")
+def check(
+    config_file: Annotated[Path | None, typer.Option("--config", help="Robot config (TOML); default $RAC_ROBOT_CONFIG.")] = None,
+    stand_in: Annotated[bool, typer.Option("--stand-in", help="Use the MuJoCo stand-in for the xArm SDK.")] = False,
+    as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
+) -> None:
+    """Connect to both arms, print their state and the workspace against their reach; moves nothing."""
+    from rac_core.backend import ARMS
+    from rac_core.errors import RacError
+    from rac_core.robot.config import load_robot_config
+    from rac_core.robot.xarm import XArmBackend, sdk_api_factory
+
+    console = Console(highlight=False, soft_wrap=True)
+    try:
+        config = load_robot_config(config_file)
+    except RacError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    rig = None
+    factory = sdk_api_factory
+    if stand_in or config.stand_in:
+        from rac_core.robot.stand_in import stand_in_factory
+
+        rig, factory = stand_in_factory({arm: config.arm(arm).ip for arm in ARMS})
+    backend = XArmBackend(config, api_factory=factory)
+    report: dict = {"stand_in": rig is not None, "arms": {}, "cameras": {}}
+    ok = True
+    try:
+        backend.connect()
+        for arm in ARMS:
+            status = asdict(backend.arm_status(arm))
+            status["workspace"] = workspace_reach(config, arm)
+            report["arms"][arm] = status
+            ok = ok and status["connected"] and not status["error_code"] and not status["warn_code"]
+    except RacError as exc:
+        report["error"] = str(exc)
+        ok = False
+    finally:
+        backend.close()
+        if rig is not None:
+            rig.close()
+    for name, cam in config.cameras.items():
+        report["cameras"][name] = {"kind": cam.kind, "device": cam.device, "serial": cam.serial,
+                                   "mode": f"{cam.width}x{cam.height}@{cam.fps}",
+                                   "calibrated": cam.intrinsics is not None and cam.extrinsics is not None}
+    if as_json:
+        typer.echo(json.dumps(report))
+    else:
+        _print(console, report)
+    if not ok:
+        raise typer.Exit(1)
+
+
+def _print(console: Console, report: dict) -> None:
+    if report["stand_in"]:
+        console.print("[yellow]stand-in: the MuJoCo scene, not real controllers[/yellow]")
+    for arm, s in report["arms"].items():
+        codes = "no error" if not (s["error_code"] or s["warn_code"]) else \
+            f"[red]error {s['error_code']} warning {s['warn_code']}: {s['message']}[/red]"
+        console.print(f"{arm:5s} {s['ip']:15s} {'connected' if s['connected'] else '[red]not connected[/red]'}  "
+                      f"state {s['state']} mode {s['mode']}  {codes}")
+        if s["connected"]:
+            p = ", ".join(f"{v:+.3f}" for v in s["tool_position"])
+            q = ", ".join(f"{np.degrees(v):+.1f}" for v in s["joints"])
+            console.print(f"      tool ({p}) m  gripper {s['gripper_opening'] * 1000:.1f} mm  joints ({q}) deg")
+        w = s["workspace"]
+        reach = f"{w['corners_beyond_reach']} of 8 corners beyond reach {w['reach']:.2f} m " \
+                f"(farthest {w['farthest_corner']:.2f} m)"
+        console.print(f"      workspace: {reach}")
+    if "error" in report:
+        console.print(f"[red]{report['error']}[/red]")
+    for name, cam in report["cameras"].items():
+        console.print(f"camera {name}: {cam['kind']} {cam['device'] or cam['serial']} {cam['mode']}"
+                      f"{'' if cam['calibrated'] else ' (not calibrated)'}")
