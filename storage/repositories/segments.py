@@ -136,3 +136,28 @@ def delete_segment(session: Session, segment_id: int) -> None:
     segment = get_segment(session, segment_id)
     session.delete(segment)
     flush(session, f"segment {segment_id}")
+
+
+def human_frames_by_kind(session: Session, round_id: int) -> dict[str, int]:
+    """Frames and count of the human segments of a round's complete episodes:
+    ``{"recovery": frames, "correction": frames, "interventions": corrections}``.
+
+    Per episode the operator's labels count where there are any, else the labeller's (as in a
+    dataset snapshot); every intervention has exactly one correction segment.
+    """
+    rows = session.execute(
+        select(Segment).join(Episode, Segment.episode_id == Episode.id)
+        .where(Episode.round_id == round_id, Episode.status == EpisodeStatus.COMPLETE,
+               Segment.kind.in_((SegmentKind.RECOVERY, SegmentKind.CORRECTION)))
+        .order_by(Segment.episode_id, Segment.first_frame)
+    ).scalars().all()
+    by_episode: dict[int, list[Segment]] = {}
+    for seg in rows:
+        by_episode.setdefault(seg.episode_id, []).append(seg)
+    out = {"recovery": 0, "correction": 0, "interventions": 0}
+    for segs in by_episode.values():
+        chosen = [s for s in segs if s.labeled_by == LabeledBy.OPERATOR] or segs
+        for seg in chosen:
+            out[seg.kind.value] += seg.last_frame - seg.first_frame + 1
+            out["interventions"] += seg.kind == SegmentKind.CORRECTION
+    return out

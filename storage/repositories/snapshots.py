@@ -8,6 +8,10 @@ Per episode of rounds 0..k of the experiment (complete, not excluded from traini
 - a policy-only episode that succeeded is added whole;
 - a policy-only failure, an evaluation episode, an aborted or incomplete episode adds nothing.
 
+An experiment whose ``config`` names ``round0_experiment_id`` takes its round 0 from that
+experiment (the arms of a ``rac study`` share one D_0 and one pi_0, so the demos are recorded and
+charged once).
+
 The snapshot row records every episode's inclusive frame ranges, so any checkpoint can be
 traced back to the exact frames it was trained on.
 """
@@ -16,14 +20,22 @@ from __future__ import annotations
 
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import NotFound
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, LabeledBy, Outcome, SegmentKind
-from storage.models import DatasetSnapshot, Episode, Round, Segment
+from storage.models import DatasetSnapshot, Episode, Experiment, Round, Segment
 
 HUMAN_KINDS = (SegmentKind.RECOVERY, SegmentKind.CORRECTION)
+ROUND0_FROM = "round0_experiment_id"  # experiment config key: the experiment whose round 0 is this one's D_0
+
+
+def round0_source(session: Session, experiment_id: int) -> int | None:
+    """The experiment whose round 0 this experiment shares (see ``ROUND0_FROM``), or None."""
+    exp = session.get(Experiment, experiment_id)
+    source = (exp.config or {}).get(ROUND0_FROM) if exp is not None else None
+    return None if source is None else int(source)
 
 
 def merge_ranges(ranges: list[tuple[int, int]]) -> list[list[int]]:
@@ -58,12 +70,18 @@ def episode_ranges(episode: Episode) -> list[list[int]]:
     return whole if episode.outcome == Outcome.SUCCESS else []
 
 
+def _rounds_upto(session: Session, experiment_id: int, round_index: int):
+    own = and_(Round.experiment_id == experiment_id, Round.index <= round_index)
+    source = round0_source(session, experiment_id)
+    return own if source is None else or_(own, and_(Round.experiment_id == source, Round.index == 0))
+
+
 def compute_snapshot(session: Session, experiment_id: int, round_index: int) -> list[dict[str, Any]]:
     """``[{"episode_id", "round_index", "ranges"}]`` for rounds 0..round_index, in episode order."""
     rows = session.execute(
         select(Episode, Round.index)
         .join(Round, Episode.round_id == Round.id)
-        .where(Round.experiment_id == experiment_id, Round.index <= round_index)
+        .where(_rounds_upto(session, experiment_id, round_index))
         .order_by(Episode.id)
     ).all()
     out: list[dict[str, Any]] = []

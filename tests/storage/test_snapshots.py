@@ -75,3 +75,29 @@ def test_snapshot_follows_algorithm_1(sqlite_db):
 
 def test_merge_ranges():
     assert snapshots.merge_ranges([(5, 9), (0, 3), (4, 4), (20, 25), (22, 30)]) == [[0, 9], [20, 30]]
+
+
+def test_an_experiment_that_shares_a_round_0_trains_on_those_demos_and_not_on_the_sources_later_rounds(sqlite_db):
+    with sqlite_db.session() as s:
+        source = _setup(s)
+        r0 = budget.open_round(s, source.id)
+        demo = _episode(s, r0.id, EpisodeMode.DEMO, length=100, human=100)
+        budget.close_round(s, r0.id)
+        r1 = budget.open_round(s, source.id)
+        _episode(s, r1.id, EpisodeMode.INTERVENTION, length=400)  # the source's own round 1: not shared
+        arm = Experiment(name="arm", task_id=source.task_id, protocol=Protocol.HG_DAGGER, round_budget=10_000,
+                         num_rounds=2, config={snapshots.ROUND0_FROM: source.id})
+        s.add(arm)
+        s.flush()
+        own0 = budget.open_round(s, arm.id)
+        budget.close_round(s, own0.id)
+        own1 = budget.open_round(s, arm.id)
+        mine = _episode(s, own1.id, EpisodeMode.INTERVENTION, length=70)
+        own1_id, arm_id, source_id = own1.id, arm.id, source.id
+
+    with sqlite_db.session() as s:
+        assert snapshots.round0_source(s, arm_id) == source_id and snapshots.round0_source(s, source_id) is None
+        snap = snapshots.create_snapshot(s, own1_id)
+        assert snap.episodes == [{"episode_id": demo, "round_index": 0, "ranges": [[0, 99]]},
+                                 {"episode_id": mine, "round_index": 1, "ranges": [[0, 69]]}]
+        assert snap.num_frames == 170
