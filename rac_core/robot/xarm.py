@@ -215,7 +215,10 @@ class XArmBackend(Backend):
 
     def _on_state(self, arm: str, data: dict) -> None:
         if data.get("state") == 4 and not self._held:
-            self._record_fault(ControllerFault(arm, "stopped", 4, "controller stopped the arm (state 4)"))
+            api = self.apis.get(arm)
+            # the report that says state 4 usually carries the code that caused it
+            fault = self._code_fault(arm, api.error_code, api.warn_code) if api is not None else None
+            self._record_fault(fault or ControllerFault(arm, "stopped", 4, "controller stopped the arm (state 4)"))
 
     @staticmethod
     def _code_fault(arm: str, error: int, warn: int) -> ControllerFault | None:
