@@ -29,7 +29,7 @@ def test_checkpoint_references_are_checked(supervisor, world):
     assert supervisor.post("/checkpoints", json={"experiment_id": 999, "path": "p"}).status_code == 404
     assert supervisor.post("/checkpoints", json={"experiment_id": exp_id, "round_id": 999, "path": "p"}).status_code == 404
     clash = supervisor.post("/checkpoints", json={"experiment_id": exp_id, "round_id": other_round, "path": "p"})
-    assert clash.status_code == 409 and "belongs to experiment" in clash.json()["message"]
+    assert clash.status_code == 409 and "is not a round of experiment" in clash.json()["message"]
     r = supervisor.post("/checkpoints", json={"experiment_id": exp_id, "path": ""})
     assert r.status_code == 422 and "body.path" in r.json()["message"]
     nan = supervisor.post(
