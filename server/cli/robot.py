@@ -31,13 +31,43 @@ def workspace_reach(config, arm: str) -> dict:
     }
 
 
+def measure_camera(name: str, cam, seconds: float) -> dict:
+    """Open one camera, capture for ``seconds`` and report its fps and frame age; never raises."""
+    import time
+
+    from rac_core.errors import RacError
+    from rac_core.robot.camera import open_camera
+
+    try:
+        camera = open_camera(name, cam)
+        camera.start()
+    except RacError as exc:
+        return {"fps": None, "frame_age_ms": None, "error": str(exc)}
+    try:
+        first = camera.wait_for_frame(timeout=5.0)
+        deadline = time.monotonic() + seconds
+        ages = []
+        while time.monotonic() < deadline:
+            frame = camera.latest()
+            ages.append((time.monotonic() - frame.t_capture) * 1000.0)
+            time.sleep(1.0 / 60)  # sample as the 60 Hz control loop would read it
+        error = camera.error if camera.latest().seq == first.seq else None
+        return {"fps": round(camera.measured_fps(), 1), "frame_age_ms": round(float(np.median(ages)), 1),
+                "error": error}
+    except RacError as exc:
+        return {"fps": None, "frame_age_ms": None, "error": str(exc)}
+    finally:
+        camera.stop()
+
+
 @app.command("check")
 def check(
     config_file: Annotated[Path | None, typer.Option("--config", help="Robot config (TOML); default $RAC_ROBOT_CONFIG.")] = None,
     stand_in: Annotated[bool, typer.Option("--stand-in", help="Use the MuJoCo stand-in for the xArm SDK.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of text.")] = False,
+    camera_seconds: Annotated[float, typer.Option("--camera-seconds", min=0.2, help="How long each camera is measured (s).")] = 1.0,
 ) -> None:
-    """Connect to both arms, print their state and the workspace against their reach; moves nothing."""
+    """Connect to both arms, print their state and the workspace against their reach, measure the cameras; moves nothing."""
     from rac_core.backend import ARMS
     from rac_core.errors import RacError
     from rac_core.robot.config import load_robot_config
@@ -73,9 +103,12 @@ def check(
         if rig is not None:
             rig.close()
     for name, cam in config.cameras.items():
-        report["cameras"][name] = {"kind": cam.kind, "device": cam.device, "serial": cam.serial,
-                                   "mode": f"{cam.width}x{cam.height}@{cam.fps}",
-                                   "calibrated": cam.intrinsics is not None and cam.extrinsics is not None}
+        entry = {"kind": cam.kind, "device": cam.device, "serial": cam.serial,
+                 "mode": f"{cam.width}x{cam.height}@{cam.fps}",
+                 "calibrated": cam.intrinsics is not None and cam.extrinsics is not None}
+        entry.update(measure_camera(name, cam, camera_seconds))
+        ok = ok and entry["error"] is None
+        report["cameras"][name] = entry
     if as_json:
         typer.echo(json.dumps(report))
     else:
@@ -103,5 +136,7 @@ def _print(console: Console, report: dict) -> None:
     if "error" in report:
         console.print(f"[red]{report['error']}[/red]")
     for name, cam in report["cameras"].items():
+        seen = f"[red]{cam['error']}[/red]" if cam["error"] else \
+            f"{cam['fps']} fps, newest frame {cam['frame_age_ms']} ms old when read"
         console.print(f"camera {name}: {cam['kind']} {cam['device'] or cam['serial']} {cam['mode']}"
-                      f"{'' if cam['calibrated'] else ' (not calibrated)'}")
+                      f"{'' if cam['calibrated'] else ' (not calibrated)'}: {seen}")
