@@ -69,3 +69,17 @@ class SyntheticChunks(Dataset):
         if self.config.privileged_dim:
             sample["privileged"] = self.privileged[i]
         return sample
+
+
+class Crash(RuntimeError):
+    """What ``crash_at`` raises: a training process dying mid-run."""
+
+
+def crash_at(step: int):
+    """A progress callback that raises ``Crash`` when training reports ``step``."""
+
+    def progress(p) -> None:
+        if p.step == step:
+            raise Crash(f"crashed at step {step}")
+
+    return progress

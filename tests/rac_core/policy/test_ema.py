@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from _policy_data import SyntheticChunks
+from _policy_data import Crash, SyntheticChunks, crash_at
 from torch import nn
 
 from rac_core.errors import InvalidInput
@@ -50,15 +50,8 @@ def test_checkpoint_deploys_the_average_and_keeps_the_training_weights(tmp_path)
 def test_resumed_run_continues_the_average_exactly(tmp_path):
     whole = load_checkpoint(_fit(tmp_path, "whole", 6, ema_decay=0.99).checkpoint)
 
-    class Crash(RuntimeError):
-        pass
-
-    def crash_at_5(p):
-        if p.step == 5:
-            raise Crash
-
     with pytest.raises(Crash):
-        _fit(tmp_path, "crashed", 6, progress=crash_at_5, ema_decay=0.99)
+        _fit(tmp_path, "crashed", 6, progress=crash_at(5), ema_decay=0.99)
     resumed = load_checkpoint(_fit(tmp_path, "crashed", 6, ema_decay=0.99).checkpoint)
     assert resumed["ema_updates"] == 6
     for key in whole["model"]:

@@ -6,7 +6,7 @@ import time
 
 import pytest
 import torch
-from _policy_data import SyntheticChunks
+from _policy_data import Crash, SyntheticChunks, crash_at
 from torch.utils.data import DataLoader
 
 from rac_core.errors import Conflict, InvalidInput
@@ -67,15 +67,8 @@ def test_checkpoint_replacement_is_atomic(tmp_path, monkeypatch):
 def test_crash_then_resume_matches_uninterrupted_training(tmp_path):
     whole = _train(tmp_path, "whole", 6, checkpoint_every=3)
 
-    class Crash(RuntimeError):
-        pass
-
-    def crash_at_step_5(p):
-        if p.step == 5:
-            raise Crash
-
     with pytest.raises(Crash):
-        _train(tmp_path, "crashed", 6, checkpoint_every=3, progress=crash_at_step_5)
+        _train(tmp_path, "crashed", 6, checkpoint_every=3, progress=crash_at(5))
     assert load_checkpoint(tmp_path / "crashed" / "last.pt")["step"] == 3
 
     reported = []
@@ -229,15 +222,8 @@ def test_observation_noise_trains_differently_and_resumes_exactly(tmp_path):
     noisy_w = load_checkpoint(noisy.checkpoint)["model"]
     assert any(not torch.equal(plain[k], noisy_w[k]) for k in plain)
 
-    class Crash(RuntimeError):
-        pass
-
-    def crash_at_5(p):
-        if p.step == 5:
-            raise Crash
-
     with pytest.raises(Crash):
-        _train(tmp_path, "again", 6, checkpoint_every=3, lr=1e-2, observation_noise=0.5, progress=crash_at_5)
+        _train(tmp_path, "again", 6, checkpoint_every=3, lr=1e-2, observation_noise=0.5, progress=crash_at(5))
     resumed = load_checkpoint(_train(tmp_path, "again", 6, checkpoint_every=3, lr=1e-2,
                                      observation_noise=0.5).checkpoint)["model"]
     for key in noisy_w:  # the noise is a function of the step: a resumed run draws the same
