@@ -23,6 +23,8 @@ Safety, in the order the controller expects it:
 
 from __future__ import annotations
 
+import contextlib
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -99,10 +101,16 @@ class ControllerFault(RobotHeld):
         self.arm, self.kind, self.code, self.sdk_message = arm, kind, code, message
 
 
+def _sdk_import() -> contextlib.AbstractContextManager:
+    """The SDK prints its version to stdout on import; send it to stderr (``--json`` stays clean)."""
+    return contextlib.redirect_stdout(sys.stderr)
+
+
 def controller_message(kind: str, code: int) -> str:
     """The SDK's text for a controller error/warning code (its tables when installed)."""
     try:
-        from xarm.core.config.x_code import ControllerErrorCodeMap, ControllerWarnCodeMap
+        with _sdk_import():
+            from xarm.core.config.x_code import ControllerErrorCodeMap, ControllerWarnCodeMap
 
         table = ControllerErrorCodeMap if kind in ("error", "emergency_stop") else ControllerWarnCodeMap
         entry = table.get(code, {}).get("en", {})
@@ -117,7 +125,8 @@ def controller_message(kind: str, code: int) -> str:
 
 def sdk_api_factory(ip: str) -> Any:
     """A real ``XArmAPI`` connection to the controller at ``ip`` (needs ``xarm-python-sdk``)."""
-    from xarm.wrapper import XArmAPI
+    with _sdk_import():
+        from xarm.wrapper import XArmAPI
 
     return XArmAPI(ip, is_radian=True)
 
