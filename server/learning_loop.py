@@ -14,11 +14,23 @@ pi_k on D_0..k). Fine-tuning pi_(k-1) would be cheaper, but the outside probe of
 and retraining keeps every checkpoint a function of its dataset snapshot alone, so rounds of
 different experiments stay comparable. The cost is one full training per round.
 
-``run_learning_loop`` returns one ``CheckpointReport`` per trained checkpoint.
+``LearningLoop.run`` returns one ``CheckpointReport`` per trained checkpoint.
+
+Other protocols (``rac study``): the experiment's protocol picks the station mode of rounds >= 1
+(``arbitration_for``): ``hg_dagger`` hands back to the policy, ``batched_demos`` records full
+demonstrations (its one round 1 spends K*B frames), and ``LoopPlan.rule1=False`` makes the RaC
+operator skip the recovery ("rule 2 only"). ``share_round0`` gives an experiment the round 0 and
+pi_0 of another one instead of collecting and training its own: its snapshots take D_0 from that
+experiment (``storage.repositories.snapshots.ROUND0_FROM``) and its round-0 checkpoint row names
+the same artifact, so demos are recorded, charged, trained and evaluated once.
+
+A round left half done (a killed run) is taken up where it stopped: collection goes on in a round
+still collecting (with the next seeds), a round already trained keeps its checkpoint.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -27,7 +39,7 @@ from typing import Any
 
 from sqlalchemy import func, select
 
-from rac_core.errors import Conflict
+from rac_core.errors import Conflict, NotFound
 from rac_core.operators import OperatorConfig
 from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.trainer import TrainProgress
@@ -40,7 +52,8 @@ from server.worker import TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Checkpoint, Episode, Round
-from storage.repositories import budget, experiments, tasks
+from storage.repositories import episodes as episode_repo
+from storage.repositories import budget, checkpoints, experiments, job_queue, segments, snapshots, tasks
 
 DEMO_ROUND_BUDGET = 10**9  # round 0 is bounded by the number of demos, not by frames
 
@@ -60,6 +73,7 @@ class LoopPlan:
     round_seed: int = 1_000  # episode i of round k uses round_seed * k + i
     demo_noise: float = 1.0  # the expert's per-episode variation in the demos
     collect_episode_s: float = 60.0
+    rule1: bool = True  # rounds >= 1: the RaC operator recovers before correcting (False: "rule 2 only")
     training: dict[str, Any] = field(default_factory=dict)  # the experiment's config.training
     workers: int | None = None  # evaluation processes (default: one per core)
 
@@ -113,29 +127,79 @@ class LearningLoop:
                                      on_progress=(lambda _job, p: on_train(p)) if on_train else None)
         self.experiment_id: int | None = None
 
-    def create_experiment(self, name: str) -> int:
+    def create_experiment(self, name: str, *, protocol: Protocol = Protocol.RAC,
+                          config: dict[str, Any] | None = None) -> int:
+        """A task and an experiment of ``protocol``; ``config`` is added to its config (with the training)."""
         with self.db.session() as s:
             task = tasks.create_task(s, name=f"{TASK_NAME}-{name}", subtasks=list(SUBTASKS))
-            exp = experiments.create_experiment(s, name=name, task_id=task.id, protocol=Protocol.RAC,
+            exp = experiments.create_experiment(s, name=name, task_id=task.id, protocol=protocol,
                                                 round_budget=self.plan.round_budget, num_rounds=self.plan.rounds,
-                                                config={"training": self.plan.training})
+                                                config={"training": self.plan.training, **(config or {})})
             self.experiment_id = exp.id
         return self.experiment_id
 
+    def share_round0(self, source_experiment_id: int, checkpoint_id: int) -> int:
+        """Round 0 of this experiment is ``source_experiment_id``'s, trained into ``checkpoint_id``.
+
+        The experiment must have been created with ``config={ROUND0_FROM: source_experiment_id}``.
+        Its round 0 holds no episodes and is marked trained with no job; a checkpoint row of its
+        own names pi_0's artifact. Returns that row's id (already there: the same id).
+        """
+        with self.db.session() as s:
+            if snapshots.round0_source(s, self.experiment_id) != source_experiment_id:
+                raise Conflict(f"experiment {self.experiment_id} does not take its round 0 from "
+                               f"experiment {source_experiment_id}", experiment_id=self.experiment_id)
+            existing = self._round_checkpoint(s, 0)
+            if existing is not None:
+                return existing
+            rnd = budget.open_round(s, self.experiment_id, budget=DEMO_ROUND_BUDGET)
+            budget.set_round_status(s, rnd.id, RoundStatus.TRAINED, expect=RoundStatus.COLLECTING)
+            pi0 = checkpoints.get_checkpoint(s, checkpoint_id)
+            ckpt = checkpoints.create_checkpoint(
+                s, experiment_id=self.experiment_id, path=pi0.path, round_id=rnd.id, snapshot_id=pi0.snapshot_id,
+                config=pi0.config, metrics={**pi0.metrics, "shared_from_checkpoint": checkpoint_id})
+            return ckpt.id
+
+    def _round_checkpoint(self, s, index: int) -> int | None:
+        """The newest checkpoint trained on round ``index`` of this experiment, if any."""
+        try:
+            rnd = budget.round_by_index(s, self.experiment_id, index)
+        except NotFound:
+            return None
+        rows = checkpoints.list_checkpoints(s, round_id=rnd.id, limit=1000).items
+        return rows[-1].id if rows else None
+
+    def _protocol(self) -> Protocol:
+        with self.db.session() as s:
+            return Protocol(experiments.get_experiment(s, self.experiment_id).protocol)
+
     def _collect(self, index: int, policy: FlowPolicy | None) -> None:
         p = self.plan
+        demos = index == 0 or self._protocol() == Protocol.BATCHED_DEMOS
         with self.db.session() as s:
-            rnd = budget.open_round(s, self.experiment_id,
-                                    budget=DEMO_ROUND_BUDGET if index == 0 else p.round_budget)
-            round_id = rnd.id
-        episodes = p.demos if index == 0 else p.max_round_episodes
-        seed = p.demo_seed if index == 0 else p.round_seed * index
-        operator = OperatorConfig(noise=p.demo_noise if index == 0 else 0.0)
+            try:
+                rnd = budget.round_by_index(s, self.experiment_id, index)
+            except NotFound:
+                # batched_demos: None lets the protocol's rule size the round (K*B in its round 1)
+                rnd = budget.open_round(s, self.experiment_id, budget=DEMO_ROUND_BUDGET if index == 0 else
+                                        None if demos else p.round_budget)
+            round_id, status = rnd.id, rnd.status
+            done = episode_repo.list_episodes(s, round_id=round_id, limit=1).total
+        if status != RoundStatus.COLLECTING:
+            return  # collected before (a resumed run)
+        episodes = (p.demos if index == 0 else p.max_round_episodes) - done
+        seed = (p.demo_seed if index == 0 else p.round_seed * index) + done  # a resumed round goes on with the next seeds
+        operator = OperatorConfig(noise=p.demo_noise if demos else 0.0, recover=p.rule1)
         started = time.perf_counter()
-        self.on_stage(f"round {index}: collect", episodes)
+        self.on_stage(f"round {index}: collect", max(episodes, 1))
+        if episodes < 1:
+            with self.db.session() as s:
+                budget.close_round(s, round_id)
+            return
         report = run_collection(self.db, self.store, CollectPlan(
             experiment_id=self.experiment_id, round_index=index, episodes=episodes, seed=seed,
-            max_episode_s=p.collect_episode_s, operator=operator), policy=policy, on_episode=self.on_episode)
+            max_episode_s=p.collect_episode_s, operator=operator), policy=None if demos else policy,
+            on_episode=self.on_episode)
         with self.db.session() as s:
             if budget.get_round(s, round_id).status == RoundStatus.COLLECTING:
                 budget.close_round(s, round_id)  # queues the round's training job
@@ -148,6 +212,16 @@ class LearningLoop:
 
     def _train(self, index: int) -> tuple[int, float, float, float | None, int]:
         started = time.perf_counter()
+        with self.db.session() as s:
+            trained = self._round_checkpoint(s, index)
+            if trained is None and budget.round_by_index(s, self.experiment_id, index).status == RoundStatus.TRAINING:
+                job_queue.requeue_stale(s, stale_after=dt.timedelta(0))  # a killed run's job: train it again
+        if trained is not None:  # trained before (a resumed run)
+            with self.db.session() as s:
+                ckpt = s.get(Checkpoint, trained)
+                return (trained, float(ckpt.metrics.get("train_wall_s", 0.0)),
+                        float(ckpt.metrics.get("samples_per_s") or 0.0), ckpt.metrics.get("final_loss"),
+                        int(ckpt.metrics.get("snapshot_frames", 0)))
         self.on_stage(f"round {index}: train", int(self.plan.training.get("steps", 0)) or 1)
         outcome = self.worker.run_once()
         if outcome is None or outcome.status != "succeeded":
@@ -157,9 +231,16 @@ class LearningLoop:
             ckpt = s.get(Checkpoint, outcome.checkpoint_id)
             frames = int(ckpt.metrics.get("snapshot_frames", 0))
             rate = float(ckpt.metrics.get("samples_per_s") or 0.0)
+            checkpoints.update_metrics(s, outcome.checkpoint_id, {"train_wall_s": round(wall, 1),
+                                                                  "final_loss": outcome.loss})
         self.say(f"round {index}: trained checkpoint {outcome.checkpoint_id}, {outcome.steps} steps, "
                  f"loss {outcome.loss:.4f}, {wall:.0f} s, {frames} frames")
         return outcome.checkpoint_id, wall, rate, outcome.loss, frames
+
+    def intervention_split(self, index: int) -> dict[str, int]:
+        """Round ``index``'s human segments: recovery and correction frames, interventions."""
+        with self.db.session() as s:
+            return segments.human_frames_by_kind(s, budget.round_by_index(s, self.experiment_id, index).id)
 
     def _human_frames(self, index: int) -> tuple[int, int]:
         with self.db.session() as s:
@@ -169,7 +250,12 @@ class LearningLoop:
                 .where(Round.experiment_id == self.experiment_id, Round.index <= index)
                 .group_by(Round.index)
             ).all()
-        total = sum(int(n) for _, n in rows)
+            source = snapshots.round0_source(s, self.experiment_id)
+            shared = 0 if source is None else int(s.execute(
+                select(func.coalesce(func.sum(Episode.human_frames), 0))
+                .join(Round, Episode.round_id == Round.id)
+                .where(Round.experiment_id == source, Round.index == 0)).scalar_one())
+        total = shared + sum(int(n) for _, n in rows)
         return total, sum(int(n) for i, n in rows if i >= 1)
 
     def _evaluate(self, checkpoint_id: int) -> tuple[dict[str, Any], list[TrialResult], float]:
