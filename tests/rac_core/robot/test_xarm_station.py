@@ -93,7 +93,8 @@ def test_a_controller_error_mid_episode_stops_it_and_is_shown(station):
     # carries the SDK's message); if it lands between that check and act, act raises and the
     # station shows the error instead
     shown = loop.snapshot().last_error or (sub.summary.failure_reason if sub.summary else None)
-    assert shown is not None and "left arm: error 31: Collision Caused Abnormal Current" in shown
+    # the SDK's own wording when it is installed, the backend's table otherwise (the same words)
+    assert shown is not None and "left arm: error 31: collision caused abnormal current" in shown.lower()
     assert backend.held
     frames = len(sub.records)
     time.sleep(0.2)  # a stopped episode must record nothing more; nothing to wait for
