@@ -125,4 +125,7 @@ def test_the_start_region_precheck_answers_as_the_expert_over_a_rollout():
             assert answer == judge.in_start_region(min(k, 2), obs), (tick, k)
             answers.append(answer)
     backend.close()
-    assert True in answers and False in answers
+    # The comparison above only means something if the rollout met both answers: the tools were
+    # in a start region on some ticks (home at the start, the retreat) and out of it on others.
+    inside = sum(answers)
+    assert 0 < inside < len(answers), f"{inside} of {len(answers)} answers were 'inside'"
