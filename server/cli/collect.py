@@ -11,6 +11,18 @@ from rich.table import Table
 
 from rac_core.errors import RacError
 from rac_core.vocabulary import Protocol
+from server.cli.tables import cli_table, print_table
+
+
+def episode_table(title: str, rows: list[dict]) -> Table:
+    """One line per episode; its segments one per line (``kind[first-last]``), nothing cut off."""
+    table = cli_table(title, "episode", "outcome", "progress", "frames", "human", "charged", "segments", "ended by",
+                      right=("episode", "progress", "frames", "human", "charged"))
+    for row in rows:
+        segs = "\n".join(f"{k}[{a}-{b}]" for k, a, b in row["segments"])
+        table.add_row(str(row["episode_id"]), row["outcome"], f"{row['progress']:.2f}", str(row["length"]),
+                      str(row["human_frames"]), str(row["charged"]), segs, str(row["end"]))
+    return table
 
 
 def register(app: typer.Typer) -> None:
@@ -83,14 +95,7 @@ def register(app: typer.Typer) -> None:
         if as_json:
             typer.echo(json.dumps({"episodes": rows, "ledger": ledger}, indent=2))
             return
-        table = Table(title=f"experiment {experiment}, round {round_index}")
-        for col in ("episode", "outcome", "progress", "frames", "human", "charged", "segments", "ended by"):
-            table.add_column(col)
-        for row in rows:
-            segs = " ".join(f"{k}[{a}-{b}]" for k, a, b in row["segments"])
-            table.add_row(str(row["episode_id"]), row["outcome"], str(row["progress"]), str(row["length"]),
-                          str(row["human_frames"]), str(row["charged"]), segs, str(row["end"]))
-        console.print(table)
+        print_table(console, episode_table(f"experiment {experiment}, round {round_index}", rows))
         console.print(
             f"ledger: charged {ledger['charged']} / {ledger['budget']} frames (ledger total {ledger['ledger_total']}), "
             f"round {ledger['status']}; {ledger['stopped_because']}"

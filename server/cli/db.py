@@ -12,8 +12,8 @@ from typing import Annotated
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
+from server.cli.tables import cli_table, print_table
 from server.settings import get_settings
 
 app = typer.Typer(no_args_is_help=True)
@@ -180,15 +180,12 @@ def recover(
     if not results:
         console.print("nothing to recover: no episode is left recording")
     else:
-        table = Table(title="Recovered episodes")
-        table.add_column("episode", justify="right")
-        table.add_column("status")
-        table.add_column("committed frames", justify="right")
-        table.add_column("dropped files", justify="right")
+        table = cli_table("Recovered episodes", "episode", "status", "committed frames", "dropped files",
+                          right=("episode", "committed frames", "dropped files"))
         for r in results:
             status = "incomplete" if r.marked_incomplete else "[yellow]writer alive, left recording[/yellow]"
             table.add_row(str(r.episode_id), status, str(r.committed_frames), str(len(r.dropped_files)))
-        console.print(table)
+        print_table(console, table)
     if failed_evaluations:
         n = len(failed_evaluations)
         console.print(f"marked {n} interrupted evaluation{'s' if n != 1 else ''} failed: "
