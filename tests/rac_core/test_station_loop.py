@@ -16,6 +16,7 @@ from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import Actor, Outcome
 from tests.conftest import can_raise_thread_priority
+from tests.waiting import wait_until
 
 
 class Collect(Subscriber):
@@ -127,12 +128,8 @@ def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
         loop.start_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=1))
         with pytest.raises(Conflict):
             loop.start_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=2))
-        import time
-
-        deadline = time.monotonic() + 10
-        while sub.summary is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert sub.summary is not None and sub.summary.length == 60
+        wait_until(lambda: sub.summary is not None, 10, "the threaded loop never ended its episode")
+        assert sub.summary.length == 60
         times = np.array([r.t_wall for r in sub.records])
         # real time: the loop sleeps to nominal tick times, so 60 ticks never take less than a second
         # (a loaded machine may take longer: late slots are dropped and counted, not burst)
@@ -144,12 +141,8 @@ def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
         loop.stop()
 
 
-def _wait_for_nice(loop) -> int | None:
-    import time
-
-    deadline = time.monotonic() + 5
-    while loop.control_nice is None and time.monotonic() < deadline:
-        time.sleep(0.01)
+def _wait_for_nice(loop) -> int:
+    wait_until(lambda: loop.control_nice is not None, 5, "the real-time loop thread never asked for a nice level")
     return loop.control_nice
 
 
@@ -170,12 +163,12 @@ def test_the_real_time_loop_thread_asks_for_cpu_priority_and_nothing_else_does(b
         loop.stop()
     assert os.getpriority(os.PRIO_PROCESS, 0) == process_nice  # the rest of the process is untouched
 
-    headless, _ = _loop(backend, human=None)
+    headless, sub = _loop(backend, human=None)
     headless.start()  # back-to-back ticks must not outrank everything else on the machine
     try:
-        import time
-
-        time.sleep(0.2)
+        # the loop thread would ask before it takes its first episode: once one ran, it had its chance
+        headless.start_episode(EpisodeSpec(mode=ArbitrationMode.DEMO, seed=1, max_episode_s=0.1))
+        wait_until(lambda: sub.summary is not None, 30, "the headless loop thread never ran its episode")
         assert headless.control_nice is None
     finally:
         headless.stop()

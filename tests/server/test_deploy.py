@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import socket
-import time
 import urllib.request
 
 import numpy as np
@@ -30,6 +29,7 @@ from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Evaluation
 from storage.repositories import budget, checkpoints, experiments, tasks
+from tests.waiting import wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -125,12 +125,8 @@ def test_station_swaps_in_the_new_checkpoint_between_episodes(tmp_path, sqlite_u
     try:
         def run_one():
             episode_id = service.start_episode(round_id, mode=EpisodeMode.INTERVENTION, operator_id=None, seed=1)
-            deadline = time.monotonic() + 30
-            while time.monotonic() < deadline and (
-                service.last_finished is None or service.last_finished.episode_id != episode_id
-            ):
-                time.sleep(0.05)
-            assert service.last_finished.episode_id == episode_id
+            wait_until(lambda: service.last_finished is not None and service.last_finished.episode_id == episode_id,
+                       30, f"episode {episode_id} never finished", 0.05)
             return service.loop.snapshot().policy
 
         assert run_one().startswith("weak-expert")

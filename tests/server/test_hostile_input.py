@@ -19,16 +19,10 @@ from server.app import create_app
 from server.schemas.common import MAX_JSON_CHARS, MAX_JSON_DEPTH
 from server.settings import Settings
 from tests.server.conftest import ADMIN_TOKEN, API, Api, make_settings
+from tests.waiting import wait_until
 
 AUTH = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 MIB = 1024 * 1024
-
-
-def wait_until(predicate, timeout: float = 20.0, what: str = "condition") -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, f"{what} not reached within {timeout} s"
-        time.sleep(0.02)
 
 
 def _resolve(doc: dict, schema: dict) -> dict:
@@ -282,7 +276,7 @@ def live_url(tmp_path, sqlite_url) -> Iterator[str]:
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     try:
-        wait_until(lambda: server.started, what="uvicorn start")
+        wait_until(lambda: server.started, 20, "uvicorn never started")
         yield f"http://127.0.0.1:{port}"
     finally:
         server.should_exit = True

@@ -7,12 +7,12 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 
 import httpx
 import pytest
 
 from tests.server.conftest import ADMIN_TOKEN
+from tests.waiting import wait_for
 
 START_TIMEOUT_S = 60.0  # how long the server may take to come up on a busy CI machine
 
@@ -28,6 +28,15 @@ def _rac(*args: str) -> list[str]:
 
 
 @pytest.mark.slow
+def _health(proc: subprocess.Popen, base: str) -> httpx.Response | None:
+    """The health answer, or None while the server is not listening yet (it must not have exited)."""
+    assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else "server exited"
+    try:
+        return httpx.get(f"{base}/api/v1/health", timeout=2)
+    except httpx.TransportError:
+        return None
+
+
 def test_rac_serve_runs_a_live_uvicorn(tmp_path):
     port = _free_port()
     env = {
@@ -41,15 +50,8 @@ def test_rac_serve_runs_a_live_uvicorn(tmp_path):
     proc = subprocess.Popen(_rac("serve"), env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            assert proc.poll() is None, proc.stdout.read().decode() if proc.stdout else "server exited"
-            try:
-                health = httpx.get(f"{base}/api/v1/health", timeout=2)
-                break
-            except httpx.TransportError:
-                assert time.monotonic() < deadline, "server did not come up"
-                time.sleep(0.2)
+        health = wait_for(lambda: _health(proc, base), lambda r: r is not None, START_TIMEOUT_S,
+                          "server did not come up", 0.2)
         assert health.status_code == 200 and health.json()["status"] == "ok"
         assert health.json()["database"] == "sqlite"
         assert (tmp_path / "data" / "rac.db").exists()

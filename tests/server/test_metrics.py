@@ -25,6 +25,7 @@ from storage.db import Database
 from storage.models import Episode
 from storage.repositories import budget, experiments, job_queue, stations, tasks, users
 from tests.server.conftest import ADMIN_TOKEN
+from tests.waiting import wait_for
 
 METRICS_TOKEN = "test-metrics-scrape-token"
 
@@ -65,17 +66,14 @@ def _value(samples: Samples, name: str, **labels: str) -> float:
     return sum(v for (n, ls), v in samples.items() if n == name and want <= set(ls))
 
 
+def _station_metrics(samples: Samples) -> dict[str, float]:
+    return {n: v for (n, _), v in samples.items() if n.startswith(("rac_station_", "rac_teleop_messages"))
+            or n == "rac_control_ticks_total"}
+
+
 def _wait_for(client: TestClient, what: str, predicate: Callable[[Samples], bool], timeout: float = 60.0) -> Samples:
-    deadline = time.monotonic() + timeout
-    samples = _scrape(client)
-    while not predicate(samples):
-        if time.monotonic() > deadline:
-            shown = {n: v for (n, _), v in samples.items() if n.startswith(("rac_station_", "rac_teleop_messages"))
-                     or n == "rac_control_ticks_total"}
-            raise AssertionError(f"/metrics never showed {what}; it showed {shown}")
-        time.sleep(0.05)
-        samples = _scrape(client)
-    return samples
+    return wait_for(lambda: _scrape(client), predicate, timeout, f"/metrics never showed {what}", 0.05,
+                    show=_station_metrics)
 
 
 def test_scraping_needs_the_metrics_token_or_a_user_token(tmp_path, sqlite_url):

@@ -19,6 +19,7 @@ from storage.db import Database
 from storage.models import Episode, Segment
 from storage.repositories import budget, experiments, stations, tasks, users
 from tests.server.conftest import ADMIN_TOKEN, make_settings
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -69,13 +70,7 @@ def _state(live):
 
 
 def _wait(live, predicate, timeout=10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        state = _state(live)
-        if predicate(state):
-            return state
-        time.sleep(0.02)
-    raise AssertionError(f"station never reached the expected state: {_state(live)}")
+    return wait_for(lambda: _state(live), predicate, timeout, "station never reached the expected state")
 
 
 def _controller(seq, *, grip, x=0.0, a=False, b=False, trigger=0.0):
@@ -144,9 +139,9 @@ def test_operator_drives_an_intervention_over_rest_and_teleop(live):
         seq = holder.seq
         assert state["snapshot"]["clutch"] is True
         # silence while engaged: after 100 ms the robot holds and the clutch must be re-engaged
-        time.sleep(0.4)
-        state = _wait(live, lambda s: s["teleop"]["stale_trips"] >= 1)
-        assert state["snapshot"]["clutch"] is False and state["snapshot"]["phase"] == "recovery"
+        # (the guard trips on one tick and the clutch is released on the next: wait for both)
+        state = _wait(live, lambda s: s["teleop"]["stale_trips"] >= 1 and s["snapshot"]["clutch"] is False)
+        assert state["snapshot"]["phase"] == "recovery"
         # release and re-engage (streaming at the headset's rate), then mark correcting over REST
         for _ in range(15):  # a real release lasts longer than a tick or two
             seq += 1
@@ -159,7 +154,9 @@ def test_operator_drives_an_intervention_over_rest_and_teleop(live):
             _wait(live, lambda s: s["snapshot"]["clutch"])
             marked = c.post(f"/api/v1/stations/{sid}/mark", headers=_auth(live["op"]))
             assert marked.status_code == 200 and marked.json()["phase_after"] == "correction"
-            time.sleep(0.2)
+            # a correction of some frames (0.2 s at 60 Hz) before the intervention ends
+            marked_at = _state(live)["snapshot"]["frame"]
+            _wait(live, lambda s: s["snapshot"]["frame"] >= marked_at + 12)
         finally:
             streamer.stop()
         ended = c.post(f"/api/v1/stations/{sid}/end-intervention", headers=_auth(live["op"]))

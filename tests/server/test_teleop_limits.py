@@ -20,6 +20,7 @@ from server.auth import hash_token, new_token
 from server.station.service import StationService
 from storage.repositories import budget, experiments, stations, tasks, users
 from tests.server.conftest import make_settings
+from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -57,13 +58,7 @@ def _state(live) -> dict:
 
 
 def _wait(live, predicate, timeout: float = 20.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        state = _state(live)
-        if predicate(state):
-            return state
-        assert time.monotonic() < deadline, f"station never reached the expected state: {state}"
-        time.sleep(0.02)
+    return wait_for(lambda: _state(live), predicate, timeout, "station never reached the expected state")
 
 
 def _message(seq: int, *, grip: bool, position=(0.0, 0.0, 0.0)) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 import signal
 import subprocess
@@ -15,8 +16,9 @@ from rac_core.vocabulary import Actor, EpisodeMode, JobStatus, Outcome, Protocol
 from server.worker import TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import Frame, FrameStore
-from storage.models import Checkpoint, DatasetSnapshot, Experiment, Round, TrainingJob
+from storage.models import Checkpoint, DatasetSnapshot, Experiment, Round, TrainingJob, utcnow
 from storage.repositories import budget, experiments, job_queue, tasks
+from tests.waiting import wait_until
 
 TINY = {"policy": "tiny", "batch_size": 8, "log_every": 2, "checkpoint_every": 2}
 
@@ -90,6 +92,17 @@ def _worker_cmd(env, *args):
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _job(db: Database) -> TrainingJob:
+    """The only training job, as the database has it now."""
+    with db.session() as s:
+        return s.query(TrainingJob).one()
+
+
+def _all_jobs_succeeded(db: Database) -> bool:
+    with db.session() as s:
+        return all(j.status == JobStatus.SUCCEEDED for j in s.query(TrainingJob))
+
+
 @pytest.mark.slow
 def test_killed_worker_job_is_requeued_and_resumes_from_its_checkpoint(tmp_path, postgres_url):
     db = Database(postgres_url)
@@ -98,15 +111,7 @@ def test_killed_worker_job_is_requeued_and_resumes_from_its_checkpoint(tmp_path,
     env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_DATABASE_URL": postgres_url}
     proc = _worker_cmd(env, "--once", "--heartbeat", "0.5", "--id", "doomed", "--device", "cpu")
     try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            with db.session() as s:
-                job = s.query(TrainingJob).one()
-                if (job.progress or {}).get("step", 0) >= 6:
-                    break
-            time.sleep(0.2)
-        else:
-            raise AssertionError("the worker never reported progress")
+        wait_until(lambda: (_job(db).progress or {}).get("step", 0) >= 6, 120, "the worker never reported progress", 0.2)
         proc.send_signal(signal.SIGKILL)
         proc.wait(30)
     finally:
@@ -116,7 +121,9 @@ def test_killed_worker_job_is_requeued_and_resumes_from_its_checkpoint(tmp_path,
         job = s.query(TrainingJob).one()
         assert job.status == JobStatus.RUNNING and job.claimed_by == "doomed"
         job.config = {**TINY, "steps": 12}  # finish quickly once resumed
-    time.sleep(1.5)
+    # the survivor re-queues a job whose heartbeat is older than its stale_after_s (1 s)
+    wait_until(lambda: utcnow() - _job(db).heartbeat_at > dt.timedelta(seconds=1.2), 30,
+               "the dead worker's heartbeat never went stale", 0.1)
     survivor = TrainingWorker(db, store, tmp_path / "data" / "artifacts",
                               WorkerConfig(worker_id="survivor", stale_after_s=1.0, heartbeat_s=0.5))
     outcome = survivor.run_once()
@@ -141,15 +148,12 @@ def test_two_workers_on_postgres_never_run_the_same_job(tmp_path, postgres_url):
             job.round_id = round_id
     env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_DATABASE_URL": postgres_url}
     procs = [_worker_cmd(env, "--max-jobs", "4", "--poll", "0.2", "--id", f"w{i}", "--device", "cpu") for i in range(2)]
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline:
-        with db.session() as s:
-            if all(j.status == JobStatus.SUCCEEDED for j in s.query(TrainingJob)):
-                break
-        time.sleep(0.5)
-    for p in procs:
-        p.terminate()
-        p.wait(30)
+    try:
+        wait_until(lambda: _all_jobs_succeeded(db), 240, "the workers never finished every job", 0.5)
+    finally:
+        for p in procs:
+            p.terminate()
+            p.wait(30)
     with db.session() as s:
         jobs = s.query(TrainingJob).all()
         assert len(jobs) == 4
