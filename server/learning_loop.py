@@ -52,7 +52,6 @@ from server.worker import TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Checkpoint, Episode, Round
-from storage.repositories import episodes as episode_repo
 from storage.repositories import budget, checkpoints, experiments, job_queue, segments, snapshots, tasks
 
 DEMO_ROUND_BUDGET = 10**9  # round 0 is bounded by the number of demos, not by frames
@@ -184,7 +183,9 @@ class LearningLoop:
                 rnd = budget.open_round(s, self.experiment_id, budget=DEMO_ROUND_BUDGET if index == 0 else
                                         None if demos else p.round_budget)
             round_id, status = rnd.id, rnd.status
-            done = episode_repo.list_episodes(s, round_id=round_id, limit=1).total
+            # episodes that finished; one a killed run left unfinished is redone with its seed
+            done = s.scalar(select(func.count()).select_from(Episode)
+                            .where(Episode.round_id == round_id, Episode.outcome.is_not(None)))
         if status != RoundStatus.COLLECTING:
             return  # collected before (a resumed run)
         episodes = (p.demos if index == 0 else p.max_round_episodes) - done
@@ -215,7 +216,8 @@ class LearningLoop:
         with self.db.session() as s:
             trained = self._round_checkpoint(s, index)
             if trained is None and budget.round_by_index(s, self.experiment_id, index).status == RoundStatus.TRAINING:
-                job_queue.requeue_stale(s, stale_after=dt.timedelta(0))  # a killed run's job: train it again
+                # a killed run's job: train it again (only this experiment's: another may be training now)
+                job_queue.requeue_stale(s, stale_after=dt.timedelta(0), experiment_id=self.experiment_id)
         if trained is not None:  # trained before (a resumed run)
             with self.db.session() as s:
                 ckpt = s.get(Checkpoint, trained)
@@ -223,7 +225,7 @@ class LearningLoop:
                         float(ckpt.metrics.get("samples_per_s") or 0.0), ckpt.metrics.get("final_loss"),
                         int(ckpt.metrics.get("snapshot_frames", 0)))
         self.on_stage(f"round {index}: train", int(self.plan.training.get("steps", 0)) or 1)
-        outcome = self.worker.run_once()
+        outcome = self.worker.run_once(experiment_id=self.experiment_id)  # its own job, never another loop's
         if outcome is None or outcome.status != "succeeded":
             raise Conflict(f"training of round {index} did not succeed: {outcome}")
         wall = time.perf_counter() - started

@@ -138,18 +138,18 @@ class TrainingWorker:
         self._stop.set()
 
     # -- queue -------------------------------------------------------------------------------------
-    def claim(self) -> TrainingJob | None:
-        """Re-queue stale jobs, then claim the oldest queued one (or None)."""
+    def claim(self, *, experiment_id: int | None = None) -> TrainingJob | None:
+        """Re-queue stale jobs, then claim the oldest queued one (of ``experiment_id`` only, if given), or None."""
         with self.db.session() as session:
             requeued = job_queue.requeue_stale(session, stale_after=dt.timedelta(seconds=self.config.stale_after_s))
             for job_id in requeued:
                 log.warning("re-queued training job %s: its worker's heartbeat went stale", job_id)
         with self.db.session() as session:
-            return job_queue.claim_next(session, self.config.worker_id)
+            return job_queue.claim_next(session, self.config.worker_id, experiment_id=experiment_id)
 
-    def run_once(self) -> JobOutcome | None:
-        """Claim and run one job; None when the queue is empty."""
-        job = self.claim()
+    def run_once(self, *, experiment_id: int | None = None) -> JobOutcome | None:
+        """Claim and run one job (of ``experiment_id`` only, if given); None when there is none queued."""
+        job = self.claim(experiment_id=experiment_id)
         if job is None:
             return None
         return self.process(job)

@@ -38,10 +38,12 @@ def enqueue(
     return job
 
 
-def claim_next(session: Session, worker_id: str) -> TrainingJob | None:
-    """Claim the oldest queued job for ``worker_id``, or None when the queue is empty."""
+def claim_next(session: Session, worker_id: str, *, experiment_id: int | None = None) -> TrainingJob | None:
+    """Claim the oldest queued job (of ``experiment_id`` only, if given) for ``worker_id``, or None."""
     dialect = session.get_bind().dialect.name
     query = select(TrainingJob).where(TrainingJob.status == JobStatus.QUEUED).order_by(TrainingJob.id).limit(1)
+    if experiment_id is not None:
+        query = query.where(TrainingJob.experiment_id == experiment_id)
     if dialect == "postgresql":
         query = query.with_for_update(skip_locked=True)
     job = session.execute(query).scalar_one_or_none()
@@ -108,10 +110,13 @@ def fail(session: Session, job_id: int, worker_id: str, *, error: str) -> Traini
     return job
 
 
-def requeue_stale(session: Session, *, stale_after: dt.timedelta) -> list[int]:
-    """Put running jobs whose heartbeat is older than ``stale_after`` back in the queue."""
+def requeue_stale(session: Session, *, stale_after: dt.timedelta, experiment_id: int | None = None) -> list[int]:
+    """Put running jobs (of ``experiment_id`` only, if given) whose heartbeat is older than
+    ``stale_after`` back in the queue."""
     cutoff = utcnow() - stale_after
     query = select(TrainingJob).where(TrainingJob.status == JobStatus.RUNNING, TrainingJob.heartbeat_at < cutoff)
+    if experiment_id is not None:
+        query = query.where(TrainingJob.experiment_id == experiment_id)
     if session.get_bind().dialect.name == "postgresql":
         query = query.with_for_update(skip_locked=True)
     ids = []
