@@ -8,62 +8,81 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import TextColumn
+from rich.progress import Progress, TextColumn
 
 from rac_core.errors import RacError
 
 app = typer.Typer(no_args_is_help=True)
 
 
+class ArmBars:
+    """One progress bar per arm, fed by the study's events (``server.study.Study``)."""
+
+    def __init__(self, bar: Progress) -> None:
+        self.bar = bar
+        self.tasks: dict[str, int] = {}
+
+    def __call__(self, event: dict) -> None:
+        arm, kind = event["arm"], event["kind"]
+        if kind == "stage":
+            if arm in self.tasks:
+                self.bar.remove_task(self.tasks[arm])
+            self.tasks[arm] = self.bar.add_task(f"{arm}: {event['name']}", total=max(1, event["total"]), note="")
+        elif kind == "advance" and arm in self.tasks:
+            self.bar.advance(self.tasks[arm])
+        elif kind == "train" and arm in self.tasks:
+            self.bar.update(self.tasks[arm], completed=event["step"], note=f"loss {event['loss']:.4f}")
+        elif kind == "say":
+            self.bar.console.print(f"[dim]{arm}[/dim] {event['message']}")
+        elif kind == "step":
+            self.bar.console.print(f"[green]step done[/green]: {arm} round {event['round']}")
+
+
+def _config(config: Path | None, profile: str | None):
+    from server.study import StudyConfig
+
+    if (config is None) == (profile is None):
+        raise typer.BadParameter("give exactly one of --config FILE and --profile NAME")
+    return StudyConfig.load(config) if config is not None else StudyConfig.profile(profile)
+
+
 @app.command("run")
 def run(
-    config: Annotated[Path, typer.Option("--config", help="Study config (TOML or JSON): name, arms, sizes, training.")],
+    config: Annotated[Path | None, typer.Option(
+        "--config", help="Study config (TOML or JSON): name, arms, sizes, training.")] = None,
+    profile: Annotated[str | None, typer.Option(
+        "--profile", help="A built-in config instead: quick (a smoke test) or paper (sized for power).")] = None,
     out: Annotated[Path | None, typer.Option(
-        "--out", help="Folder for report.md and the study's state (default: <data dir>/studies/<name>).")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue the study in --out from its last committed step.")] = False,
-    as_json: Annotated[bool, typer.Option("--json", help="Print the report as one JSON object, last line.")] = False,
+        "--out", help="Folder for the report, figures and state (default: <data dir>/studies/<name>).")] = None,
+    resume: Annotated[bool, typer.Option(
+        "--resume", help="Continue the study in --out from its last committed step.")] = False,
+    jobs: Annotated[int | None, typer.Option(
+        "--jobs", min=1, help="Arms run at once, each in its own process (default: the cores available).")] = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print report.json as one JSON object, last line.")] = False,
 ) -> None:
     """Run a study: one round 0 and pi_0 shared by every arm, then K rounds per arm, every checkpoint evaluated."""
     from server.cli.progress import progress_bar
     from server.settings import get_settings
-    from server.study import Study, StudyConfig
-    from storage.db import Database
-    from storage.framestore import FrameStore
+    from server.study import REPORT_MD, StudyPaths, run_study
 
     err = Console(highlight=False, stderr=True)
     try:
-        cfg = StudyConfig.load(config)
+        cfg = _config(config, profile)
     except RacError as exc:
         err.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None
     settings = get_settings()
     folder = out or settings.data_dir / "studies" / cfg.name
-    db = Database(settings.resolved_database_url)
-    store = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
+    paths = StudyPaths(settings.resolved_database_url, settings.frames_dir, settings.artifacts_dir,
+                       settings.frame_chunk_size)
     try:
-        # progress and stage lines go to stderr: stdout holds the table's path or the JSON alone
+        # progress and stage lines go to stderr: stdout holds the table or the JSON alone
         with progress_bar(err, TextColumn("{task.fields[note]}"), unit="unit", speed_estimate_period=600.0) as bar:
-            current: list = [None]
-
-            def stage(name: str, total: int) -> None:
-                if current[0] is not None:
-                    bar.remove_task(current[0])
-                current[0] = bar.add_task(name, total=total, note="")
-
-            def trained(p) -> None:
-                bar.update(current[0], completed=p.step, note=f"loss {p.loss:.4f}")
-
-            study = Study(db, store, settings.artifacts_dir, cfg, folder, resume=resume, say=bar.console.print,
-                          on_step=lambda arm, k: bar.console.print(f"[green]step done[/green]: {arm} round {k}"),
-                          on_stage=stage, on_episode=lambda _e: bar.advance(current[0]), on_train=trained,
-                          on_trial=lambda _t: bar.advance(current[0]))
-            report = study.run()
+            report = run_study(paths, cfg, folder, resume=resume, jobs=jobs, progress=ArmBars(bar))
     except RacError as exc:
         err.print(f"[red]{exc}[/red]")
         raise typer.Exit(1) from None
-    finally:
-        db.dispose()
     if as_json:
         typer.echo(json.dumps(report))
     else:
-        typer.echo((folder / "report.md").read_text())
+        typer.echo((folder / REPORT_MD).read_text())

@@ -1,0 +1,59 @@
+"""A simulation study (``rac study run``): protocols side by side at equal human effort.
+
+A study is a named set of arms, each a protocol of collection after one shared round 0:
+
+- ``batched``: full scripted demonstrations (``batched_demos``: its one round 1 spends K*B frames);
+- ``hg_dagger``: corrections from the current state, the policy resumes after hand-back;
+- ``rac_rule2_only``: RaC without rule 1: correct from the current state, the episode ends;
+- ``rac``: recover, then correct, the episode ends.
+
+One concept per module: ``config`` (what a study runs, the profiles), ``runner`` (its steps in
+processes, resumable), ``report`` (the rows from the DB, the findings, ``report.md``),
+``figures`` (the PNGs). ``run_study`` runs what is left and writes ``DIR/report.md``,
+``DIR/report.json`` (every number of the table, the findings and the data of every figure) and
+the figures.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from server.study.config import ARMS, PROFILES, StudyConfig
+from server.study.figures import draw_figures, figure_data
+from server.study.report import build_rows, findings, render_markdown
+from server.study.runner import Event, Study, StudyPaths, available_cores, write_atomically
+
+__all__ = ["ARMS", "PROFILES", "REPORT_JSON", "REPORT_MD", "Event", "Study", "StudyConfig", "StudyPaths",
+           "available_cores", "run_study", "write_report"]
+
+REPORT_MD = "report.md"
+REPORT_JSON = "report.json"
+
+
+def write_report(study: Study) -> dict[str, Any]:
+    """The report of a finished study from the DB: report.json, the figures and report.md."""
+    db, _ = study.paths.open()
+    try:
+        rows = build_rows(db, study.config, study.steps())
+    finally:
+        db.dispose()
+    found = findings(study.config, rows)
+    data = figure_data(study.config, rows)
+    files = draw_figures(data, study.out)
+    report = {"study": study.config.name, "config": study.config.as_dict(), "experiments": study.experiments(),
+              "rows": rows, "findings": found,
+              "figures": {name: {"file": files[name], "data": data[name]} for name in files}}
+    write_atomically(study.out / REPORT_JSON, json.dumps(report, indent=1))
+    write_atomically(study.out / REPORT_MD, render_markdown(study.config, rows, found, files))
+    return report
+
+
+def run_study(paths: StudyPaths, config: StudyConfig, out: Path, *, resume: bool = False, jobs: int | None = None,
+              progress: Callable[[Event], None] | None = None) -> dict[str, Any]:
+    """Run every step of the study not done yet, then write its report; returns report.json's content."""
+    study = Study(paths, config, out, resume=resume, jobs=jobs, progress=progress)
+    study.run()
+    return write_report(study)

@@ -1,0 +1,153 @@
+"""What a study runs: its arms, sizes and training (a TOML or JSON file, or a built-in profile).
+
+Profiles (``rac study run --profile NAME``):
+
+- ``quick``: for the suite and a first look. Two demos, two rounds of a small budget, two short
+  evaluation trials, a few training steps: it shows that every arm, step, table column and
+  figure works, in minutes, and says nothing about which protocol is better.
+- ``paper``: sized for statistical power at the scale this 2-core CPU allows (see ``PAPER``).
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from rac_core.errors import InvalidInput
+from rac_core.vocabulary import Protocol
+from server.learning_loop import LoopPlan
+
+ARMS: dict[str, tuple[Protocol, bool]] = {  # arm -> (the experiment's protocol, rule 1: recover first)
+    "batched": (Protocol.BATCHED_DEMOS, True),
+    "hg_dagger": (Protocol.HG_DAGGER, True),
+    "rac_rule2_only": (Protocol.RAC, False),
+    "rac": (Protocol.RAC, True),
+}
+
+_TINY_TRAINING = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 20,
+                  "batch_size": 32, "lr": 1e-3, "log_every": 10, "checkpoint_every": 1000, "device": "cpu"}
+
+QUICK: dict[str, Any] = {
+    "name": "quick", "arms": list(ARMS), "demos": 2, "rounds": 2, "round_budget": 600,
+    "max_round_episodes": 2, "trials": 2, "eval_episode_s": 3.0, "collect_episode_s": 10.0,
+    "workers": 1, "training": _TINY_TRAINING,
+}
+
+# The paper profile, and why these sizes.
+# - M = 50 trials per checkpoint: the final-round comparison of two arms is a two-proportion test;
+#   at alpha = 0.05 (two-sided) it has 80% power for a success difference of 0.30 around 0.35
+#   (38 trials per arm needed) and, for mean progress (0..3 sub-tasks, s.d. about 1), for a
+#   difference of 0.6 sub-tasks (44 per arm). 50 leaves margin; smaller differences are reported
+#   as not significant, not hidden.
+# - The recoveries-vs-success fit pools every checkpoint (1 + 3 arms x K + 1 points) and its
+#   trials; r is reported with its p-value.
+# - K = 3 rounds of B = 15 000 human frames on N = 20 demos (about 32 000 frames): the arms'
+#   intervention data (3 x 15 000) outweighs D_0, so the protocols' data, not the shared demos,
+#   drive the comparison; 3 rounds show the ratio trend over rounds.
+# - training: the learning loop's CPU policy at a size one round trains in minutes.
+PAPER: dict[str, Any] = {
+    "name": "paper", "arms": list(ARMS), "demos": 20, "rounds": 3, "round_budget": 15_000,
+    "max_round_episodes": 60, "trials": 50, "eval_episode_s": 40.0, "collect_episode_s": 60.0,
+    "training": {"policy": "sim-cpu", "steps": 3000, "batch_size": 256, "lr": 1e-3, "lr_schedule": "cosine",
+                 "warmup_steps": 100, "log_every": 100, "checkpoint_every": 100_000, "device": "cpu"},
+}
+
+PROFILES: dict[str, dict[str, Any]] = {"quick": QUICK, "paper": PAPER}
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """What a study runs (a TOML or JSON file)."""
+
+    name: str  # names the study's experiments: <name>/round-0, <name>/<arm>
+    arms: tuple[str, ...]  # protocols compared, among ARMS
+    demos: int = 10  # round-0 scripted demonstrations, shared by every arm
+    rounds: int = 2  # rounds K after round 0 (batched: one round of K*B frames)
+    round_budget: int = 12_000  # human frames B charged per round (Algorithm 1's ledger)
+    max_round_episodes: int = 200  # a round also stops after this many episodes
+    trials: int = 20  # evaluation trials M per checkpoint
+    eval_seed: int = 10_000  # trial i uses eval_seed + i (collection never uses these seeds)
+    eval_episode_s: float = 40.0  # evaluation time limit (s)
+    collect_episode_s: float = 60.0  # collection episode time limit (s)
+    training: dict[str, Any] = field(default_factory=dict)  # as LoopPlan.training (the worker's settings)
+    workers: int | None = None  # evaluation processes per arm (default: the cores shared among the jobs)
+
+    @classmethod
+    def from_mapping(cls, raw: dict[str, Any]) -> StudyConfig:
+        """Validate a parsed config; an error names the field."""
+        if not isinstance(raw, dict):
+            raise InvalidInput("a study config is a table of fields", field="config")
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(raw) - known)
+        if unknown:
+            raise InvalidInput(f"unknown study config field {unknown[0]!r} (known: {sorted(known)})", field=unknown[0])
+        for name in ("name", "arms"):
+            if name not in raw:
+                raise InvalidInput(f"study config needs {name!r}", field=name)
+        if not isinstance(raw["name"], str) or not raw["name"].strip() or "/" in raw["name"]:
+            raise InvalidInput("name must be a non-empty string without '/'", field="name")
+        _check_arms(raw["arms"])
+        ints = {"demos": 1, "rounds": 1, "round_budget": 1, "max_round_episodes": 1, "trials": 1, "eval_seed": 0}
+        for name, least in ints.items():
+            if name in raw and (isinstance(raw[name], bool) or not isinstance(raw[name], int) or raw[name] < least):
+                raise InvalidInput(f"{name} must be an integer >= {least}, got {raw[name]!r}", field=name)
+        for name in ("eval_episode_s", "collect_episode_s"):
+            if name in raw and (isinstance(raw[name], bool) or not isinstance(raw[name], int | float)
+                                or raw[name] <= 0):
+                raise InvalidInput(f"{name} must be a positive number of seconds, got {raw[name]!r}", field=name)
+        if "training" in raw and not isinstance(raw["training"], dict):
+            raise InvalidInput("training must be a table of the worker's training settings", field="training")
+        workers = raw.get("workers")
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+            raise InvalidInput(f"workers must be an integer >= 1, got {workers!r}", field="workers")
+        return cls(**{**raw, "arms": tuple(raw["arms"])})
+
+    @classmethod
+    def load(cls, path: Path) -> StudyConfig:
+        """Read a ``.toml`` or ``.json`` study config."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise InvalidInput(f"cannot read study config {path}: {exc}", field="config") from None
+        try:
+            raw = json.loads(text) if path.suffix == ".json" else tomllib.loads(text)
+        except (ValueError, tomllib.TOMLDecodeError) as exc:
+            raise InvalidInput(f"study config {path.name} does not parse: {exc}", field="config") from None
+        return cls.from_mapping(raw)
+
+    @classmethod
+    def profile(cls, name: str) -> StudyConfig:
+        """A built-in profile (``quick``, ``paper``)."""
+        if name not in PROFILES:
+            raise InvalidInput(f"unknown study profile {name!r} (known: {sorted(PROFILES)})", field="profile")
+        return cls.from_mapping(json.loads(json.dumps(PROFILES[name])))
+
+    def as_dict(self) -> dict[str, Any]:
+        """The config as stored in the study's state (JSON types)."""
+        return {**asdict(self), "arms": list(self.arms)}
+
+    def plan(self, arm: str | None = None, *, workers: int | None = None) -> LoopPlan:
+        """The learning loop's plan of round 0 (``arm=None``) or of one arm."""
+        return LoopPlan(demos=self.demos, rounds=self.rounds, round_budget=self.round_budget,
+                        max_round_episodes=self.max_round_episodes, trials=self.trials, eval_seed=self.eval_seed,
+                        eval_episode_s=self.eval_episode_s, collect_episode_s=self.collect_episode_s,
+                        training=dict(self.training), workers=self.workers or workers,
+                        rule1=True if arm is None else ARMS[arm][1])
+
+    def last_round(self, arm: str) -> int:
+        """The arm's last round: batched spends its K*B frames in round 1."""
+        return 1 if ARMS[arm][0] == Protocol.BATCHED_DEMOS else self.rounds
+
+
+def _check_arms(arms: Any) -> None:
+    if not isinstance(arms, list) or not arms or not all(isinstance(a, str) for a in arms):
+        raise InvalidInput(f"arms must be a non-empty list among {sorted(ARMS)}", field="arms")
+    bad = [a for a in arms if a not in ARMS]
+    if bad:
+        raise InvalidInput(f"arms: unknown protocol {bad[0]!r} (known: {sorted(ARMS)})", field="arms")
+    if len(set(arms)) != len(arms):
+        raise InvalidInput("arms must not repeat a protocol", field="arms")

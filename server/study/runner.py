@@ -1,0 +1,257 @@
+"""Runs a study's steps (round 0, then every arm's rounds), in processes, resumably.
+
+**One round 0, one pi_0.** The study records the N demos in an experiment of its own
+(``<name>/round-0``), trains pi_0 on them once and evaluates it once. Every arm is an experiment
+(``<name>/<arm>``) whose config names that experiment as its round 0 (``ROUND0_FROM``): its
+snapshots take D_0 from there and its round-0 checkpoint row names pi_0's artifact. So the demos are
+charged to one ledger once, and each arm's round 1 rolls out the very same pi_0. Then every arm runs
+its rounds through ``server.learning_loop.LearningLoop`` (the product's collection, ledger, job
+queue, worker, checkpoints and evaluations), each checkpoint evaluated on the same seeds.
+
+**Processes.** Round 0 runs first; then the arms run in up to ``jobs`` processes at once. Every
+step runs in a child process with one torch thread, whatever ``jobs`` is, so a parallel study
+computes exactly what a serial one does. A child dies with the study's process (Linux
+``PR_SET_PDEATHSIG``), so a killed study leaves no arm running behind it.
+
+**Resumable.** After every finished step the process that ran it writes the step's state
+atomically (a temporary file, then rename): ``DIR/study-state.json`` (config, round 0) and
+``DIR/arms/<arm>.json``. ``--resume`` first runs the product's crash recovery (episodes left
+``recording`` become ``incomplete``, uncharged, out of every snapshot), then skips the finished
+steps; a step that was under way is taken up from the DB where it stopped (the learning loop
+goes on collecting a round still open, from the seed of the first episode that did not finish,
+and keeps a checkpoint already trained), so no finished work is redone and no budget charged twice.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from rac_core.errors import Conflict
+from rac_core.vocabulary import Protocol
+from server.learning_loop import CheckpointReport, LearningLoop
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories.snapshots import ROUND0_FROM
+
+from server.study.config import ARMS, StudyConfig
+
+STATE_FILE = "study-state.json"
+ARMS_DIR = "arms"
+ROUND0 = "round-0"
+NO_SPLIT = {"recovery": 0, "correction": 0, "interventions": 0}
+
+Event = dict[str, Any]  # {"arm", "kind": stage|advance|train|say|step, ...}; see Study
+
+
+@dataclass(frozen=True)
+class StudyPaths:
+    """Where a study's data lives (what a child process needs to open the same DB and stores)."""
+
+    database_url: str
+    frames_dir: Path
+    artifacts_dir: Path
+    chunk_size: int | None = None
+
+    def open(self) -> tuple[Database, FrameStore]:
+        """A database and frame store of these paths (one pair per process)."""
+        kw = {} if self.chunk_size is None else {"chunk_size": self.chunk_size}
+        return Database(self.database_url), FrameStore(self.frames_dir, **kw)
+
+
+def write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` so a reader sees the old file or the new one, never half of one."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _step_row(arm: str, report: CheckpointReport, split: dict[str, int]) -> dict[str, Any]:
+    """What a finished step keeps: its checkpoint, human frames and segment split (the rest is in the DB)."""
+    return {"arm": arm, "round": report.round, "checkpoint_id": report.checkpoint_id,
+            "human_frames": report.human_frames, "subtask_success": list(report.subtask_success),
+            "recovery_frames": split["recovery"], "correction_frames": split["correction"],
+            "interventions": split["interventions"]}
+
+
+class StepRunner:
+    """One step (round 0, or one arm's rounds) in the current process, writing its own state file."""
+
+    def __init__(self, paths: StudyPaths, config: StudyConfig, out: Path, emit: Callable[[Event], None]) -> None:
+        self.paths, self.config, self.out, self.emit = paths, config, Path(out), emit
+        self.db, self.store = paths.open()
+
+    def _loop(self, arm: str) -> LearningLoop:
+        def event(kind: str, **fields: Any) -> Callable[..., None]:
+            return lambda *a: self.emit({"arm": arm, "kind": kind, **{k: f(*a) for k, f in fields.items()}})
+
+        return LearningLoop(
+            self.db, self.store, self.paths.artifacts_dir, self.config.plan(None if arm == ROUND0 else arm),
+            say=event("say", message=str), on_stage=event("stage", name=lambda n, _t: n, total=lambda _n, t: t),
+            on_episode=event("advance"), on_trial=event("advance"),
+            on_train=event("train", step=lambda p: p.step, loss=lambda p: p.loss))
+
+    def round0(self) -> dict[str, Any]:
+        """Round 0 in ``study-state.json`` (already done: what it holds)."""
+        path = self.out / STATE_FILE
+        state = json.loads(path.read_text())
+        if state["round0"] is not None and "row" in state["round0"]:
+            return state["round0"]
+        loop = self._loop(ROUND0)
+        loop.experiment_id = (state["round0"] or {}).get("experiment_id")
+        if loop.experiment_id is None:
+            loop.create_experiment(f"{self.config.name}/{ROUND0}", protocol=Protocol.RAC,
+                                   config={"study": self.config.name, "arm": ROUND0})
+            state["round0"] = {"experiment_id": loop.experiment_id}
+            write_atomically(path, json.dumps(state, indent=1))
+        report = loop.run_round(0, None)
+        state["round0"] = {"experiment_id": loop.experiment_id, "row": _step_row(ROUND0, report, NO_SPLIT)}
+        write_atomically(path, json.dumps(state, indent=1))
+        self.emit({"arm": ROUND0, "kind": "step", "round": 0})
+        return state["round0"]
+
+    def arm(self, arm: str, round0: dict[str, Any]) -> None:
+        """Every round of ``arm`` not done yet, each committed to ``arms/<arm>.json``."""
+        path = self.out / ARMS_DIR / f"{arm}.json"
+        state = json.loads(path.read_text()) if path.exists() else {}
+        loop = self._loop(arm)
+        loop.experiment_id = state.get("experiment_id")
+        if loop.experiment_id is None:
+            loop.create_experiment(f"{self.config.name}/{arm}", protocol=ARMS[arm][0],
+                                   config={"study": self.config.name, "arm": arm,
+                                           ROUND0_FROM: round0["experiment_id"]})
+            state = {"experiment_id": loop.experiment_id, "rows": []}
+            write_atomically(path, json.dumps(state, indent=1))
+        rows = state["rows"]
+        if not rows:
+            shared = loop.share_round0(round0["experiment_id"], round0["row"]["checkpoint_id"])
+            rows.append({**round0["row"], "arm": arm, "checkpoint_id": shared})
+            write_atomically(path, json.dumps(state, indent=1))
+        for index in range(len(rows), self.config.last_round(arm) + 1):
+            report = loop.run_round(index, rows[-1]["checkpoint_id"])
+            rows.append(_step_row(arm, report, loop.intervention_split(index)))
+            write_atomically(path, json.dumps(state, indent=1))
+            self.emit({"arm": arm, "kind": "step", "round": index})
+
+
+_EVENTS = None  # a step process's queue of events to the study's process
+
+
+def _child_setup(events) -> None:
+    """A step's process: one torch thread (results independent of --jobs), dies with its parent."""
+    import ctypes
+    import signal
+
+    import torch
+
+    global _EVENTS
+    _EVENTS = events
+    torch.set_num_threads(1)
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass  # not Linux: a killed study may leave its children to finish their step
+
+
+def _run_step(paths: StudyPaths, config: StudyConfig, out: Path, arm: str,
+              round0: dict[str, Any] | None) -> dict[str, Any] | None:
+    runner = StepRunner(paths, config, out, _EVENTS.put)
+    try:
+        return runner.round0() if arm == ROUND0 else runner.arm(arm, round0)
+    finally:
+        runner.db.dispose()
+
+
+def available_cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+class Study:
+    """A study's steps on one database, frame store and artifacts folder, writing into ``out``.
+
+    ``progress(event)`` is told, in this process, what every step does: ``{"arm", "kind"}`` with
+    kind ``stage`` (``name``, ``total``), ``advance`` (an episode or a trial done), ``train``
+    (``step``, ``loss``), ``say`` (``message``) and ``step`` (``round``: committed).
+    """
+
+    def __init__(self, paths: StudyPaths, config: StudyConfig, out: Path, *, resume: bool = False,
+                 jobs: int | None = None, progress: Callable[[Event], None] | None = None) -> None:
+        self.paths, self.config, self.out, self.resume = paths, config, Path(out), resume
+        self.jobs = max(1, min(jobs or available_cores(), len(config.arms)))
+        self.progress = progress or (lambda _e: None)
+        self.state_path = self.out / STATE_FILE
+        (self.out / ARMS_DIR).mkdir(parents=True, exist_ok=True)
+        if self.state_path.exists():
+            if not resume:
+                raise Conflict(f"{self.out} already holds a study; pass --resume to continue it", field="out")
+            if json.loads(self.state_path.read_text())["config"] != config.as_dict():
+                raise Conflict(f"the study in {self.out} was started with another config", field="config")
+        else:
+            write_atomically(self.state_path, json.dumps({"config": config.as_dict(), "round0": None}, indent=1))
+
+    def _recover(self) -> None:
+        """The product's crash recovery: episodes a killed run left recording become incomplete."""
+        from storage.recovery import recover
+
+        db, store = self.paths.open()
+        try:
+            recover(db, store)
+        finally:
+            db.dispose()
+
+    def _relay(self, events, stop: threading.Event) -> None:
+        while not stop.is_set() or not events.empty():
+            try:
+                self.progress(events.get(timeout=0.2))
+            except queue.Empty:
+                continue
+
+    def run(self) -> list[dict[str, Any]]:
+        """Run every step not done yet; returns every step's record (round 0 first, then arm by arm)."""
+        import multiprocessing as mp
+
+        if self.resume:
+            self._recover()
+        context = mp.get_context("spawn")
+        events, stop = context.Queue(), threading.Event()
+        relay = threading.Thread(target=self._relay, args=(events, stop), daemon=True)
+        relay.start()
+        with ProcessPoolExecutor(self.jobs, mp_context=context, initializer=_child_setup,
+                                 initargs=(events,)) as pool:
+            try:
+                round0 = pool.submit(_run_step, self.paths, self.config, self.out, ROUND0, None).result()
+                futures = [pool.submit(_run_step, self.paths, self.config, self.out, arm, round0)
+                           for arm in self.config.arms]
+                wait(futures)
+                for f in futures:
+                    f.result()  # the first arm that failed raises here
+            finally:
+                stop.set()
+                relay.join()
+        return self.steps()
+
+    def steps(self) -> list[dict[str, Any]]:
+        """Every committed step's record, arm by arm in the config's order."""
+        return [row for arm in self.config.arms
+                for row in json.loads((self.out / ARMS_DIR / f"{arm}.json").read_text())["rows"]]
+
+    def experiments(self) -> dict[str, int]:
+        """Experiment id of round 0 and of every arm."""
+        state = json.loads(self.state_path.read_text())
+        return {ROUND0: state["round0"]["experiment_id"],
+                **{arm: json.loads((self.out / ARMS_DIR / f"{arm}.json").read_text())["experiment_id"]
+                   for arm in self.config.arms}}
