@@ -33,6 +33,7 @@ from rac_core.station import (
 from rac_core.teleop import TeleopDevice, WebXRTeleopDevice
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, Protocol
 from server.station.recorder import EpisodeRecorder, FinishedEpisode
+from server.station.window import LoopWindow
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import budget
@@ -125,6 +126,8 @@ class StationService:
             subscribers=[self.recorder, self.latest],
             view=view,  # the loop's snapshots then carry the robot's joints and tool poses
         )
+        self.window = LoopWindow(self.loop.stats)  # the last minute's timing, for the supervisor's page
+        self.loop.subscribers.append(self.window)
         self._lock = threading.Lock()
         self._round_id: int | None = None
         self._policy_key: object = None
