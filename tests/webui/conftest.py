@@ -1,7 +1,8 @@
 """Fixtures of the browser tests: Debian Chromium through Playwright, and a live stack to drive.
 
 Chromium comes from the system package (``apt-get install chromium``); Playwright's own browser
-download is never used. Without it the browser tests skip, saying so.
+download is never used. Without it the browser tests skip, saying so, unless ``RAC_REQUIRE_BROWSER``
+is set (``.ci/run`` sets it): then they fail, so CI cannot go green with them skipped.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import pytest
 from rac_core.runtime import Policy, PolicyMetadata
 
 CHROMIUM = os.environ.get("RAC_CHROMIUM", "/usr/bin/chromium")
+REQUIRE_BROWSER_ENV = "RAC_REQUIRE_BROWSER"  # set (to anything but "" or "0"): a missing Chromium fails
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"]
 ARTIFACTS = Path(__file__).resolve().parents[2] / "test-artifacts"  # screenshots (gitignored)
 
@@ -26,11 +28,19 @@ def chromium_available() -> bool:
     return Path(CHROMIUM).exists() or shutil.which("chromium") is not None
 
 
+def without_chromium() -> None:
+    """Skip the calling test for want of Chromium, or fail it where ``RAC_REQUIRE_BROWSER`` is set."""
+    missing = f"Chromium is not installed at {CHROMIUM} (apt-get install chromium)"
+    if os.environ.get(REQUIRE_BROWSER_ENV, "") not in ("", "0"):
+        pytest.fail(f"{missing}, and {REQUIRE_BROWSER_ENV} says the browser tests must run")
+    pytest.skip(missing)
+
+
 @pytest.fixture(scope="module")
 def browser() -> Iterator[object]:
-    """A headless Debian Chromium (skips when it is not installed)."""
+    """A headless Debian Chromium (skips when it is not installed; fails then under RAC_REQUIRE_BROWSER)."""
     if not chromium_available():
-        pytest.skip(f"Chromium is not installed at {CHROMIUM} (apt-get install chromium)")
+        without_chromium()
     from playwright.sync_api import sync_playwright
 
     path = CHROMIUM if Path(CHROMIUM).exists() else shutil.which("chromium")
