@@ -185,9 +185,9 @@ def test_rac_collect_json_stays_clean_while_the_progress_bar_draws_on_stderr(sql
 def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
     """A collection killed mid-episode: the episode becomes incomplete, its frames stay, nothing is charged twice."""
     import signal
-    import time
 
     from storage.recovery import recover
+    from tests.waiting import wait_for
 
     env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_FRAME_CHUNK_SIZE": "30"}
     rac = [sys.executable, "-m", "server.cli"]
@@ -201,17 +201,14 @@ def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         # wait until one episode is filed and the next one has committed frames, then kill
-        deadline = time.monotonic() + 240
-        victim = None
-        while time.monotonic() < deadline:
+        def progress() -> tuple[int, int | None]:
             with db.session() as s:
                 done = s.query(Episode).filter(Episode.status == EpisodeStatus.COMPLETE).count()
                 rec = s.query(Episode).filter(Episode.status == EpisodeStatus.RECORDING).first()
-                victim = rec.id if rec is not None else None
-            if done >= 1 and victim is not None and store.committed_frames(victim) >= 60:
-                break
-            time.sleep(0.2)
-        assert victim is not None, "collection never got to a second episode"
+                return done, rec.id if rec is not None else None
+
+        _, victim = wait_for(progress, lambda p: p[0] >= 1 and p[1] is not None and store.committed_frames(p[1]) >= 60,
+                             240, "collection never got 60 frames into a second episode (episodes filed, recording)", 0.2)
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
