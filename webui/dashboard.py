@@ -9,169 +9,45 @@ as each milestone of ``rac_core.sim.milestones`` (95% Wilson interval), where le
 before it shows in sub-task success. Figures are rendered with matplotlib to PNG, shown as images
 and downloadable as PNG.
 
-The data functions (``learning_curve``, ``segment_composition`` ...) take a SQLAlchemy session
-from ``Database.session()`` and read through the repositories only.
+The data functions (``learning_curve``, ``segment_composition`` ...) live in ``server.curves``,
+shared with the full-width supervisor page (``server.routes.supervisor``).
 """
 
 from __future__ import annotations
 
 import html
 import io
-import math
 import threading
-from dataclasses import dataclass
 from typing import Any
+from urllib.parse import quote
 
 import numpy as np
 
 from rac_core.budget import round_label
 from rac_core.errors import RacError
-from rac_core.evaluation import Interval, mean_interval, milestone_rates, wilson_interval
-from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, JobStatus, LabeledBy, SegmentKind
+from rac_core.vocabulary import EvaluationStatus, JobStatus
+from server.curves import (  # noqa: F401  (re-exported: the dashboard's data functions live in server.curves)
+    CurvePoint,
+    EvaluationMilestones,
+    _finite,
+    _page,
+    cumulative_human_frames,
+    evaluation_milestones,
+    learning_curve,
+    loss_points,
+    milestone_names,
+    recovery_scatter,
+    segment_composition,
+)
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import budget as budget_repo
-from storage.repositories import checkpoints as checkpoints_repo
 from storage.repositories import episodes as episodes_repo
-from storage.repositories import evaluations as evaluations_repo
 from storage.repositories import experiments as experiments_repo
 from storage.repositories import jobs as jobs_repo
 from storage.repositories import segments as segments_repo
 
-MAX_ROWS = 500  # largest page read from a repository list
 MILESTONE_COLUMNS = 8  # evaluations shown side by side in the milestone table (the newest)
-
-
-@dataclass(frozen=True)
-class CurvePoint:
-    """One round's evaluated policy on the learning curve."""
-
-    round_index: int
-    human_frames: int  # cumulative human frames of rounds 0..round_index (excluded episodes left out)
-    trials: int
-    success_rate: float
-    success_lo: float
-    success_hi: float
-    mean_progress: float
-    progress_lo: float
-    progress_hi: float
-
-
-def _page(fn, session, **kw):
-    return fn(session, offset=0, limit=MAX_ROWS, **kw).items
-
-
-def cumulative_human_frames(session, experiment_id: int) -> dict[int, int]:
-    """Round index -> human frames collected in rounds 0..index (finished, not excluded)."""
-    per_round: dict[int, int] = {}
-    exp = experiments_repo.get_experiment(session, experiment_id)
-    for rnd in exp.rounds:
-        eps = _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False)
-        per_round[rnd.index] = sum(e.human_frames for e in eps if e.status != EpisodeStatus.RECORDING)
-    out, total = {}, 0
-    for index in sorted(per_round):
-        total += per_round[index]
-        out[index] = total
-    return out
-
-
-def learning_curve(session, experiment_id: int) -> list[CurvePoint]:
-    """Success rate and mean progress per round against cumulative human frames.
-
-    A round's point is the newest complete evaluation of a checkpoint trained on that round.
-    """
-    frames = cumulative_human_frames(session, experiment_id)
-    exp = experiments_repo.get_experiment(session, experiment_id)
-    index_of_round = {r.id: r.index for r in exp.rounds}
-    newest: dict[int, Any] = {}
-    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id,
-                    status=EvaluationStatus.COMPLETE):
-        if ev.checkpoint_id is None:
-            continue
-        ckpt = checkpoints_repo.get_checkpoint(session, ev.checkpoint_id)
-        if ckpt.round_id not in index_of_round:
-            continue
-        newest[index_of_round[ckpt.round_id]] = ev
-    points = []
-    for index in sorted(newest):
-        ev = evaluations_repo.get_evaluation(session, newest[index].id)
-        trials = list(ev.trials)
-        if not trials:
-            continue
-        k = sum(bool(t.success) for t in trials)
-        success = wilson_interval(k, len(trials))
-        progress = mean_interval([float(t.progress) for t in trials])  # Student-t, as the evaluator reports it
-        points.append(CurvePoint(index, frames.get(index, 0), len(trials), success.estimate, success.low, success.high,
-                                 progress.estimate, progress.low, progress.high))
-    return points
-
-
-def segment_composition(session, experiment_id: int) -> dict[int, dict[str, int]]:
-    """Round index -> frames labelled recovery / correction / demo (the operator's labels win)."""
-    exp = experiments_repo.get_experiment(session, experiment_id)
-    out: dict[int, dict[str, int]] = {}
-    for rnd in exp.rounds:
-        counts = {SegmentKind.RECOVERY.value: 0, SegmentKind.CORRECTION.value: 0, SegmentKind.DEMO.value: 0}
-        for ep in _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False):
-            segs = _page(segments_repo.list_segments, session, episode_id=ep.id)
-            if any(s.labeled_by == LabeledBy.OPERATOR for s in segs):
-                segs = [s for s in segs if s.labeled_by == LabeledBy.OPERATOR]
-            for s in segs:
-                if s.kind.value in counts:
-                    counts[s.kind.value] += s.last_frame - s.first_frame + 1
-        out[rnd.index] = counts
-    return out
-
-
-def recovery_scatter(session, experiment_id: int) -> list[tuple[int, bool, int]]:
-    """``(self-recoveries, success, length)`` of every trial of the experiment's complete evaluations."""
-    out = []
-    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id,
-                    status=EvaluationStatus.COMPLETE):
-        for t in evaluations_repo.get_evaluation(session, ev.id).trials:
-            out.append((int(t.recoveries), bool(t.success), int(t.length)))
-    return out
-
-
-@dataclass(frozen=True)
-class EvaluationMilestones:
-    """One evaluation's milestone rates, from its trials that tracked their furthest milestone."""
-
-    evaluation_id: int
-    round_index: int | None  # round of the evaluated checkpoint (None: no checkpoint or round)
-    status: str
-    trials: int  # trials with a tracked milestone
-    rates: dict[str, Interval]  # milestone name -> share reaching at least it, 95% Wilson interval
-
-
-def milestone_names() -> tuple[str, ...]:
-    """The simulated task's milestone names, in order (stored trials hold indices into them)."""
-    from rac_core.sim.milestones import MILESTONES  # the simulator, loaded only when there are milestones
-
-    return MILESTONES
-
-
-def evaluation_milestones(session, experiment_id: int) -> list[EvaluationMilestones]:
-    """Milestone rates of every evaluation of the experiment whose trials tracked milestones, oldest first."""
-    exp = experiments_repo.get_experiment(session, experiment_id)
-    index_of_round = {r.id: r.index for r in exp.rounds}
-    names = None
-    out = []
-    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id):
-        tracked = [int(t.milestone) for t in evaluations_repo.get_evaluation(session, ev.id).trials
-                   if t.milestone is not None]
-        if not tracked:
-            continue
-        names = names or milestone_names()
-        furthest = [f for f in tracked if -1 <= f < len(names)]  # an index no milestone has is left out
-        if not furthest:
-            continue
-        round_index = None
-        if ev.checkpoint_id is not None:
-            round_index = index_of_round.get(checkpoints_repo.get_checkpoint(session, ev.checkpoint_id).round_id)
-        out.append(EvaluationMilestones(ev.id, round_index, ev.status.value, len(furthest),
-                                        milestone_rates(furthest, names)))
-    return out
 
 
 def milestone_table(rows: list[EvaluationMilestones], columns: int = MILESTONE_COLUMNS) -> str:
@@ -198,21 +74,6 @@ def milestone_table(rows: list[EvaluationMilestones], columns: int = MILESTONE_C
     return "\n".join(lines) + note
 
 
-def loss_points(progress: dict[str, Any]) -> list[tuple[float, float]]:
-    """``(step, loss)`` pairs a job reported: its ``history`` list if any, else its latest values."""
-    history = progress.get("history") if isinstance(progress, dict) else None
-    pts = []
-    if isinstance(history, list):
-        for item in history:
-            if isinstance(item, dict) and _finite(item.get("step")) and _finite(item.get("loss")):
-                pts.append((float(item["step"]), float(item["loss"])))
-    elif isinstance(progress, dict) and _finite(progress.get("step")) and _finite(progress.get("loss")):
-        pts.append((float(progress["step"]), float(progress["loss"])))
-    return pts
-
-
-def _finite(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
 # -- figures -------------------------------------------------------------------------------------
@@ -542,6 +403,26 @@ class DashboardView:
         self.refresh(force=False)
         self.show_episode()
         return True
+
+
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")  # bind-everything addresses: a browser cannot open them
+
+
+def supervisor_url(settings: Any, token: str | None = None) -> str:
+    """Where the full-width supervisor page is served (the API's ``/supervisor``); with ``token``
+    in the ``#token=`` fragment, which the page takes to sign in and a browser never sends on."""
+    host = "127.0.0.1" if settings.host in WILDCARD_HOSTS else settings.host
+    host = f"[{host}]" if ":" in host else host
+    url = f"http://{host}:{settings.port}/supervisor"
+    return url + (f"#token={quote(token, safe='')}" if token else "")
+
+
+def supervisor_link_html(settings: Any, token: str | None) -> str:
+    """The console's link to the supervisor page (a new tab; the console stays signed in here)."""
+    return (f'<a id="rac-supervisor-link" href="{html.escape(supervisor_url(settings, token))}" target="_blank" '
+            'rel="noopener" style="display:block;padding:8px 10px;margin:4px 0 8px;border-radius:6px;'
+            'background:#24292f;color:#fff;font-weight:600;text-align:center;text-decoration:none">'
+            "Open the supervisor page (full width) &#8599;</a>")
 
 
 def _milestone_text(index: int | None) -> str:

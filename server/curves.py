@@ -1,0 +1,176 @@
+"""What the supervisor's figures show, read from the database through the repositories.
+
+Per round, the success rate (95% Wilson interval) and the mean progress (95% Student-t interval)
+of the round's evaluated policy against the cumulative human frames collected up to that round
+(the learning, or scaling, curve); the demo / recovery / correction composition of each round;
+the self-recoveries per rollout against success (test-time scaling); per evaluation, its
+milestone rates; a training job's loss history. The viser dashboard (``webui.dashboard``) and the
+supervisor page (``server.supervisor``) both draw these: one home for each rule.
+
+Every function takes a SQLAlchemy session from ``Database.session()``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from rac_core.evaluation import Interval, mean_interval, milestone_rates, wilson_interval
+from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, LabeledBy, SegmentKind
+from storage.repositories import checkpoints as checkpoints_repo
+from storage.repositories import episodes as episodes_repo
+from storage.repositories import evaluations as evaluations_repo
+from storage.repositories import experiments as experiments_repo
+from storage.repositories import segments as segments_repo
+
+MAX_ROWS = 500  # largest page read from a repository list
+
+
+@dataclass(frozen=True)
+class CurvePoint:
+    """One round's evaluated policy on the learning curve."""
+
+    round_index: int
+    human_frames: int  # cumulative human frames of rounds 0..round_index (excluded episodes left out)
+    trials: int
+    success_rate: float
+    success_lo: float
+    success_hi: float
+    mean_progress: float
+    progress_lo: float
+    progress_hi: float
+
+
+def _page(fn, session, **kw):
+    return fn(session, offset=0, limit=MAX_ROWS, **kw).items
+
+
+def cumulative_human_frames(session, experiment_id: int) -> dict[int, int]:
+    """Round index -> human frames collected in rounds 0..index (finished, not excluded)."""
+    per_round: dict[int, int] = {}
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    for rnd in exp.rounds:
+        eps = _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False)
+        per_round[rnd.index] = sum(e.human_frames for e in eps if e.status != EpisodeStatus.RECORDING)
+    out, total = {}, 0
+    for index in sorted(per_round):
+        total += per_round[index]
+        out[index] = total
+    return out
+
+
+def learning_curve(session, experiment_id: int) -> list[CurvePoint]:
+    """Success rate and mean progress per round against cumulative human frames.
+
+    A round's point is the newest complete evaluation of a checkpoint trained on that round.
+    """
+    frames = cumulative_human_frames(session, experiment_id)
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    index_of_round = {r.id: r.index for r in exp.rounds}
+    newest: dict[int, Any] = {}
+    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id,
+                    status=EvaluationStatus.COMPLETE):
+        if ev.checkpoint_id is None:
+            continue
+        ckpt = checkpoints_repo.get_checkpoint(session, ev.checkpoint_id)
+        if ckpt.round_id not in index_of_round:
+            continue
+        newest[index_of_round[ckpt.round_id]] = ev
+    points = []
+    for index in sorted(newest):
+        ev = evaluations_repo.get_evaluation(session, newest[index].id)
+        trials = list(ev.trials)
+        if not trials:
+            continue
+        k = sum(bool(t.success) for t in trials)
+        success = wilson_interval(k, len(trials))
+        progress = mean_interval([float(t.progress) for t in trials])  # Student-t, as the evaluator reports it
+        points.append(CurvePoint(index, frames.get(index, 0), len(trials), success.estimate, success.low, success.high,
+                                 progress.estimate, progress.low, progress.high))
+    return points
+
+
+def segment_composition(session, experiment_id: int) -> dict[int, dict[str, int]]:
+    """Round index -> frames labelled recovery / correction / demo (the operator's labels win)."""
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    out: dict[int, dict[str, int]] = {}
+    for rnd in exp.rounds:
+        counts = {SegmentKind.RECOVERY.value: 0, SegmentKind.CORRECTION.value: 0, SegmentKind.DEMO.value: 0}
+        for ep in _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False):
+            segs = _page(segments_repo.list_segments, session, episode_id=ep.id)
+            if any(s.labeled_by == LabeledBy.OPERATOR for s in segs):
+                segs = [s for s in segs if s.labeled_by == LabeledBy.OPERATOR]
+            for s in segs:
+                if s.kind.value in counts:
+                    counts[s.kind.value] += s.last_frame - s.first_frame + 1
+        out[rnd.index] = counts
+    return out
+
+
+def recovery_scatter(session, experiment_id: int) -> list[tuple[int, bool, int]]:
+    """``(self-recoveries, success, length)`` of every trial of the experiment's complete evaluations."""
+    out = []
+    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id,
+                    status=EvaluationStatus.COMPLETE):
+        for t in evaluations_repo.get_evaluation(session, ev.id).trials:
+            out.append((int(t.recoveries), bool(t.success), int(t.length)))
+    return out
+
+
+@dataclass(frozen=True)
+class EvaluationMilestones:
+    """One evaluation's milestone rates, from its trials that tracked their furthest milestone."""
+
+    evaluation_id: int
+    round_index: int | None  # round of the evaluated checkpoint (None: no checkpoint or round)
+    status: str
+    trials: int  # trials with a tracked milestone
+    rates: dict[str, Interval]  # milestone name -> share reaching at least it, 95% Wilson interval
+
+
+def milestone_names() -> tuple[str, ...]:
+    """The simulated task's milestone names, in order (stored trials hold indices into them)."""
+    from rac_core.sim.milestones import MILESTONES  # the simulator, loaded only when there are milestones
+
+    return MILESTONES
+
+
+def evaluation_milestones(session, experiment_id: int) -> list[EvaluationMilestones]:
+    """Milestone rates of every evaluation of the experiment whose trials tracked milestones, oldest first."""
+    exp = experiments_repo.get_experiment(session, experiment_id)
+    index_of_round = {r.id: r.index for r in exp.rounds}
+    names = None
+    out = []
+    for ev in _page(evaluations_repo.list_evaluations, session, experiment_id=experiment_id):
+        tracked = [int(t.milestone) for t in evaluations_repo.get_evaluation(session, ev.id).trials
+                   if t.milestone is not None]
+        if not tracked:
+            continue
+        names = names or milestone_names()
+        furthest = [f for f in tracked if -1 <= f < len(names)]  # an index no milestone has is left out
+        if not furthest:
+            continue
+        round_index = None
+        if ev.checkpoint_id is not None:
+            round_index = index_of_round.get(checkpoints_repo.get_checkpoint(session, ev.checkpoint_id).round_id)
+        out.append(EvaluationMilestones(ev.id, round_index, ev.status.value, len(furthest),
+                                        milestone_rates(furthest, names)))
+    return out
+
+
+def loss_points(progress: dict[str, Any]) -> list[tuple[float, float]]:
+    """``(step, loss)`` pairs a job reported: its ``history`` list if any, else its latest values."""
+    history = progress.get("history") if isinstance(progress, dict) else None
+    pts = []
+    if isinstance(history, list):
+        for item in history:
+            if isinstance(item, dict) and _finite(item.get("step")) and _finite(item.get("loss")):
+                pts.append((float(item["step"]), float(item["loss"])))
+    elif isinstance(progress, dict) and _finite(progress.get("step")) and _finite(progress.get("loss")):
+        pts.append((float(progress["step"]), float(progress["loss"])))
+    return pts
+
+
+def _finite(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
