@@ -17,7 +17,7 @@ from fastapi_offline import FastAPIOffline
 from server.body_guard import BodyGuard
 from server.errors import install_error_handlers
 from server.metrics import install_metrics
-from server.routes import api_router, station_control, vr
+from server.routes import api_router, station_control, supervisor, vr
 from server.routes.health import VERSION
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
@@ -92,5 +92,6 @@ def create_app(
     app.include_router(api_router())
     app.include_router(station_control.ws_router)
     app.include_router(vr.router)
+    app.include_router(supervisor.page_router)
     install_metrics(app)  # GET /metrics and the HTTP latency middleware
     return app

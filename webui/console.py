@@ -341,7 +341,8 @@ class OperatorConsole:
                 return
             folder.remove()
             bootstrap = is_bootstrap_token(token.value.strip(), self.settings.admin_token)
-            self._build(client, principal, None if bootstrap else hash_token(token.value.strip()))
+            self._build(client, principal, None if bootstrap else hash_token(token.value.strip()),
+                        token=token.value.strip())
 
     def _on_disconnect(self, client: Any) -> None:
         with self._lock:
@@ -353,7 +354,8 @@ class OperatorConsole:
             gizmo.set_clutch(False)  # the browser that drove the arms left: hand back at once
             gizmo.driver = None
 
-    def _build(self, client: Any, principal: Principal, token_hash: str | None = None) -> None:
+    def _build(self, client: Any, principal: Principal, token_hash: str | None = None, *,
+               token: str | None = None) -> None:
         view = _ClientView(client=client, principal=principal, token_hash=token_hash)
         # the control panel docked right, as the camera panel is docked left: the 3D view gets the
         # space between them, uncovered (both arms in sight), and a browser that draws it in
@@ -371,9 +373,11 @@ class OperatorConsole:
             else:
                 self._build_station(view, stations)
         if principal.has_role(Role.SUPERVISOR):
-            from webui.dashboard import DashboardView
+            from webui.dashboard import DashboardView, supervisor_link_html
 
             with tabs.add_tab("Dashboard"):
+                # the full-width page (server.routes.supervisor), signed in with this same token
+                client.gui.add_html(supervisor_link_html(self.settings, token))
                 view.dashboard = DashboardView(client, self.db, self.store, refresh_s=self.config.dashboard_refresh_s)
                 view.dashboard.refresh()
         with self._lock:

@@ -1,6 +1,7 @@
 """One APIRouter per resource, all mounted under ``/api/v1`` by ``server.app``.
 
-Outside the prefix: ``station_control.ws_router`` (the websockets) and ``vr.router`` (the WebXR page).
+Outside the prefix: ``station_control.ws_router`` (the websockets), ``vr.router`` (the WebXR page) and
+``supervisor.page_router`` (the supervisor's page).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from server.routes import (
     segments,
     station_control,
     stations,
+    supervisor,
     tasks,
     tokens,
     training_jobs,
@@ -39,6 +41,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     evaluations.router,
     stations.router,
     station_control.router,
+    supervisor.router,
     users.router,
     tokens.router,
 )

@@ -128,6 +128,7 @@ ROUTES: list[Route] = [
     Route("POST", "/stations", "supervisor", 201, lambda w, a: {"json": {"name": _uniq(w, "s")}}),
     Route("GET", "/stations/{id}", "operator", 200, lambda w, a: {"id": w.station()}),
     Route("PUT", "/stations/{id}/operator", "supervisor", 200, lambda w, a: {"id": w.station(), "json": {"user_id": w.operator_id}}),
+    Route("GET", "/supervisor/overview", "supervisor", 200),
     Route("GET", "/users/me", "operator", 200),
     Route("GET", "/users", "admin", 200),
     Route("POST", "/users", "admin", 201, lambda w, a: {"json": {"name": _uniq(w, "u"), "role": "operator"}}),
