@@ -25,6 +25,42 @@ def episode_table(title: str, rows: list[dict]) -> Table:
     return table
 
 
+def camera_choice(text: str, console: Console) -> tuple[str, ...]:
+    """``--cameras``: ``all`` (the default), ``none``, or comma-separated names; exit 2 naming a bad one."""
+    from rac_core.sim.scene import CAMERAS
+
+    choice = text.strip().lower()
+    if choice == "all":
+        return CAMERAS
+    if choice == "none":
+        return ()
+    names = tuple(n.strip() for n in choice.split(",") if n.strip())
+    unknown = [n for n in names if n not in CAMERAS]
+    if unknown or not names:
+        console.print(f"[red]--cameras: unknown camera {', '.join(unknown) if unknown else repr(text)}; "
+                      f"use all, none or some of {', '.join(CAMERAS)}[/red]")
+        raise typer.Exit(2)
+    return names
+
+
+def camera_frames(store, episode_id: int, cameras: tuple[str, ...]) -> dict[str, int]:
+    """Frames of the episode that carry an image, per recorded camera."""
+    import numpy as np
+
+    if not cameras or store.committed_frames(episode_id) == 0:
+        return {name: 0 for name in cameras}
+    reader = store.reader(episode_id)
+    return {name: int(np.isfinite(reader.camera_times(name)).sum()) for name in cameras}
+
+
+def camera_summary(cameras: tuple[str, ...], rows: list[dict], image_size: tuple[int, int]) -> str:
+    """The summary's camera line: what was recorded, or that nothing was and why."""
+    if not cameras:
+        return "cameras: none recorded (--cameras none); replays show no images and vision policies cannot train"
+    counts = ", ".join(f"{name} {sum(r['camera_frames'][name] for r in rows)}" for name in cameras)
+    return f"cameras: recorded {counts} frames ({image_size[0]}x{image_size[1]})"
+
+
 def register(app: typer.Typer) -> None:
     """Add ``rac collect`` to the top-level app."""
 
@@ -41,6 +77,8 @@ def register(app: typer.Typer) -> None:
         checkpoint: Annotated[int | None, typer.Option(
             "--checkpoint", help="Checkpoint id of the policy the operator watches in rounds k >= 1 "
                                  "(default: the weak scripted baseline).")] = None,
+        cameras: Annotated[str, typer.Option(
+            "--cameras", help="Cameras to record: all, none, or names (overhead,left_wrist,right_wrist).")] = "all",
         as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
     ) -> None:
         """Run a headless collection into round K of an experiment and print the round's ledger."""
@@ -50,15 +88,17 @@ def register(app: typer.Typer) -> None:
         from storage.db import Database
         from storage.framestore import FrameStore
 
-        console = Console(highlight=False, stderr=as_json)
+        console = Console(highlight=False, stderr=as_json, soft_wrap=True)
         if operator != "scripted":
             console.print(f"[red]unknown operator {operator!r}: only 'scripted' runs headless[/red]")
             raise typer.Exit(2)
+        recorded = camera_choice(cameras, console)
         settings = get_settings()
         db = Database(settings.resolved_database_url)
         store = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
         plan = CollectPlan(experiment_id=experiment, round_index=round_index, episodes=episodes,
-                           protocol=protocol, seed=seed, failure_rate=failure_rate, max_episode_s=max_seconds)
+                           protocol=protocol, seed=seed, failure_rate=failure_rate, max_episode_s=max_seconds,
+                           cameras=recorded, image_size=(settings.camera_height, settings.camera_width))
         rows = []
         try:
             policy = None
@@ -87,16 +127,17 @@ def register(app: typer.Typer) -> None:
                 "length": s.length, "human_frames": s.human_frames, "intervened": s.intervened,
                 "charged": r.charged, "segments": [list(x) for x in r.segments],
                 "end": s.end_event.value if s.end_event else None, "interventions": ivs,
-                "error": r.error,
+                "error": r.error, "camera_frames": camera_frames(store, r.episode_id, recorded),
             })
         ledger = {"round_id": report.round_id, "budget": report.budget, "charged": report.charged,
                   "ledger_total": report.ledger_total, "status": report.round_status,
                   "stopped_because": report.stopped_because}
         if as_json:
-            typer.echo(json.dumps({"episodes": rows, "ledger": ledger}, indent=2))
+            typer.echo(json.dumps({"episodes": rows, "ledger": ledger, "cameras": list(recorded)}, indent=2))
             return
         print_table(console, episode_table(f"experiment {experiment}, round {round_index}", rows))
         console.print(
             f"ledger: charged {ledger['charged']} / {ledger['budget']} frames (ledger total {ledger['ledger_total']}), "
             f"round {ledger['status']}; {ledger['stopped_because']}"
         )
+        console.print(camera_summary(recorded, rows, plan.image_size))

@@ -38,6 +38,8 @@ class CollectPlan:
     max_episode_s: float = 60.0  # episode time limit (s)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     exclude_failed_corrections: bool = True  # leave out of training an episode whose correction timed out
+    cameras: tuple[str, ...] = ()  # cameras to render and record (rac_core.sim.scene.CAMERAS); () = none
+    image_size: tuple[int, int] = (224, 224)  # recorded image (height, width) (pixels)
 
 
 @dataclass
@@ -86,7 +88,8 @@ def run_collection(
         round_id = rnd.id
     mode, episode_mode = arbitration_for(protocol, plan.round_index)
     own_backend = backend is None
-    backend = backend or SimBackend(SimConfig(episode_seconds=plan.max_episode_s))
+    backend = backend or SimBackend(SimConfig(episode_seconds=plan.max_episode_s, cameras=plan.cameras,
+                                              image_size=plan.image_size))
     if not backend.is_connected:
         backend.connect()
     operator_cls = {ArbitrationMode.DEMO: DemoOperator, ArbitrationMode.RAC: RacOperator,
