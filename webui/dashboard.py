@@ -195,6 +195,16 @@ def plot_losses(curves: dict[int, list[tuple[float, float]]], title: str) -> byt
 # -- the viser tab ---------------------------------------------------------------------------------
 
 
+def replay_gap(episode_id: int, frames: int, cameras: dict[str, Any]) -> str | None:
+    """Why the replay of an episode shows no image (None when it has overhead images to show)."""
+    if frames == 0:
+        return f"episode {episode_id} has no recorded frames: nothing to replay"
+    if "overhead" not in cameras:
+        return (f"episode {episode_id} has {frames} frames but no camera images: it was recorded without "
+                "cameras (rac collect --cameras none, or a station without cameras)")
+    return None
+
+
 class DashboardView:
     """One supervisor's dashboard tab (viser GUI of one client); :meth:`refresh` re-reads the DB."""
 
@@ -231,6 +241,7 @@ class DashboardView:
             self.episode_info = gui.add_markdown("")
             self.frame = gui.add_slider("Frame", min=0, max=1, step=1, initial_value=0)
             self.replay = gui.add_image(blank, label="overhead (recorded)", format="jpeg")
+            self._blank_replay = blank
             self.reason = gui.add_text("Exclude reason", initial_value="")
             self.exclude = gui.add_button("Exclude episode", color="red")
             self.include = gui.add_button("Include episode again")
@@ -367,6 +378,10 @@ class DashboardView:
             reader = self.store.reader(episode_id)
             i = int(self.frame.value)
             # cameras are recorded at camera rate: show the newest recorded frame at or before i
+            gap = replay_gap(episode_id, len(reader), reader.cameras)
+            if gap is not None:
+                self.replay.image, self.replay.label = self._blank_replay, gap
+                return
             for j in range(min(i, len(reader) - 1), -1, -1):
                 image = reader.camera("overhead", j)
                 if image is not None:
@@ -375,6 +390,7 @@ class DashboardView:
                 return
             frame = reader.frame(i, decode_cameras=False)
         except RacError:
+            self.replay.image, self.replay.label = self._blank_replay, replay_gap(episode_id, 0, {})
             return
         self.replay.image = image
         label = f"frame {i}: {frame.actor.value if hasattr(frame.actor, 'value') else frame.actor} / " \
