@@ -200,6 +200,18 @@ class Backend(abc.ABC):
     def control_hz(self) -> float:
         """Control rate (Hz): one ``act`` call advances time by ``1 / control_hz``."""
 
+    operator_resume = False  # True: after connect() and after a fault nothing moves until resume()
+
+    def hold_reason(self) -> str | None:
+        """Why the robot will not move until the operator resumes it (start-up, a fault); None: it may move.
+
+        Read from any thread (the station's snapshot shows it); a simulator is never held.
+        """
+        return None
+
+    def resume(self) -> None:
+        """The operator's go-ahead: let a held robot move again (a simulator has nothing to do)."""
+
     @abc.abstractmethod
     def current_action(self) -> np.ndarray:
         """The 14-D action that holds the tools where they are now, with the current gripper commands.

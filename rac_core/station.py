@@ -359,6 +359,7 @@ class StationSnapshot:
     tool_poses: tuple[ToolPose, ...] = ()
     # the robot model's qpos after the last tick (a read-only copy); None without a RobotView
     joint_positions: np.ndarray | None = None
+    held: str | None = None  # why the robot waits for the operator's resume (Backend.hold_reason); None: it may move
 
 
 class StationLoop:
@@ -476,9 +477,11 @@ class StationLoop:
             return self._busy
 
     def snapshot(self) -> StationSnapshot:
-        """The live state (cheap; safe from any thread)."""
+        """The live state (cheap; safe from any thread), with the backend's hold as it is now."""
         with self._lock:
-            return self._snapshot
+            snap = self._snapshot
+        held = self.backend.hold_reason()
+        return snap if held == snap.held else replace(snap, held=held)
 
     def start(self) -> None:
         """Start the loop thread."""
