@@ -198,6 +198,8 @@ class Episode(Base):
     progress: Mapped[int] = mapped_column(Integer, default=0)  # sub-tasks completed in order
     # furthest milestone reached (index into the task's milestone names; -1 none; NULL not tracked)
     milestone: Mapped[int | None] = mapped_column(Integer, default=None)
+    # why the episode ended as a failure, when the station knows ("time limit", a controller fault); NULL otherwise
+    failure_reason: Mapped[str | None] = mapped_column(Text, default=None)
     length: Mapped[int] = mapped_column(Integer, default=0)  # frames
     human_frames: Mapped[int] = mapped_column(Integer, default=0)
     intervened: Mapped[bool] = mapped_column(Boolean, default=False)

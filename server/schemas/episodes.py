@@ -25,6 +25,9 @@ class EpisodePublic(PublicModel):
     milestone: int | None = Field(
         description="Index of the furthest milestone reached (-1: none; null: not tracked, e.g. a real robot)"
     )
+    failure_reason: str | None = Field(
+        None, description="Why the episode failed as the station saw it (time limit, a controller fault); null otherwise"
+    )
     length: int
     human_frames: int
     intervened: bool

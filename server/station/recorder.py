@@ -236,6 +236,7 @@ class EpisodeRecorder(Subscriber):
                 intervened=summary.intervened,
                 status=status,
                 milestone=milestone,
+                failure_reason=None if summary.outcome == Outcome.SUCCESS else summary.failure_reason,
             )
             charged = entry.frames if entry is not None else 0
         return FinishedEpisode(episode_id, summary, committed, charged, runs, proposals, milestone=milestone)

@@ -255,12 +255,14 @@ def finish_episode(
     intervened: bool,
     status: EpisodeStatus = EpisodeStatus.COMPLETE,
     milestone: int | None = None,
+    failure_reason: str | None = None,
 ) -> tuple[Episode, BudgetEntry | None]:
     """End a recording episode and charge its round per Algorithm 1, atomically and idempotently.
 
     ``milestone``: index of the furthest milestone the episode reached (-1: none; ``None``: not
-    tracked, as on a real robot). Calling it again for an episode already finished with the same
-    figures returns the existing ledger entry and charges nothing; different figures are a Conflict.
+    tracked, as on a real robot). ``failure_reason``: why it failed, as the station saw it (e.g. a
+    controller fault with the SDK's message). Calling it again for an episode already finished with
+    the same figures returns the existing ledger entry and charges nothing; different ones are a Conflict.
     """
     check_milestone(milestone)
     episode = session.get(Episode, episode_id)
@@ -291,6 +293,7 @@ def finish_episode(
     episode.outcome = outcome
     episode.progress = progress
     episode.milestone = milestone
+    episode.failure_reason = failure_reason
     episode.length = length
     episode.human_frames = human_frames
     episode.intervened = intervened
