@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from enum import StrEnum
 
 from rac_core.errors import InvalidInput
 from rac_core.vocabulary import EpisodeMode, Protocol
@@ -24,6 +25,26 @@ class Accounting:
     contributes_human_only: bool  # only human frames enter (intervened episodes)
 
 
+class Contribution(StrEnum):
+    """What of a finished episode enters the training dataset under Algorithm 1."""
+
+    WHOLE = "whole"  # every frame
+    HUMAN_FRAMES = "human_frames"  # only its human frames (its recovery and correction segments)
+    NOTHING = "nothing"
+
+
+def contribution(mode: EpisodeMode, *, intervened: bool, success: bool) -> Contribution:
+    """Algorithm 1's inclusion rule: what of one finished episode enters the dataset (the one home
+    of the rule; budget accounting and dataset snapshots both ask it)."""
+    if mode == EpisodeMode.DEMO:
+        return Contribution.WHOLE
+    if mode == EpisodeMode.EVAL:
+        return Contribution.NOTHING
+    if intervened:
+        return Contribution.HUMAN_FRAMES
+    return Contribution.WHOLE if success else Contribution.NOTHING
+
+
 def episode_accounting(
     mode: EpisodeMode, *, length: int, human_frames: int, intervened: bool, success: bool
 ) -> Accounting:
@@ -34,15 +55,12 @@ def episode_accounting(
             length=length,
             human_frames=human_frames,
         )
-    if mode == EpisodeMode.DEMO:
-        return Accounting(charged=length, contributed=length, contributes_human_only=False)
-    if mode == EpisodeMode.EVAL:
-        return Accounting(charged=0, contributed=0, contributes_human_only=False)
-    if intervened:
-        return Accounting(charged=length, contributed=human_frames, contributes_human_only=True)
-    if success:
-        return Accounting(charged=0, contributed=length, contributes_human_only=False)
-    return Accounting(charged=0, contributed=0, contributes_human_only=False)
+    part = contribution(mode, intervened=intervened, success=success)
+    # a demonstration and an intervened episode cost their full length; nothing else costs
+    charged = length if mode == EpisodeMode.DEMO or (mode != EpisodeMode.EVAL and intervened) else 0
+    contributed = {Contribution.WHOLE: length, Contribution.HUMAN_FRAMES: human_frames, Contribution.NOTHING: 0}[part]
+    return Accounting(charged=charged, contributed=contributed,
+                      contributes_human_only=part == Contribution.HUMAN_FRAMES)
 
 
 def round_label(index: int, round_id: int, experiment_id: int | None = None) -> str:

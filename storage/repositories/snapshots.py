@@ -23,6 +23,7 @@ from typing import Any
 from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
+from rac_core.budget import Contribution, contribution
 from rac_core.errors import NotFound
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, LabeledBy, Outcome, SegmentKind
 from storage.models import DatasetSnapshot, Episode, Experiment, Round, Segment
@@ -57,17 +58,15 @@ def _human_ranges(segments: list[Segment], length: int) -> list[list[int]]:
 
 
 def episode_ranges(episode: Episode) -> list[list[int]]:
-    """The inclusive frame ranges of one episode that enter the dataset under Algorithm 1."""
+    """The inclusive frame ranges of one episode that enter the dataset under Algorithm 1
+    (``rac_core.budget.contribution`` says which part; this says which frames that is)."""
     if episode.excluded or episode.status != EpisodeStatus.COMPLETE or episode.length <= 0:
         return []
-    whole = [[0, episode.length - 1]]
-    if episode.mode == EpisodeMode.DEMO:
-        return whole
-    if episode.mode == EpisodeMode.EVAL:
-        return []
-    if episode.intervened:
+    part = contribution(EpisodeMode(episode.mode), intervened=episode.intervened,
+                        success=episode.outcome == Outcome.SUCCESS)
+    if part == Contribution.HUMAN_FRAMES:
         return _human_ranges(list(episode.segments), episode.length)
-    return whole if episode.outcome == Outcome.SUCCESS else []
+    return [[0, episode.length - 1]] if part == Contribution.WHOLE else []
 
 
 def _rounds_upto(session: Session, experiment_id: int, round_index: int):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from rac_core.vocabulary import EpisodeMode, LabeledBy, Outcome, Protocol, SegmentKind
-from storage.models import Experiment, Segment, Task
+from storage.models import Episode, Experiment, Segment, Task
 from storage.repositories import budget, snapshots
 
 
@@ -101,3 +101,27 @@ def test_an_experiment_that_shares_a_round_0_trains_on_those_demos_and_not_on_th
         assert snap.episodes == [{"episode_id": demo, "round_index": 0, "ranges": [[0, 99]]},
                                  {"episode_id": mine, "round_index": 1, "ranges": [[0, 69]]}]
         assert snap.num_frames == 170
+
+
+def test_the_snapshot_takes_what_the_budget_accounting_says_an_episode_contributes(sqlite_db):
+    """One rule (``rac_core.budget.contribution``): the frames a snapshot takes from each kind of
+    episode are the frames the accounting says it contributes."""
+    from itertools import product
+
+    from rac_core.budget import episode_accounting
+
+    human = [(SegmentKind.POLICY, 0, 5, LabeledBy.OPERATOR), (SegmentKind.RECOVERY, 6, 8, LabeledBy.OPERATOR),
+             (SegmentKind.CORRECTION, 9, 11, LabeledBy.OPERATOR)]
+    with sqlite_db.session() as s:
+        exp = _setup(s)
+        # round 0 takes demonstrations and evaluations, round 1 interventions
+        for modes in ((EpisodeMode.DEMO, EpisodeMode.EVAL), (EpisodeMode.INTERVENTION,)):
+            round_id = budget.open_round(s, exp.id).id
+            for mode, intervened, outcome in product(modes, (False, True), Outcome):
+                ep_id = _episode(s, round_id, mode, length=20, human=6 if intervened else 0, intervened=intervened,
+                                 outcome=outcome, segments=human if intervened else ())
+                taken = sum(last - first + 1 for first, last in snapshots.episode_ranges(s.get(Episode, ep_id)))
+                want = episode_accounting(mode, length=20, human_frames=6 if intervened else 0,
+                                          intervened=intervened, success=outcome == Outcome.SUCCESS).contributed
+                assert taken == want, (mode, intervened, outcome)
+            budget.close_round(s, round_id)
