@@ -38,6 +38,9 @@ ENV_VAR = "RAC_ROBOT_CONFIG"  # environment variable naming the config file
 
 Vec3 = tuple[float, float, float]
 PositiveFloat = Annotated[float, Field(gt=0)]
+HOME_JOINTS = (0.0, -0.35, 0.0, 0.95, 0.0, 1.30, 0.0)  # tool down in front of the base, as the simulator's home (rad)
+# xArm 7 joint ranges from UFACTORY's user manual (deg), joints 1-7
+JOINT_LIMITS_DEG = ((-360, 360), (-118, 120), (-360, 360), (-11, 225), (-360, 360), (-97, 180), (-360, 360))
 
 
 class RobotConfigError(InvalidInput):
@@ -91,6 +94,18 @@ class Arm(_Strict):
     max_tcp_acc: PositiveFloat = 2.0  # controller TCP acceleration limit (m/s^2)
     collision_sensitivity: Annotated[int, Field(ge=0, le=5)] = 3  # controller collision detection, 0 off .. 5 most sensitive
     reduced_mode: bool = True  # let the controller enforce max_tcp_speed itself (reduced mode)
+    home_joints: tuple[float, float, float, float, float, float, float] = HOME_JOINTS  # `rac robot home` pose, joints 1-7 (rad)
+    max_joint_speed: PositiveFloat = 0.5  # joint speed of `rac robot home` (rad/s)
+    max_joint_acc: PositiveFloat = 2.0  # joint acceleration of `rac robot home` (rad/s^2)
+
+
+    @field_validator("home_joints")
+    @classmethod
+    def _home_in_range(cls, q: tuple[float, ...]) -> tuple[float, ...]:
+        for i, (v, (lo, hi)) in enumerate(zip(q, JOINT_LIMITS_DEG, strict=True)):
+            if not np.radians(lo) <= v <= np.radians(hi):
+                raise ValueError(f"joint {i + 1} at {np.degrees(v):.1f} deg is outside the xArm 7's range [{lo}, {hi}] deg")
+        return q
 
 
 class Intrinsics(_Strict):
@@ -153,6 +168,7 @@ class RobotConfig(_Strict):
     cameras: dict[str, Camera] = Field(default_factory=dict)  # camera name -> camera; names from CAMERA_NAMES
     control_hz: Annotated[float, Field(gt=0, le=250)] = 60.0  # servo command rate (Hz); the controller takes up to 250
     stand_in: bool = False  # drive the MuJoCo stand-in for the SDK instead of real controllers
+    max_command_latency: Annotated[float, Field(gt=0, le=1.0)] = 0.05  # a servo command slower than this holds both arms (s)
 
     @field_validator("cameras")
     @classmethod

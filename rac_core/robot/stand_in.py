@@ -11,8 +11,8 @@ calls, with the SDK's signatures, units (``is_radian=True``: mm and rad) and ret
   ``set_state``, ``emergency_stop``;
 * limits: ``set_tcp_offset``, ``set_tcp_maxacc``, ``set_collision_sensitivity``,
   ``set_reduced_mode``, ``set_reduced_max_tcp_speed``;
-* motion and reports: ``set_servo_cartesian_aa``, ``get_position_aa``, ``get_servo_angle``,
-  ``get_joint_states``;
+* motion and reports: ``set_servo_cartesian_aa`` (mode 1), ``set_servo_angle`` (mode 0, joint
+  moves at ``speed``), ``get_position_aa``, ``get_servo_angle``, ``get_joint_states``;
 * gripper: ``set_gripper_enable``, ``set_gripper_mode``, ``set_gripper_speed``,
   ``set_gripper_position``, ``get_gripper_position`` (pulses, 850 open .. 0 closed).
 
@@ -23,7 +23,8 @@ Gaussian ``noise``. The controller frame of each arm is the simulator's base fra
 with the world), so a config driving the stand-in keeps ``base_rotvec = 0``.
 
 Failures a lab sees are injected with the ``inject_*`` methods (not part of the SDK): a dropped
-connection, a controller error code, the emergency stop (error 2), a full command cache
+connection, a controller error code, the emergency stop (error 2, latched until
+``release_emergency_stop``), a full command cache
 (warning 11), a joint limit (error 23), and ``jitter`` (random extra delay on every call).
 """
 
@@ -78,10 +79,15 @@ class StandInRig:
         self.physics = Physics(timestep=self.dt / 2)
         self.physics.reset_home()
         self.ik = {arm: ArmIK(arm) for arm in arm_ips}
+        # the physics (stepped by the controller thread); commands are single dict item stores
+        # (atomic), picked up at the next cycle without waiting for one to finish
         self.lock = threading.RLock()
+        self.sample_lock = threading.Lock()  # the report buffers: never held for a physics step
         self.targets: dict[str, tuple[np.ndarray, np.ndarray] | None] = {arm: None for arm in arm_ips}
         self.gripper: dict[str, float] = {arm: 0.0 for arm in arm_ips}  # 0 open .. 1 closed
         self.moving: dict[str, bool] = {arm: False for arm in arm_ips}  # the controller executes servo targets
+        self.joint_goal: dict[str, tuple[np.ndarray, float] | None] = {arm: None for arm in arm_ips}  # mode 0 move: goal, rad/s
+        self.held_at: dict[str, float | None] = {arm: None for arm in arm_ips}  # monotonic time of the last hold
         self.samples: dict[str, collections.deque] = {arm: collections.deque(maxlen=256) for arm in arm_ips}
         self._stop = threading.Event()
         self._record()
@@ -99,14 +105,16 @@ class StandInRig:
         for arm in self.samples:
             p, r = ph.tcp_pose_base(arm)
             qd = ph.data.qvel[ph.arm_dof[arm]].copy()
-            self.samples[arm].append(_Sample(now, p.copy(), r.copy(), ph.joint_positions(arm).copy(), qd,
-                                             ph.gripper_opening(arm)))
+            sample = _Sample(now, p.copy(), r.copy(), ph.joint_positions(arm).copy(), qd, ph.gripper_opening(arm))
+            with self.sample_lock:
+                self.samples[arm].append(sample)
 
     def _run(self) -> None:
         next_t = time.monotonic()
         while not self._stop.is_set():
             with self.lock:
-                for arm, target in self.targets.items():
+                for arm, target in list(self.targets.items()):
+                    self._joint_move(arm)
                     if target is None or not self.moving[arm]:
                         continue
                     q, _ = self.ik[arm].solve(target[0], target[1], self.physics.joint_targets(arm), 4, 3.0 * self.dt)
@@ -121,16 +129,29 @@ class StandInRig:
             else:
                 next_t = time.monotonic()  # overloaded machine: drop cycles rather than race
 
+    def _joint_move(self, arm: str) -> None:
+        """One cycle of a mode-0 joint move: the joint targets step towards the goal at its speed."""
+        if self.joint_goal[arm] is None:
+            return
+        goal, speed = self.joint_goal[arm]
+        q = self.physics.joint_targets(arm)
+        step = np.clip(goal - q, -speed * self.dt, speed * self.dt)
+        self.physics.set_joint_targets(arm, q + step)
+        if not np.any(step):
+            self.joint_goal[arm] = None
+
     def hold(self, arm: str) -> None:
         """The controller stops the arm where it is (state 4) and forgets its servo target."""
-        with self.lock:
-            self.moving[arm] = False
-            self.targets[arm] = None
+        self.moving[arm] = False
+        self.targets[arm] = None
+        self.joint_goal[arm] = None
+        with self.lock:  # after a cycle that may still have used the old target
             self.physics.set_joint_targets(arm, self.physics.joint_positions(arm))
+            self.held_at[arm] = time.monotonic()
 
     def report(self, arm: str) -> _Sample:
         """The newest sample at least ``latency`` old, with noise."""
-        with self.lock:
+        with self.sample_lock:
             cutoff = time.monotonic() - self.latency
             samples = self.samples[arm]
             sample = next((s for s in reversed(samples) if s.t <= cutoff), samples[0])
@@ -156,6 +177,7 @@ class StandInXArmAPI:
         self._state = 4  # stopped until motion is enabled and state 0 is set
         self._mode = 0
         self._enabled = False
+        self._estop_pressed = False  # the emergency stop button latches until released
         self._gripper_enabled = False
         self._callbacks: dict[str, list[Callable]] = {"connect": [], "err_warn": [], "state": []}
         self.calls: list[str] = []  # names of the SDK calls made, in order (what the backend asked for)
@@ -226,7 +248,7 @@ class StandInXArmAPI:
     def clean_error(self) -> int:
         if not self._call("clean_error"):
             return NOT_CONNECTED
-        self._error = 0
+        self._error = E_EMERGENCY_STOP if self._estop_pressed else 0  # a pressed button raises it again
         self._emit("err_warn", {"error_code": 0, "warn_code": self._warn})
         return OK
 
@@ -247,6 +269,8 @@ class StandInXArmAPI:
     def set_mode(self, mode: int = 0, detection_param: int = 0) -> int:
         if not self._call("set_mode"):
             return NOT_CONNECTED
+        if mode != self._mode:
+            self.rig.hold(self.arm)  # a new mode starts from no target
         self._mode = mode
         return OK
 
@@ -306,10 +330,26 @@ class StandInXArmAPI:
         if not self._enabled or self._mode != 1 or self._state not in (1, 2):
             return 9  # state not ready to move (SDK APIState.STATE_NOT_READY)
         pose = np.asarray(axis_angle_pose, dtype=float)
-        with self.rig.lock:
-            self.rig.targets[self.arm] = (pose[:3] / 1000.0, pin.exp3(pose[3:6]))
-            self.rig.moving[self.arm] = True
+        self.rig.targets[self.arm] = (pose[:3] / 1000.0, pin.exp3(pose[3:6]))
+        self.rig.moving[self.arm] = True
         self._set_state(1)
+        return OK
+
+    def set_servo_angle(self, servo_id=None, angle=None, speed=None, mvacc=None, mvtime=None, relative=False,
+                        is_radian=None, wait=False, timeout=None, **_: object) -> int:
+        if not self._call("set_servo_angle"):
+            return NOT_CONNECTED
+        if self._error:
+            return HAS_ERROR
+        if not self._enabled or self._mode != 0 or self._state not in (1, 2):
+            return 9  # state not ready to move
+        goal = np.asarray(angle, dtype=float)[:7]
+        self.rig.joint_goal[self.arm] = (goal, float(speed or 0.35))
+        self._set_state(1)
+        if wait:
+            deadline = time.monotonic() + (timeout or 60.0)
+            while self.rig.joint_goal[self.arm] is not None and time.monotonic() < deadline:
+                time.sleep(0.01)
         return OK
 
     def get_position_aa(self, is_radian: bool | None = None) -> tuple[int, list[float]]:
@@ -348,8 +388,7 @@ class StandInXArmAPI:
         if self._error:
             return HAS_ERROR
         closed = (GRIPPER_OPEN - float(pos)) / (GRIPPER_OPEN - GRIPPER_CLOSED)
-        with self.rig.lock:
-            self.rig.gripper[self.arm] = min(max(closed, 0.0), 1.0)
+        self.rig.gripper[self.arm] = min(max(closed, 0.0), 1.0)
         return OK
 
     def get_gripper_position(self, **_: object) -> tuple[int, float]:
@@ -369,19 +408,29 @@ class StandInXArmAPI:
             self.rig.hold(self.arm)
         self._emit("err_warn", {"error_code": self._error, "warn_code": self._warn})
 
-    def inject_connection_drop(self) -> None:
-        """The network cable is pulled: every call returns -1; the controller holds the arm."""
+    def inject_connection_drop(self, notify: bool = True) -> None:
+        """The network cable is pulled: every call returns -1; the controller holds the arm.
+
+        ``notify=False``: the SDK's report thread does not notice (no callback); only the next
+        call finds the connection gone.
+        """
         self._connected = False
         self.rig.hold(self.arm)
-        self._emit("connect", {"connected": False, "reported": False})
+        if notify:
+            self._emit("connect", {"connected": False, "reported": False})
 
     def inject_error(self, code: int) -> None:
         """The controller raises error ``code`` and stops (state 4)."""
         self._fault(error=code)
 
     def inject_emergency_stop(self) -> None:
-        """The emergency stop button is pressed (error 2, state 4)."""
+        """The emergency stop button is pressed (error 2, state 4); it stays pressed until released."""
+        self._estop_pressed = True
         self._fault(error=E_EMERGENCY_STOP)
+
+    def release_emergency_stop(self) -> None:
+        """The operator twists the emergency stop button out; error 2 can be cleared again."""
+        self._estop_pressed = False
 
     def inject_cache_full(self) -> None:
         """The command cache overflows (warning 11); servo commands return 2 until cleared."""

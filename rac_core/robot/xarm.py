@@ -15,10 +15,20 @@ Safety, in the order the controller expects it:
 * Nothing moves until ``resume()`` (the operator's button): it clears errors and warnings, enables
   motion, enters servo mode (``set_mode(1)``, ``set_state(0)``) and starts from where the tools are.
 * Every action passes a ``SafetyFilter`` built from the config's workspace and speed limits.
-* A controller error or warning code, the emergency stop, state 4, an SDK call that fails or a
-  lost connection on either arm *holds* both arms (``set_state(4)`` on every connected arm, no
-  more commands) and ``act`` raises ``ControllerFault`` (a ``RobotHeld``) with the arm, the SDK's
-  code and its message until ``resume()`` succeeds; at start-up it raises a plain ``RobotHeld``.
+* A controller error or warning code, the emergency stop, state 4, an SDK call that fails, a
+  lost connection or a servo command slower than ``max_command_latency`` on either arm *holds*
+  both arms at once (``set_state(4)`` on every connected arm, from the SDK's callback thread when
+  the SDK reports it, else at the next ``act``) and nothing more is sent until ``resume()``
+  succeeds. ``act`` then returns the pose the arms hold instead of raising, ``observe`` the last
+  full report, and ``hold_reason()`` / ``task_state()`` carry the arm, the SDK's code and message
+  (``right arm: emergency_stop 2: ...``), so the station ends the episode at its next tick, files
+  the reason with it and shows it to the operator.
+
+Cameras (the config's ``cameras``) capture in their own threads (``rac_core.robot.camera``);
+``observe`` puts each one's newest frame into ``Observation.images`` without waiting, with the
+time it was captured in ``image_times`` (the observation clock, as ``t_sim``).
+
+``move_home`` is ``rac robot home``: both arms to the config's ``home_joints`` in position mode.
 """
 
 from __future__ import annotations
@@ -38,6 +48,7 @@ from rac_core.backend import (
     ACTION_DIM,
     ARM_ACTION_DIM,
     ARMS,
+    CAMERA_NAMES,
     ActionSpec,
     AppliedAction,
     Backend,
@@ -50,6 +61,8 @@ from rac_core.backend import (
     validate_action,
 )
 from rac_core.errors import Conflict
+from rac_core.robot.camera import Camera, open_camera
+from rac_core.robot.config import Camera as CameraConfig
 from rac_core.robot.config import RobotConfig
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.sim.env import R_DOWN, STATE_NAMES
@@ -57,6 +70,7 @@ from rac_core.sim.task import SUBTASKS
 from rac_core.vocabulary import Actor
 
 _ARM_STATE = sum(n.startswith(f"{ARMS[0]}.") for n in STATE_NAMES)  # state entries per arm
+HOME_TOLERANCE = 0.01  # largest joint error that counts as arrived home (rad)
 GRIPPER_DEADBAND = 0.02  # a gripper command closer than this to the last one sent is not resent (0..1 units)
 
 # Messages for the codes the backend meets most; the SDK's own tables are used when installed.
@@ -93,11 +107,13 @@ class ControllerFault(RobotHeld):
     """A controller or connection fault on one arm; both arms are held until ``resume()``.
 
     ``kind`` is ``error`` or ``warning`` (controller codes), ``emergency_stop``, ``stopped``
-    (state 4), ``connection`` (lost) or ``api`` (an SDK call returned a non-zero code).
+    (state 4), ``connection`` (lost), ``api`` (an SDK call returned a non-zero code) or
+    ``latency`` (a servo command took longer than the config's ``max_command_latency``; code 0).
     """
 
     def __init__(self, arm: str, kind: str, code: int, message: str) -> None:
-        super().__init__(f"{arm} arm: {kind} {code}: {message}", arm=arm, kind=kind, code=code)
+        what = f"{kind} {code}" if code else kind
+        super().__init__(f"{arm} arm: {what}: {message}", arm=arm, kind=kind, code=code)
         self.arm, self.kind, self.code, self.sdk_message = arm, kind, code, message
 
 
@@ -134,10 +150,24 @@ def sdk_api_factory(ip: str) -> Any:
 class XArmBackend(Backend):
     """Two xArm 7 controllers driven in servo Cartesian mode at ``config.control_hz``."""
 
-    def __init__(self, config: RobotConfig, api_factory: Callable[[str], Any] = sdk_api_factory) -> None:
+    operator_resume = True  # nothing moves after connect() or a fault until resume()
+
+    def __init__(
+        self,
+        config: RobotConfig,
+        api_factory: Callable[[str], Any] = sdk_api_factory,
+        *,
+        camera_factory: Callable[[str, CameraConfig], Camera] = open_camera,
+        on_close: Callable[[], None] | None = None,
+    ) -> None:
         self.config = config
         self._factory = api_factory
+        self._camera_factory = camera_factory
+        self._on_close = on_close  # called once by close(), e.g. to stop the stand-in's rig
         self.apis: dict[str, Any] = {}
+        self.cameras: dict[str, Camera] = {}  # started by connect(), in CAMERA_NAMES order
+        self._hold_action: np.ndarray | None = None  # what the arms hold while nothing is sent
+        self._last_obs: Observation | None = None  # the last full report, answered while a fault holds
         self._connected = False
         self._lock = threading.Lock()
         self._fault: ControllerFault | None = None  # the first fault since the last resume
@@ -179,6 +209,15 @@ class XArmBackend(Backend):
             self._configure(arm, api)
         self._connected = True
         self._held = True
+        self._hold_action = self._read_action()
+        self._start_cameras()
+        self._last_obs = self._observe()
+
+    def _start_cameras(self) -> None:
+        for name in (n for n in CAMERA_NAMES if n in self.config.cameras):
+            camera = self._camera_factory(name, self.config.cameras[name])
+            camera.start()
+            self.cameras[name] = camera
 
     def _configure(self, arm: str, api: Any) -> None:
         c = self.config.arm(arm)
@@ -200,8 +239,14 @@ class XArmBackend(Backend):
                 api.set_state(4)
                 api.disconnect()
         self.apis = {}
+        for camera in self.cameras.values():
+            camera.stop()
+        self.cameras = {}
         self._connected = False
         self._held = True
+        if self._on_close is not None:
+            on_close, self._on_close = self._on_close, None
+            on_close()
 
     @property
     def is_connected(self) -> bool:
@@ -283,6 +328,15 @@ class XArmBackend(Backend):
         """The fault that holds the arms, or None (start-up hold or running)."""
         return self._fault
 
+    def hold_reason(self) -> str | None:
+        """The fault with the SDK's code and message, the start-up hold, or None while running."""
+        fault = self._fault
+        if fault is not None:
+            return str(fault)
+        if not self._connected:
+            return "the arms are not connected"
+        return "the arms are held: press Resume in the console to let them move" if self._held else None
+
     def resume(self) -> None:
         """The operator's button: clear errors, enable motion, enter servo mode, start from here.
 
@@ -304,9 +358,61 @@ class XArmBackend(Backend):
                 self._record_fault(fault)
                 raise fault
         self._gripper_sent = {arm: None for arm in ARMS}
-        self.safety.reset(self.current_action())
+        self._hold_action = self._read_action()
+        self.safety.reset(self._hold_action)
         with self._lock:
             self._held = False
+
+    def move_home(self, clear_errors: bool = False, timeout: float = 120.0) -> None:
+        """Move both arms together to the config's ``home_joints`` at its joint speed and acceleration.
+
+        Position mode (``set_mode(0)``, ``set_servo_angle``); the arms are held afterwards, so the
+        station still waits for the operator's Resume. A controller error refuses (``ControllerFault``)
+        unless ``clear_errors``; a fault during the move stops both arms and raises.
+        """
+        self._require()
+        self._poll()
+        if clear_errors:
+            with self._lock:
+                self._fault = None
+            for arm, api in self.apis.items():
+                self._check(arm, api.clean_error())
+                self._check(arm, api.clean_warn())
+        self._poll()
+        if self._fault is not None:
+            raise self._fault
+        with self._lock:
+            self._held = True
+        for arm, api in self.apis.items():
+            self._check(arm, api.motion_enable(True))
+            self._check(arm, api.set_mode(0))
+            self._check(arm, api.set_state(0))
+        for arm, api in self.apis.items():
+            c = self.config.arm(arm)
+            self._check(arm, api.set_servo_angle(angle=list(c.home_joints), speed=c.max_joint_speed,
+                                                 mvacc=c.max_joint_acc, is_radian=True, wait=False))
+        self._wait_home(timeout)
+
+    def _wait_home(self, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        while True:
+            self._poll()
+            if self._fault is not None:
+                raise self._fault
+            errors = []
+            for arm, api in self.apis.items():
+                code, q = api.get_servo_angle(is_radian=True)
+                self._check(arm, code)
+                errors.append(np.abs(np.asarray(q[:7]) - self.config.arm(arm).home_joints).max())
+            if max(errors) < HOME_TOLERANCE:
+                break
+            if time.monotonic() > deadline:
+                self._record_fault(ControllerFault(ARMS[int(np.argmax(errors))], "api", 3,
+                                                   f"not home after {timeout:.0f} s"))
+                raise self._fault
+            time.sleep(0.02)
+        for api in self.apis.values():
+            api.set_state(4)  # stopped at home; servo mode again only on resume()
 
     def arm_status(self, arm: str) -> ArmStatus:
         """Read one controller's state, codes, joints, tool pose and gripper; sends no motion."""
@@ -346,8 +452,10 @@ class XArmBackend(Backend):
     # --- Backend -----------------------------------------------------------------------------
     @property
     def observation_spec(self) -> ObservationSpec:
-        """The simulator's state names; no privileged state; no cameras yet."""
-        return ObservationSpec(state_names=STATE_NAMES, privileged_names=(), cameras={})
+        """The simulator's state names; no privileged state; each configured camera at its mode."""
+        cams = {n: (self.config.cameras[n].height, self.config.cameras[n].width, 3)
+                for n in CAMERA_NAMES if n in self.config.cameras}
+        return ObservationSpec(state_names=STATE_NAMES, privileged_names=(), cameras=cams)
 
     @property
     def action_spec(self) -> ActionSpec:
@@ -356,12 +464,16 @@ class XArmBackend(Backend):
 
     @property
     def camera_names(self) -> tuple[str, ...]:
-        """No cameras yet: the Camera interface is not wired into this backend."""
-        return ()
+        """The config's cameras, in ``CAMERA_NAMES`` order."""
+        return tuple(n for n in CAMERA_NAMES if n in self.config.cameras)
 
     def camera_intrinsics(self, name: str) -> CameraIntrinsics:
-        """No cameras yet; always ``UnknownCamera``."""
-        raise UnknownCamera(name, ())
+        """The config's calibration of camera ``name``; ``UnknownCamera`` if absent or uncalibrated."""
+        cam = self.config.cameras.get(name)
+        intrinsics = cam.camera_intrinsics() if cam is not None else None
+        if intrinsics is None:
+            raise UnknownCamera(name, tuple(n for n in self.camera_names if self.config.cameras[n].intrinsics))
+        return intrinsics
 
     @property
     def control_hz(self) -> float:
@@ -369,10 +481,10 @@ class XArmBackend(Backend):
         return self.config.control_hz
 
     def task_state(self) -> TaskState:
-        """A real station has no task detectors: progress is labelled by the operator; a fault fails."""
-        fault = self._fault
+        """A real station has no task detectors (the operator labels progress); a hold fails the episode."""
+        reason = self.hold_reason()
         return TaskState(subtask=0, progress=0, n_subtasks=len(SUBTASKS), subtask_names=SUBTASKS, success=False,
-                         failed=fault is not None, failure_reason=None if fault is None else str(fault))
+                         failed=reason is not None, failure_reason=reason)
 
     def reset(self, seed: int | None = None) -> Observation:
         """A new episode on the real arms: nothing is randomised or moved; the current observation."""
@@ -380,8 +492,21 @@ class XArmBackend(Backend):
         return self.observe()
 
     def observe(self) -> Observation:
-        """Tool poses, velocities (from successive reports) and gripper openings, as the sim's state."""
+        """Tool poses, velocities (from successive reports), gripper openings and the cameras' newest frames.
+
+        While a fault holds the arms and a controller cannot be read, the last full observation.
+        """
         self._require()
+        try:
+            obs = self._observe()
+        except ControllerFault:
+            if self._last_obs is None:
+                raise
+            return self._last_obs
+        self._last_obs = obs
+        return obs
+
+    def _observe(self) -> Observation:
         out = np.zeros(len(STATE_NAMES))
         now = time.monotonic()
         world = {}
@@ -408,11 +533,30 @@ class XArmBackend(Backend):
         out[s : s + 3] = pr - pl
         out[s + 3 : s + 6] = pin.log3(rl.T @ rr)
         out[s + 6] = float(np.linalg.norm(pr - pl))
-        return Observation(state=out.astype(np.float32), privileged=np.zeros(0, np.float32), t_sim=now - self._t0)
+        images, times = self._frames()
+        return Observation(state=out.astype(np.float32), privileged=np.zeros(0, np.float32), t_sim=now - self._t0,
+                           images=images, image_times=times)
+
+    def _frames(self) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+        """Each camera's newest frame (no waiting) and its capture time on the observation clock."""
+        images, times = {}, {}
+        for name, camera in self.cameras.items():
+            frame = camera.latest()
+            if frame is not None:
+                images[name], times[name] = frame.image, frame.t_capture - self._t0
+        return images, times
 
     def current_action(self) -> np.ndarray:
-        """The action that holds both tools where the controllers report them."""
+        """The action that holds both tools where the controllers report them (while a fault holds: last sent)."""
         self._require()
+        try:
+            return self._read_action()
+        except ControllerFault:
+            if self._hold_action is None or self._fault is None:
+                raise
+            return self._hold_action.copy()
+
+    def _read_action(self) -> np.ndarray:
         parts = []
         for arm in ARMS:
             p, rot = self._read_tool(arm)
@@ -422,24 +566,44 @@ class XArmBackend(Backend):
     def act(self, action: np.ndarray) -> AppliedAction:
         """Send one servo target per arm after the safety filter.
 
-        Raises ``RobotHeld`` while held (nothing is sent) and ``ControllerFault`` on the tick a fault
-        is found (both arms are then held).
+        While the arms are held nothing is sent: the returned action is the one they hold, and
+        ``hold_reason()`` / ``task_state()`` say why (a station ends its episode at the next tick
+        and files the reason). A fault found on this tick holds both arms the same way.
         """
         self._require()
         requested = validate_action(action)
         self._poll()
         if self._held:
-            raise self._fault or RobotHeld("the arms are held until the operator presses resume")
+            return self._held_action(requested)
         safe = self.safety.filter(requested, Actor.POLICY).action
         pos_clipped, grip_clipped = [], []
-        for k, arm in enumerate(ARMS):
-            s = ARM_ACTION_DIM * k
-            lo, hi = self._action_spec.low[s : s + 3], self._action_spec.high[s : s + 3]
-            pos_clipped.append(bool(np.any(requested[s : s + 3] < lo) or np.any(requested[s : s + 3] > hi)))
-            grip_clipped.append(not 0.0 <= requested[s + 6] <= 1.0)
-            self._send(arm, safe[s : s + ARM_ACTION_DIM])
+        try:
+            for k, arm in enumerate(ARMS):
+                s = ARM_ACTION_DIM * k
+                lo, hi = self._action_spec.low[s : s + 3], self._action_spec.high[s : s + 3]
+                pos_clipped.append(bool(np.any(requested[s : s + 3] < lo) or np.any(requested[s : s + 3] > hi)))
+                grip_clipped.append(not 0.0 <= requested[s + 6] <= 1.0)
+                started = time.monotonic()
+                self._send(arm, safe[s : s + ARM_ACTION_DIM])
+                self._check_latency(arm, time.monotonic() - started)
+        except ControllerFault:
+            return self._held_action(requested)
+        self._hold_action = safe.copy()
         return AppliedAction(action=safe.astype(np.float32), position_clipped=tuple(pos_clipped),
                              gripper_clipped=tuple(grip_clipped), requested=requested.astype(np.float32))
+
+    def _held_action(self, requested: np.ndarray) -> AppliedAction:
+        hold = self._hold_action if self._hold_action is not None else requested
+        return AppliedAction(action=hold.astype(np.float32), position_clipped=(False, False),
+                             gripper_clipped=(False, False), requested=requested.astype(np.float32))
+
+    def _check_latency(self, arm: str, seconds: float) -> None:
+        limit = self.config.max_command_latency
+        if seconds > limit:
+            fault = ControllerFault(arm, "latency", 0, f"a servo command took {seconds * 1000:.0f} ms "
+                                                       f"(limit {limit * 1000:.0f} ms): the link is unreliable")
+            self._record_fault(fault)
+            raise fault
 
     def _send(self, arm: str, a: np.ndarray) -> None:
         c = self.config.arm(arm)
@@ -456,3 +620,14 @@ class XArmBackend(Backend):
             pulses = c.gripper.open_position + g * (c.gripper.closed_position - c.gripper.open_position)
             self._check(arm, api.set_gripper_position(pulses, wait=False, speed=c.gripper.speed))
             self._gripper_sent[arm] = g
+
+
+def xarm_backend(config: RobotConfig, stand_in: bool = False, **rig_options: float) -> XArmBackend:
+    """The backend for ``config``: real SDK connections, or with ``stand_in`` (or the config's
+    ``stand_in``) the MuJoCo stand-in for both controllers, whose rig stops when the backend closes."""
+    if not (stand_in or config.stand_in):
+        return XArmBackend(config)
+    from rac_core.robot.stand_in import stand_in_factory
+
+    rig, factory = stand_in_factory({arm: config.arm(arm).ip for arm in ARMS}, **rig_options)
+    return XArmBackend(config, api_factory=factory, on_close=rig.close)

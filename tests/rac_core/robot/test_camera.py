@@ -48,6 +48,13 @@ def test_a_missing_device_is_a_camera_error(tmp_path):
         cam.start()
 
 
-def test_realsense_is_refused_until_supported():
-    with pytest.raises(CameraError, match="not supported"):
-        open_camera("left_wrist", CameraConfig(kind="realsense", serial="123"))
+def test_a_realsense_camera_without_pyrealsense2_says_what_to_install():
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        pass
+    else:
+        pytest.skip("pyrealsense2 is installed: this checks the message without it")
+    camera = open_camera("left_wrist", CameraConfig(kind="realsense", serial="123"))
+    with pytest.raises(CameraError, match="pip install pyrealsense2"):
+        camera.start()
