@@ -1,4 +1,4 @@
-"""``rac robot``: check the real station's arms against the robot config without moving them."""
+"""``rac robot``: check the real station against its robot config (moves nothing), and home its arms."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def check(
     from rac_core.backend import ARMS
     from rac_core.errors import RacError
     from rac_core.robot.config import load_robot_config
-    from rac_core.robot.xarm import XArmBackend, sdk_api_factory
+    from rac_core.robot.xarm import xarm_backend
 
     console = Console(highlight=False, soft_wrap=True)
     try:
@@ -79,14 +79,9 @@ def check(
     except RacError as exc:
         console.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None
-    rig = None
-    factory = sdk_api_factory
-    if stand_in or config.stand_in:
-        from rac_core.robot.stand_in import stand_in_factory
-
-        rig, factory = stand_in_factory({arm: config.arm(arm).ip for arm in ARMS})
-    backend = XArmBackend(config, api_factory=factory)
-    report: dict = {"stand_in": rig is not None, "arms": {}, "cameras": {}}
+    # the cameras are measured one by one below, not started with the arms
+    backend = xarm_backend(config.model_copy(update={"cameras": {}}), stand_in=stand_in)
+    report: dict = {"stand_in": stand_in or config.stand_in, "arms": {}, "cameras": {}}
     ok = True
     try:
         backend.connect()
@@ -100,8 +95,6 @@ def check(
         ok = False
     finally:
         backend.close()
-        if rig is not None:
-            rig.close()
     for name, cam in config.cameras.items():
         entry = {"kind": cam.kind, "device": cam.device, "serial": cam.serial,
                  "mode": f"{cam.width}x{cam.height}@{cam.fps}",
@@ -115,6 +108,45 @@ def check(
         _print(console, report)
     if not ok:
         raise typer.Exit(1)
+
+
+@app.command("home")
+def home(
+    config_file: Annotated[Path | None, typer.Option("--config", help="Robot config (TOML); default $RAC_ROBOT_CONFIG.")] = None,
+    yes: Annotated[bool, typer.Option("--yes", help="Confirm: the arms really move.")] = False,
+    stand_in: Annotated[bool, typer.Option("--stand-in", help="Use the MuJoCo stand-in for the xArm SDK.")] = False,
+    clear_errors: Annotated[bool, typer.Option("--clear-errors", help="Clear controller errors and warnings first.")] = False,
+) -> None:
+    """Move both arms together to the config's home_joints at its max_joint_speed / max_joint_acc (needs --yes)."""
+    from rac_core.backend import ARMS
+    from rac_core.errors import RacError
+    from rac_core.robot.config import load_robot_config
+    from rac_core.robot.xarm import xarm_backend
+
+    console = Console(highlight=False, soft_wrap=True)
+    try:
+        config = load_robot_config(config_file)
+    except RacError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    for arm in ARMS:
+        c = config.arm(arm)
+        q = ", ".join(f"{np.degrees(v):+.1f}" for v in c.home_joints)
+        console.print(f"{arm:5s} {c.ip:15s} home ({q}) deg at {np.degrees(c.max_joint_speed):.0f} deg/s")
+    if not yes:
+        console.print("[yellow]nothing moved: both arms move to these poses at once; clear the space around "
+                      "them and run again with --yes[/yellow]")
+        raise typer.Exit(1)
+    backend = xarm_backend(config.model_copy(update={"cameras": {}}), stand_in=stand_in)
+    try:
+        backend.connect()
+        backend.move_home(clear_errors=clear_errors)
+    except RacError as exc:
+        console.print(f"[red]not home: {exc}[/red] (both arms stopped)")
+        raise typer.Exit(1) from None
+    finally:
+        backend.close()
+    console.print("both arms home and stopped; the station holds them until an operator presses Resume")
 
 
 def _print(console: Console, report: dict) -> None:
