@@ -20,7 +20,7 @@ def episode_table(title: str, rows: list[dict]) -> Table:
                       right=("episode", "progress", "frames", "human", "charged"))
     for row in rows:
         segs = "\n".join(f"{k}[{a}-{b}]" for k, a, b in row["segments"])
-        table.add_row(str(row["episode_id"]), row["outcome"], f"{row['progress']:.2f}", str(row["length"]),
+        table.add_row(str(row["episode_id"]), row["outcome"], str(row["progress"]), str(row["length"]),
                       str(row["human_frames"]), str(row["charged"]), segs, str(row["end"]))
     return table
 

@@ -11,14 +11,14 @@ from server.cli.collect import episode_table
 from server.cli.tables import print_table
 
 ROWS = [
-    {"episode_id": 1234, "outcome": "success", "progress": 1.0, "length": 1534, "human_frames": 1534,
+    {"episode_id": 1234, "outcome": "success", "progress": 3, "length": 1534, "human_frames": 1534,
      "charged": 1534, "segments": [["demo", 0, 1533]], "end": "task_success"},
-    {"episode_id": 1235, "outcome": "failure", "progress": 0.3333, "length": 2201, "human_frames": 640,
+    {"episode_id": 1235, "outcome": "failure", "progress": 1, "length": 2201, "human_frames": 640,
      "charged": 2201, "segments": [["policy", 0, 1560], ["recovery", 1561, 1800], ["correction", 1801, 2200]],
      "end": "end_intervention"},
 ]
 VALUES = ["1234", "1235", "demo[0-1533]", "policy[0-1560]", "recovery[1561-1800]", "correction[1801-2200]",
-          "task_success", "end_intervention", "0.33"]
+          "task_success", "end_intervention"]
 
 
 def _render(width: int, *, terminal: bool) -> str:
