@@ -1,20 +1,27 @@
 """The ``rac`` command: the server's sub-commands (``server.cli``) plus ``rac serve``, which starts
-the API with the simulated station and the operator console (``rac_app.serve``)."""
+the API with the simulated (or, ``--backend xarm``, the real) station and the operator console
+(``rac_app.serve``)."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from pathlib import Path
+from typing import Annotated, Literal
 
 import typer
 
 from server.cli import app
 from server.cli.serve import err, load_settings, prepare_database, recover_crashed_episodes
 
+Backend = Literal["sim", "xarm"]
+
 
 @app.command("serve")
 def serve(
     host: Annotated[str | None, typer.Option(help="Address to bind (default RAC_HOST, 127.0.0.1).", show_default=False)] = None,
     port: Annotated[int | None, typer.Option(help="Port to bind (default RAC_PORT, 8000).", show_default=False)] = None,
+    backend: Annotated[Backend, typer.Option(help="Station to run: the simulator (sim-1) or the real xArm station (xarm-1).")] = "sim",
+    robot_config: Annotated[Path | None, typer.Option(help="Robot config (TOML) for --backend xarm; default $RAC_ROBOT_CONFIG.", show_default=False)] = None,
+    stand_in: Annotated[bool, typer.Option("--stand-in", help="--backend xarm on the MuJoCo stand-in for the xArm SDK (tests, demos).")] = False,
 ) -> None:
     """Run the REST API (docs at /docs); migrates the embedded SQLite database first."""
     import uvicorn
@@ -22,10 +29,26 @@ def serve(
     from rac_app.serve import create_app
 
     settings = load_settings(host=host, port=port)
+    robot = load_robot(robot_config) if backend == "xarm" else None
     prepare_database(settings)
     recover_crashed_episodes(settings)
     err.print(f"RaC API on http://{settings.host}:{settings.port}/api/v1 (docs: /docs), data in {settings.data_dir}")
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level="info")
+    if robot is not None:
+        err.print(f"xArm station xarm-1{' on the stand-in' if stand_in or robot.stand_in else ''}: "
+                  "the arms are held until an operator presses Resume in the console")
+    uvicorn.run(create_app(settings, robot=robot, stand_in=stand_in), host=settings.host, port=settings.port,
+                log_level="info")
+
+
+def load_robot(path: Path | None):  # -> RobotConfig
+    """The robot config for ``--backend xarm``; its error (naming the field) and exit 2 if invalid."""
+    from rac_core.robot.config import RobotConfigError, load_robot_config
+
+    try:
+        return load_robot_config(path)
+    except RobotConfigError as exc:
+        err.print(f"[red]error:[/red] {exc}")
+        raise typer.Exit(2) from None
 
 
 __all__ = ["app"]

@@ -1,4 +1,4 @@
-"""What ``rac serve`` runs: the API app, the simulated station and the viser console, in one process."""
+"""What ``rac serve`` runs: the API app, the simulated (or real xArm) station and the viser console, in one process."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from contextlib import contextmanager
 
 from fastapi import FastAPI
 
+from rac_core.robot.config import RobotConfig
 from server.app import create_app as create_api_app
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
@@ -17,9 +18,17 @@ from storage.framestore import FrameStore
 log = logging.getLogger(__name__)
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The API app for ``settings``; with ``RAC_SIM_STATION`` on, the sim station and the console too."""
+def create_app(settings: Settings | None = None, robot: RobotConfig | None = None, stand_in: bool = False) -> FastAPI:
+    """The API app for ``settings``; with ``RAC_SIM_STATION`` on, the sim station and the console too.
+
+    ``robot``: run the real xArm station of that robot config (``rac serve --backend xarm``) with
+    the console instead of the simulated one; ``stand_in``: on the SDK's MuJoCo stand-in.
+    """
     settings = settings or get_settings()
+    if robot is not None:
+        from server.station.robot import xarm_station_service
+
+        return create_api_app(settings, services=(xarm_station_service(robot, stand_in=stand_in), console_service))
     services = (console_service,) if settings.sim_station else ()
     return create_api_app(settings, start_stations=settings.sim_station, services=services)
 

@@ -29,7 +29,7 @@ import numpy as np
 from rac_core.backend import ACTION_DIM, ARM_ACTION_DIM, ARMS, Observation
 from rac_core.errors import InvalidInput
 from rac_core.runtime import Policy, PolicyMetadata
-from rac_core.sim.env import SimBackend
+from rac_core.sim.env import STATE_NAMES, SimBackend
 from rac_core.sim.expert import ScriptedExpert
 
 ERROR_KINDS = ("offset", "drop")
@@ -154,3 +154,31 @@ class WeakExpertPolicy(Policy):
             action[i : i + 3] += e.offset
         elif tick < e.onset_tick + e.duration_ticks:
             action[i + 6] = 0.0
+
+
+class HoldPose(Policy):
+    """Holds the tools and grippers where the episode's first observation saw them.
+
+    What a real station deploys before its first checkpoint: nothing moves unless the operator
+    takes over, so a RaC or HG-DAgger episode there is all the operator's doing.
+    """
+
+    _STATE = tuple(f"{arm}.{name}" for arm in ARMS for name in
+                   ("ee_pos.x", "ee_pos.y", "ee_pos.z", "ee_rotvec.x", "ee_rotvec.y", "ee_rotvec.z", "gripper_cmd"))
+
+    def __init__(self, chunk_size: int = 10) -> None:
+        self._index = [STATE_NAMES.index(n) for n in self._STATE]
+        self._chunk_size = chunk_size
+        self._goal: np.ndarray | None = None
+
+    @property
+    def metadata(self) -> PolicyMetadata:
+        return PolicyMetadata(name="hold-pose", chunk_size=self._chunk_size)
+
+    def reset(self) -> None:
+        self._goal = None
+
+    def infer(self, observation: Mapping[str, Any]) -> np.ndarray:
+        if self._goal is None:
+            self._goal = np.asarray(observation["state"], dtype=np.float64)[self._index]
+        return np.tile(self._goal, (self._chunk_size, 1))

@@ -183,6 +183,15 @@ def abort(station_id: PathId, request: Request, principal: Caller) -> EventResul
     return _result(_live(request, station_id).request(Event.OPERATOR_ABORT))
 
 
+@router.post("/{station_id}/resume", response_model=StationStatePublic)
+def resume(station_id: PathId, request: Request, principal: Caller) -> StationStatePublic:
+    """The operator's Resume: a held robot (start-up, after a fault) may move again; 409 with the reason if not."""
+    _check_drivable(request, principal, station_id)
+    service = _live(request, station_id)
+    service.resume()
+    return StationStatePublic(**service.state().__dict__)
+
+
 @router.get("/{station_id}/state", response_model=StationStatePublic)
 def get_state(station_id: PathId, request: Request, _: Caller) -> StationStatePublic:
     """Phase, clutch, sub-task, progress, budget and tick statistics of a live station."""

@@ -194,6 +194,9 @@ class StationService:
         with self._lock:
             if self.loop.busy or self.loop.snapshot().running:
                 raise Conflict(f"station {self.station_id} is already running an episode")
+            held = self.backend.hold_reason()
+            if held is not None:
+                raise Conflict(f"station {self.station_id} is held: {held}", held=held)
             self.recorder.wait_idle(30)
             with self.db.session() as session:
                 rnd = budget.get_round(session, round_id)
@@ -225,6 +228,20 @@ class StationService:
                                           human_frames=0, intervened=False, status=EpisodeStatus.ABORTED)
                 raise
             return episode_id
+
+    def resume(self) -> None:
+        """The operator's Resume: let a held robot move again (between episodes only).
+
+        Conflict while an episode runs, or with the controller's reason when it refuses (e.g. the
+        emergency stop is still pressed); the robot then stays held.
+        """
+        with self._lock:
+            if self.loop.busy or self.loop.snapshot().running:
+                raise Conflict(f"station {self.station_id} is running an episode: resume between episodes")
+            try:
+                self.backend.resume()
+            except RacError as exc:
+                raise Conflict(f"station {self.station_id} stays held: {exc}", held=str(exc)) from None
 
     def request(self, event: Event) -> TransitionResult:
         """Apply an arbitration event at the next tick and return what happened to it."""

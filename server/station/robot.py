@@ -1,0 +1,90 @@
+"""Bring up the real station that ``rac serve --backend xarm`` runs: two xArm 7 behind ``XArmBackend``.
+
+The station row is ``xarm-1``; its episodes deploy the newest checkpoint of their experiment, or
+before any training ``HoldPose`` (the arms stay where they are unless the operator takes over).
+The arms are held from start-up: nothing moves until an operator presses Resume in the console
+(``POST /stations/{id}/resume``).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from rac_core.clutch import ClutchConfig
+from rac_core.policies import HoldPose
+from rac_core.robot.config import RobotConfig
+from rac_core.robot.xarm import XArmBackend, xarm_backend
+from rac_core.se3 import SO3
+from server.settings import Settings
+from server.station.bootstrap import WEBXR_TO_BASE, CheckpointPolicies
+from server.station.service import StationManager, StationService
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.repositories import stations
+
+log = logging.getLogger(__name__)
+
+XARM_STATION_NAME = "xarm-1"  # the station row ``rac serve --backend xarm`` drives
+
+
+def station_row(db: Database, name: str, backend: str) -> int:
+    """The id of the station called ``name``, created on first use."""
+    with db.session() as session:
+        existing = [s for s in stations.list_stations(session, offset=0, limit=500).items if s.name == name]
+        station = existing[0] if existing else stations.create_station(session, name=name, backend=backend)
+        return station.id
+
+
+def start_xarm_station(
+    settings: Settings,
+    db: Database,
+    store: FrameStore,
+    manager: StationManager,
+    config: RobotConfig,
+    *,
+    stand_in: bool = False,
+    gizmo: Any = None,
+    backend: XArmBackend | None = None,
+) -> StationService:
+    """Connect both arms (held), create or reuse ``xarm-1`` and start its live station.
+
+    ``stand_in``: the MuJoCo stand-in for the SDK instead of real controllers; ``backend``: one
+    built by the caller (tests inject faults into its stand-in); ``gizmo``: the desktop teleop device.
+    """
+    station_id = station_row(db, XARM_STATION_NAME, "robot")
+    backend = backend or xarm_backend(config, stand_in=stand_in)
+    policies = CheckpointPolicies(db, settings.artifacts_dir, fallback=HoldPose)
+    service = StationService(station_id, db, store, backend, policy_for=policies,
+                             max_episode_s=settings.max_episode_s,
+                             extra_devices={"gizmo": gizmo} if gizmo is not None else None,
+                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)))
+    try:
+        manager.add(service)
+    except BaseException:
+        backend.close()
+        raise
+    log.info("xArm station %s (id %s) is live, held until an operator presses Resume", XARM_STATION_NAME, station_id)
+    return service
+
+
+def xarm_station_service(config: RobotConfig, *, stand_in: bool = False):  # -> AppService
+    """An app service (``server.app.create_app(services=...)``) that runs the xArm station.
+
+    The station starts when the app starts, with the desktop gizmo beside the WebXR device, and
+    stops with the app's other live stations.
+    """
+    from contextlib import contextmanager
+
+    from fastapi import FastAPI
+
+    from rac_core.gizmo import GizmoTeleopDevice
+
+    @contextmanager
+    def run(app: FastAPI):
+        state = app.state
+        gizmo = GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
+        yield start_xarm_station(state.settings, state.db, state.frames, state.stations, config,
+                                 stand_in=stand_in, gizmo=gizmo)
+
+    return run
