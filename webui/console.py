@@ -168,6 +168,9 @@ def status_html(snap: Any, budget: dict | None) -> str:
         rows.append(f"<div><b>Budget</b> {int(budget.get('charged', 0))} / {int(budget.get('budget', 0))} frames</div>")
     if snap.last_error:
         rows.append(f'<div style="color:#cf222e"><b>Error:</b> {html.escape(str(snap.last_error))}</div>')
+    if snap.held:
+        rows.append(f'<div id="rac-held" style="color:#cf222e;font-weight:600">Robot held: {html.escape(snap.held)}. '
+                    "Fix the cause, then press Resume robot.</div>")
     return f'<div id="rac-status" style="font-size:0.875em;line-height:1.55;padding:0 2px">{"".join(rows)}</div>'
 
 
@@ -416,6 +419,11 @@ class OperatorConsole:
 
         with gui.add_folder("Episode"):
             self._build_episode_controls(view)
+            service = self._service(view.station_id)
+            if service is not None and service.backend.operator_resume:
+                resume = gui.add_button("Resume robot", color="green",
+                                        hint="After start-up or a fault nothing moves until you press this")
+                resume.on_click(lambda e: self.resume_robot(view))
         with gui.add_folder("Intervention"):
             mark = gui.add_button("Recovered, now correcting", color="violet")
             end = gui.add_button("End intervention", color="orange")
@@ -505,6 +513,19 @@ class OperatorConsole:
             return
         if not result.accepted:
             self._notify(view, "Refused", f"{event.value}: {result.reason}", error=True)
+
+    def resume_robot(self, view: _ClientView) -> None:
+        """The Resume robot button: the held robot may move again, or the controller's reason why not."""
+        service = self._service(view.station_id)
+        if service is None:
+            self._notify(view, "Station offline", f"station {view.station_id} is not live", error=True)
+            return
+        try:
+            service.resume()
+        except RacError as exc:
+            self._notify(view, "Still held", str(exc), error=True)
+            return
+        self._notify(view, "Robot resumed", "the arms follow the station from where they are")
 
     @staticmethod
     def _notify(view: _ClientView, title: str, body: str, *, error: bool = False) -> None:
