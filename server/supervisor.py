@@ -5,9 +5,10 @@ figures' data, shared with the viser dashboard) and the live stations through th
 loop windows; it never touches a backend. The page (``server/static/supervisor.html``) polls it
 through ``GET /api/v1/supervisor/overview``.
 
-The database part costs the same for every viewer, so :class:`OverviewCache` keeps it for
-``CACHE_S`` seconds: several supervisors' pages (or a page polling fast) share one read. The
-stations part is read fresh for every request (it is cheap and it is what moves).
+The database part costs the same for every viewer and mostly stands still, so
+:class:`OverviewCache` shares it between viewers for ``CACHE_S`` seconds and, after that, reads
+the experiments again only when a few aggregates say something changed. The stations part is
+read fresh for every request (it is cheap and it is what moves).
 """
 
 from __future__ import annotations
@@ -51,6 +52,7 @@ from storage.repositories import episodes as episodes_repo
 from storage.repositories import evaluations as evaluations_repo
 from storage.repositories import experiments as experiments_repo
 from storage.repositories import jobs as jobs_repo
+from storage.repositories.overview import change_marks
 from storage.repositories import stations as stations_repo
 from storage.repositories import users as users_repo
 
@@ -272,25 +274,37 @@ def experiment_cards(session: Any) -> list[ExperimentCard]:
 
 
 class OverviewCache:
-    """The database part of the overview, shared by every viewer for ``ttl_s`` seconds."""
+    """The database part of the overview, shared by every viewer.
 
-    def __init__(self, ttl_s: float = CACHE_S, clock: Callable[[], float] = time.monotonic) -> None:
+    At most every ``ttl_s`` seconds it asks the database whether anything shown changed
+    (``storage.repositories.overview.change_marks``: a few aggregates) and reads every experiment
+    again only when something did; ``track_changes=False`` reads them again every time.
+    """
+
+    def __init__(self, ttl_s: float = CACHE_S, *, track_changes: bool = True,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.ttl_s = ttl_s
+        self.track_changes = track_changes
         self.clock = clock
         self._lock = threading.Lock()
         self._at = -1e9
+        self._marks: Any = None
         self._value: tuple[list[ExperimentCard], list[StudyProgress]] | None = None
-        self.reads = 0  # database reads made (tests and the bench)
+        self.reads = 0  # full reads of the experiments (tests and the bench)
 
     def get(self, session_scope: Callable[[], Any]) -> tuple[list[ExperimentCard], list[StudyProgress]]:
-        """The experiments and studies, read again when older than ``ttl_s``."""
+        """The experiments and studies as they stand (at most ``ttl_s`` seconds old)."""
         with self._lock:  # one read at a time: a second request waits for it and shares it
-            if self._value is None or self.clock() - self._at >= self.ttl_s:
-                with session_scope() as session:
+            if self._value is not None and self.clock() - self._at < self.ttl_s:
+                return self._value
+            with session_scope() as session:
+                marks = change_marks(session) if self.track_changes else None
+                if self._value is None or marks is None or marks != self._marks:
                     cards = experiment_cards(session)
-                self._value = (cards, study_progress(cards))
-                self._at = self.clock()
-                self.reads += 1
+                    self._value = (cards, study_progress(cards))
+                    self.reads += 1
+            self._marks = marks
+            self._at = self.clock()
             return self._value
 
 

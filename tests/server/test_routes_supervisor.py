@@ -81,3 +81,23 @@ def test_registered_stations_show_their_operator_and_are_not_live(supervisor, wo
     sid = world.station(operator_id=callers.user_ids["operator"])
     card = next(s for s in supervisor.get("/supervisor/overview").json()["stations"] if s["id"] == sid)
     assert card["operator"] == "the-operator" and card["live"] is False and card["trouble"] == []
+
+
+def test_the_experiments_are_read_again_only_when_something_changed(app, supervisor, api_db):
+    from storage.repositories import episodes
+
+    history = build_history(api_db)
+    cache = app.state.supervisor_cache = OverviewCache(ttl_s=0)
+
+    def round1():
+        exp = next(e for e in supervisor.get("/supervisor/overview").json()["experiments"]
+                   if e["id"] == history.experiment_id)
+        return exp["rounds"][1]
+
+    assert round1()["episodes"]["excluded"] == 1
+    assert round1()["episodes"]["excluded"] == 1 and cache.reads == 1  # nothing changed: no second read
+    with api_db.session() as s:
+        episodes.include_episode(s, history.excluded_episode)
+    after = round1()
+    assert cache.reads == 2 and after["episodes"]["excluded"] == 0
+    assert after["composition"]["recovery"] == 3 * HUMAN[0] + 500  # its recovery segment counts again
