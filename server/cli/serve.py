@@ -48,6 +48,15 @@ def prepare_database(settings: Settings) -> None:
         raise typer.Exit(1)
 
 
+def open_database(settings: Settings | None = None):  # type: ignore[no-untyped-def]
+    """The database of the settings (default: the environment's), migrated first if it is the embedded one."""
+    from storage.db import Database
+
+    settings = settings or load_settings()
+    prepare_database(settings)
+    return Database(settings.resolved_database_url)
+
+
 def recover_crashed_episodes(settings: Settings) -> None:
     """Episodes left ``recording`` by a crash become ``incomplete`` (embedded database only).
 

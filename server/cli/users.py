@@ -9,20 +9,12 @@ from rich.console import Console
 
 from rac_core.errors import RacError
 from rac_core.vocabulary import Role
-from server.cli.serve import load_settings, prepare_database
+from server.cli.serve import open_database
 
 user_app = typer.Typer(no_args_is_help=True)
 token_app = typer.Typer(no_args_is_help=True)
 
 err = Console(stderr=True, highlight=False, soft_wrap=True)
-
-
-def _database():  # type: ignore[no-untyped-def]
-    from storage.db import Database
-
-    settings = load_settings()
-    prepare_database(settings)
-    return Database(settings.resolved_database_url)
 
 
 @user_app.command("create")
@@ -33,7 +25,7 @@ def create_user(
     """Create a user with a role; then give them a token with `rac token create NAME`."""
     from storage.repositories import users
 
-    db = _database()
+    db = open_database()
     try:
         with db.session() as session:
             user = users.create_user(session, name=name.strip(), role=role)
@@ -54,7 +46,7 @@ def create_token(
     from server.auth import hash_token, new_token
     from storage.repositories import users
 
-    db = _database()
+    db = open_database()
     token = new_token()
     try:
         with db.session() as session:

@@ -1,0 +1,70 @@
+"""`rac experiment create`, `rac round open|close|list` and `rac station create` on a real SQLite DB."""
+
+from __future__ import annotations
+
+import json
+
+from storage.db import Database
+from storage.repositories import stations, tasks
+
+
+def _task(sqlite_url) -> int:
+    db = Database(sqlite_url)
+    try:
+        with db.session() as session:
+            return tasks.create_task(session, name="assembly", subtasks=["a", "b"]).id
+    finally:
+        db.dispose()
+
+
+def test_a_newcomer_creates_an_experiment_and_walks_its_rounds(rac_cli, sqlite_url):
+    task_id = _task(sqlite_url)
+    made = rac_cli(["experiment", "create", "first", "--task", task_id, "--round-budget", 5000,
+                    "--policy", "sim-cpu", "--steps", 300])
+    assert made.exit_code == 0, made.output
+    assert "created experiment 'first' (id 1)" in made.output
+    assert "training sim-cpu, 300 steps" in made.output and "rac round open --experiment 1" in made.output
+
+    opened = rac_cli(["round", "open", "--experiment", 1])
+    assert opened.exit_code == 0, opened.output
+    assert "opened round 0 (id 1) of experiment 1: collecting, budget 5000 frames" in opened.output
+    again = rac_cli(["round", "open", "--experiment", 1])
+    assert again.exit_code == 1 and "round 0 (id 1) of experiment 1 is still collecting" in again.output
+
+    closed = rac_cli(["round", "close", "--experiment", 1, "--round", 0])
+    assert closed.exit_code == 0, closed.output
+    assert "closed round 0 (id 1) of experiment 1: charged 0 of 5000 frames; training job 1 queued" in closed.output
+    assert rac_cli(["round", "open", "--experiment", 1, "--budget", 1200]).exit_code == 0
+
+    listed = rac_cli(["round", "list", "--experiment", 1, "--json"])
+    assert json.loads(listed.output) == [
+        {"index": 0, "id": 1, "status": "closed", "budget": 5000, "charged": 0},
+        {"index": 1, "id": 2, "status": "collecting", "budget": 1200, "charged": 0},
+    ]
+    table = rac_cli(["round", "list", "--experiment", 1]).output
+    assert "collecting" in table and "1200" in table
+
+
+def test_experiment_create_refuses_what_would_fail_later(rac_cli, sqlite_url):
+    task_id = _task(sqlite_url)
+    unknown_preset = rac_cli(["experiment", "create", "x", "--task", task_id, "--round-budget", 10, "--policy", "big"])
+    assert unknown_preset.exit_code == 2 and "--policy must be one of paper, sim-small, sim-cpu, tiny" in unknown_preset.output
+    not_json = rac_cli(["experiment", "create", "x", "--task", task_id, "--round-budget", 10, "--config", "{steps"])
+    assert not_json.exit_code == 2 and "--config is not JSON" in not_json.output
+    no_task = rac_cli(["experiment", "create", "x", "--task", 99, "--round-budget", 10])
+    assert no_task.exit_code == 1 and "task 99 does not exist" in no_task.output
+
+
+def test_station_create_with_its_operator(rac_cli, sqlite_url):
+    assert rac_cli(["user", "create", "ana", "--role", "operator"]).exit_code == 0
+    made = rac_cli(["station", "create", "bench-2", "--operator", "ana"])
+    assert made.exit_code == 0, made.output
+    assert "created station 'bench-2' (id 1, sim, operator 'ana')" in made.output
+    db = Database(sqlite_url)
+    try:
+        with db.session() as session:
+            assert stations.get_station(session, 1).operator_id is not None
+    finally:
+        db.dispose()
+    taken = rac_cli(["station", "create", "bench-2"])
+    assert taken.exit_code == 1 and "a station named 'bench-2' already exists" in taken.output
