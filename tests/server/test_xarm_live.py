@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from rac_core.backend import CAMERA_NAMES
 from rac_core.robot.config import parse_robot_config
 from rac_core.robot.stand_in import E_EMERGENCY_STOP, E_JOINT_LIMIT, W_CACHE_FULL
 from rac_core.sim.env import STATE_NAMES
@@ -25,15 +26,25 @@ from server.station.robot import XARM_STATION_NAME, xarm_station_service
 from storage.models import Episode, Segment
 from storage.repositories import budget, experiments, stations, tasks, users
 from tests.rac_core.robot.test_xarm_backend import CONFIG
+from tests.rac_core.robot.test_xarm_cameras import H, W, camera_config
 from tests.server.conftest import make_settings
 
 pytestmark = pytest.mark.slow
 
 
 @pytest.fixture
-def live(tmp_path, sqlite_url):
+def robot_config(request, tmp_path):
+    """The stand-in's robot config; parametrized "cameras": with three cameras replaying clips."""
+    if getattr(request, "param", None) == "cameras":
+        (tmp_path / "clips").mkdir()
+        return camera_config(tmp_path / "clips")
+    return CONFIG
+
+
+@pytest.fixture
+def live(tmp_path, sqlite_url, robot_config):
     app = create_app(make_settings(tmp_path, sqlite_url),
-                     services=(xarm_station_service(parse_robot_config(CONFIG), stand_in=True),))
+                     services=(xarm_station_service(parse_robot_config(robot_config), stand_in=True),))
     db = app.state.db
     tokens, ids = {}, {}
     with db.session() as s:
@@ -178,6 +189,24 @@ def test_a_rac_episode_on_the_real_station_from_the_console_api(live):
                  .order_by(Segment.first_frame)]
         assert kinds == ["policy", "recovery", "correction"]
     assert len(live["service"].store.reader(episode_id)) == state["last_episode"]["length"]
+
+
+@pytest.mark.parametrize("robot_config", ["cameras"], indirect=True)
+def test_the_cameras_frames_are_recorded_with_the_episode(live):
+    _resume(live)
+    episode_id = _start(live)
+    _wait(live, lambda s: s["snapshot"]["frame"] > 60)
+    assert _post(live, "outcome", json={"outcome": "failure"}).status_code == 200
+    _wait(live, lambda s: (s["last_episode"] or {}).get("episode_id") == episode_id)
+    reader = live["service"].store.reader(episode_id)
+    assert reader.cameras == {name: (H, W) for name in CAMERA_NAMES}
+    for name in CAMERA_NAMES:
+        times = reader.camera_times(name)
+        shot = times[~np.isnan(times)]
+        # in capture order; a recorded tick has a new frame of some camera, not always of each
+        assert len(np.unique(shot)) > 5 and np.all(np.diff(shot) >= 0)
+        first = int(np.flatnonzero(~np.isnan(times))[0])
+        assert reader.camera(name, first).shape == (H, W, 3)
 
 
 FAULTS = [
