@@ -33,8 +33,8 @@ from storage.models import BudgetEntry, Episode, Experiment, Round
 from storage.repositories import budget, evaluations, segments
 from tests.waiting import wait_until
 
-pytestmark = pytest.mark.slow
-RUN_TIMEOUT_S = 600  # one quick study on a loaded 2-core machine
+RUN_TIMEOUT_S = 900  # one quick study: about 2 minutes on an idle 2-core machine, 5 to 10 on a loaded one
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(3 * RUN_TIMEOUT_S)]  # a test's runs and the reference's
 QUICK = StudyConfig.profile("quick")
 IDS = {"checkpoint_id", "evaluation_id"}  # differ between databases; everything else must not
 
@@ -54,8 +54,14 @@ class Run:
                 "--out", str(self.out), *args]
 
     def run(self, *args: str) -> subprocess.CompletedProcess:
-        return subprocess.run(self.command(*args), env=self.env, capture_output=True, text=True,
-                              timeout=RUN_TIMEOUT_S)
+        """Run ``rac study run`` to its end; on a timeout or an error here its processes are killed."""
+        study = subprocess.Popen(self.command(*args), env=self.env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                 text=True, start_new_session=True)
+        try:
+            out, err = study.communicate(timeout=RUN_TIMEOUT_S)
+        finally:
+            _kill_group(study.pid)
+        return subprocess.CompletedProcess(study.args, study.returncode, out, err)
 
     def start(self, *args: str) -> subprocess.Popen:
         return subprocess.Popen(self.command(*args), env=self.env, stdout=subprocess.DEVNULL,
@@ -177,6 +183,12 @@ def _group_gone(pgid: int) -> bool:
     return False
 
 
+def _kill_group(pgid: int) -> None:
+    """Whatever is left of a study run (its own session) is killed."""
+    if not _group_gone(pgid):
+        os.killpg(pgid, signal.SIGKILL)
+
+
 def test_a_study_killed_mid_episode_resumes_to_the_uninterrupted_report(reference, tmp_path):
     run = Run(tmp_path / "killed")
     study = run.start("--jobs", "1")
@@ -189,8 +201,7 @@ def test_a_study_killed_mid_episode_resumes_to_the_uninterrupted_report(referenc
         # nothing of the study goes on without it: its step processes die with it
         wait_until(lambda: _group_gone(study.pid), timeout=30, what="the killed study's processes to exit")
     finally:
-        if not _group_gone(study.pid):
-            os.killpg(study.pid, signal.SIGKILL)
+        _kill_group(study.pid)
     assert not (run.out / REPORT_JSON).exists()
     assert sum(e["status"] == EpisodeStatus.RECORDING for e in _episodes(run.url)) == 1
 
