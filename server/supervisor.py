@@ -7,7 +7,7 @@ through ``GET /api/v1/supervisor/overview``.
 
 The database part costs the same for every viewer and mostly stands still, so
 :class:`OverviewCache` shares it between viewers for ``CACHE_S`` seconds and, after that, reads
-the experiments again only when a few aggregates say something changed. The stations part is
+again only the experiments whose aggregates say something changed. The stations part is
 read fresh for every request (it is cheap and it is what moves).
 """
 
@@ -276,9 +276,9 @@ def experiment_cards(session: Any) -> list[ExperimentCard]:
 class OverviewCache:
     """The database part of the overview, shared by every viewer.
 
-    At most every ``ttl_s`` seconds it asks the database whether anything shown changed
-    (``storage.repositories.overview.change_marks``: a few aggregates) and reads every experiment
-    again only when something did; ``track_changes=False`` reads them again every time.
+    At most every ``ttl_s`` seconds it asks the database which experiments changed
+    (``storage.repositories.overview.change_marks``: a few aggregates per experiment) and reads
+    only those again; ``track_changes=False`` reads every experiment again every time.
     """
 
     def __init__(self, ttl_s: float = CACHE_S, *, track_changes: bool = True,
@@ -288,9 +288,9 @@ class OverviewCache:
         self.clock = clock
         self._lock = threading.Lock()
         self._at = -1e9
-        self._marks: Any = None
+        self._cards: dict[int, tuple[Any, ExperimentCard]] = {}  # experiment id -> (its marks, its card)
         self._value: tuple[list[ExperimentCard], list[StudyProgress]] | None = None
-        self.reads = 0  # full reads of the experiments (tests and the bench)
+        self.reads = 0  # experiment cards read from the database (tests and the bench)
 
     def get(self, session_scope: Callable[[], Any]) -> tuple[list[ExperimentCard], list[StudyProgress]]:
         """The experiments and studies as they stand (at most ``ttl_s`` seconds old)."""
@@ -298,14 +298,26 @@ class OverviewCache:
             if self._value is not None and self.clock() - self._at < self.ttl_s:
                 return self._value
             with session_scope() as session:
-                marks = change_marks(session) if self.track_changes else None
-                if self._value is None or marks is None or marks != self._marks:
-                    cards = experiment_cards(session)
-                    self._value = (cards, study_progress(cards))
-                    self.reads += 1
-            self._marks = marks
+                self._value = self._read(session)
             self._at = self.clock()
             return self._value
+
+    def _read(self, session: Any) -> tuple[list[ExperimentCard], list[StudyProgress]]:
+        if not self.track_changes:
+            cards = experiment_cards(session)
+            self.reads += len(cards)
+            return cards, study_progress(cards)
+        marks = change_marks(session)
+        fresh: dict[int, tuple[Any, ExperimentCard]] = {}
+        for exp_id in sorted(marks)[:MAX_ROWS]:
+            cached = self._cards.get(exp_id)
+            if cached is None or cached[0] != marks[exp_id]:
+                cached = (marks[exp_id], experiment_card(session, experiments_repo.get_experiment(session, exp_id)))
+                self.reads += 1
+            fresh[exp_id] = cached
+        self._cards = fresh
+        cards = [card for _, card in fresh.values()]
+        return cards, study_progress(cards)
 
 
 def viewer_sees_admin(principal: Principal) -> bool:

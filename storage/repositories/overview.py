@@ -1,11 +1,12 @@
-"""Whether anything the supervisor's page shows has changed: a few aggregates, nothing per row.
+"""Which experiments' data the supervisor's page shows has changed: a few aggregates, nothing per row.
 
-The page polls every couple of seconds while the campaign's data mostly stands still; reading
-every experiment's rounds, episodes, segments, jobs and evaluations again each time would cost
-the server far more than the page is worth. ``change_marks`` is a handful of GROUP BY counts,
-sums and maxima that move whenever a row is added, deleted or updated in a way the page shows
-(a round charged or closed, an episode finished or excluded, a segment relabelled, a job's
-heartbeat or status, an evaluation's trial); the page's reader compares it with the last one.
+The page polls every couple of seconds while most of a campaign's data stands still; reading every
+experiment's rounds, episodes, segments, jobs and evaluations again each time would cost the server
+far more than the page is worth (a training job's heartbeat alone changes one experiment every few
+seconds). ``change_marks`` is eight GROUP BY queries, each grouped by experiment, whose counts,
+sums and maxima move whenever a row is added, deleted or updated in a way the page shows (a round
+charged or closed, an episode finished or excluded, a segment relabelled, a job's heartbeat or
+status, an evaluation's trial); the page's reader re-reads only the experiments whose marks moved.
 """
 
 from __future__ import annotations
@@ -23,32 +24,44 @@ from storage.models import (
     Experiment,
     Round,
     Segment,
-    Station,
     Task,
     TrainingJob,
 )
 
 
-def change_marks(session: Session) -> tuple[Any, ...]:
-    """Aggregates that differ whenever the experiments' data the supervisor page shows differs."""
+def change_marks(session: Session) -> dict[int, tuple[Any, ...]]:
+    """Experiment id -> aggregates of its rows that differ whenever what the page shows of it differs."""
     queries = (
-        select(func.count(), func.max(Experiment.id), func.max(Task.id)).select_from(Experiment)
-        .join(Task, Task.id == Experiment.task_id),
-        select(Experiment.status, func.count()).group_by(Experiment.status).order_by(Experiment.status),
-        select(Round.status, func.count(), func.max(Round.id), func.sum(Round.charged), func.sum(Round.budget))
-        .group_by(Round.status).order_by(Round.status),
-        select(Episode.status, Episode.outcome, Episode.excluded, func.count(), func.max(Episode.id),
-               func.sum(Episode.human_frames)).group_by(Episode.status, Episode.outcome, Episode.excluded)
-        .order_by(Episode.status, Episode.outcome, Episode.excluded),
-        select(Segment.kind, Segment.labeled_by, func.count(), func.max(Segment.id),
-               func.sum(Segment.last_frame - Segment.first_frame)).group_by(Segment.kind, Segment.labeled_by)
-        .order_by(Segment.kind, Segment.labeled_by),
-        select(TrainingJob.status, func.count(), func.max(TrainingJob.id), func.max(TrainingJob.heartbeat_at),
-               func.max(TrainingJob.finished_at)).group_by(TrainingJob.status).order_by(TrainingJob.status),
-        select(Evaluation.status, func.count(), func.max(Evaluation.id)).group_by(Evaluation.status)
-        .order_by(Evaluation.status),
-        select(func.count(), func.max(EvaluationTrial.id)).select_from(EvaluationTrial),
-        select(func.count(), func.max(Checkpoint.id)).select_from(Checkpoint),
-        select(func.count(), func.max(Station.id)).select_from(Station),
+        select(Experiment.id, Experiment.name, Experiment.status, Experiment.round_budget, Experiment.num_rounds,
+               Experiment.config, Task.name, Task.subtasks).join(Task, Task.id == Experiment.task_id),
+        select(Round.experiment_id, Round.status, func.count(), func.max(Round.id), func.sum(Round.charged),
+               func.sum(Round.budget)).group_by(Round.experiment_id, Round.status),
+        select(Round.experiment_id, Episode.status, Episode.outcome, Episode.excluded, func.count(),
+               func.max(Episode.id), func.sum(Episode.human_frames))
+        .join(Round, Round.id == Episode.round_id)
+        .group_by(Round.experiment_id, Episode.status, Episode.outcome, Episode.excluded),
+        select(Round.experiment_id, Segment.kind, Segment.labeled_by, func.count(), func.max(Segment.id),
+               func.sum(Segment.last_frame - Segment.first_frame))
+        .join(Episode, Episode.id == Segment.episode_id).join(Round, Round.id == Episode.round_id)
+        .group_by(Round.experiment_id, Segment.kind, Segment.labeled_by),
+        select(TrainingJob.experiment_id, TrainingJob.status, func.count(), func.max(TrainingJob.id),
+               func.max(TrainingJob.heartbeat_at), func.max(TrainingJob.finished_at))
+        .group_by(TrainingJob.experiment_id, TrainingJob.status),
+        select(Evaluation.experiment_id, Evaluation.status, func.count(), func.max(Evaluation.id))
+        .group_by(Evaluation.experiment_id, Evaluation.status),
+        select(Evaluation.experiment_id, func.count(), func.max(EvaluationTrial.id))
+        .join(Evaluation, Evaluation.id == EvaluationTrial.evaluation_id).group_by(Evaluation.experiment_id),
+        select(Checkpoint.experiment_id, func.count(), func.max(Checkpoint.id)).group_by(Checkpoint.experiment_id),
     )
-    return tuple(tuple(tuple(row) for row in session.execute(q).all()) for q in queries)
+    marks: dict[int, list[Any]] = {}
+    for table, query in enumerate(queries):
+        for row in session.execute(query).all():
+            if row[0] is None:  # an evaluation of no experiment: the page does not show it
+                continue
+            marks.setdefault(int(row[0]), []).append((table, *(_plain(v) for v in row[1:])))
+    return {exp_id: tuple(sorted(rows, key=repr)) for exp_id, rows in marks.items()}
+
+
+def _plain(value: Any) -> Any:
+    """A value that compares (JSON columns come back as dicts and lists)."""
+    return repr(value) if isinstance(value, (dict, list)) else value

@@ -94,10 +94,16 @@ def test_the_experiments_are_read_again_only_when_something_changed(app, supervi
                    if e["id"] == history.experiment_id)
         return exp["rounds"][1]
 
-    assert round1()["episodes"]["excluded"] == 1
-    assert round1()["episodes"]["excluded"] == 1 and cache.reads == 1  # nothing changed: no second read
+    other = build_history(api_db, name="other-exp")
+    assert round1()["episodes"]["excluded"] == 1 and cache.reads == 2
+    assert round1()["episodes"]["excluded"] == 1 and cache.reads == 2  # nothing changed: nothing read again
     with api_db.session() as s:
         episodes.include_episode(s, history.excluded_episode)
     after = round1()
-    assert cache.reads == 2 and after["episodes"]["excluded"] == 0
+    assert cache.reads == 3 and after["episodes"]["excluded"] == 0  # that experiment only
+    with api_db.session() as s:
+        job = jobs.get_job(s, other.job_id)
+        job.status = "running"
+    round1()
+    assert cache.reads == 4
     assert after["composition"]["recovery"] == 3 * HUMAN[0] + 500  # its recovery segment counts again
