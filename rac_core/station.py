@@ -46,13 +46,19 @@ from rac_core.teleop import StaleInputGuard, TeleopDevice, TeleopSample
 from rac_core.vocabulary import Actor, Outcome, SegmentKind
 
 
+# The episode time limit's defaults, the one home of both: a setting (Settings.max_episode_s, a
+# CollectPlan's, a rollout's) passes its value down to StationConfig.max_episode_s and the sim.
+EPISODE_LIMIT_S = 60.0  # default time limit of an episode (s): scripted collection, rollouts, the simulator
+LIVE_EPISODE_LIMIT_S = 120.0  # default on a live station, where a person drives (s)
+
+
 @dataclass(frozen=True)
 class StationConfig:
     """How the loop runs."""
 
     control_hz: float = 60.0  # tick rate (Hz); must match the backend's control rate
     camera_hz: float = 15.0  # rate at which camera frames are recorded and published (Hz)
-    max_episode_s: float = 60.0  # an episode that runs this long ends as a failure (s)
+    max_episode_s: float = EPISODE_LIMIT_S  # an episode that runs this long ends as a failure (s)
     realtime: bool = True  # sleep to nominal tick times; False: back-to-back ticks, virtual clock
     chunk_wait_s: float = 10.0  # headless mode: longest wait for a chunk before counting a stall (s)
     runner: ChunkRunnerConfig = field(default_factory=ChunkRunnerConfig)  # chunk request point

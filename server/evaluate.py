@@ -21,7 +21,7 @@ from rac_core.evaluation import EvaluationSummary, RecoveryCounter, milestone_ra
 from rac_core.runtime import ChunkRunnerConfig, Policy
 from rac_core.sim.batch_eval import CheckpointSource, RolloutSettings, TrialResult, run_parallel
 from rac_core.sim.milestones import MILESTONES, MilestoneSubscriber
-from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
+from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EvaluationStatus, Outcome
 from storage.db import Database
 from storage.repositories import checkpoints, evaluations
@@ -40,7 +40,7 @@ class _Recoveries(Subscriber):
         self.counter.update(record.subtask, record.progress, record.observation)
 
 
-def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: float = 60.0, backend=None,
+def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: float = EPISODE_LIMIT_S, backend=None,
                on_trial: Callable[[TrialResult], None] | None = None,
                request_at: int | None = None) -> list[TrialResult]:
     """Roll ``policy`` out ``trials`` times in the sim from seeds ``seed .. seed + trials - 1``.
@@ -98,7 +98,7 @@ def summary_dict(results: list[TrialResult]) -> tuple[EvaluationSummary, dict]:
 
 
 def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *, trials: int, seed: int = 0,
-                        max_episode_s: float = 60.0, device: str = "cpu",
+                        max_episode_s: float = EPISODE_LIMIT_S, device: str = "cpu",
                         on_trial: Callable[[TrialResult], None] | None = None,
                         request_at: int | None = None, noise_scale: float = 1.0,
                         workers: int | None = None) -> tuple[int, EvaluationSummary, dict]:

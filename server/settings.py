@@ -10,6 +10,8 @@ from typing import Literal
 from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from rac_core.station import LIVE_EPISODE_LIMIT_S
+
 DEFAULT_ADMIN_TOKEN = "rac-dev-admin-token"  # development only; refused on a non-loopback host
 
 
@@ -46,7 +48,8 @@ class Settings(BaseSettings):
         "1 Hz", description="How often the console's 3D view follows the robot at first (each browser can change "
                             "its own; 1 Hz or paused keep the camera views fluid in a browser without a GPU)")
     sim_station: bool = Field(True, description="`rac serve` runs a simulated station (sim-1) with the API")
-    max_episode_s: float = Field(120.0, gt=0, le=3600, description="Episode time limit on a live station (s)")
+    max_episode_s: float = Field(LIVE_EPISODE_LIMIT_S, gt=0, le=3600,
+                                 description="Episode time limit on a live station (s)")
     frame_chunk_size: int = Field(60, ge=1, le=10_000, description="Frames per fsync'd frame-store chunk")
     max_body_bytes: int = Field(
         1024 * 1024, ge=1024, le=2**31 - 1,

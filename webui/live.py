@@ -118,12 +118,12 @@ class LiveStack:
         self.db: Database = self.app.state.db
         self.store: FrameStore = self.app.state.frames
         self.world = seed_world(self.db)
-        backend = SimBackend(SimConfig(cameras=CAMERA_NAMES,
+        backend = SimBackend(SimConfig(cameras=CAMERA_NAMES, episode_seconds=self.settings.max_episode_s,
                                        image_size=(self.camera_size, self.camera_size)))
         self.gizmo = GizmoTeleopDevice()
         policy = (self.policy_factory or (lambda b: WeakExpertPolicy(b, failure_rate=0.0, seed=0)))(backend)
         self.service = StationService(self.world.station_id, self.db, self.store, backend,
-                                      policy_for=lambda _exp: policy, max_episode_s=120.0,
+                                      policy_for=lambda _exp: policy, max_episode_s=self.settings.max_episode_s,
                                       extra_devices={"gizmo": self.gizmo}, view=SimRobotView(backend))
         self.manager = StationManager()
         self.manager.add(self.service)

@@ -38,6 +38,7 @@ from rac_core.se3 import vector_norm
 from rac_core.sim import scene
 from rac_core.sim.expert import HOME_TCP, S, ScriptedExpert
 from rac_core.sim.milestones import MilestoneTracker
+from rac_core.station import EPISODE_LIMIT_S
 from rac_core.vocabulary import Actor
 
 
@@ -58,7 +59,7 @@ class TrialResult:
 class RolloutSettings:
     """How every trial of an evaluation is rolled out."""
 
-    max_episode_s: float = 60.0  # a trial that runs this long ends as a failure ("time limit")
+    max_episode_s: float = EPISODE_LIMIT_S  # a trial that runs this long ends as a failure ("time limit")
     request_at: int | None = None  # actions run from each chunk before the next is inferred; None: H // 2
 
     def __post_init__(self) -> None:

@@ -14,7 +14,7 @@ from rac_core.arbitration import ArbitrationMode
 from rac_core.errors import Conflict, InvalidInput
 from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
 from rac_core.runtime import Policy
-from rac_core.station import EpisodeSpec, StationConfig, StationLoop
+from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop
 from rac_core.vocabulary import EpisodeMode, Protocol
 from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from storage.db import Database
@@ -35,7 +35,7 @@ class CollectPlan:
     protocol: Protocol | None = None  # default: the experiment's protocol
     seed: int = 0  # episode i uses seed + i
     failure_rate: float = 0.3  # the weak baseline policy's mistakes per sub-task
-    max_episode_s: float = 60.0  # episode time limit (s)
+    max_episode_s: float = EPISODE_LIMIT_S  # episode time limit (s)
     operator: OperatorConfig = field(default_factory=OperatorConfig)
     exclude_failed_corrections: bool = True  # leave out of training an episode whose correction timed out
     cameras: tuple[str, ...] = ()  # cameras to render and record (rac_core.sim.scene.CAMERAS); () = none
