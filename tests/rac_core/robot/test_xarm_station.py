@@ -88,13 +88,11 @@ def test_a_controller_error_mid_episode_stops_it_and_is_shown(station):
     loop.start_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=0))
     assert wait_until(lambda: len(sub.records) > 10, timeout=10.0)
     backend.apis["left"].inject_error(31)
-    assert wait_until(lambda: not loop.snapshot().running, timeout=5.0)
-    # the fault usually ends the episode as a failure at the next tick's task check (the record
-    # carries the SDK's message); if it lands between that check and act, act raises and the
-    # station shows the error instead
-    shown = loop.snapshot().last_error or (sub.summary.failure_reason if sub.summary else None)
-    # the SDK's own wording when it is installed, the backend's table otherwise (the same words)
-    assert shown is not None and "left arm: error 31: collision caused abnormal current" in shown.lower()
+    assert wait_until(lambda: sub.summary is not None, timeout=5.0)
+    # the episode ends as a failure at the next tick, filed with the SDK's message, and the
+    # snapshot shows the hold (the SDK's own wording when installed, the backend's table otherwise)
+    assert "left arm: error 31: collision caused abnormal current" in sub.summary.failure_reason.lower()
+    assert loop.snapshot().last_error is None and "error 31" in loop.snapshot().held
     assert backend.held
     frames = len(sub.records)
     time.sleep(0.2)  # a stopped episode must record nothing more; nothing to wait for
