@@ -159,9 +159,9 @@ def run_episode_window(stack: LiveStack, seconds: float) -> tuple[list[float], l
     nice = os.getpriority(os.PRIO_PROCESS, service.loop._thread.native_id)
     probe = subprocess.Popen([sys.executable, "-c", PROBE, str(nice), str(seconds), str(service.loop.config.control_hz)],
                              stdout=subprocess.PIPE, text=True)
-    start = len(service.loop.stats.late_ms)
+    service.loop.stats.late_ms.clear()  # the ticks of the measured seconds only
     time.sleep(seconds)
-    late = list(service.loop.stats.late_ms[start:])
+    late = list(service.loop.stats.late_ms)
     probe_late = json.loads(probe.communicate(timeout=30)[0] or "[]")
     try:
         service.request(Event.OPERATOR_ABORT)

@@ -129,10 +129,11 @@ def window(service: StationService, round_id: int, seconds: float) -> tuple[list
         service.start_episode(round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
         while service.loop.snapshot().phase != "policy" and service.loop.busy:
             time.sleep(0.01)
-        start, dropped0 = len(service.loop.stats.late_ms), service.loop.stats.dropped_ticks
+        service.loop.stats.late_ms.clear()  # this episode's ticks from here on
+        dropped0 = service.loop.stats.dropped_ticks
         while time.monotonic() < end and service.loop.busy:
             time.sleep(0.05)
-        late += service.loop.stats.late_ms[start:]
+        late += service.loop.stats.late_ms
         dropped += service.loop.stats.dropped_ticks - dropped0
     try:
         service.request(Event.OPERATOR_ABORT)

@@ -28,6 +28,7 @@ from __future__ import annotations
 import threading
 import time
 from abc import ABC, abstractmethod
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -98,6 +99,9 @@ class TickRecord:
     stalled: bool  # the policy's next chunk was late: the robot held
 
 
+LATE_WINDOW_TICKS = 36_000  # ticks whose lateness LoopStats.late_ms keeps (10 min at 60 Hz), for benchmarks
+
+
 @dataclass
 class LoopStats:
     """Timing counters of the loop over the whole run of the station, kept up to date every tick
@@ -107,7 +111,9 @@ class LoopStats:
     late_ticks: int = 0  # ticks that started more than LATE_TOLERANCE_S after their nominal time
     dropped_ticks: int = 0  # nominal tick slots skipped because the loop fell behind
     stall_ticks: int = 0  # policy ticks held because the next chunk was late
-    late_ms: list[float] = field(default_factory=list)  # lateness of every tick (ms), real-time mode
+    # lateness of the newest LATE_WINDOW_TICKS ticks (ms), real-time mode: bounded, as the service
+    # runs for days; the whole run's lateness is in the tally below
+    late_ms: deque[float] = field(default_factory=lambda: deque(maxlen=LATE_WINDOW_TICKS))
     lateness: Tally = field(default_factory=lambda: Tally(LATENESS_BOUNDS_MS))  # late_ms bucketed (ms)
 
 

@@ -283,3 +283,11 @@ def test_rac_operator_steps_in_when_no_milestone_comes_for_its_patience(backend)
     iv = _engage_reason(backend, policy, seed=9)
     assert iv.reason == "no milestone for 6 s"
     assert 6 * 60 <= iv.start < 7 * 60
+
+
+def test_the_loop_keeps_a_bounded_window_of_tick_lateness():
+    from rac_core.station import LATE_WINDOW_TICKS, LoopStats
+
+    stats = LoopStats()  # a station runs for days: its per-tick lateness must not grow without bound
+    stats.late_ms.extend(float(i) for i in range(LATE_WINDOW_TICKS + 10))
+    assert len(stats.late_ms) == LATE_WINDOW_TICKS and stats.late_ms[0] == 10.0
