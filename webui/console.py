@@ -6,7 +6,7 @@ viser client with its own GUI: it first asks for a token (checked like the API's
 then shows what the role allows: operators the station they are assigned to, supervisors and
 admins any live station plus the supervisor dashboard (``webui.dashboard``).
 
-Threading (DESIGN.md "UI threading"): nothing here runs on the control thread or makes it wait.
+Threading: nothing here runs on the control thread or makes it wait.
 A camera publisher thread reads the station's newest frame (``StationService.latest``) at camera
 rate, JPEG-encodes it and replaces the image of each signed-in client in place. Stale frames are
 dropped, never queued: viser coalesces a client's image updates that are not yet on the wire (its

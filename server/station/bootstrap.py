@@ -57,9 +57,7 @@ class CheckpointPolicies:
             if ckpt_id not in self._cache:
                 from rac_core.policy.inference import FlowPolicy
 
-                policy = FlowPolicy(self.checkpoint_path(ckpt_path), device=self.device)
-                policy.checkpoint_id = ckpt_id
-                self._cache = {ckpt_id: policy}
+                self._cache = {ckpt_id: FlowPolicy(self.checkpoint_path(ckpt_path), device=self.device)}
             return self._cache[ckpt_id]
 
 
