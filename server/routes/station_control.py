@@ -220,20 +220,27 @@ def _ws_principal(websocket: WebSocket) -> Principal | None:
     return principal_for_token(token, websocket.app.state.settings.admin_token, websocket.app.state.db.session)
 
 
+def _check_station(websocket: WebSocket, principal: Principal, station_id: int, drive: bool) -> None:
+    """The station exists and, to drive it, the principal may (RacError otherwise)."""
+    with websocket.app.state.db.session() as session:
+        if drive:
+            _drivable(session, principal, station_id)
+        else:
+            stations_repo.get_station(session, station_id)
+
+
 async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> StationService | None:
     """Authenticate and authorise a websocket; on refusal send an error frame and close."""
     await websocket.accept()
-    principal = _ws_principal(websocket)
+    # the database calls run on a worker thread: one waiting for SQLite's lock must not stall
+    # the event loop, and with it every other request and socket (bench/bench_soak.py found it)
+    principal = await asyncio.to_thread(_ws_principal, websocket)
     if principal is None:
         await websocket.send_json({"type": "error", "status": 401, "message": "missing or unknown token (?token=...)"})
         await websocket.close(code=4401)
         return None
     try:
-        with websocket.app.state.db.session() as session:
-            if drive:
-                _drivable(session, principal, station_id)
-            else:
-                stations_repo.get_station(session, station_id)
+        await asyncio.to_thread(_check_station, websocket, principal, station_id, drive)
         manager = getattr(websocket.app.state, "stations", None) or StationManager()
         return manager.get(station_id)
     except RacError as exc:
