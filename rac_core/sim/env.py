@@ -54,6 +54,7 @@ from rac_core.sim import scene
 from rac_core.sim.ik import ArmIK
 from rac_core.sim.physics import OBJECTS, Physics
 from rac_core.sim.task import PLATFORM_TOP, BimanualAssemblyTask, Randomization
+from rac_core.station import EPISODE_LIMIT_S
 
 R_DOWN = np.diag([1.0, -1.0, -1.0])  # tool pointing down: its z axis is world -z
 SHOULDER_HEIGHT = scene.XARM7_MDH[0][2]  # height of joint 2's axis above the base (m)
@@ -104,7 +105,7 @@ class SimConfig:
     sync_images: bool = False  # observe() waits for frames of the current state (slower, exact)
     ik_iters: int = 8  # IK iterations per control period
     max_joint_speed: float = 3.0  # joint speed limit of the IK output (rad/s)
-    episode_seconds: float = 60.0  # time limit of an episode (s), reported by ``time_up``
+    episode_seconds: float = EPISODE_LIMIT_S  # time limit of an episode (s), reported by ``time_up``
     workspace: Workspace = field(default_factory=Workspace)  # where targets are clipped to
     randomization: Randomization = field(default_factory=Randomization)  # initial object poses
 

@@ -22,6 +22,7 @@ from rac_core.clutch import ClutchConfig
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
 from rac_core.runtime import Policy
 from rac_core.station import (
+    LIVE_EPISODE_LIMIT_S,
     EpisodeSpec,
     StationConfig,
     StationLoop,
@@ -102,7 +103,7 @@ class StationService:
         *,
         policy_for: Callable[[int], Policy | None] | None = None,
         control_hz: float | None = None,
-        max_episode_s: float = 120.0,
+        max_episode_s: float = LIVE_EPISODE_LIMIT_S,
         extra_devices: dict[str, TeleopDevice] | None = None,
         clutch: ClutchConfig | None = None,
         view: RobotView | None = None,
