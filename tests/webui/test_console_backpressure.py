@@ -16,6 +16,7 @@ import numpy as np
 from rac_core.errors import NotFound
 from rac_core.vocabulary import Role
 from server.auth import Principal
+from tests.waiting import wait_until
 from webui.console import CAMERAS, ConsoleConfig, OperatorConsole, _ClientView
 
 
@@ -84,13 +85,6 @@ def make_console(frames_in_flight: int, page: SlowPage, ack_timeout_s: float = 5
 
 def shown_frame(view: _ClientView) -> int:
     return int(view.images["overhead"].image[0, 0, 0])
-
-
-def wait_until(predicate, timeout: float = 5.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.005)
 
 
 def test_a_slow_page_gets_the_newest_frame_once_it_caught_up_not_the_ones_in_between():

@@ -11,6 +11,7 @@ import numpy as np
 
 import pytest
 
+from tests.waiting import wait_for, wait_until
 from tests.webui.conftest import SwayPolicy, gui_input, sign_in
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
@@ -33,9 +34,7 @@ def _abort(stack) -> None:
             service.request(Event.OPERATOR_ABORT)
         except Exception:  # it ended meanwhile
             pass
-    deadline = time.monotonic() + 20
-    while service.loop.snapshot().running and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_until(lambda: not service.loop.snapshot().running, 20, "the aborted episode never ended", 0.1)
     stack.gizmo.set_clutch(False)
 
 
@@ -63,13 +62,8 @@ def station_state(stack, token: str) -> dict:
 
 
 def wait_for_phase(stack, token: str, phase: str, timeout: float = 20.0) -> dict:
-    deadline = time.monotonic() + timeout
-    while True:
-        state = station_state(stack, token)
-        if state["snapshot"]["phase"] == phase:
-            return state
-        assert time.monotonic() < deadline, f"phase stayed {state['snapshot']['phase']!r}, wanted {phase!r}: {state}"
-        time.sleep(0.2)
+    return wait_for(lambda: station_state(stack, token), lambda state: state["snapshot"]["phase"] == phase,
+                    timeout, f"phase {phase!r}", 0.2)
 
 
 OVERHEAD_DIGEST = """async () => {
@@ -95,16 +89,13 @@ def shown_frames(page) -> int:
 
 
 def overhead_digest(page, timeout: float = 20.0):
-    deadline = time.monotonic() + timeout
-    while True:
+    def digest():
         try:
-            digest = page.evaluate(OVERHEAD_DIGEST)
+            return page.evaluate(OVERHEAD_DIGEST)
         except Exception:  # the blob was replaced while being read: read the new one
-            digest = None
-        if digest is not None:
-            return digest
-        assert time.monotonic() < deadline, "no camera image arrived"
-        time.sleep(0.1)
+            return None
+
+    return wait_for(digest, lambda d: d is not None, timeout, "no camera image arrived", 0.1)
 
 
 def test_operator_drives_the_station_from_the_console(stack, browser, artifacts):
@@ -129,10 +120,10 @@ def test_operator_drives_the_station_from_the_console(stack, browser, artifacts)
         page.get_by_text("PHASE: POLICY").wait_for(timeout=10_000)
 
         first, frames_before = overhead_digest(page), shown_frames(page)
-        page.wait_for_timeout(1500)
-        second, frames_after = overhead_digest(page), shown_frames(page)
-        assert first != second, "the overhead view did not change while the policy ran"
-        assert frames_after > frames_before, "the frame count stood still while the policy ran"
+        wait_for(lambda: overhead_digest(page), lambda digest: digest != first, 20,
+                 "the overhead view did not change while the policy ran", 0.2)
+        wait_for(lambda: shown_frames(page), lambda frames: frames > frames_before, 20,
+                 "the frame count stood still while the policy ran", 0.2)
         assert "▶ now 1. insert_block" in page.locator("#rac-status").inner_text()
         press(page, "Abort")
         state = wait_for_phase(stack, token, "ended")
@@ -184,15 +175,20 @@ def test_the_3d_view_lies_uncovered_between_the_camera_and_control_panels(stack,
         sign_in(page, stack.console_url, stack.world.operator_token)
         page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
         page.wait_for_selector("img[src^='blob:']", timeout=30_000)
-        page.wait_for_timeout(500)  # the docks settle
-        canvas = page.evaluate(LARGEST_CANVAS)
-        cameras = page.locator("img[src^='blob:']").first.bounding_box()
-        controls = page.get_by_text("Signed in as").bounding_box()
+
+        def layout() -> tuple[dict, dict, dict]:
+            return (page.evaluate(LARGEST_CANVAS), page.locator("img[src^='blob:']").first.bounding_box(),
+                    page.get_by_text("Signed in as").bounding_box())
+
+        def uncovered(boxes: tuple[dict, dict, dict]) -> bool:
+            canvas, cameras, controls = boxes
+            # nothing of the 3D view (the gizmos the operator drags) hides under either panel
+            return (canvas["x"] >= cameras["x"] + cameras["width"] - 1
+                    and canvas["x"] + canvas["width"] <= controls["x"] + 1
+                    and canvas["width"] >= 300 and canvas["height"] >= 600)
+
+        wait_for(layout, uncovered, 10, "the 3D view (canvas, cameras, controls) lies under a panel", 0.1)  # docks settle
         page.screenshot(path=str(artifacts / "console_layout.png"))
-        # nothing of the 3D view (the gizmos the operator drags) hides under either panel
-        assert canvas["x"] >= cameras["x"] + cameras["width"] - 1, (canvas, cameras)
-        assert canvas["x"] + canvas["width"] <= controls["x"] + 1, (canvas, controls)
-        assert canvas["width"] >= 300 and canvas["height"] >= 600, canvas
     finally:
         page.close()
 
@@ -229,19 +225,21 @@ OVERHEAD_JPEG = """async () => {
 }"""
 
 
-def overhead_image(page):
+def overhead_image(page, timeout: float = 10.0):
     import base64
 
     import cv2
     import numpy as np
 
-    for _ in range(50):
+    def image():
         try:
             data = base64.b64decode(page.evaluate(OVERHEAD_JPEG))
             return cv2.cvtColor(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         except Exception:  # the blob was replaced while being read
-            time.sleep(0.1)
-    raise AssertionError("could not read the overhead image")
+            return None
+
+    return wait_for(image, lambda im: im is not None, timeout, "could not read the overhead image", 0.1,
+                    show=lambda _: "no image")
 
 
 def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifacts):
@@ -266,15 +264,10 @@ def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifa
         checkbox = page.locator(
             "xpath=//label[normalize-space()='Heatmap overlay']/ancestor::*[.//input][1]//input").first
         checkbox.click(force=True)
-        deadline = time.monotonic() + 20
         c = slice(size // 3, 2 * size // 3)
-        while True:
-            shown = overhead_image(page).astype(int)
-            centre = np.abs(shown[c, c] - plain[c, c]).mean()
-            if centre > 25:
-                break
-            assert time.monotonic() < deadline, f"the overlay did not show (centre changed by {centre:.1f})"
-            time.sleep(0.3)
+        shown = wait_for(lambda: overhead_image(page).astype(int), lambda im: np.abs(im[c, c] - plain[c, c]).mean() > 25,
+                         20, "the overlay did not show", 0.3,
+                         show=lambda im: f"centre changed by {np.abs(im[c, c] - plain[c, c]).mean():.1f}")
         corner = np.abs(shown[:size // 8, :size // 8] - plain[:size // 8, :size // 8]).mean()
         assert corner < 10, "the overlay coloured places the demos never went"
         page.screenshot(path=str(artifacts / "console_heatmap_overlay.png"))
@@ -287,22 +280,39 @@ def test_the_heatmap_overlay_toggles_on_the_overhead_view(stack, browser, artifa
 def _steady_overhead_image(page, timeout_s: float = 30.0):
     """The overhead view once it shows the scene and two frames 0.3 s apart agree (the held arms
     stand still in it)."""
-    deadline = time.monotonic() + timeout_s
-    previous = overhead_image(page).astype(int)
-    while True:
-        time.sleep(0.3)
-        current = overhead_image(page).astype(int)
+    frames: list[np.ndarray] = []  # the last two read, 0.3 s apart
+
+    def steady() -> bool:
+        frames[:] = [*frames[-1:], overhead_image(page).astype(int)]
+        if len(frames) < 2:
+            return False
+        previous, current = frames
         shows_scene = current.std() > 5.0  # not the blank image shown before the first frame
-        if shows_scene and previous.shape == current.shape and np.abs(current - previous).mean() < 2.0:
-            return current
-        assert time.monotonic() < deadline, "the overhead view never stood still"
-        previous = current
+        return shows_scene and previous.shape == current.shape and np.abs(current - previous).mean() < 2.0
+
+    wait_until(steady, timeout_s, "the overhead view never stood still", 0.3)
+    return frames[-1]
 
 
 def choose(page, label: str, option: str) -> None:
     """Pick ``option`` in the viser dropdown labelled ``label``."""
     gui_input(page, label).click(force=True)
     page.get_by_role("option", name=option, exact=True).click(force=True)
+
+
+def wait_until_redrawn(view, mode: str) -> None:
+    """Wait until the console has ``mode`` for ``view`` and has drawn the redraw a changed mode asks
+    for: later refreshes follow the mode."""
+    wait_until(lambda: view.view_3d.value == mode and not view.scene_pending, 20,
+               f"the 3D view mode {mode!r} did not reach the console", 0.05)
+    with view.refresh_lock:  # a redraw under way when the mode changed has finished
+        pass
+
+
+def view_offset(stack, view) -> float:
+    """How far (m) the left tool as the 3D view shows it is from where the sim has it now."""
+    shown, real = tool_positions(stack, view, samples=1, every_s=0.0)
+    return float(np.linalg.norm(shown[0] - real[0]))
 
 
 def tool_positions(stack, view, samples: int = 8, every_s: float = 0.2):
@@ -333,11 +343,7 @@ def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, bro
         wait_for_phase(stack, token, "policy")
 
         choose(page, "3D view", "paused")
-        deadline = time.monotonic() + 20
-        while view.view_3d.value != "paused":
-            assert time.monotonic() < deadline, "the 3D view mode did not reach the console"
-            time.sleep(0.1)
-        time.sleep(0.3)  # a refresh under way when the mode changed
+        wait_until_redrawn(view, "paused")
         shown, real = tool_positions(stack, view)
         assert np.ptp(real, axis=0).max() > 0.01, "the swaying policy did not move the tool"
         assert np.ptp(shown, axis=0).max() == 0.0, "a paused 3D view still followed the robot"
@@ -348,14 +354,14 @@ def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, bro
         assert np.linalg.norm(shown[-1] - real[-1]) < 0.02
 
         choose(page, "3D view", "paused")
-        time.sleep(1.0)
-        shown, real = tool_positions(stack, view, samples=1)
-        stale = np.linalg.norm(shown[0] - real[0])
+        wait_until_redrawn(view, "paused")
+        # the swaying robot leaves the paused view behind: what follows shows it catching up
+        stale = wait_for(lambda: view_offset(stack, view), lambda off: off > 0.01, 20,
+                         "the robot never moved away from the paused 3D view", 0.1)
         press(page, "Engage gizmo clutch")  # the operator takes over: the view shows the robot again, live
         wait_for_phase(stack, token, "recovery")
-        time.sleep(0.5)
-        shown, real = tool_positions(stack, view, samples=3)
-        assert np.linalg.norm(shown[-1] - real[-1]) < 0.003, f"the held gizmo's 3D view lags (was {stale:.3f} m off)"
+        wait_for(lambda: view_offset(stack, view), lambda off: off < 0.003, 10,
+                 f"the held gizmo's 3D view lags (was {stale:.3f} m off)", 0.2)
         page.screenshot(path=str(artifacts / "console_3d_paused_gizmo_held.png"))
         press(page, "Abort")
     finally:
@@ -408,21 +414,21 @@ def test_a_round_opened_after_sign_in_can_be_picked_without_a_reload(stack, brow
             round_id = budget.open_round(s, exp.id).id  # round 0: demonstrations
         try:
             label = "late-exp · round 0 · demo"
-            deadline = time.monotonic() + 20
-            while True:  # the console re-reads the rounds every few seconds
+
+            def picked() -> bool:
                 gui_input(page, "Round").click(force=True)
                 option = page.get_by_role("option", name=label, exact=True)
                 if option.count():
                     option.click(force=True)
-                    break
+                    return True
                 page.keyboard.press("Escape")
-                assert time.monotonic() < deadline, "the new round never appeared in the Round dropdown"
-                page.wait_for_timeout(1000)
+                return False
+
+            # the console re-reads the rounds every few seconds
+            wait_until(picked, 20, "the new round never appeared in the Round dropdown", 1.0)
             view = max(stack.console.views(), key=lambda v: v.client.client_id)
-            deadline = time.monotonic() + 10
-            while view.round_choice.value != label:  # the pick reached the console: Start uses it
-                assert time.monotonic() < deadline, view.round_choice.value
-                time.sleep(0.1)
+            wait_for(lambda: view.round_choice.value, lambda value: value == label, 10,
+                     "the pick never reached the console (Start uses it)", 0.1)
         finally:
             with stack.db.session() as s:
                 budget.close_round(s, round_id)

@@ -285,11 +285,11 @@ def test_the_gizmo_heartbeat_thread_asks_to_run_ahead_of_the_rest(sqlite_db):
     # its 50 Hz "still here" keeps the station's 100 ms stale-input timeout from dropping a held
     # gizmo clutch on a busy machine
     import os
-    import time
     from types import SimpleNamespace
 
     from server.station.service import StationManager
     from tests.conftest import can_raise_thread_priority
+    from tests.waiting import wait_for
     from webui.console import ConsoleConfig, OperatorConsole
 
     allowed = can_raise_thread_priority()
@@ -300,10 +300,8 @@ def test_the_gizmo_heartbeat_thread_asks_to_run_ahead_of_the_rest(sqlite_db):
         thread = next(t for t in console._threads if t.name == "console-gizmo")
         process_level = os.getpriority(os.PRIO_PROCESS, os.getpid())
         want = -5 if allowed else process_level
-        deadline = time.monotonic() + 5
-        while os.getpriority(os.PRIO_PROCESS, thread.native_id) != want:
-            assert time.monotonic() < deadline, os.getpriority(os.PRIO_PROCESS, thread.native_id)
-            time.sleep(0.01)
+        wait_for(lambda: os.getpriority(os.PRIO_PROCESS, thread.native_id), lambda level: level == want, 5,
+                 f"the gizmo thread at nice {want}", 0.01)
         others = [t for t in console._threads if t.name != "console-gizmo"]
         assert all(os.getpriority(os.PRIO_PROCESS, t.native_id) == process_level for t in others)
     finally:

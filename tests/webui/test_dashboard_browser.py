@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import base64
-import time
 
 import numpy as np
 import pytest
@@ -11,6 +10,7 @@ import pytest
 from rac_core.vocabulary import Actor, SegmentKind
 from storage.framestore import Frame
 from tests.webui.conftest import sign_in
+from tests.waiting import wait_for, wait_until
 from tests.webui.history import build_history
 from webui.dashboard import png_to_rgb
 
@@ -44,13 +44,9 @@ def record_frames(store, episode_id: int, n: int = 12) -> np.ndarray:
 
 
 def wait_for_view(stack, timeout: float = 30.0):
-    deadline = time.monotonic() + timeout
-    while True:
-        views = [v for v in stack.console.views() if v.dashboard is not None]
-        if views:
-            return views[-1]
-        assert time.monotonic() < deadline, "the supervisor's dashboard was not built"
-        time.sleep(0.2)
+    views = wait_for(lambda: [v for v in stack.console.views() if v.dashboard is not None], bool, timeout,
+                     "the supervisor's dashboard was not built", 0.2)
+    return views[-1]
 
 
 def test_supervisor_sees_the_learning_curve_and_curates(stack, browser, artifacts):
@@ -68,15 +64,12 @@ def test_supervisor_sees_the_learning_curve_and_curates(stack, browser, artifact
         tab.click(force=True)
         view = wait_for_view(stack)
         # the learning curve arrives as a PNG figure with the success-rate line (matplotlib's blue)
-        deadline = time.monotonic() + 40
-        while True:
+        def learning_curves() -> list:
             pngs = [png_to_rgb(base64.b64decode(b)) for b in page.evaluate(FIGURES)]
-            curves = [im for im in pngs if im.shape == (360, 600, 3)
-                      and (np.abs(im.astype(int) - (31, 119, 180)).sum(axis=2) < 30).sum() > 100]
-            if curves:
-                break
-            assert time.monotonic() < deadline, f"no learning curve among {len(pngs)} figures"
-            time.sleep(0.5)
+            return [im for im in pngs if im.shape == (360, 600, 3)
+                    and (np.abs(im.astype(int) - (31, 119, 180)).sum(axis=2) < 30).sum() > 100]
+
+        wait_until(learning_curves, 40, "no learning curve among the figures", 0.5)
         page.get_by_text(f"{history.experiment_name}").first.wait_for(timeout=10_000)
         page.screenshot(path=str(artifacts / "dashboard.png"), full_page=True)
         png = view.dashboard.png("learning_curve")

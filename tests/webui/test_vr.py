@@ -14,6 +14,7 @@ from rac_core.sim import STATE_NAMES
 from rac_core.station import Subscriber
 from rac_core.teleop import parse_teleop_message
 from rac_core.vocabulary import Actor, EpisodeMode
+from tests.waiting import wait_for
 
 HZ = 60.0  # the trace's message rate (a headset's frame rate is 72-120 Hz; 60 is the station's)
 START = {"left": (0.25, 1.10, -0.35), "right": (-0.25, 1.05, -0.30)}  # headset frame, far from any robot pose
@@ -117,10 +118,7 @@ class TickLog(Subscriber):
 
 
 def _wait_for_phase(service, phase: str, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while service.loop.snapshot().phase != phase:
-        assert time.monotonic() < deadline, f"phase is {service.loop.snapshot().phase}, wanted {phase}"
-        time.sleep(0.05)
+    wait_for(lambda: service.loop.snapshot().phase, lambda now: now == phase, timeout, f"phase {phase}", 0.05)
 
 
 @pytest.mark.slow
