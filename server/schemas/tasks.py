@@ -9,6 +9,9 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from server.schemas.common import Name, PublicModel, Text
 
 
+UNIQUE = {"uniqueItems": True}  # the spec says what _unique enforces, so clients (and fuzzers) know
+
+
 def _unique(names: list[str] | None) -> list[str] | None:
     if names is not None and len(set(names)) != len(names):
         raise ValueError("sub-task names must be unique")
@@ -31,7 +34,8 @@ class TaskCreate(BaseModel):
     )
     name: Name
     description: Text = ""
-    subtasks: list[Name] = Field(min_length=1, max_length=64, description="Ordered sub-task names")
+    subtasks: list[Name] = Field(min_length=1, max_length=64, description="Ordered sub-task names",
+                                 json_schema_extra=UNIQUE)
 
     _check = field_validator("subtasks")(_unique)
 
@@ -42,7 +46,7 @@ class TaskUpdate(BaseModel):
     model_config = ConfigDict(json_schema_extra={"examples": [{"description": "Longer description"}]})
     name: Name | None = None
     description: Text | None = None
-    subtasks: list[Name] | None = Field(None, min_length=1, max_length=64)
+    subtasks: list[Name] | None = Field(None, min_length=1, max_length=64, json_schema_extra=UNIQUE)
 
     _check = field_validator("subtasks")(_unique)
 
