@@ -90,6 +90,17 @@ PHASE_COLOURS = {  # banner background per arbitration phase
 }
 
 
+# The camera panel's page style: the views fill the panel's width, the panel scrolls (never cuts
+# one off), and viser's "Software WebGL rendering detected" notice, which would sit over the 3D
+# view for good, is not shown (the "3D view" dropdown's hint says what software rendering costs).
+CAMERA_LAYOUT_HTML = """<style>
+.mantine-ScrollArea-content:has(#rac-camera-layout) img[src^="blob:"] {
+  width: 100% !important; height: auto !important;
+}
+#webgl-software-rendering { display: none !important; }
+</style><span id="rac-camera-layout"></span>"""
+
+
 @dataclass(frozen=True)
 class ConsoleConfig:
     """Rates and quality of the console."""
@@ -403,6 +414,7 @@ class OperatorConsole:
         # they stay in sight while the control panel scrolls
         panel = gui.add_panel()
         with panel.add_tab("Cameras"):
+            gui.add_html(CAMERA_LAYOUT_HTML)
             view.clutch = gui.add_html(clutch_html(False))
             view.phase = gui.add_html(phase_html(None, False, None))
             for cam in CAMERAS:
