@@ -48,6 +48,7 @@ function signOut() {
   sessionStorage.removeItem(TOKEN_KEY);
   state.token = null;
   state.shown = {};
+  drawnExperiments.clear();
   showSignIn("Signed out.");
 }
 
@@ -224,18 +225,48 @@ function evalsTable(exp) {
   return `<table class="evals"><tr><th>eval</th><th>round</th><th>status</th><th>trials</th><th>success</th><th>progress</th><th>self-rec.</th><th>milestones</th></tr>${rows || '<tr><td colspan="8">no evaluation</td></tr>'}</table>`;
 }
 
-function renderExperiments(experiments) {
-  $("experiments-summary").textContent = `${experiments.length} experiments`;
-  $("experiment-list").innerHTML = experiments.map((exp) => `
-    <div class="card experiment" data-experiment="${exp.id}">
+function experimentCard(exp) {
+  return `<div class="card experiment" data-experiment="${exp.id}">
       <div class="head"><span class="name">${esc(exp.name)}</span><span>${esc(exp.protocol)}</span>
         <span>task ${esc(exp.task)}</span><span>budget ${exp.round_budget} frames/round · ${exp.num_rounds} rounds</span>
         <span>${esc(exp.status)}</span>${exp.study ? `<span>study ${esc(exp.study)} · ${esc(exp.arm)}</span>` : ""}</div>
       <div class="cols"><div>${roundsTable(exp)}</div><div>${jobsTable(exp)}</div><div class="evals">${evalsTable(exp)}</div></div>
-    </div>`).join("") || "<p>No experiment yet.</p>";
+    </div>`;
+}
+
+// Only the experiments whose data changed are drawn again (a training job changes one a second).
+const drawnExperiments = new Map(); // id -> [JSON drawn, element]
+
+function renderExperiments(experiments) {
+  $("experiments-summary").textContent = `${experiments.length} experiments`;
+  const list = $("experiment-list");
+  if (!experiments.length) { list.innerHTML = "<p>No experiment yet.</p>"; drawnExperiments.clear(); return; }
+  if (!drawnExperiments.size) list.innerHTML = "";
+  const ids = new Set(experiments.map((e) => e.id));
+  for (const [id, [, el]] of drawnExperiments) if (!ids.has(id)) { el.remove(); drawnExperiments.delete(id); }
+  let previous = null;
+  const drawn = [];
   for (const exp of experiments) {
+    const text = JSON.stringify(exp);
+    let entry = drawnExperiments.get(exp.id);
+    if (!entry || entry[0] !== text) {
+      const holder = document.createElement("div");
+      holder.innerHTML = experimentCard(exp);
+      const el = holder.firstElementChild;
+      if (entry) entry[1].replaceWith(el);
+      entry = [text, el];
+      drawnExperiments.set(exp.id, entry);
+      drawn.push([exp, el]);
+    }
+    const el = entry[1];  // keep the server's order
+    if (previous ? previous.nextElementSibling !== el : list.firstElementChild !== el) {
+      previous ? previous.after(el) : list.prepend(el);
+    }
+    previous = el;
+  }
+  for (const [exp, el] of drawn) {  // in the page now: the sparklines can take their size
     for (const job of exp.jobs) {
-      const c = document.querySelector(`canvas[data-spark="${job.id}"]`);
+      const c = el.querySelector(`canvas[data-spark="${job.id}"]`);
       if (c) sparkline(c, job.losses);
     }
   }

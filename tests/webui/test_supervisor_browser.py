@@ -202,3 +202,26 @@ def test_one_click_from_the_console_and_back(stack, browser, campaign):
         assert console.get_by_role("tab", name="Dashboard").is_visible()
     finally:
         context.close()
+
+
+def test_a_change_in_the_database_shows_without_reloading(stack, browser, campaign):
+    from storage.repositories import episodes
+
+    history = campaign["history"]
+    page = open_page(browser, stack, stack.world.supervisor_token, {"width": 1400, "height": 900})
+    try:
+        outcomes = card(page, "experiment", history.experiment_id).locator("[data-round='1'] [data-field=outcomes]")
+        outcomes.wait_for(timeout=60_000)
+        assert outcomes.inner_text() == "0 ✓ · 4 ✗ · 1 excluded"
+        other = card(page, "experiment", stack.world.experiment_id)
+        other.evaluate("el => { el.dataset.probe = 'untouched'; }")  # marks this element, and its redraw
+        with stack.db.session() as s:
+            episodes.include_episode(s, history.excluded_episode)
+        try:
+            wait_until(lambda: outcomes.inner_text() == "0 ✓ · 4 ✗", 30, "the included episode to show")
+            assert other.get_attribute("data-probe") == "untouched"  # an unchanged experiment is not redrawn
+        finally:
+            with stack.db.session() as s:
+                episodes.exclude_episode(s, history.excluded_episode, reason="operator dropped the headset")
+    finally:
+        page.close()
