@@ -60,6 +60,18 @@ def measure_camera(name: str, cam, seconds: float) -> dict:
         camera.stop()
 
 
+def _load_config(console: Console, config_file: Path | None):
+    """The robot config, or exit 2 with its error (which names the field)."""
+    from rac_core.errors import RacError
+    from rac_core.robot.config import load_robot_config
+
+    try:
+        return load_robot_config(config_file)
+    except RacError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+
+
 @app.command("check")
 def check(
     config_file: Annotated[Path | None, typer.Option("--config", help="Robot config (TOML); default $RAC_ROBOT_CONFIG.")] = None,
@@ -70,15 +82,10 @@ def check(
     """Connect to both arms, print their state and the workspace against their reach, measure the cameras; moves nothing."""
     from rac_core.backend import ARMS
     from rac_core.errors import RacError
-    from rac_core.robot.config import load_robot_config
     from rac_core.robot.xarm import xarm_backend
 
     console = Console(highlight=False, soft_wrap=True)
-    try:
-        config = load_robot_config(config_file)
-    except RacError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from None
+    config = _load_config(console, config_file)
     # the cameras are measured one by one below, not started with the arms
     backend = xarm_backend(config.model_copy(update={"cameras": {}}), stand_in=stand_in)
     report: dict = {"stand_in": stand_in or config.stand_in, "arms": {}, "cameras": {}}
@@ -120,15 +127,10 @@ def home(
     """Move both arms together to the config's home_joints at its max_joint_speed / max_joint_acc (needs --yes)."""
     from rac_core.backend import ARMS
     from rac_core.errors import RacError
-    from rac_core.robot.config import load_robot_config
     from rac_core.robot.xarm import xarm_backend
 
     console = Console(highlight=False, soft_wrap=True)
-    try:
-        config = load_robot_config(config_file)
-    except RacError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from None
+    config = _load_config(console, config_file)
     for arm in ARMS:
         c = config.arm(arm)
         q = ", ".join(f"{np.degrees(v):+.1f}" for v in c.home_joints)

@@ -28,6 +28,7 @@ from storage.repositories import budget, experiments, stations, tasks, users
 from tests.rac_core.robot.test_xarm_backend import CONFIG
 from tests.rac_core.robot.test_xarm_cameras import H, W, camera_config
 from tests.server.conftest import make_settings
+from tests.waiting import wait_for, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -78,14 +79,7 @@ def _state(live):
 
 
 def _wait(live, predicate, timeout=15.0):
-    deadline = time.monotonic() + timeout
-    while True:
-        state = _state(live)
-        if predicate(state):
-            return state
-        if time.monotonic() > deadline:
-            raise AssertionError(f"the station never reached the expected state: {state}")
-        time.sleep(0.02)
+    return wait_for(lambda: _state(live), predicate, timeout, "the station never reached the expected state")
 
 
 def _post(live, path, token=None, **kw):
@@ -270,6 +264,8 @@ def test_a_stale_teleop_stream_holds_the_arm_within_100_ms(live):
         streamer.stop()
         last_message = time.time()
         state = _wait(live, lambda s: s["teleop"]["stale_trips"] > trips and not s["snapshot"]["clutch"])
+        wait_until(lambda: sum(t >= last_message + 0.1 for t, _ in list(ticks)) > 3, 15.0,
+                   "ticks after the stream went stale")
     assert state["snapshot"]["phase"] == "recovery"
     # while streaming the arm followed the drifting controller; every tick that started 100 ms or
     # more after the last message held one pose (however late the loaded machine ran the ticks)
