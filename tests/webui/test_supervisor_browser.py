@@ -18,6 +18,7 @@ from rac_core.vocabulary import EpisodeMode, JobStatus, Protocol, RoundStatus
 from server.station.service import StationService
 from storage.repositories import budget, experiments, jobs, stations, tasks
 from storage.repositories.snapshots import ROUND0_FROM
+from tests.waiting import wait_until
 from tests.webui.conftest import SwayPolicy, sign_in
 from tests.webui.history import HUMAN, SUCCESSES, TRIALS, build_history
 
@@ -33,16 +34,6 @@ class SlowPolicy(SwayPolicy):
     def infer(self, observation):
         time.sleep(0.25)  # a chunk of 8 lasts 133 ms at 60 Hz
         return super().infer(observation)
-
-
-def wait_until(condition, timeout: float, what: str):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = condition()
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {what}"
-        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
@@ -117,7 +108,8 @@ def test_every_section_with_its_numbers_at_both_sizes(stack, browser, campaign, 
             idle = card(page, "station", stack.world.station_id)
             assert idle.get_attribute("data-live") == "true" and "op" in idle.inner_text()
             slow = card(page, "station", campaign["slow"])
-            wait_until(lambda: slow.get_attribute("data-trouble") == "true", 60, "the stalling station to stand out")
+            wait_until(lambda: slow.get_attribute("data-trouble") == "true", 60, "the stalling station to stand out",
+                       every=0.2)
             assert "POLICY" in slow.inner_text() and "TROUBLE" in slow.inner_text()
             assert int(slow.locator("[data-field=stalls]").inner_text()) > 0
             assert "stalled ticks in the last minute" in slow.inner_text()
@@ -125,7 +117,7 @@ def test_every_section_with_its_numbers_at_both_sizes(stack, browser, campaign, 
             assert offline.get_attribute("data-live") == "false" and "offline" in offline.inner_text()
             # live without reloading: the running episode's timer moves on
             first = slow.locator("[data-field=timer]").inner_text()
-            wait_until(lambda: slow.locator("[data-field=timer]").inner_text() != first, 30, "the timer to move")
+            wait_until(lambda: slow.locator("[data-field=timer]").inner_text() != first, 30, "the timer to move", every=0.2)
             # the figures fill the width
             width = page.evaluate("document.getElementById('fig-profile').clientWidth")
             assert width > 0.9 * viewport["width"] - 60
@@ -218,7 +210,7 @@ def test_a_change_in_the_database_shows_without_reloading(stack, browser, campai
         with stack.db.session() as s:
             episodes.include_episode(s, history.excluded_episode)
         try:
-            wait_until(lambda: outcomes.inner_text() == "0 ✓ · 4 ✗", 30, "the included episode to show")
+            wait_until(lambda: outcomes.inner_text() == "0 ✓ · 4 ✗", 30, "the included episode to show", every=0.2)
             assert other.get_attribute("data-probe") == "untouched"  # an unchanged experiment is not redrawn
         finally:
             with stack.db.session() as s:
