@@ -159,8 +159,10 @@ def _child_setup(events) -> None:
     torch.set_num_threads(1)
     try:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass  # not Linux: a killed study may leave its children to finish their step
+    except OSError:  # not Linux: no parent-death signal; a killed study's steps run to their end
+        import logging
+
+        logging.getLogger(__name__).warning("no PR_SET_PDEATHSIG here: a step outlives a killed study")
 
 
 def _run_step(paths: StudyPaths, config: StudyConfig, out: Path, arm: str,
