@@ -43,7 +43,7 @@ from rac_core.realtime import raise_thread_priority
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.tally import INFERENCE_BOUNDS_S, LATENESS_BOUNDS_MS, TELEOP_BOUNDS_S, Tally
-from rac_core.teleop import StaleInputGuard, TeleopDevice, TeleopSample
+from rac_core.teleop import ButtonPresses, StaleInputGuard, TeleopDevice, held
 from rac_core.vocabulary import Actor, Outcome, SegmentKind
 
 
@@ -190,10 +190,7 @@ class TeleopInput(HumanInput):
         self.clutch = BimanualClutch(clutch)
         self.guard = StaleInputGuard(stale_after_s)
         self._grip = False
-        self._a = False
-        self._b = False
-        self._a_count = 0
-        self._b_count = 0
+        self._presses = ButtonPresses()  # A/X and B/Y presses, the one detector
         self._need_regrip = False
         self._source = ""  # the input stream of the last sample (TeleopSample.source)
         # age of the sample each human action was computed from, receipt to action (s)
@@ -204,22 +201,14 @@ class TeleopInput(HumanInput):
         self.guard.reset()
         sample = self.device.latest()
         # buttons already held when the episode starts must be released first
-        self._grip = self._held(sample, "grip")
-        self._a = self._held(sample, "a_x")
-        self._b = self._held(sample, "b_y")
-        # presses counted before this episode belong to earlier episodes
-        self._a_count = sample.a_x_presses if sample is not None else 0
-        self._b_count = sample.b_y_presses if sample is not None else 0
+        self._grip = held(sample, "grip")
+        self._presses.begin(sample)  # presses before this episode belong to earlier ones
         self._need_regrip = self._grip
         self._source = sample.source if sample is not None else ""
 
-    @staticmethod
-    def _held(sample: TeleopSample | None, button: str) -> bool:
-        return sample is not None and any(getattr(c, button) for c in sample.controllers.values())
-
     def events(self, phase: Phase, observation: Observation, task: TaskState, now: float) -> list[Event]:
         sample = self.device.latest()
-        grip = self._held(sample, "grip")
+        grip = held(sample, "grip")
         stale = self.guard.check(now, engaged=self._grip and not self._need_regrip,
                                  last_input_at=None if sample is None else sample.t_received,
                                  timeout_s=None if sample is None else sample.stale_after_s)
@@ -246,17 +235,11 @@ class TeleopInput(HumanInput):
                 # the old latch would turn the controller's motion meanwhile into one increment
                 self.clutch.release()
             self._grip = grip
-        a, b = self._held(sample, "a_x"), self._held(sample, "b_y")
-        counts = (sample.a_x_presses, sample.b_y_presses) if sample is not None else (0, 0)
-        # a device that counts presses catches taps shorter than a tick; otherwise use level edges
-        mark = counts[0] > self._a_count if counts[0] else (a and not self._a)
-        end = counts[1] > self._b_count if counts[1] else (b and not self._b)
+        mark, end = self._presses.update(sample)
         if mark:
             out.append(Event.MARK_CORRECTING)
         if end:
             out.append(Event.END_INTERVENTION)
-        self._a, self._b = a, b
-        self._a_count, self._b_count = max(self._a_count, counts[0]), max(self._b_count, counts[1])
         return out
 
     def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:

@@ -49,7 +49,6 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-from rac_core.arbitration import Event
 from rac_core.errors import Conflict, InvalidInput
 from rac_core.se3 import SE3, SO3
 
@@ -349,8 +348,7 @@ class WebXRTeleopDevice(TeleopDevice):
         self._lock = threading.Lock()
         self._latest: TeleopSample | None = None
         self._connected = False
-        self._held_buttons = (False, False)  # A/X, B/Y held in the last accepted message
-        self._presses = (0, 0)  # A/X and B/Y presses counted since creation (kept across reconnects)
+        self._presses = PressCounter()  # A/X and B/Y presses since creation (kept across reconnects)
         self.accepted = 0  # messages accepted
         self.rejected = 0  # messages refused (malformed or out of order)
         self._connection = 0  # number of the newest connection
@@ -365,7 +363,7 @@ class WebXRTeleopDevice(TeleopDevice):
         with self._lock:
             self._connected = True
             self._last_seq = None
-            self._held_buttons = (False, False)
+            self._presses.release()
             self._connection += 1
             return self._connection
 
@@ -411,11 +409,8 @@ class WebXRTeleopDevice(TeleopDevice):
                     last_seq=self._last_seq,
                 )
             sample = TeleopSample.from_message(message, self._clock())
-            held = (any(c.a_x for c in sample.controllers.values()), any(c.b_y for c in sample.controllers.values()))
-            was = self._held_buttons
-            self._presses = (self._presses[0] + (held[0] and not was[0]), self._presses[1] + (held[1] and not was[1]))
-            self._held_buttons = held
-            sample = dataclasses.replace(sample, a_x_presses=self._presses[0], b_y_presses=self._presses[1],
+            a_x, b_y = self._presses.update(buttons_held(sample))
+            sample = dataclasses.replace(sample, a_x_presses=a_x, b_y_presses=b_y,
                                          source=f"webxr#{self._connection}")
             self._last_seq = message.seq
             self._latest = sample
@@ -465,44 +460,80 @@ class StaleInputGuard:
         return False
 
 
-class ButtonEvents:
-    """Turns successive teleop samples into arbitration requests, on press/release edges only.
+# -- button presses: the one rule --------------------------------------------------------------
 
-    The clutch is engaged while either grip is held: the first grip pressed requests
-    ``clutch_engage``, the last one released ``clutch_release``. A/X pressed requests
-    ``mark_correcting``, B/Y ``end_intervention``. When the input goes stale the clutch is
-    released and no new engagement is requested until a sample shows both grips released.
+PRESS_BUTTONS = ("a_x", "b_y")  # the buttons whose presses are events: "correcting", "end intervention"
+
+
+def held(sample: TeleopSample | None, button: str) -> bool:
+    """Whether ``button`` (``grip``, ``a_x``, ``b_y``) is held on any controller of ``sample`` (None: nothing yet)."""
+    return sample is not None and any(getattr(c, button) for c in sample.controllers.values())
+
+
+def buttons_held(sample: TeleopSample | None) -> tuple[bool, bool]:
+    """Whether A/X and B/Y are held on any controller of ``sample``."""
+    return held(sample, "a_x"), held(sample, "b_y")
+
+
+def press_counts(sample: TeleopSample | None) -> tuple[int, int]:
+    """The A/X and B/Y presses a device counted up to ``sample`` ((0, 0): none, or it counts none)."""
+    return (sample.a_x_presses, sample.b_y_presses) if sample is not None else (0, 0)
+
+
+def merged_press_counts(samples: list[TeleopSample]) -> tuple[int, int]:
+    """The press counts of several devices together: each counts its own, so the sum grows exactly
+    when one of them counted a new press, whichever device is freshest."""
+    return sum(s.a_x_presses for s in samples), sum(s.b_y_presses for s in samples)
+
+
+class PressCounter:
+    """The one rule for A/X and B/Y presses: a sample in which a button is held, after one in which
+    it was not, is one press of it.
+
+    A device counts on every message it receives (``TeleopSample.a_x_presses``), so a tap shorter
+    than a control tick is still seen; the station's :class:`ButtonPresses` counts on every tick
+    for a device that counts nothing.
+    """
+
+    def __init__(self, held_now: tuple[bool, bool] = (False, False)) -> None:
+        self.counts = (0, 0)  # presses of A/X and B/Y counted so far
+        self._held = held_now  # buttons held in the last sample (held at the start: no press until released)
+
+    def update(self, held_now: tuple[bool, bool]) -> tuple[int, int]:
+        """Count the presses of one more sample's buttons; returns the counts."""
+        self.counts = (self.counts[0] + (held_now[0] and not self._held[0]),
+                       self.counts[1] + (held_now[1] and not self._held[1]))
+        self._held = held_now
+        return self.counts
+
+    def release(self) -> None:
+        """A new input stream: its buttons start released (the counts go on)."""
+        self._held = (False, False)
+
+
+class ButtonPresses:
+    """The station's one detector of new A/X and B/Y presses, sample by sample (once per tick).
+
+    Where the sample carries the device's press count of a button (nonzero), a press is a count
+    beyond the last one seen, so taps between ticks count; otherwise it is a :class:`PressCounter`
+    edge of the held level between ticks. :meth:`begin` starts an episode: presses counted before
+    belong to earlier episodes, and a button already held must be released first.
     """
 
     def __init__(self) -> None:
-        self._held = False  # the clutch as last reported to the arbiter
-        self._a_x = False
-        self._b_y = False
-        self._blocked = False  # stale input: wait for a real release before engaging again
+        self._levels = PressCounter()
+        self._seen = (0, 0)
 
-    def update(self, sample: TeleopSample | None, *, stale: bool = False) -> list[Event]:
-        """The events to request this tick (``sample``: the device's latest, None if nothing yet)."""
-        controllers = sample.controllers.values() if sample is not None else ()
-        grip = any(c.grip for c in controllers)
-        a_x = any(c.a_x for c in controllers)
-        b_y = any(c.b_y for c in controllers)
-        events: list[Event] = []
-        if stale:
-            self._blocked = True
-            grip = False
-        elif self._blocked and not grip:
-            self._blocked = False
-        if self._blocked:
-            grip = False
-        if grip and not self._held:
-            events.append(Event.CLUTCH_ENGAGE)
-        if self._held and not grip:
-            events.append(Event.CLUTCH_RELEASE)
-        if not stale:
-            if a_x and not self._a_x:
-                events.append(Event.MARK_CORRECTING)
-            if b_y and not self._b_y:
-                events.append(Event.END_INTERVENTION)
-            self._a_x, self._b_y = a_x, b_y
-        self._held = grip
-        return events
+    def begin(self, sample: TeleopSample | None) -> None:
+        """Start from ``sample``: nothing in it is a new press."""
+        self._levels = PressCounter(buttons_held(sample))
+        self._seen = press_counts(sample)
+
+    def update(self, sample: TeleopSample | None) -> tuple[bool, bool]:
+        """Whether A/X and B/Y were pressed since the last sample."""
+        before = self._levels.counts
+        after = self._levels.update(buttons_held(sample))
+        counted = press_counts(sample)
+        new = tuple(c > s if c else a > b for c, s, a, b in zip(counted, self._seen, after, before, strict=True))
+        self._seen = (max(self._seen[0], counted[0]), max(self._seen[1], counted[1]))
+        return new[0], new[1]

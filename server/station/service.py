@@ -31,7 +31,7 @@ from rac_core.station import (
     TeleopInput,
     TickRecord,
 )
-from rac_core.teleop import TeleopDevice, WebXRTeleopDevice
+from rac_core.teleop import TeleopDevice, WebXRTeleopDevice, merged_press_counts
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, Protocol
 from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from server.station.window import LoopWindow
@@ -314,11 +314,10 @@ class _AnyDevice(TeleopDevice):
         newest = max(samples, key=lambda s: s.t_received)
         if len(samples) == 1:
             return newest
-        # the A/X and B/Y press counts of all devices together: each device counts its own, and
-        # the station compares counts between ticks, so whichever device is freshest must not
-        # make another's earlier presses look new (or hide them)
-        return replace(newest, a_x_presses=sum(s.a_x_presses for s in samples),
-                       b_y_presses=sum(s.b_y_presses for s in samples))
+        # the station compares press counts between ticks, so whichever device is freshest must
+        # not make another's earlier presses look new (or hide them)
+        a_x, b_y = merged_press_counts(samples)
+        return replace(newest, a_x_presses=a_x, b_y_presses=b_y)
 
 
 class StationManager:

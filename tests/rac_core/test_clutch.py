@@ -14,7 +14,8 @@ from rac_core.safety import SafetyConfig, SafetyFilter, SafetyLimit
 from rac_core.se3 import SE3, SO3
 from rac_core.sim.env import SimBackend
 from rac_core.sim.expert import ScriptedExpert
-from rac_core.teleop import ButtonEvents, ControllerState, Hand, TeleopSample
+from rac_core.station import TeleopInput
+from rac_core.teleop import ControllerState, Hand, TeleopDevice, TeleopSample
 from rac_core.vocabulary import Actor
 
 coord = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False, allow_infinity=False)
@@ -199,6 +200,25 @@ def test_taking_over_an_arm_that_holds_an_object_does_not_open_its_gripper() -> 
     assert openings == [1.0, 1.0, 1.0, 0.95, 0.7]
 
 
+class _OneSample(TeleopDevice):
+    """A device that returns the sample the test set last."""
+
+    sample: TeleopSample | None = None
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    @property
+    def is_connected(self) -> bool:
+        return True
+
+    def latest(self) -> TeleopSample | None:
+        return self.sample
+
+
 def test_taking_over_a_moving_sim_robot_with_an_unaligned_controller_does_not_jump() -> None:
     """Policy -> human on the simulator, through arbitration, clutch and safety filter."""
     backend = SimBackend()
@@ -209,20 +229,23 @@ def test_taking_over_a_moving_sim_robot_with_an_unaligned_controller_does_not_ju
         safety = SafetyFilter(SafetyConfig.from_bounds(spec.low, spec.high))
         safety.reset(backend.current_action())
         expert = ScriptedExpert(backend)  # drives the arms before the takeover, like a policy
-        arbiter, clutch, edges = Arbiter(ArbitrationMode.RAC), BimanualClutch(), ButtonEvents()
+        device = _OneSample()
+        arbiter, human = Arbiter(ArbitrationMode.RAC), TeleopInput(device)  # the station's human input
+        human.begin_episode(None, backend)
         hand0 = SE3(SO3.exp([0.2, 1.0, -0.3]), [0.3, 1.1, -0.4])  # arbitrary: no alignment with the robot
         tcp, flags, actors = [], [], []
         for t in range(130):
             shift = np.clip((t - 80) / 30, 0.0, 1.0) * 0.05  # after the takeover: +5 cm along headset x
             hand = SE3(hand0.rotation, hand0.translation + [shift, 0.0, 0.0])
-            sample = TeleopSample({Hand.RIGHT: ControllerState(hand, t >= 60, 0.0, False, False)}, t, 0.0, 0.0)
-            for event in edges.update(sample):
+            device.sample = TeleopSample({Hand.RIGHT: ControllerState(hand, t >= 60, 0.0, False, False)}, t, 0.0, 0.0)
+            for event in human.events(arbiter.phase, obs, None, now=0.0):
                 arbiter.request(event)
             decision = arbiter.tick()
             if decision.actor == Actor.POLICY:
                 proposed = expert.act(obs)
             else:
-                proposed = clutch.command(sample, safety.last_action)
+                proposed = human.action(decision.phase, obs, safety.last_action, now=0.0)
+                assert proposed is not None  # fresh input, clutch engaged: the human drives
             result = safety.filter(proposed, decision.actor)
             backend.act(result.action)
             obs = backend.observe()

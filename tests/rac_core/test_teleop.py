@@ -12,7 +12,6 @@ from rac_core.arbitration import Event
 from rac_core.errors import InvalidInput
 from rac_core.se3 import SE3
 from rac_core.teleop import (
-    ButtonEvents,
     ControllerState,
     Hand,
     MalformedTeleopMessage,
@@ -148,21 +147,68 @@ def _buttons(grip=False, a_x=False, b_y=False, hand=Hand.RIGHT, seq=0):
     return TeleopSample({hand: ControllerState(SE3.identity(), grip, 0.0, a_x, b_y)}, seq, 0.0, 0.0)
 
 
+class HeldSample(TeleopDevice):
+    """A device that returns whatever sample the test set last (it counts no presses itself)."""
+
+    def __init__(self) -> None:
+        self.sample: TeleopSample | None = None
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    @property
+    def is_connected(self) -> bool:
+        return True
+
+    def latest(self) -> TeleopSample | None:
+        return self.sample
+
+
 def test_button_edges_become_arbitration_events() -> None:
-    edges = ButtonEvents()
-    assert edges.update(None) == []
-    assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
-    assert edges.update(_buttons(grip=True)) == []  # held: no repeat
-    assert edges.update(_buttons(grip=True, a_x=True)) == [Event.MARK_CORRECTING]
-    assert edges.update(_buttons(grip=True, a_x=True)) == []
-    assert edges.update(_buttons(grip=False)) == [Event.CLUTCH_RELEASE]
-    assert edges.update(_buttons(grip=False, b_y=True, hand=Hand.LEFT)) == [Event.END_INTERVENTION]
+    # the station's own path: TeleopInput, the loop's human input, on a device that counts nothing
+    from rac_core.arbitration import Phase
+    from rac_core.station import TeleopInput
+
+    device = HeldSample()
+    human = TeleopInput(device, stale_after_s=0.1)
+    human.begin_episode(None, None)
+
+    def edges(sample: TeleopSample | None, now: float = 0.0) -> list[Event]:
+        device.sample = sample
+        return human.events(Phase.POLICY, None, None, now=now)
+
+    assert edges(None) == []
+    assert edges(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+    assert edges(_buttons(grip=True)) == []  # held: no repeat
+    assert edges(_buttons(grip=True, a_x=True)) == [Event.MARK_CORRECTING]
+    assert edges(_buttons(grip=True, a_x=True)) == []
+    assert edges(_buttons(grip=False)) == [Event.CLUTCH_RELEASE]
+    assert edges(_buttons(grip=False, b_y=True, hand=Hand.LEFT)) == [Event.END_INTERVENTION]
     # stale input while engaged: one release, and no engagement until the grip is really released
-    assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
-    assert edges.update(_buttons(grip=True), stale=True) == [Event.CLUTCH_RELEASE]
-    assert edges.update(_buttons(grip=True)) == []
-    assert edges.update(_buttons(grip=False)) == []
-    assert edges.update(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+    assert edges(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+    assert edges(_buttons(grip=True), now=0.2) == [Event.CLUTCH_RELEASE]  # 200 ms without a newer sample
+    assert edges(_buttons(grip=True)) == []
+    assert edges(_buttons(grip=False)) == []
+    assert edges(_buttons(grip=True)) == [Event.CLUTCH_ENGAGE]
+
+
+def test_buttons_held_when_the_episode_starts_must_be_released_first() -> None:
+    from rac_core.arbitration import Phase
+    from rac_core.station import TeleopInput
+
+    device = HeldSample()
+    device.sample = _buttons(grip=True, a_x=True, b_y=True)
+    human = TeleopInput(device)
+    human.begin_episode(None, None)
+    assert human.events(Phase.POLICY, None, None, now=0.0) == []
+    device.sample = _buttons()
+    assert human.events(Phase.POLICY, None, None, now=0.0) == []
+    device.sample = _buttons(grip=True, a_x=True, b_y=True)
+    assert human.events(Phase.POLICY, None, None, now=0.0) == [
+        Event.CLUTCH_ENGAGE, Event.MARK_CORRECTING, Event.END_INTERVENTION]
 
 
 def test_a_tap_shorter_than_a_tick_is_not_lost():
