@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import datetime as dt
 import logging
-import os
 import threading
 import time
 import uuid
@@ -28,11 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-# sam2 shows tqdm bars for every video it tracks. tqdm reads TQDM_DISABLE once, when it is first
-# imported (torch imports it too), so this must run before them; nothing else here uses tqdm.
-os.environ.setdefault("TQDM_DISABLE", "1")
-
-import numpy as np  # noqa: E402
+import numpy as np
 
 from rac_core.backend import ARMS
 from rac_core.errors import Conflict, InvalidInput, NotFound

@@ -44,6 +44,7 @@ from rac_core.operators import OperatorConfig
 from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.trainer import TrainProgress
 from rac_core.sim.task import SUBTASKS, TASK_NAME
+from rac_core.station import EPISODE_LIMIT_S
 from rac_core.vocabulary import Protocol, RoundStatus
 from server.evaluate import TrialResult, checkpoint_file, evaluate_checkpoint
 from server.station.collect import CollectPlan, run_collection
@@ -71,7 +72,7 @@ class LoopPlan:
     demo_seed: int = 0
     round_seed: int = 1_000  # episode i of round k uses round_seed * k + i
     demo_noise: float = 1.0  # the expert's per-episode variation in the demos
-    collect_episode_s: float = 60.0
+    collect_episode_s: float = EPISODE_LIMIT_S
     rule1: bool = True  # rounds >= 1: the RaC operator recovers before correcting (False: "rule 2 only")
     training: dict[str, Any] = field(default_factory=dict)  # the experiment's config.training
     workers: int | None = None  # evaluation processes (default: one per core)

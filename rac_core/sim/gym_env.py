@@ -17,6 +17,7 @@ import numpy as np
 from gymnasium import spaces
 
 from rac_core.sim.env import SimBackend, SimConfig
+from rac_core.station import EPISODE_LIMIT_S
 
 ENV_ID = "rac/BimanualAssembly-v0"
 
@@ -27,7 +28,7 @@ class BimanualAssemblyEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 60}
 
     def __init__(self, cameras: tuple[str, ...] = (), image_size: tuple[int, int] = (224, 224),
-                 control_hz: float = 60.0, episode_seconds: float = 60.0, render_mode: str | None = None) -> None:
+                 control_hz: float = 60.0, episode_seconds: float = EPISODE_LIMIT_S, render_mode: str | None = None) -> None:
         cams = tuple(cameras)
         if render_mode == "rgb_array" and "overhead" not in cams:
             cams = cams + ("overhead",)

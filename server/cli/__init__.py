@@ -5,7 +5,13 @@
 
 from __future__ import annotations
 
-import typer
+import os
+
+# sam2 shows a tqdm bar for every video it tracks (heatmap builds). tqdm reads TQDM_DISABLE once,
+# when it is first imported, so the process entry point sets it before anything imports sam2.
+os.environ.setdefault("TQDM_DISABLE", "1")
+
+import typer  # noqa: E402
 
 from server.cli import collect, db, eval as eval_cmd, experiments, export, heatmap, policy, robot, sim, study, users, worker
 

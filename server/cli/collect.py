@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from rac_core.errors import RacError
+from rac_core.station import EPISODE_LIMIT_S
 from rac_core.vocabulary import Protocol
 from server.cli.tables import cli_table, print_table
 
@@ -73,7 +74,7 @@ def register(app: typer.Typer) -> None:
         protocol: Annotated[Protocol | None, typer.Option("--protocol", help="Override the experiment's protocol.")] = None,
         seed: Annotated[int, typer.Option("--seed", help="Episode i uses seed + i.")] = 0,
         failure_rate: Annotated[float, typer.Option("--failure-rate", min=0.0, max=1.0, help="Mistakes per sub-task of the weak baseline policy.")] = 0.3,
-        max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Episode time limit (s).")] = 60.0,
+        max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Episode time limit (s).")] = EPISODE_LIMIT_S,
         checkpoint: Annotated[int | None, typer.Option(
             "--checkpoint", help="Checkpoint id of the policy the operator watches in rounds k >= 1 "
                                  "(default: the weak scripted baseline).")] = None,

@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.progress import TextColumn
 
 from rac_core.errors import RacError
+from rac_core.station import EPISODE_LIMIT_S
 
 
 def register(app: typer.Typer) -> None:
@@ -20,7 +21,7 @@ def register(app: typer.Typer) -> None:
         checkpoint: Annotated[int, typer.Option("--checkpoint", help="Checkpoint id.")],
         trials: Annotated[int, typer.Option("--trials", min=1, help="Seeded rollouts.")] = 50,
         seed: Annotated[int, typer.Option("--seed", help="Trial i uses seed + i.")] = 0,
-        max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Rollout time limit (s).")] = 60.0,
+        max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Rollout time limit (s).")] = EPISODE_LIMIT_S,
         device: Annotated[str, typer.Option("--device", help="Torch device for inference.")] = "cpu",
         request_at: Annotated[int | None, typer.Option(
             "--request-at", min=1, help="Actions run from each chunk before the next is inferred (default H/2).")] = None,

@@ -3,15 +3,11 @@
 from __future__ import annotations
 
 import json
-import os
 import time
 from pathlib import Path
 from typing import Annotated
 
-# sam2's per-video tqdm bars; tqdm reads this once, on first import (``rac`` imports this module early)
-os.environ.setdefault("TQDM_DISABLE", "1")
-
-import typer  # noqa: E402
+import typer
 from rich.console import Console
 
 from rac_core.backend import ARMS

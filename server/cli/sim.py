@@ -11,6 +11,8 @@ from typing import Annotated
 import typer
 from rich.console import Console
 
+from rac_core.station import EPISODE_LIMIT_S
+
 app = typer.Typer(no_args_is_help=True)
 
 
@@ -24,7 +26,7 @@ def expert(
     seed: Annotated[int, typer.Option("--seed", help="Seed of the first episode; episode i uses seed + i.")] = 0,
     noise: Annotated[float, typer.Option("--noise", min=0.0, max=3.0, help="Expert noise (0 none, 1 default for demos).")] = 0.0,
     control_hz: Annotated[float, typer.Option("--control-hz", min=1.0, max=1000.0, help="Control rate (Hz).")] = 60.0,
-    max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Time limit per episode (sim s).")] = 60.0,
+    max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Time limit per episode (sim s).")] = EPISODE_LIMIT_S,
     as_json: Annotated[bool, typer.Option("--json", help="Print one JSON object instead of a table.")] = False,
 ) -> None:
     """Run the scripted expert headless; print per-episode progress, success, length and the aggregate."""

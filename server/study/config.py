@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from rac_core.errors import InvalidInput
+from rac_core.station import EPISODE_LIMIT_S
 from rac_core.vocabulary import Protocol
 from server.learning_loop import LoopPlan
 
@@ -50,7 +51,7 @@ QUICK: dict[str, Any] = {
 # - training: the learning loop's CPU policy at a size one round trains in minutes.
 PAPER: dict[str, Any] = {
     "name": "paper", "arms": list(ARMS), "demos": 20, "rounds": 3, "round_budget": 15_000,
-    "max_round_episodes": 60, "trials": 50, "eval_episode_s": 40.0, "collect_episode_s": 60.0,
+    "max_round_episodes": 60, "trials": 50, "eval_episode_s": 40.0, "collect_episode_s": EPISODE_LIMIT_S,
     "training": {"policy": "sim-cpu", "steps": 3000, "batch_size": 256, "lr": 1e-3, "lr_schedule": "cosine",
                  "warmup_steps": 100, "log_every": 100, "checkpoint_every": 100_000, "device": "cpu"},
 }
@@ -71,7 +72,7 @@ class StudyConfig:
     trials: int = 20  # evaluation trials M per checkpoint
     eval_seed: int = 10_000  # trial i uses eval_seed + i (collection never uses these seeds)
     eval_episode_s: float = 40.0  # evaluation time limit (s)
-    collect_episode_s: float = 60.0  # collection episode time limit (s)
+    collect_episode_s: float = EPISODE_LIMIT_S  # collection episode time limit (s)
     training: dict[str, Any] = field(default_factory=dict)  # as LoopPlan.training (the worker's settings)
     workers: int | None = None  # evaluation processes per arm (default: the cores shared among the jobs)
 
