@@ -43,7 +43,7 @@ from rac_core.realtime import raise_thread_priority
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.tally import INFERENCE_BOUNDS_S, LATENESS_BOUNDS_MS, TELEOP_BOUNDS_S, Tally
-from rac_core.teleop import ButtonPresses, StaleInputGuard, TeleopDevice, held
+from rac_core.teleop import ButtonPresses, StaleInputGuard, TeleopDevice, TeleopSample, held
 from rac_core.vocabulary import Actor, Outcome, SegmentKind
 
 
@@ -158,7 +158,9 @@ class HumanInput(ABC):
     """Where human actions and button presses come from: a teleop device, or a scripted operator.
 
     Each tick the loop first calls :meth:`events` (the events the human asks for, requested from
-    the arbiter and applied this tick), then, when a human drives, :meth:`action`.
+    the arbiter and applied this tick), then, when a human drives, :meth:`action`. An input that
+    reads a device reads it once per tick, in :meth:`events`, and computes the action of that
+    tick from the same sample.
     """
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
@@ -182,7 +184,8 @@ class TeleopInput(HumanInput):
     Grip pressed on either controller -> clutch engage; both released -> clutch release;
     A/X pressed -> mark correcting; B/Y pressed -> end intervention. With no input for the
     stale-input timeout while engaged, the arms hold and the clutch is released: the operator
-    must re-engage, which re-latches the mapping (no jump).
+    must re-engage, which re-latches the mapping (no jump). The device is read once per tick, in
+    :meth:`events`; :meth:`action` drives from that same sample.
     """
 
     def __init__(self, device: TeleopDevice, clutch: ClutchConfig | None = None, stale_after_s: float = 0.1) -> None:
@@ -193,13 +196,14 @@ class TeleopInput(HumanInput):
         self._presses = ButtonPresses()  # A/X and B/Y presses, the one detector
         self._need_regrip = False
         self._source = ""  # the input stream of the last sample (TeleopSample.source)
+        self._sample: TeleopSample | None = None  # this tick's sample, read once by events()
         # age of the sample each human action was computed from, receipt to action (s)
         self.message_to_action = Tally(TELEOP_BOUNDS_S)
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
         self.clutch.release()
         self.guard.reset()
-        sample = self.device.latest()
+        sample = self._sample = self.device.latest()
         # buttons already held when the episode starts must be released first
         self._grip = held(sample, "grip")
         self._presses.begin(sample)  # presses before this episode belong to earlier ones
@@ -207,7 +211,7 @@ class TeleopInput(HumanInput):
         self._source = sample.source if sample is not None else ""
 
     def events(self, phase: Phase, observation: Observation, task: TaskState, now: float) -> list[Event]:
-        sample = self.device.latest()
+        sample = self._sample = self.device.latest()  # the tick's one read of the device
         grip = held(sample, "grip")
         stale = self.guard.check(now, engaged=self._grip and not self._need_regrip,
                                  last_input_at=None if sample is None else sample.t_received,
@@ -246,7 +250,7 @@ class TeleopInput(HumanInput):
         if self._need_regrip or self.guard.tripped:
             self.clutch.release()
             return None
-        sample = self.device.latest()
+        sample = self._sample  # the sample this tick's events() read
         if sample is not None:
             self.message_to_action.observe(now - sample.t_received)
         return self.clutch.command(sample, commanded)

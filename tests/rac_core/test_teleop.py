@@ -211,6 +211,50 @@ def test_buttons_held_when_the_episode_starts_must_be_released_first() -> None:
         Event.CLUTCH_ENGAGE, Event.MARK_CORRECTING, Event.END_INTERVENTION]
 
 
+class NewSampleEveryRead(TeleopDevice):
+    """A device whose sample changes on every read: the right controller 1 mm further along x each time."""
+
+    def __init__(self) -> None:
+        self.reads = 0
+
+    def connect(self) -> None:
+        pass
+
+    def disconnect(self) -> None:
+        pass
+
+    @property
+    def is_connected(self) -> bool:
+        return True
+
+    def latest(self) -> TeleopSample:
+        self.reads += 1
+        pose = SE3.from_translation([0.001 * self.reads, 1.0, 0.0])
+        grip = self.reads > 1  # released when the episode starts, held from the first tick on
+        return TeleopSample({Hand.RIGHT: ControllerState(pose, grip, 0.0, False, False)}, self.reads, 0.0, 0.0)
+
+
+def test_events_and_action_of_one_tick_see_the_same_sample() -> None:
+    from rac_core.arbitration import Phase
+    from rac_core.station import TeleopInput
+
+    device = NewSampleEveryRead()
+    human = TeleopInput(device)
+    human.begin_episode(None, None)
+    commanded = np.array([0.4, 0.2, 0.2, 0, 0, 0, 0.0, 0.4, -0.2, 0.2, 0, 0, 0, 0.0])
+    start = commanded.copy()
+    ticks = 10
+    for tick in range(ticks):
+        events = human.events(Phase.POLICY if tick == 0 else Phase.CORRECTION, None, None, now=0.0)
+        assert events == ([Event.CLUTCH_ENGAGE] if tick == 0 else [])
+        commanded = human.action(Phase.CORRECTION, None, commanded, now=0.0)
+    assert device.reads == 1 + ticks  # one read when the episode starts, then one per tick
+    # the arm follows the samples the ticks read: latched on the first tick's, 1 mm per tick since
+    # (reading again for the action would latch on a later sample and move 2 mm per tick)
+    moved = np.linalg.norm(commanded[7:10] - start[7:10])
+    assert moved == pytest.approx(0.001 * (ticks - 1), abs=1e-9)
+
+
 def test_a_tap_shorter_than_a_tick_is_not_lost():
     """Press and release of A/X between two control ticks still marks "correcting" once."""
     from rac_core.arbitration import Event, Phase
