@@ -182,7 +182,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=8.0, help="length of each measurement window (s)")
     parser.add_argument("--camera-size", type=int, default=224, help="camera image side (pixels)")
-    parser.add_argument("--camera-hz", type=float, default=ConsoleConfig.camera_hz, help="console camera rate (Hz)")
+    parser.add_argument("--camera-view-hz", type=float, default=ConsoleConfig.camera_view_hz,
+                        help="how often the console refreshes its camera views (Hz)")
     parser.add_argument("--status-hz", type=float, default=ConsoleConfig.status_hz, help="console status/3D rate (Hz)")
     parser.add_argument("--jpeg-quality", type=int, default=ConsoleConfig.jpeg_quality, help="camera JPEG quality")
     parser.add_argument("--frames-in-flight", type=int, default=ConsoleConfig.frames_in_flight,
@@ -245,7 +246,7 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
         pin = f"taskset -c {args.browser_cpus} " if args.browser_cpus else ""
         Path(chromium).write_text(f'#!/bin/sh\nexec {pin}{drop}nice -n {args.browser_nice} {args.chromium} "$@"\n')
         os.chmod(chromium, 0o755)
-    config = ConsoleConfig(camera_hz=args.camera_hz, status_hz=args.status_hz, jpeg_quality=args.jpeg_quality,
+    config = ConsoleConfig(camera_view_hz=args.camera_view_hz, status_hz=args.status_hz, jpeg_quality=args.jpeg_quality,
                            frames_in_flight=frames_in_flight, view_3d=view_3d, viser_lighting=args.viser_lighting)
     stack = LiveStack(tmp / "data", camera_size=args.camera_size,
                       console_kwargs={"frame_hook": stamper, "config": config})
@@ -264,7 +265,7 @@ def measure(args: argparse.Namespace, frames_in_flight: int, view_3d: str) -> No
         print(f"browser nice {args.browser_nice}, viewport {args.width}x{args.height}{args.query}, "
               f"GIL switch interval {sys.getswitchinterval() * 1000:g} ms; "
               f"cameras {len(CAMERAS)} x {args.camera_size}x{args.camera_size}, control {stack.service.loop.config.control_hz:g} Hz, "
-              f"console camera rate {stack.console.config.camera_hz:g} Hz, JPEG quality {config.jpeg_quality}, "
+              f"console camera views {stack.console.config.camera_view_hz:g} Hz, JPEG quality {config.jpeg_quality}, "
               f"CPUs {os.cpu_count()} (station on {sorted(os.sched_getaffinity(0))}, browser on {args.browser_cpus or 'any'}), control thread nice {os.getpriority(os.PRIO_PROCESS, loop_tid)}")
         no_browser = run_episode_window(stack, args.seconds)
 

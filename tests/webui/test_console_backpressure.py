@@ -74,7 +74,7 @@ def make_console(frames_in_flight: int, page: SlowPage, ack_timeout_s: float = 5
     station = Station()
     settings = SimpleNamespace(host="127.0.0.1", viser_port=0)
     console = OperatorConsole(Manager(station), None, None, settings,
-                              config=ConsoleConfig(camera_hz=1000.0, frames_in_flight=frames_in_flight,
+                              config=ConsoleConfig(camera_view_hz=1000.0, frames_in_flight=frames_in_flight,
                                                    ack_timeout_s=ack_timeout_s))
     view = _ClientView(client=page, principal=Principal(None, "op", Role.OPERATOR), station_id=1,
                        images={cam: Shown() for cam in CAMERAS})
@@ -166,7 +166,7 @@ def test_each_client_gets_its_own_stations_frames_even_when_the_frame_numbers_ag
     stations = {1: one, 2: two}
     manager = SimpleNamespace(get=lambda station_id: stations[station_id])
     console = OperatorConsole(manager, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
-                              config=ConsoleConfig(camera_hz=1000.0))
+                              config=ConsoleConfig(camera_view_hz=1000.0))
     views = {}
     for client_id, station_id in ((1, 1), (2, 2)):
         views[client_id] = _ClientView(client=SlowPage(client_id), principal=Principal(None, "op", Role.OPERATOR),
