@@ -16,6 +16,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match, Mount
 
 from rac_core.errors import Conflict, InvalidInput, NotFound, PermissionDenied, RacError
 from server.schemas.common import encodable
@@ -101,16 +102,51 @@ async def _validation_error(_request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(validation_body(list(exc.errors())), status_code=422)
 
 
-async def _http_error(_request: Request, exc: Exception) -> JSONResponse:
+# The methods a 405's Allow header may name, in the order it names them.
+HTTP_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+def allowed_methods(request: Request) -> list[str]:
+    """The methods the app's router would dispatch for ``request``'s path, in ``HTTP_METHODS`` order.
+
+    FastAPI registers one route per method, so Starlette's 405 names only the methods of the
+    first route whose path matched (``Allow: GET`` for a path that also takes POST). This asks
+    every route, as the router would, whether it takes the path with each method. HEAD is
+    listed where a HEAD request would be served: Starlette's own routes add it to GET, FastAPI's
+    API routes do not. Mounts (static files) answer every method themselves and are left out.
+    """
+    routes = [route for route in request.app.router.routes if not isinstance(route, Mount)]
+    allowed = []
+    for method in HTTP_METHODS:
+        probe = {**request.scope, "method": method}
+        if any(route.matches(probe)[0] is Match.FULL for route in routes):
+            allowed.append(method)
+    return allowed
+
+
+def _allow_header(request: Request, exc: StarletteHTTPException) -> dict[str, str] | None:
+    headers = dict(getattr(exc, "headers", None) or {})
+    named = {m.strip().upper() for m in headers.pop("Allow", "").split(",") if m.strip()}
+    named.update(allowed_methods(request))
+    if named:
+        order = {method: i for i, method in enumerate(HTTP_METHODS)}
+        headers["Allow"] = ", ".join(sorted(named, key=lambda m: (order.get(m, len(order)), m)))
+    return headers or None
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
     message = exc.detail if isinstance(exc.detail, str) else str(exc.detail)
     try:
         name = HTTPStatus(exc.status_code).phrase.title().replace(" ", "").replace("-", "")
     except ValueError:
         name = "HTTPError"
-    return JSONResponse(
-        error_body(message, name), status_code=exc.status_code, headers=getattr(exc, "headers", None)
-    )
+    headers = getattr(exc, "headers", None)
+    if exc.status_code == 405:
+        headers = _allow_header(request, exc)
+        allow = headers.get("Allow") if headers else None
+        message = f"{request.method} is not allowed on {request.url.path}" + (f"; allowed: {allow}" if allow else "")
+    return JSONResponse(error_body(message, name), status_code=exc.status_code, headers=headers)
 
 
 def install_error_handlers(app: FastAPI) -> None:

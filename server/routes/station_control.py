@@ -51,11 +51,28 @@ class EpisodeStarted(BaseModel):
     mode: EpisodeMode
 
 
+def operator_event_names() -> list[str]:
+    """The events an operator may send, for the schema's enum.
+
+    :func:`validate_event_name` is the one home of the rule; this asks it about every
+    :class:`Event` rather than keeping a second list.
+    """
+    names = []
+    for event in Event:
+        try:
+            validate_event_name(event.value)
+        except InvalidInput:
+            continue
+        names.append(event.value)
+    return names
+
+
 class EventRequest(BaseModel):
-    """An operator event: clutch_engage, clutch_release, mark_correcting, end_intervention."""
+    """An operator event (the schema's enum names the events; any other gets a 422 naming them)."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"event": "mark_correcting"}]})
-    event: str = Field(min_length=1, max_length=64)
+    # a plain string checked by validate_event_name, so that the refusal names the allowed events
+    event: str = Field(min_length=1, max_length=64, json_schema_extra={"enum": operator_event_names()})
 
 
 class OutcomeRequest(BaseModel):
