@@ -15,8 +15,9 @@ from rac_core.se3 import SE3, SO3
 from rac_core.sim.env import SimBackend
 from rac_core.sim.expert import ScriptedExpert
 from rac_core.station import TeleopInput
-from rac_core.teleop import ControllerState, Hand, TeleopDevice, TeleopSample
+from rac_core.teleop import ControllerState, Hand, TeleopSample
 from rac_core.vocabulary import Actor
+from tests.teleop_fakes import HeldSample
 
 coord = st.floats(min_value=-1.0, max_value=1.0, allow_nan=False, allow_infinity=False)
 small = st.floats(min_value=-0.05, max_value=0.05, allow_nan=False, allow_infinity=False)
@@ -200,25 +201,6 @@ def test_taking_over_an_arm_that_holds_an_object_does_not_open_its_gripper() -> 
     assert openings == [1.0, 1.0, 1.0, 0.95, 0.7]
 
 
-class _OneSample(TeleopDevice):
-    """A device that returns the sample the test set last."""
-
-    sample: TeleopSample | None = None
-
-    def connect(self) -> None:
-        pass
-
-    def disconnect(self) -> None:
-        pass
-
-    @property
-    def is_connected(self) -> bool:
-        return True
-
-    def latest(self) -> TeleopSample | None:
-        return self.sample
-
-
 def test_taking_over_a_moving_sim_robot_with_an_unaligned_controller_does_not_jump() -> None:
     """Policy -> human on the simulator, through arbitration, clutch and safety filter."""
     backend = SimBackend()
@@ -229,7 +211,7 @@ def test_taking_over_a_moving_sim_robot_with_an_unaligned_controller_does_not_ju
         safety = SafetyFilter(SafetyConfig.from_bounds(spec.low, spec.high))
         safety.reset(backend.current_action())
         expert = ScriptedExpert(backend)  # drives the arms before the takeover, like a policy
-        device = _OneSample()
+        device = HeldSample()
         arbiter, human = Arbiter(ArbitrationMode.RAC), TeleopInput(device)  # the station's human input
         human.begin_episode(None, backend)
         hand0 = SE3(SO3.exp([0.2, 1.0, -0.3]), [0.3, 1.1, -0.4])  # arbitrary: no alignment with the robot

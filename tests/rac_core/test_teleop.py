@@ -23,6 +23,7 @@ from rac_core.teleop import (
     parse_teleop_message,
     teleop_message_schema,
 )
+from tests.teleop_fakes import HeldSample
 
 GOOD = {
     "type": "teleop",
@@ -147,26 +148,6 @@ def _buttons(grip=False, a_x=False, b_y=False, hand=Hand.RIGHT, seq=0):
     return TeleopSample({hand: ControllerState(SE3.identity(), grip, 0.0, a_x, b_y)}, seq, 0.0, 0.0)
 
 
-class HeldSample(TeleopDevice):
-    """A device that returns whatever sample the test set last (it counts no presses itself)."""
-
-    def __init__(self) -> None:
-        self.sample: TeleopSample | None = None
-
-    def connect(self) -> None:
-        pass
-
-    def disconnect(self) -> None:
-        pass
-
-    @property
-    def is_connected(self) -> bool:
-        return True
-
-    def latest(self) -> TeleopSample | None:
-        return self.sample
-
-
 def test_button_edges_become_arbitration_events() -> None:
     # the station's own path: TeleopInput, the loop's human input, on a device that counts nothing
     from rac_core.arbitration import Phase
@@ -211,21 +192,10 @@ def test_buttons_held_when_the_episode_starts_must_be_released_first() -> None:
         Event.CLUTCH_ENGAGE, Event.MARK_CORRECTING, Event.END_INTERVENTION]
 
 
-class NewSampleEveryRead(TeleopDevice):
+class NewSampleEveryRead(HeldSample):
     """A device whose sample changes on every read: the right controller 1 mm further along x each time."""
 
-    def __init__(self) -> None:
-        self.reads = 0
-
-    def connect(self) -> None:
-        pass
-
-    def disconnect(self) -> None:
-        pass
-
-    @property
-    def is_connected(self) -> bool:
-        return True
+    reads = 0
 
     def latest(self) -> TeleopSample:
         self.reads += 1
