@@ -4,7 +4,7 @@ Runs the API, a sim station (three cameras) and the viser console in this proces
 ``webui.live.LiveStack`` the browser tests use), and a headless Debian Chromium signed in to the
 console. Every published camera frame carries a 12-bit id painted into its top row; the page
 decodes the id of each image it displays and notes the time, so the latency is measured from the
-control tick that produced the frame (``TickRecord.t_wall``) to the image decoded in the browser,
+control tick that produced the frame (``Frame.t_wall``) to the image decoded in the browser,
 on one machine's clock (loopback).
 
 The control loop's lateness is measured over the same kind of episode three times: with no

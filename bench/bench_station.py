@@ -50,13 +50,7 @@ class _Recorder(Subscriber):
         self.writer = self.store.open_writer(spec.episode_id)
 
     def on_step(self, r):
-        from storage.framestore import Frame
-
-        cams = {k: v for k, v in r.observation.images.items()} if r.record_cameras else {}
-        self.writer.append(Frame(frame_index=r.frame_index, t_wall=r.t_wall, t_sim=r.t_sim, state=r.observation.state,
-                                 action=r.action, actor=r.actor, segment=r.segment, phase=r.phase.value,
-                                 privileged=r.observation.privileged, cameras=cams,
-                                 camera_times={k: r.observation.image_times.get(k, r.t_sim) for k in cams}))
+        self.writer.append(r.frame)  # the loop's frame, as the station's recorder stores it
         self.n += 1
 
     def on_episode_end(self, summary):
@@ -131,7 +125,7 @@ def teleop_latency(messages: int) -> None:
 
     class Watch(Subscriber):
         def on_step(self, r):
-            applied.append((float(r.action[7]), time.perf_counter()))
+            applied.append((float(r.frame.action[7]), time.perf_counter()))
 
     loop = StationLoop(backend, policy=WeakExpertPolicy(backend, failure_rate=0.0), human=TeleopInput(device),
                        config=StationConfig(control_hz=60.0, max_episode_s=messages / 60 + 5), subscribers=[Watch()])

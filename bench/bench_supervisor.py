@@ -86,7 +86,7 @@ class Server:
             service = StationService(sid, db, self.app.state.frames, backend)
             manager.add(service)
             for k in range(3600):  # a minute of ticks at 60 Hz, a few of them late
-                service.window.on_step(SimpleNamespace(late_ms=12.0 if k % 97 == 0 else 0.4, record_cameras=k % 3 == 0))
+                service.window.on_step(SimpleNamespace(frame=SimpleNamespace(late_ms=12.0 if k % 97 == 0 else 0.4), record_cameras=k % 3 == 0))
         with db.session() as s:  # a worker trains one experiment's job: a heartbeat a second while the page polls
             self.job_id = job_queue.claim_next(s, "bench-worker").id
         self.step = 0

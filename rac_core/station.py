@@ -36,9 +36,10 @@ from typing import Any
 import numpy as np
 
 from rac_core.arbitration import Arbiter, ArbitrationMode, Event, Phase, TickDecision
-from rac_core.backend import Backend, Observation, RobotView, TaskState, ToolPose
+from rac_core.backend import CAMERA_NAMES, Backend, Observation, RobotView, TaskState, ToolPose
 from rac_core.clutch import BimanualClutch, ClutchConfig
 from rac_core.errors import Conflict, RacError
+from rac_core.frame import Frame
 from rac_core.realtime import raise_thread_priority
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
 from rac_core.safety import SafetyConfig, SafetyFilter
@@ -79,23 +80,17 @@ class EpisodeSpec:
 
 @dataclass
 class TickRecord:
-    """One tick as subscribers see it: the frame to record and the station's live state."""
+    """One tick as subscribers see it: the frame to record and the station's live state.
 
+    ``frame`` is the record the recorder stores as it is (its cameras filled on the ticks whose
+    camera frames are recorded); the other fields are the live state only the station's
+    subscribers see.
+    """
+
+    frame: Frame
     episode_id: int | None
-    frame_index: int
-    t_wall: float  # wall time the tick ran (s since the epoch)
-    t_sim: float  # sim time of the observation (s)
     observation: Observation  # the observation the action was chosen from
-    action: np.ndarray  # float32 (14,) applied after the safety filter and the backend's clipping
-    actor: Actor
-    segment: SegmentKind  # the operator's label of this frame
-    phase: Phase
-    clutch: bool
-    subtask: int
-    progress: int
-    late_ms: float
-    safety: tuple[str, ...]  # safety limits that acted this tick
-    record_cameras: bool  # True on ticks whose camera frames are recorded (camera_hz)
+    record_cameras: bool  # True on ticks whose camera frames are recorded (record_camera_hz)
     stalled: bool  # the policy's next chunk was late: the robot held
 
 
@@ -139,6 +134,19 @@ class EpisodeSummary:
     safety: dict[str, int]  # per safety limit, ticks it acted
     failure_reason: str | None
     policy_name: str | None
+
+
+def _recorded_cameras(obs: Observation, record_cameras: bool) -> dict[str, dict[str, Any]]:
+    """The frame's ``cameras`` and ``camera_times``: the images of the recorded cameras on a
+    recording tick, none on the others."""
+    cameras: dict[str, np.ndarray] = {}
+    times: dict[str, float] = {}
+    if record_cameras:
+        for name, image in obs.images.items():
+            if name in CAMERA_NAMES:
+                cameras[name] = image
+                times[name] = obs.image_times.get(name, obs.t_sim)
+    return {"cameras": cameras, "camera_times": times}
 
 
 class Subscriber:
@@ -657,24 +665,25 @@ class StationLoop:
                 record_cameras = newest > last_camera_time
                 if record_cameras:
                     last_camera_time = newest
-            record = TickRecord(
-                episode_id=spec.episode_id,
+            frame = Frame(
                 frame_index=frames,
                 t_wall=self._wall(),
                 t_sim=obs.t_sim,
-                observation=obs,
+                state=obs.state,
                 action=applied.action.astype(np.float32),
                 actor=decision.actor,
                 segment=decision.segment,
-                phase=decision.phase,
-                clutch=decision.clutch_engaged,
                 subtask=task.subtask,
                 progress=task.progress,
+                phase=decision.phase.value,
+                clutch=decision.clutch_engaged,
                 late_ms=late_s * 1000.0,
                 safety=tuple(sorted(str(limit) for limit in filtered.limits)),
-                record_cameras=record_cameras,
-                stalled=stalled,
+                privileged=obs.privileged if obs.privileged.size else None,
+                **_recorded_cameras(obs, record_cameras),
             )
+            record = TickRecord(frame=frame, episode_id=spec.episode_id, observation=obs,
+                                record_cameras=record_cameras, stalled=stalled)
             self._publish("on_step", record)
             frames += 1
             human_frames += decision.actor == Actor.HUMAN

@@ -37,7 +37,7 @@ class _Recoveries(Subscriber):
         self.counter.reset()
 
     def on_step(self, record) -> None:
-        self.counter.update(record.subtask, record.progress, record.observation)
+        self.counter.update(record.frame.subtask, record.frame.progress, record.observation)
 
 
 def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: float = EPISODE_LIMIT_S, backend=None,

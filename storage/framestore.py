@@ -60,6 +60,7 @@ import pyarrow.parquet as pq
 
 from rac_core.backend import ACTION_DIM, CAMERA_NAMES
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
+from rac_core.frame import Frame  # the record the station produces; stored here as it is
 from rac_core.vocabulary import Actor, SegmentKind
 
 FORMAT_VERSION = 1  # version of the manifest / chunk layout
@@ -112,35 +113,6 @@ class WriterAlive(Conflict):
 
 class WriterFailed(RacError):
     """The background writer thread hit an error (e.g. disk full); frames after the last commit are lost."""
-
-
-@dataclass(eq=False)
-class Frame:
-    """One control tick of one episode, as the station records it and trainers read it.
-
-    Arrays are float32 (``state``, ``privileged``, ``action``) and uint8 HxWx3 RGB
-    (``cameras``); the writer refuses other dtypes instead of converting silently.
-    ``cameras`` holds only the cameras that delivered an image on this tick, each
-    with its capture time in ``camera_times`` (defaults to ``t_wall`` when absent).
-    """
-
-    frame_index: int  # contiguous from 0 within the episode
-    t_wall: float  # wall-clock time the tick actually ran (s since the epoch)
-    t_sim: float  # simulation time (s); on a real robot the backend's clock
-    state: np.ndarray  # float32 proprioception as the policy sees it (about 40-D)
-    action: np.ndarray  # float32 14-D command applied after the safety filter
-    actor: Actor  # who produced the action
-    segment: SegmentKind  # the operator's label of this frame
-    proposed_segment: SegmentKind | None = None  # the labeller's proposal, if any
-    subtask: int = 0  # index of the sub-task being attempted
-    progress: int = 0  # sub-tasks completed so far
-    phase: str = ""  # arbitration phase at this tick
-    clutch: bool = False  # clutch engaged at this tick
-    late_ms: float = 0.0  # how late the tick ran against its nominal time (ms)
-    safety: tuple[str, ...] = ()  # names of the safety limits that acted on the action
-    privileged: np.ndarray | None = None  # float32 object poses etc. (sim only)
-    cameras: dict[str, np.ndarray] = field(default_factory=dict)  # name -> uint8 HxWx3 RGB
-    camera_times: dict[str, float] = field(default_factory=dict)  # name -> capture time (s)
 
 
 # ----------------------------------------------------------------------------- helpers

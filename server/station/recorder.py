@@ -1,7 +1,7 @@
 """The recorder: a station subscriber that writes frames to the frame store and files episodes in SQL.
 
-On the loop thread it only converts a tick to a :class:`~storage.framestore.Frame` and enqueues
-it (the frame writer encodes and fsyncs on its own thread). At the end of an episode the DB work
+On the loop thread it only enqueues the tick's :class:`~rac_core.frame.Frame`, which the loop
+built (the frame writer encodes and fsyncs on its own thread). At the end of an episode the DB work
 (segment rows, the labeller's proposals, finishing the episode and charging the round's budget)
 runs on the recorder's own finisher thread, after the writer has committed every frame, so a
 crash between the two leaves an episode ``recording`` that recovery turns ``incomplete`` with all
@@ -28,7 +28,7 @@ from rac_core.labeller import InterventionProposal, SegmentLabeller
 from rac_core.station import EpisodeSpec, EpisodeSummary, Subscriber, TickRecord
 from rac_core.vocabulary import EpisodeStatus, LabeledBy, Outcome, SegmentKind
 from storage.db import Database
-from storage.framestore import CAMERA_NAMES, Frame, FrameStore, FrameWriter
+from storage.framestore import FrameStore, FrameWriter
 from storage.repositories import budget, segments
 
 log = logging.getLogger(__name__)
@@ -115,38 +115,12 @@ class EpisodeRecorder(Subscriber):
             return
         if self.milestones is not None:
             self.milestones.on_step(record)
-        obs = record.observation
-        cameras = {}
-        times = {}
-        if record.record_cameras:
-            for name, image in obs.images.items():
-                if name in CAMERA_NAMES:
-                    cameras[name] = image
-                    times[name] = obs.image_times.get(name, obs.t_sim)
-        self._writer.append(
-            Frame(
-                frame_index=record.frame_index,
-                t_wall=record.t_wall,
-                t_sim=record.t_sim,
-                state=obs.state,
-                action=record.action,
-                actor=record.actor,
-                segment=record.segment,
-                subtask=record.subtask,
-                progress=record.progress,
-                phase=record.phase.value,
-                clutch=record.clutch,
-                late_ms=record.late_ms,
-                safety=record.safety,
-                privileged=obs.privileged if obs.privileged.size else None,
-                cameras=cameras,
-                camera_times=times,
-            )
-        )
-        self._labels.append(record.segment.value)
-        self._actors.append(record.actor.value)
-        self._states.append(obs.state)
-        self._privileged.append(obs.privileged)
+        frame = record.frame
+        self._writer.append(frame)  # the loop's frame as it is
+        self._labels.append(frame.segment.value)
+        self._actors.append(frame.actor.value)
+        self._states.append(frame.state)
+        self._privileged.append(record.observation.privileged)  # as observed (empty where none): stacked at the end
 
     def on_episode_end(self, summary: EpisodeSummary) -> None:
         if self._writer is None or self._spec is None:

@@ -20,6 +20,7 @@ from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
 from rac_core.backend import Backend, Observation, RobotView
 from rac_core.clutch import ClutchConfig
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
+from rac_core.frame import Frame
 from rac_core.runtime import Policy
 from rac_core.station import (
     LIVE_EPISODE_LIMIT_S,
@@ -56,10 +57,11 @@ def arbitration_mode(protocol: Protocol, episode_mode: EpisodeMode) -> Arbitrati
 
 
 class LatestFrame(Subscriber):
-    """Keeps a reference to the newest tick for the UI publisher (no copy on the loop thread)."""
+    """Keeps a reference to the newest tick's frame and observation for the UI publisher (no copy
+    on the loop thread)."""
 
     def __init__(self) -> None:
-        self.record: TickRecord | None = None
+        self.record: Frame | None = None  # the newest tick's frame (its action, sub-task, times)
         self.observation: Observation | None = None
         self.seq = 0
 
@@ -74,7 +76,7 @@ class LatestFrame(Subscriber):
         self.seq += 1
 
     def on_step(self, record: TickRecord) -> None:
-        self.record = record
+        self.record = record.frame
         self.observation = record.observation
         self.seq += 1
 

@@ -61,7 +61,7 @@ class LoopWindow(Subscriber):
 
     def on_step(self, record: TickRecord) -> None:
         now = self.clock()
-        self._late.append((now, record.late_ms))
+        self._late.append((now, record.frame.late_ms))
         if record.record_cameras:
             self._cameras.append(now)
         self._last = self._sample(now)

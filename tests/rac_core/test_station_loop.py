@@ -51,7 +51,7 @@ def _loop(backend, human, policy=None, **config):
 
 
 def _runs(records):
-    return [(k, len(list(g))) for k, g in groupby(r.segment.value for r in records)]
+    return [(k, len(list(g))) for k, g in groupby(r.frame.segment.value for r in records)]
 
 
 def test_demo_episode_is_all_human_demo_frames_and_succeeds(backend):
@@ -60,8 +60,8 @@ def test_demo_episode_is_all_human_demo_frames_and_succeeds(backend):
     assert summary.outcome == Outcome.SUCCESS and summary.progress == 3
     assert summary.length == len(sub.records) == summary.human_frames
     assert _runs(sub.records) == [("demo", summary.length)]
-    assert [r.frame_index for r in sub.records] == list(range(summary.length))
-    assert all(r.actor == Actor.HUMAN for r in sub.records)
+    assert [r.frame.frame_index for r in sub.records] == list(range(summary.length))
+    assert all(r.frame.actor == Actor.HUMAN for r in sub.records)
 
 
 def test_rac_intervention_is_recovery_then_correction_and_ends_the_episode(backend):
@@ -74,10 +74,10 @@ def test_rac_intervention_is_recovery_then_correction_and_ends_the_episode(backe
     assert summary.intervened and summary.interventions == 1
     assert summary.end_event in (Event.END_INTERVENTION, Event.TASK_SUCCESS, Event.TASK_FAILURE)
     # rule 2: the last recorded frame is the intervention's last human frame
-    assert sub.records[-1].actor == Actor.HUMAN
+    assert sub.records[-1].frame.actor == Actor.HUMAN
     iv = op.interventions[0]
-    assert sub.records[iv.start].segment.value == "recovery"
-    assert sub.records[iv.mark].segment.value == "correction"
+    assert sub.records[iv.start].frame.segment.value == "recovery"
+    assert sub.records[iv.mark].frame.segment.value == "correction"
     assert summary.human_frames == len(sub.records) - iv.start
 
 
@@ -89,9 +89,9 @@ def test_rule2_only_operator_corrects_from_where_it_is_and_ends_the_episode(back
     runs = [k for k, _ in _runs(sub.records)]
     assert runs == ["policy", "correction"], runs  # no recovery frame at all
     assert summary.intervened and summary.interventions == 1
-    assert sub.records[-1].actor == Actor.HUMAN  # rule 2 still ends the episode
+    assert sub.records[-1].frame.actor == Actor.HUMAN  # rule 2 still ends the episode
     iv = op.interventions[0]
-    assert iv.mark == iv.start and sub.records[iv.start].segment.value == "correction"
+    assert iv.mark == iv.start and sub.records[iv.start].frame.segment.value == "correction"
 
 
 def test_hg_dagger_policy_resumes_after_hand_back(backend):
@@ -110,7 +110,7 @@ def test_eval_has_no_human_and_same_seed_repeats_exactly(backend):
         policy = WeakExpertPolicy(backend, failure_rate=0.0, seed=7)
         loop, sub = _loop(backend, None, policy, max_episode_s=8)
         summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=8))
-        return summary, np.stack([r.action for r in sub.records])
+        return summary, np.stack([r.frame.action for r in sub.records])
 
     (a, actions_a), (_b, actions_b) = run(), run()
     assert a.human_frames == 0 and not a.intervened
@@ -130,7 +130,7 @@ def test_threaded_loop_runs_in_real_time_and_refuses_a_second_episode(backend):
             loop.start_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=2))
         wait_until(lambda: sub.summary is not None, 10, "the threaded loop never ended its episode")
         assert sub.summary.length == 60
-        times = np.array([r.t_wall for r in sub.records])
+        times = np.array([r.frame.t_wall for r in sub.records])
         # real time: the loop sleeps to nominal tick times, so 60 ticks never take less than a second
         # (a loaded machine may take longer: late slots are dropped and counted, not burst)
         assert times[-1] - times[0] >= 59 / 60 - 0.02
@@ -220,7 +220,7 @@ def test_the_snapshot_carries_the_tools_and_joints_a_3d_view_draws(backend):
 
     loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=5))
     after = loop.snapshot()
-    last = sub.records[-1].action.astype(np.float64)
+    last = sub.records[-1].frame.action.astype(np.float64)
     for i, arm in enumerate(("left", "right")):
         pose = after.tool_poses[i]
         np.testing.assert_allclose(pose.position, last[7 * i: 7 * i + 3] + scene.ARM_BASES[arm], atol=1e-6)

@@ -59,7 +59,7 @@ class Actions(Subscriber):
         self.actions = []
 
     def on_step(self, record):
-        self.actions.append(record.action.copy())
+        self.actions.append(record.frame.action.copy())
 
 
 def _rollout(backend, policy, ticks=40, seed=5):

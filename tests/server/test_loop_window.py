@@ -25,7 +25,7 @@ def tick(window: LoopWindow, stats: LoopStats, clock: Clock, *, late_ms: float =
     stats.late_ticks += late_ms > 2.0
     stats.dropped_ticks += dropped
     stats.stall_ticks += stalled
-    window.on_step(SimpleNamespace(late_ms=late_ms, record_cameras=cameras))
+    window.on_step(SimpleNamespace(frame=SimpleNamespace(late_ms=late_ms), record_cameras=cameras))
 
 
 def test_counts_and_p99_cover_the_last_minute_only():

@@ -286,7 +286,7 @@ class _Ticks:
         pass
 
     def on_step(self, record):
-        self.ticks.append((record.t_wall, record.action.copy()))
+        self.ticks.append((record.frame.t_wall, record.frame.action.copy()))
 
     def on_episode_end(self, summary):
         pass

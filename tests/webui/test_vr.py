@@ -113,7 +113,7 @@ class TickLog(Subscriber):
 
     def on_step(self, record) -> None:
         state = record.observation.state
-        self.ticks.append((record.actor, np.array(record.action, dtype=float),
+        self.ticks.append((record.frame.actor, np.array(record.frame.action, dtype=float),
                            np.array(state[self._left:self._left + 3], dtype=float)))
 
 
