@@ -62,7 +62,7 @@ def run(
 ) -> None:
     """Run a study: one round 0 and pi_0 shared by every arm, then K rounds per arm, every checkpoint evaluated."""
     from server.cli.progress import progress_bar
-    from server.settings import get_settings
+    from server.cli.serve import load_settings, prepare_database
     from server.study import REPORT_MD, StudyPaths, run_study
 
     err = Console(highlight=False, stderr=True)
@@ -71,7 +71,8 @@ def run(
     except RacError as exc:
         err.print(f"[red]{exc}[/red]")
         raise typer.Exit(2) from None
-    settings = get_settings()
+    settings = load_settings()
+    prepare_database(settings)  # a study on a fresh data dir needs no `rac serve` or `rac db upgrade` first
     folder = out or settings.data_dir / "studies" / cfg.name
     paths = StudyPaths(settings.resolved_database_url, settings.frames_dir, settings.artifacts_dir,
                        settings.frame_chunk_size)

@@ -27,7 +27,6 @@ from rac_core.vocabulary import EpisodeStatus, Outcome
 from server.study import REPORT_JSON, REPORT_MD, StudyConfig
 from server.study.figures import NAMES, SIZE_PX
 from server.study.report import table_line
-from storage import migrate
 from storage.db import Database
 from storage.models import BudgetEntry, Episode, Experiment, Round
 from storage.repositories import budget, evaluations, segments
@@ -45,8 +44,7 @@ class Run:
     def __init__(self, root: Path) -> None:
         root.mkdir(parents=True)
         self.root, self.out = root, root / "out"
-        self.url = f"sqlite:///{root / 'rac.db'}"
-        migrate.upgrade(self.url)
+        self.url = f"sqlite:///{root / 'rac.db'}"  # not created: `rac study run` migrates a fresh database itself
         self.env = {**os.environ, "RAC_DATA_DIR": str(root / "data"), "RAC_DATABASE_URL": self.url}
 
     def command(self, *args: str) -> list[str]:
