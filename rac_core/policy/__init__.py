@@ -5,7 +5,9 @@
 - ``model``: ``FlowMMDiT``, the velocity network;
 - ``flow``: the conditional flow-matching loss and the 10-step Euler sampler;
 - ``normalize``: per-feature statistics stored with every checkpoint;
-- ``trainer``: AdamW training with atomic checkpoints, resume and DDP;
+- ``trainer``: AdamW training with resume and DDP, on ``train_config`` (``TrainConfig``),
+  ``checkpoint`` (atomic checkpoint files), ``training_data`` (sample order, action frame,
+  collate) and ``distributed`` (the process group);
 - ``inference``: ``FlowPolicy``, a checkpoint behind the runtime's ``Policy`` interface.
 """
 
