@@ -63,7 +63,7 @@ def realtime_lateness(seconds: float) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         rec = _Recorder(Path(tmp))
         loop = StationLoop(backend, policy=WeakExpertPolicy(backend, failure_rate=0.0),
-                           config=StationConfig(control_hz=60.0, camera_hz=15.0, max_episode_s=seconds),
+                           config=StationConfig(control_hz=60.0, record_camera_hz=15.0, max_episode_s=seconds),
                            subscribers=[rec])
         loop.stats.late_ms.clear()
         summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.EVAL, seed=1, episode_id=1))
