@@ -23,6 +23,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rac_core.errors import InvalidInput
+from rac_core.strict_config import refuse_unknown_keys
 
 VISION_BACKBONES = ("resnet18", "resnet50")
 NORMALIZATIONS = ("mean_std", "min_max")
@@ -146,10 +147,7 @@ class PolicyConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
         """Inverse of ``to_dict``; unknown keys are refused so a bad checkpoint fails loudly."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise InvalidInput(f"unknown policy config keys: {sorted(unknown)}", keys=sorted(unknown))
+        refuse_unknown_keys(cls, data, "policy config")
         return cls(**data)  # lists become tuples in __post_init__
 
     def replace(self, **changes: Any) -> PolicyConfig:

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rac_core.errors import InvalidInput
+from rac_core.strict_config import refuse_unknown_keys
 
 LR_SCHEDULES = ("constant", "cosine")
 
@@ -72,11 +73,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> TrainConfig:
         """Inverse of ``to_dict``; unknown keys are refused, so a misspelt setting fails loudly."""
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise InvalidInput(f"unknown training config keys: {sorted(unknown)}; known: {sorted(known)}",
-                               keys=sorted(unknown))
+        refuse_unknown_keys(cls, data, "training config")
         values = dict(data)
         if "betas" in values:
             values["betas"] = tuple(values["betas"])

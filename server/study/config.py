@@ -18,6 +18,7 @@ from typing import Any
 
 from rac_core.errors import InvalidInput
 from rac_core.station import EPISODE_LIMIT_S
+from rac_core.strict_config import refuse_unknown_keys
 from rac_core.vocabulary import Protocol
 from server.learning_loop import LoopPlan
 
@@ -81,10 +82,7 @@ class StudyConfig:
         """Validate a parsed config; an error names the field."""
         if not isinstance(raw, dict):
             raise InvalidInput("a study config is a table of fields", field="config")
-        known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(raw) - known)
-        if unknown:
-            raise InvalidInput(f"unknown study config field {unknown[0]!r} (known: {sorted(known)})", field=unknown[0])
+        refuse_unknown_keys(cls, raw, "study config")
         for name in ("name", "arms"):
             if name not in raw:
                 raise InvalidInput(f"study config needs {name!r}", field=name)
