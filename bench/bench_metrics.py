@@ -33,7 +33,7 @@ import httpx  # noqa: E402
 import uvicorn  # noqa: E402
 
 from rac_core.arbitration import Event  # noqa: E402
-from rac_core.policies import WeakExpertPolicy  # noqa: E402
+from rac_core.scripted_policies import WeakExpertPolicy  # noqa: E402
 from rac_core.sim.env import SimBackend, SimConfig  # noqa: E402
 from rac_core.station import LATE_TOLERANCE_S  # noqa: E402
 from rac_core.vocabulary import EpisodeMode, Protocol  # noqa: E402

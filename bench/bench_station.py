@@ -26,7 +26,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from rac_core.arbitration import ArbitrationMode, Event  # noqa: E402
 from rac_core.backend import CAMERA_NAMES  # noqa: E402
 from rac_core.operators import OperatorConfig, RacOperator  # noqa: E402
-from rac_core.policies import WeakExpertPolicy  # noqa: E402
+from rac_core.scripted_policies import WeakExpertPolicy  # noqa: E402
 from rac_core.sim.env import SimBackend, SimConfig  # noqa: E402
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber, TeleopInput  # noqa: E402
 from rac_core.teleop import WebXRTeleopDevice  # noqa: E402

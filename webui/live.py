@@ -104,7 +104,7 @@ class LiveStack:
 
         from rac_core.backend import CAMERA_NAMES
         from rac_core.gizmo import GizmoTeleopDevice
-        from rac_core.policies import WeakExpertPolicy
+        from rac_core.scripted_policies import WeakExpertPolicy
         from rac_core.sim import SimBackend, SimConfig
         from rac_core.sim_view import SimRobotView
         from server.app import create_app

@@ -15,7 +15,7 @@ from rac_core.heatmap import HeatmapParams, encode_png
 from rac_core.vocabulary import HeatmapTracker
 from server.deps import AnyUser, FilterId, PageDep, PathId, SessionDep, Supervisor
 from server.errors import ERROR_RESPONSES
-from server.heatmaps import BuildRequest, HeatmapService
+from server.heatmap_service import BuildRequest, HeatmapService
 from server.routes._pages import to_page
 from server.schemas.common import Id, Page, PublicModel, StrictFloat, StrictInt
 from storage.repositories import heatmaps as repo

@@ -71,7 +71,7 @@ def start_sim_station(
     """
     from rac_core.backend import CAMERA_NAMES
     from rac_core.clutch import ClutchConfig
-    from rac_core.policies import WeakExpertPolicy
+    from rac_core.scripted_policies import WeakExpertPolicy
     from rac_core.se3 import SO3
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim_view import SimRobotView

@@ -76,7 +76,7 @@ def run_collection(
     on_episode: Callable[[FinishedEpisode], None] | None = None,
 ) -> CollectReport:
     """Run scripted episodes into the plan's round until ``episodes`` ran or the round closed."""
-    from rac_core.policies import WeakExpertPolicy
+    from rac_core.scripted_policies import WeakExpertPolicy
     from rac_core.sim.env import SimBackend, SimConfig
 
     if plan.episodes < 1:

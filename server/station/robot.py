@@ -12,7 +12,7 @@ import logging
 from typing import Any
 
 from rac_core.clutch import ClutchConfig
-from rac_core.policies import HoldPose
+from rac_core.scripted_policies import HoldPose
 from rac_core.robot.config import RobotConfig
 from rac_core.robot.xarm import XArmBackend, xarm_backend
 from rac_core.se3 import SO3

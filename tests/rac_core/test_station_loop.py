@@ -10,7 +10,7 @@ import pytest
 from rac_core.arbitration import ArbitrationMode, Event
 from rac_core.errors import Conflict
 from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
-from rac_core.policies import WeakExpertPolicy
+from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.runtime import Policy, PolicyMetadata
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber

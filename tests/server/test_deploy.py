@@ -12,7 +12,7 @@ import torch
 from rac_core.arbitration import ArbitrationMode
 from rac_core.errors import InvalidInput
 from rac_core.evaluation import wilson_interval
-from rac_core.policies import WeakExpertPolicy
+from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.policy.config import named_config
 from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.model import FlowMMDiT

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from rac_core.backend import ARMS
 from rac_core.errors import InvalidInput, NotFound
 from rac_core.heatmap import Heatmap
-from rac_core.heatmap_build import NoOverheadImages, tool_world_from_state
+from rac_core.heatmap.episodes import NoOverheadImages, tool_world_from_state
 from rac_core.vocabulary import HeatmapTracker
 from rac_core.sim.env import STATE_NAMES, SimBackend, SimConfig
 from rac_core.sim.scene import ARM_BASES
@@ -28,7 +28,7 @@ from rac_core.tracking import CheckpointNotFound
 from rac_core.vocabulary import Actor, EpisodeMode, Outcome, Protocol, SegmentKind
 from server import routes as server_routes
 from server.cli import app as rac
-from server.heatmaps import (
+from server.heatmap_service import (
     BuildRequest,
     HeatmapService,
     NoEpisodesForHeatmap,

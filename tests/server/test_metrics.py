@@ -14,7 +14,7 @@ import pytest
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
-from rac_core.policies import WeakExpertPolicy
+from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.vocabulary import EpisodeMode, Outcome, Protocol, Role
 from server.app import create_app

@@ -51,7 +51,7 @@ def _excluded_episode(w: World, app: Any) -> dict[str, Any]:
 
 
 def _heatmap_experiment(w: World, app: Any, *, built: bool = True) -> dict[str, Any]:
-    from server.heatmaps import HeatmapService
+    from server.heatmap_service import HeatmapService
     from tests.server.test_heatmaps import record_demo
 
     exp_id = w.experiment(round_budget=1_000_000)

@@ -12,7 +12,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-from rac_core.policies import WeakExpertPolicy
+from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.vocabulary import Protocol, Role
 from server.app import create_app

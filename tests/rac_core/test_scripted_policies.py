@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rac_core.errors import InvalidInput
-from rac_core.policies import WeakExpertPolicy
+from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.runtime import ChunkRunner
 from rac_core.sim.env import SimBackend
 

@@ -26,7 +26,7 @@ import numpy as np
 
 from rac_core.errors import InvalidInput
 from rac_core.vocabulary import HeatmapTracker  # noqa: F401  (re-exported: older imports name it here)
-from rac_core.heatmap import Heatmap
+from rac_core.heatmap.maps import Heatmap
 from rac_core.tracking import (
     GripperTracker,
     GripperTracks,

@@ -33,7 +33,7 @@ from rac_core.backend import ARMS
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.heatmap import Heatmap, HeatmapBuilder, HeatmapOverlay, HeatmapParams
 from rac_core.vocabulary import HeatmapTracker
-from rac_core.heatmap_build import (
+from rac_core.heatmap.episodes import (
     EpisodeRecord,
     MissingStateFields,
     NoOverheadImages,
