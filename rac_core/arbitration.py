@@ -55,6 +55,10 @@ class Event(StrEnum):
     OPERATOR_ABORT = "operator_abort"  # discard the episode
 
 
+OPERATOR_EVENTS = frozenset({Event.CLUTCH_ENGAGE, Event.CLUTCH_RELEASE, Event.MARK_CORRECTING, Event.END_INTERVENTION})
+"""The events an operator may send to a live station; the others come from the task and the loop."""
+
+
 class ArbitrationMode(StrEnum):
     """Which rules an episode follows (protocol ``batched_demos`` records ``demo`` episodes)."""
 

@@ -16,7 +16,7 @@ from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect,
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
-from rac_core.arbitration import Event
+from rac_core.arbitration import OPERATOR_EVENTS, Event
 from rac_core.errors import Conflict, InvalidInput, PermissionDenied, RacError
 from rac_core.teleop import SupersededTeleopConnection, refusal_frame, teleop_message_schema
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
@@ -52,19 +52,8 @@ class EpisodeStarted(BaseModel):
 
 
 def operator_event_names() -> list[str]:
-    """The events an operator may send, for the schema's enum.
-
-    :func:`validate_event_name` is the one home of the rule; this asks it about every
-    :class:`Event` rather than keeping a second list.
-    """
-    names = []
-    for event in Event:
-        try:
-            validate_event_name(event.value)
-        except InvalidInput:
-            continue
-        names.append(event.value)
-    return names
+    """The events an operator may send (``rac_core.arbitration.OPERATOR_EVENTS``), for the schema's enum."""
+    return [event.value for event in Event if event in OPERATOR_EVENTS]  # in Event's order
 
 
 class EventRequest(BaseModel):

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rac_core.arbitration import ArbitrationMode, Event, TransitionResult
+from rac_core.arbitration import OPERATOR_EVENTS, ArbitrationMode, Event, TransitionResult
 from rac_core.backend import Backend, Observation, RobotView
 from rac_core.clutch import ClutchConfig
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
@@ -355,11 +355,11 @@ class StationManager:
 
 def validate_event_name(name: str) -> Event:
     """An operator event by name, or InvalidInput listing the allowed ones."""
-    allowed = {Event.CLUTCH_ENGAGE, Event.CLUTCH_RELEASE, Event.MARK_CORRECTING, Event.END_INTERVENTION}
     try:
         event = Event(name)
     except ValueError:
         event = None
-    if event not in allowed:
-        raise InvalidInput(f"event must be one of {sorted(e.value for e in allowed)}, got {name!r}", field="event")
+    if event not in OPERATOR_EVENTS:
+        raise InvalidInput(f"event must be one of {sorted(e.value for e in OPERATOR_EVENTS)}, got {name!r}",
+                           field="event")
     return event
