@@ -135,22 +135,43 @@ def test_a_camera_free_dataset_is_read_once_then_batched_from_memory(tmp_path):
 
 
 def test_progress_reports_throughput_and_time_waiting_on_data(tmp_path):
+    loads: list[tuple[float, float]] = []  # (start, end) of every sample the slow dataset loaded
+
     class Slow(SyntheticChunks):
         def __getitem__(self, i):
-            time.sleep(0.01)
-            return super().__getitem__(i)
+            start = time.perf_counter()
+            time.sleep(0.02)
+            item = super().__getitem__(i)
+            loads.append((start, time.perf_counter()))
+            return item
 
-    fast, slow = [], []  # through the DataLoader, which loads the samples of each step
-    _train(tmp_path, "fast", 4, batch_size=8, progress=fast.append, dataset=SyntheticChunks(CFG, 16), in_memory=False)
-    _train(tmp_path, "slow", 4, batch_size=8, progress=slow.append, dataset=Slow(CFG, 16), in_memory=False)
+    def reporter(reports: list, times: list):
+        def report(p):
+            times.append(time.perf_counter())
+            reports.append(p)
+        return report
+
+    fast, slow, fast_at, slow_at = [], [], [], []  # through the DataLoader, which loads the samples of each step
+    _train(tmp_path, "fast", 4, batch_size=8, progress=reporter(fast, fast_at), dataset=SyntheticChunks(CFG, 16),
+           in_memory=False)
+    _train(tmp_path, "slow", 4, batch_size=8, progress=reporter(slow, slow_at), dataset=Slow(CFG, 16), in_memory=False)
     for reports in (fast, slow):
         assert [p.step for p in reports] == [1, 2, 3, 4]
         assert all(p.samples_per_s > 0 and 0.0 <= p.data_wait_share <= 1.0 for p in reports)
         assert all(p.loss == p.loss for p in reports)  # finite, not NaN
     assert reports[-1].epoch == pytest.approx(4 * 8 / 16)
-    assert sum(p.data_wait_share for p in slow) / 4 > 0.5  # 80 ms of loading per ~10 ms step
+    # Step k's window lies between the reports k-1 and k, and its samples load inside it: the share
+    # is at least what the fake's loading cost of that window, whatever else the machine is doing
+    # (about 160 ms of loading per ~10 ms step: ~0.9 on an idle machine).
+    for k in (1, 2, 3):
+        begin, end = slow_at[k - 1], slow_at[k]
+        loading = sum(b - a for a, b in loads if begin < a and b < end)
+        assert loading >= 8 * 0.02  # the step's eight samples
+        assert slow[k].data_wait_share >= loading / (end - begin) - 1e-9, (slow[k], loading, end - begin)
+        # the throughput counts the same window: the loading bounds it, the reports' spacing floors it
+        assert 8 / (end - begin) <= slow[k].samples_per_s <= 8 / loading + 1e-9
+        assert 8 / (fast_at[k] - fast_at[k - 1]) <= fast[k].samples_per_s
     assert sum(p.data_wait_share for p in fast) / 4 < sum(p.data_wait_share for p in slow) / 4
-    assert fast[-1].samples_per_s > slow[-1].samples_per_s
 
 
 def test_batches_cover_every_sample_once_per_epoch_and_split_across_ranks():
