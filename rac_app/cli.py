@@ -5,12 +5,15 @@ the API with the simulated (or, ``--backend xarm``, the real) station and the op
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import TYPE_CHECKING, Annotated, Literal
 
 import typer
 
 from server.cli import app
 from server.cli.serve import err, load_settings, prepare_database, recover_crashed_episodes
+
+if TYPE_CHECKING:
+    from rac_core.robot.config import RobotConfig
 
 Backend = Literal["sim", "xarm"]
 
@@ -40,7 +43,7 @@ def serve(
                 log_level="info")
 
 
-def load_robot(path: Path | None):  # -> RobotConfig
+def load_robot(path: Path | None) -> RobotConfig:
     """The robot config for ``--backend xarm``; its error (naming the field) and exit 2 if invalid."""
     from rac_core.robot.config import RobotConfigError, load_robot_config
 

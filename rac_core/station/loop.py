@@ -6,12 +6,13 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from rac_core.arbitration import Arbiter, ArbitrationMode, Event, Phase, TickDecision
+from rac_core.arbitration import Arbiter, ArbitrationMode, Event, Phase, TickDecision, TransitionResult
 from rac_core.backend import CAMERA_NAMES, Backend, Observation, RobotView, TaskState
 from rac_core.errors import Conflict, RacError
 from rac_core.frame import Frame
@@ -163,7 +164,7 @@ class StationLoop:
             callback(policy.metadata.name)
 
     # -- commands from other threads -------------------------------------------------------------
-    def request(self, event: Event):  # -> Future[TransitionResult]
+    def request(self, event: Event) -> Future[TransitionResult]:
         """Ask for an arbitration event at the next tick (thread-safe)."""
         return self.arbiter.request(event)
 

@@ -19,6 +19,7 @@ import queue
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 from itertools import groupby
 
 import numpy as np
@@ -30,6 +31,9 @@ from rac_core.vocabulary import EpisodeStatus, LabeledBy, Outcome, SegmentKind
 from storage.db import Database
 from storage.framestore import FrameStore, FrameWriter
 from storage.repositories import budget, segments
+
+if TYPE_CHECKING:
+    from rac_core.sim.milestones import MilestoneSubscriber
 
 log = logging.getLogger(__name__)
 
@@ -59,7 +63,7 @@ def label_runs(labels: list[str]) -> list[tuple[str, int, int]]:
     return out
 
 
-def milestone_subscriber(backend: Backend | None):  # -> MilestoneSubscriber | None
+def milestone_subscriber(backend: Backend | None) -> MilestoneSubscriber | None:
     """A milestone tracker for a simulated backend (one with ``.physics``), ``None`` for others."""
     if backend is None or getattr(backend, "physics", None) is None:
         return None

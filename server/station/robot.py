@@ -9,7 +9,7 @@ The arms are held from start-up: nothing moves until an operator presses Resume 
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rac_core.clutch import ClutchConfig
 from rac_core.scripted_policies import HoldPose
@@ -22,6 +22,9 @@ from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import stations
+
+if TYPE_CHECKING:
+    from server.app import AppService
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +71,7 @@ def start_xarm_station(
     return service
 
 
-def xarm_station_service(config: RobotConfig, *, stand_in: bool = False):  # -> AppService
+def xarm_station_service(config: RobotConfig, *, stand_in: bool = False) -> AppService:
     """An app service (``server.app.create_app(services=...)``) that runs the xArm station.
 
     The station starts when the app starts, with the desktop gizmo beside the WebXR device, and
