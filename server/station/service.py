@@ -61,7 +61,7 @@ class LatestFrame(Subscriber):
     on the loop thread)."""
 
     def __init__(self) -> None:
-        self.record: Frame | None = None  # the newest tick's frame (its action, sub-task, times)
+        self.frame: Frame | None = None  # the newest tick's frame (its action, sub-task, times)
         self.observation: Observation | None = None
         self.seq = 0
 
@@ -71,12 +71,12 @@ class LatestFrame(Subscriber):
 
     def show_idle(self, observation: Observation) -> None:
         """Show ``observation`` while no episode has run yet (no tick record goes with it)."""
-        self.record = None
+        self.frame = None
         self.observation = observation
         self.seq += 1
 
     def on_step(self, record: TickRecord) -> None:
-        self.record = record.frame
+        self.frame = record.frame
         self.observation = record.observation
         self.seq += 1
 

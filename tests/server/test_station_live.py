@@ -262,7 +262,7 @@ def test_the_cameras_show_the_scene_before_the_first_episode(tmp_path, sqlite_ur
     try:
         assert not service.loop.snapshot().running
         latest = service.latest
-        assert latest.observation is not None and latest.record is None and latest.seq > 0
+        assert latest.observation is not None and latest.frame is None and latest.seq > 0
         for cam in ("overhead", "left_wrist"):
             image = latest.observation.images[cam]
             assert image.shape == (64, 64, 3)

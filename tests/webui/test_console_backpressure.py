@@ -53,11 +53,11 @@ class Station:
     """The part of a StationService the publisher reads: the newest frame."""
 
     def __init__(self) -> None:
-        self.latest = SimpleNamespace(seq=0, observation=None, record=None)
+        self.latest = SimpleNamespace(seq=0, observation=None, frame=None)
 
     def show(self, frame: int) -> None:
         images = {cam: np.full((8, 8, 3), frame, np.uint8) for cam in CAMERAS}
-        self.latest = SimpleNamespace(seq=frame, observation=SimpleNamespace(images=images), record=None)
+        self.latest = SimpleNamespace(seq=frame, observation=SimpleNamespace(images=images), frame=None)
 
 
 class Manager:

@@ -213,7 +213,7 @@ def _gizmo_station():
 
     gizmo = GizmoTeleopDevice()
     gizmo.connect()
-    return gizmo, SimpleNamespace(devices={"gizmo": gizmo}, latest=SimpleNamespace(record=None))
+    return gizmo, SimpleNamespace(devices={"gizmo": gizmo}, latest=SimpleNamespace(frame=None))
 
 
 def _gizmo_view(client_id: int, station_id: int = 1):

@@ -61,7 +61,7 @@ class CameraMixin:
             return 0
         limit = self.config.frames_in_flight
         latest = service.latest
-        seq, obs, record = latest.seq, latest.observation, latest.record
+        seq, obs, record = latest.seq, latest.observation, latest.frame
         key = (view.client.client_id, view.station_id)  # each station numbers its own frames
         if obs is None or last_seq.get(key) == seq:
             return 0

@@ -125,7 +125,7 @@ class GizmoMixin:
 
     def _sync_grippers(self, view: _ClientView, gizmo: GizmoTeleopDevice) -> None:
         service = self._service(view.station_id)
-        record = service.latest.record if service is not None else None
+        record = service.latest.frame if service is not None else None
         for i, hand in enumerate(Hand):
             value = float(record.action[7 * i + 6]) if record is not None else 0.0
             view.grippers[hand].value = round(value, 2)
