@@ -32,7 +32,6 @@ import numpy as np
 from rac_core.backend import ARMS
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.heatmap import Heatmap, HeatmapBuilder, HeatmapOverlay, HeatmapParams
-from rac_core.vocabulary import HeatmapTracker
 from rac_core.heatmap.episodes import (
     EpisodeRecord,
     MissingStateFields,
@@ -43,6 +42,7 @@ from rac_core.heatmap.episodes import (
     tool_world_from_state,
 )
 from rac_core.tracking import GripperTracker, PinholeCamera, Sam2Tracker, check_stride
+from rac_core.vocabulary import HeatmapTracker
 from storage.db import Database, Session
 from storage.framestore import FrameStore
 from storage.models import HeatmapArtifact
@@ -189,6 +189,14 @@ def sim_overhead_camera(height: int, width: int) -> PinholeCamera:
     return camera_from_backend(backend, OVERHEAD)
 
 
+def _check_image_size(record: EpisodeRecord, episode_id: int, size: tuple[int, int]) -> None:
+    """InvalidInput when an episode's overhead images are not the size the others have."""
+    if record.images and record.images[0].shape[:2] != size:
+        shape = record.images[0].shape
+        raise InvalidInput(f"episode {episode_id}'s overhead images are {shape[1]}x{shape[0]}, "
+                           f"the others' {size[1]}x{size[0]}", episode_id=episode_id)
+
+
 class HeatmapService:
     """Builds, stores and serves the guidance heatmaps of experiments (see the module docstring)."""
 
@@ -318,12 +326,24 @@ class HeatmapService:
         started = time.perf_counter()
         round_id, ids = self._episodes(experiment_id, request)
         height, width = self._image_size(ids)
-        camera = self.camera(height, width)
-        image_tracker: GripperTracker | None = None
-        if request.tracker == HeatmapTracker.SAM2:
-            image_tracker = self.sam2_tracker(request)
+        image_tracker = self.sam2_tracker(request) if request.tracker == HeatmapTracker.SAM2 else None
         params = HeatmapParams(sigma_px=request.sigma_px, tracker=request.tracker.value, stride=request.stride)
         builder = HeatmapBuilder((height, width), ARMS, params=params)
+        background = self._accumulate(builder, ids, request, image_tracker, (height, width), progress)
+        heatmap = builder.build(background=background)
+        info_params = self._build_params(request, params, heatmap, ids, (height, width), image_tracker)
+        info_params["build_s"] = round(time.perf_counter() - started, 3)
+        info = self._store(experiment_id, round_id, request, heatmap, info_params)
+        log.info("heatmap %d of experiment %d: %d episodes, %d frames, %s tracker, %.1f s",
+                 info.id, experiment_id, heatmap.episodes, heatmap.frames, request.tracker.value,
+                 info_params["build_s"])
+        return info
+
+    def _accumulate(self, builder: HeatmapBuilder, ids: list[int], request: BuildRequest,
+                    image_tracker: GripperTracker | None, size: tuple[int, int],
+                    progress: BuildProgress | None) -> np.ndarray | None:
+        """Track every episode's grippers into ``builder``; returns the first usable overhead image."""
+        camera = self.camera(*size)
         background = None
         for k, eid in enumerate(ids):
             record = read_episode(self.store, eid, images=image_tracker is not None)
@@ -336,20 +356,18 @@ class HeatmapService:
             if image_tracker is None:
                 tracks = projection_tracks(record, camera, stride=request.stride, progress=step)
             else:
-                if record.images and record.images[0].shape[:2] != (height, width):
-                    raise InvalidInput(
-                        f"episode {eid}'s overhead images are {record.images[0].shape[1]}x{record.images[0].shape[0]}, "
-                        f"the others' {width}x{height}",
-                        episode_id=eid,
-                    )
+                _check_image_size(record, eid, size)
                 tracks = sam2_tracks(record, image_tracker, camera, progress=step)
             builder.add_episode(tracks, record.subtask)
             if background is None:
                 background = record.images[0] if record.images else first_overhead(self.store, eid)
-                if background is not None and background.shape[:2] != (height, width):
+                if background is not None and background.shape[:2] != size:
                     background = None
-        heatmap = builder.build(background=background)
-        checkpoint = request.checkpoint or self.sam2_checkpoint
+        return background
+
+    def _build_params(self, request: BuildRequest, params: HeatmapParams, heatmap: Heatmap, ids: list[int],
+                      size: tuple[int, int], image_tracker: GripperTracker | None) -> dict[str, Any]:
+        """What the heatmap row records about how it was built."""
         info_params: dict[str, Any] = {
             "stride": request.stride,
             "sigma_px": request.sigma_px,
@@ -358,14 +376,14 @@ class HeatmapService:
             "episode_ids": ids,
             "episodes": heatmap.episodes,
             "frames": heatmap.frames,
-            "image_size": [height, width],
+            "image_size": list(size),
             "grippers": list(heatmap.grippers),
             "subtasks": list(heatmap.subtasks),
-            "background": background is not None,
-            "build_s": round(time.perf_counter() - started, 3),
+            "background": heatmap.background is not None,
         }
         if request.tracker == HeatmapTracker.SAM2:
             assert isinstance(image_tracker, Sam2Tracker)
+            checkpoint = request.checkpoint or self.sam2_checkpoint
             info_params.update(
                 sam2_config=self.sam2_config,
                 checkpoint=None if request.random_weights else Path(str(checkpoint)).name,
@@ -373,6 +391,11 @@ class HeatmapService:
                 sam2_image_size=image_tracker.predictor.image_size,
                 device=str(image_tracker.device),
             )
+        return info_params
+
+    def _store(self, experiment_id: int, round_id: int, request: BuildRequest, heatmap: Heatmap,
+               info_params: dict[str, Any]) -> HeatmapInfo:
+        """Write the artifact and its row (the file is removed if the row cannot be written); cache it."""
         stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S")
         rel = (
             f"{HEATMAP_DIR}/experiment_{experiment_id:06d}/"
@@ -393,9 +416,6 @@ class HeatmapService:
         with self._lock:
             self._heatmaps[info.id] = heatmap
             self._current[experiment_id] = (info.id, time.monotonic())
-        log.info("heatmap %d of experiment %d: %d episodes, %d frames, %s tracker, %.1f s",
-                 info.id, experiment_id, heatmap.episodes, heatmap.frames, request.tracker.value,
-                 info_params["build_s"])
         return info
 
     # --- reading -----------------------------------------------------------------------------
