@@ -45,14 +45,14 @@ from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.trainer import TrainProgress
 from rac_core.sim.task import SUBTASKS, TASK_NAME
 from rac_core.station import EPISODE_LIMIT_S
-from rac_core.vocabulary import Protocol, RoundStatus
+from rac_core.vocabulary import JobStatus, Protocol, RoundStatus
 from server.evaluate import TrialResult, checkpoint_file, evaluate_checkpoint
 from server.station.collect import CollectPlan, run_collection
 from server.station.recorder import FinishedEpisode
-from server.worker import TrainingWorker, WorkerConfig
+from server.worker import JobOutcome, TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
-from storage.models import Checkpoint, Episode, Round
+from storage.models import Checkpoint, Episode, Round, TrainingJob, utcnow
 from storage.repositories import budget, checkpoints, experiments, job_queue, segments, snapshots, tasks
 
 DEMO_ROUND_BUDGET = 10**9  # round 0 is bounded by the number of demos, not by frames
@@ -109,6 +109,8 @@ def _say(message: str) -> None:
 
 class LearningLoop:
     """One experiment's rounds on one database, frame store and artifacts folder."""
+
+    wait_poll_s = 1.0  # between polls of a round's job that another worker trains (s)
 
     def __init__(self, db: Database, store: FrameStore, artifacts: Path, plan: LoopPlan, *,
                  say: Callable[[str], None] = _say,
@@ -227,8 +229,11 @@ class LearningLoop:
                         int(ckpt.metrics.get("snapshot_frames", 0)))
         self.on_stage(f"round {index}: train", int(self.plan.training.get("steps", 0)) or 1)
         outcome = self.worker.run_once(experiment_id=self.experiment_id)  # its own job, never another loop's
-        if outcome is None or outcome.status != "succeeded":
-            raise Conflict(f"training of round {index} did not succeed: {outcome}")
+        if outcome is None or outcome.status == "lost":  # another worker holds it (a `rac worker` elsewhere)
+            outcome = self._wait_for_job(index)
+        if outcome.status != "succeeded":
+            raise Conflict(f"training of round {index} did not succeed: {outcome.error or outcome.status}",
+                           job_id=outcome.job_id)
         wall = time.perf_counter() - started
         with self.db.session() as s:
             ckpt = s.get(Checkpoint, outcome.checkpoint_id)
@@ -239,6 +244,50 @@ class LearningLoop:
         self.say(f"round {index}: trained checkpoint {outcome.checkpoint_id}, {outcome.steps} steps, "
                  f"loss {outcome.loss:.4f}, {wall:.0f} s, {frames} frames")
         return outcome.checkpoint_id, wall, rate, outcome.loss, frames
+
+    def _round_job(self, index: int) -> TrainingJob | None:
+        """The newest training job of round ``index`` of this experiment, if any."""
+        with self.db.session() as s:
+            rnd = budget.round_by_index(s, self.experiment_id, index)
+            job = s.scalars(select(TrainingJob).where(TrainingJob.round_id == rnd.id)
+                            .order_by(TrainingJob.id.desc()).limit(1)).first()
+            if job is not None:
+                s.expunge(job)
+            return job
+
+    def _wait_for_job(self, index: int) -> JobOutcome:
+        """Round ``index``'s job as the worker that claimed it ends it, or as this loop does.
+
+        Another worker on the same database (``rac worker`` on another machine) claimed the job
+        first: poll its status. Its heartbeat sets the deadline: once it is older than the worker's
+        ``stale_after_s``, ``run_once`` re-queues the job (the queue's stale-job rule) and claims it
+        here; a job found queued again is claimed here too.
+        """
+        stale_after = dt.timedelta(seconds=self.worker.config.stale_after_s)
+        holder = None
+        while True:
+            job = self._round_job(index)
+            if job is None:
+                raise Conflict(f"round {index} of experiment {self.experiment_id} has no training job")
+            if job.status == JobStatus.SUCCEEDED:
+                with self.db.session() as s:
+                    metrics = s.get(Checkpoint, job.checkpoint_id).metrics
+                return JobOutcome(job.id, "succeeded", checkpoint_id=job.checkpoint_id,
+                                  steps=int(metrics.get("steps", 0)), loss=metrics.get("final_loss"))
+            if job.status == JobStatus.FAILED:
+                return JobOutcome(job.id, "failed", error=job.error)
+            beat = job.heartbeat_at
+            if beat is not None and beat.tzinfo is None:
+                beat = beat.replace(tzinfo=dt.UTC)  # SQLite keeps no zone: stored as UTC
+            if job.status == JobStatus.QUEUED or beat is None or utcnow() > beat + stale_after:
+                outcome = self.worker.run_once(experiment_id=self.experiment_id)
+                if outcome is not None and outcome.status != "lost":
+                    return outcome
+            elif job.claimed_by != holder:
+                holder = job.claimed_by
+                self.on_stage(f"round {index}: training on worker {holder}", int(job.progress.get("steps") or 1))
+                self.say(f"round {index}: training on worker {holder} (job {job.id})")
+            time.sleep(self.wait_poll_s)
 
     def intervention_split(self, index: int) -> dict[str, int]:
         """Round ``index``'s human segments: recovery and correction frames, interventions."""

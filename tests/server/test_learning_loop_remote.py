@@ -1,0 +1,99 @@
+"""The learning loop when another worker on the same database claims its round's job first.
+
+A study scales out by running `rac worker` on other machines against the same PostgreSQL: any
+of them may claim a round's job before the loop's own worker does. The loop then waits for that
+job, ends the round with the checkpoint that worker registered, and fails with the job's error
+when that worker's training fails. Both backends (SQLite and PostgreSQL, when CI provides it).
+"""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from rac_core.errors import Conflict
+from rac_core.vocabulary import JobStatus
+from server.learning_loop import LearningLoop, LoopPlan
+from server.worker import JobOutcome, TrainingWorker, WorkerConfig
+from storage.db import Database
+from storage.framestore import FrameStore
+from storage.models import Checkpoint, Evaluation, TrainingJob
+from tests.waiting import wait_for
+
+pytestmark = pytest.mark.slow
+
+REMOTE = "other-machine:1"
+# no "device": the loop's own worker trains on the CPU, a remote worker on its own default
+TRAINING = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 30, "batch_size": 32,
+            "lr": 1e-3, "log_every": 10, "checkpoint_every": 1000}
+PLAN = LoopPlan(demos=2, rounds=1, trials=2, eval_episode_s=3.0, training=TRAINING, workers=1)
+
+
+def _job(db: Database) -> TrainingJob | None:
+    with db.session() as s:
+        job = s.query(TrainingJob).order_by(TrainingJob.id.desc()).first()
+        if job is not None:
+            s.expunge(job)
+        return job
+
+
+def _run_with_remote_worker(db: Database, tmp_path, remote_store: FrameStore) -> tuple[LearningLoop, list[str],
+                                                                                      list[JobOutcome]]:
+    """Round 0 of a loop while a remote worker serves the queue; it claims the job before the loop asks."""
+    artifacts = tmp_path / "artifacts"  # shared with the remote worker (a network folder across machines)
+    remote = TrainingWorker(db, remote_store, artifacts, WorkerConfig(worker_id=REMOTE, poll_s=0.05, device="cpu"))
+    outcomes: list[JobOutcome] = []
+    thread = threading.Thread(target=lambda: outcomes.extend(remote.run_forever(max_jobs=1)), daemon=True)
+
+    def on_stage(name: str, _total: int) -> None:
+        if name == "round 0: train":  # the round closed and queued its job; the loop's worker asks next
+            wait_for(lambda: _job(db), lambda j: j is not None and j.claimed_by == REMOTE, timeout=120,
+                     what="the remote worker claims round 0's job", show=lambda j: j and (j.status, j.claimed_by))
+
+    said: list[str] = []
+    loop = LearningLoop(db, FrameStore(tmp_path / "frames"), artifacts, PLAN, say=said.append, on_stage=on_stage)
+    thread.start()
+    try:
+        loop.create_experiment("remote")
+        loop.run_round(0, None)
+    finally:
+        remote.stop()
+        thread.join(timeout=300)
+    return loop, said, outcomes
+
+
+def test_the_loop_takes_the_checkpoint_a_remote_worker_trained(db_url, tmp_path):
+    db = Database(db_url)
+    try:
+        store = FrameStore(tmp_path / "frames")  # the same frame store (shared across machines)
+        loop, said, outcomes = _run_with_remote_worker(db, tmp_path, store)
+        report_line = next(line for line in said if "checkpoint" in line and "success" in line)
+        [outcome] = outcomes
+        assert outcome.status == "succeeded"
+        assert any(line.startswith(f"round 0: training on worker {REMOTE}") for line in said), said
+        assert f"checkpoint {outcome.checkpoint_id}:" in report_line  # the round ended with the remote's checkpoint
+        job = _job(db)
+        assert (job.status, job.claimed_by, job.attempts) == (JobStatus.SUCCEEDED, REMOTE, 1)  # trained once
+        with db.session() as s:
+            ckpt = s.get(Checkpoint, outcome.checkpoint_id)
+            assert ckpt.experiment_id == loop.experiment_id and ckpt.metrics["steps"] == TRAINING["steps"]
+            evaluation = s.query(Evaluation).filter_by(checkpoint_id=ckpt.id).one()
+            assert evaluation.num_trials == PLAN.trials
+    finally:
+        db.dispose()
+
+
+def test_the_loop_fails_with_the_error_of_the_remote_workers_job(db_url, tmp_path):
+    db = Database(db_url)
+    try:
+        # a remote machine that does not see the shared frame store: its training cannot read the frames
+        with pytest.raises(Conflict) as failed:
+            _run_with_remote_worker(db, tmp_path, FrameStore(tmp_path / "not-shared"))
+        job = _job(db)
+        assert (job.status, job.claimed_by) == (JobStatus.FAILED, REMOTE) and job.error
+        assert "training of round 0 did not succeed" in str(failed.value) and job.error in str(failed.value)
+        with db.session() as s:
+            assert s.query(Checkpoint).count() == 0
+    finally:
+        db.dispose()
