@@ -351,3 +351,14 @@ class HeatmapArtifact(Base):
     def round_index(self) -> int:
         """Index k of the round the heatmap was built from."""
         return self.round.index
+
+
+class StudyReport(Base):
+    """A study's report (``rac study run``): its table rows, findings and figure data, as report.json."""
+
+    __tablename__ = "study_reports"
+    id: Mapped[int] = mapped_column(primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)  # the study's name (its config's ``name``)
+    report: Mapped[dict[str, Any]] = mapped_column(JSON)  # report.json's content
+    complete: Mapped[bool] = mapped_column(Boolean, default=False)  # every step done, figures drawn
+    updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)

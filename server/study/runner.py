@@ -25,6 +25,7 @@ and keeps a checkpoint already trained), so no finished work is redone and no bu
 from __future__ import annotations
 
 import json
+import logging
 import os
 import queue
 import threading
@@ -187,12 +188,16 @@ class Study:
 
     ``progress(event)`` is told, in this process, what every step does: ``{"arm", "kind"}`` with
     kind ``stage`` (``name``, ``total``), ``advance`` (an episode or a trial done), ``train``
-    (``step``, ``loss``), ``say`` (``message``) and ``step`` (``round``: committed).
+    (``step``, ``loss``), ``say`` (``message``) and ``step`` (``round``: committed). After each
+    ``step`` event, ``on_step(study)`` (``rac study run``: the report so far into the DB) runs there
+    too; its failure is logged and the study goes on (the final report is written all the same).
     """
 
     def __init__(self, paths: StudyPaths, config: StudyConfig, out: Path, *, resume: bool = False,
-                 jobs: int | None = None, progress: Callable[[Event], None] | None = None) -> None:
+                 jobs: int | None = None, progress: Callable[[Event], None] | None = None,
+                 on_step: Callable[[Study], None] | None = None) -> None:
         self.paths, self.config, self.out, self.resume = paths, config, Path(out), resume
+        self.on_step = on_step
         self.jobs = max(1, min(jobs or available_cores(), len(config.arms)))
         self.progress = progress or (lambda _e: None)
         self.state_path = self.out / STATE_FILE
@@ -218,9 +223,15 @@ class Study:
     def _relay(self, events, stop: threading.Event) -> None:
         while not stop.is_set() or not events.empty():
             try:
-                self.progress(events.get(timeout=0.2))
+                event = events.get(timeout=0.2)
             except queue.Empty:
                 continue
+            self.progress(event)
+            if event["kind"] == "step" and self.on_step is not None:
+                try:
+                    self.on_step(self)
+                except Exception:  # a report so far is a view: the study's own work must go on
+                    logging.getLogger(__name__).exception("the report after a step could not be written")
 
     def run(self) -> list[dict[str, Any]]:
         """Run every step not done yet; returns every step's record (round 0 first, then arm by arm)."""
@@ -246,14 +257,17 @@ class Study:
                 relay.join()
         return self.steps()
 
-    def steps(self) -> list[dict[str, Any]]:
-        """Every committed step's record, arm by arm in the config's order."""
-        return [row for arm in self.config.arms
-                for row in json.loads((self.out / ARMS_DIR / f"{arm}.json").read_text())["rows"]]
+    def _arm_states(self, so_far: bool) -> dict[str, dict[str, Any]]:
+        paths = {arm: self.out / ARMS_DIR / f"{arm}.json" for arm in self.config.arms}
+        return {arm: json.loads(p.read_text()) for arm, p in paths.items() if not so_far or p.exists()}
 
-    def experiments(self) -> dict[str, int]:
-        """Experiment id of round 0 and of every arm."""
-        state = json.loads(self.state_path.read_text())
-        return {ROUND0: state["round0"]["experiment_id"],
-                **{arm: json.loads((self.out / ARMS_DIR / f"{arm}.json").read_text())["experiment_id"]
-                   for arm in self.config.arms}}
+    def steps(self, *, so_far: bool = False) -> list[dict[str, Any]]:
+        """Every committed step's record, arm by arm in the config's order (``so_far``: of the arms
+        started yet; else every arm must have its state file)."""
+        return [row for state in self._arm_states(so_far).values() for row in state["rows"]]
+
+    def experiments(self, *, so_far: bool = False) -> dict[str, int]:
+        """Experiment id of round 0 and of every arm (``so_far``: of those created yet)."""
+        round0 = json.loads(self.state_path.read_text())["round0"]
+        ids = {} if so_far and round0 is None else {ROUND0: round0["experiment_id"]}
+        return {**ids, **{arm: state["experiment_id"] for arm, state in self._arm_states(so_far).items()}}

@@ -1,0 +1,55 @@
+"""Study reports in the DB: what ``write_report`` / ``write_progress`` build from a study's DB rows is
+what the repository gives back, number for number, on SQLite and PostgreSQL."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from rac_core.errors import InvalidInput
+from server.study import REPORT_JSON, write_progress, write_report
+from server.study.figures import NAMES
+from storage.repositories import studies
+from tests.server.study_seed import CONFIG, seed_study
+
+
+def test_a_finished_studys_report_is_in_the_db_as_report_json_holds_it(db, db_url, tmp_path):
+    study = seed_study(db_url, tmp_path)
+    report = write_report(study)
+    with db.session() as s:
+        row = studies.get_report(s, CONFIG.name)
+        assert row.complete
+        assert row.report == json.loads((study.out / REPORT_JSON).read_text()) == report
+    assert [r["arm"] for r in report["rows"]].count("rac") == CONFIG.rounds + 1
+    assert list(report["figures"]) == list(NAMES)
+    assert all(fig["file"] == f"{name}.png" for name, fig in report["figures"].items())
+
+
+def test_a_running_studys_report_holds_the_steps_done_and_is_replaced_by_the_final_one(db, db_url, tmp_path):
+    study = seed_study(db_url, tmp_path, arms=("hg_dagger", "rac"))
+    partial = write_progress(study)
+    assert {r["arm"] for r in partial["rows"]} == {"hg_dagger", "rac"}
+    assert set(partial["experiments"]) == {"round-0", "hg_dagger", "rac"}
+    assert all(fig["file"] is None for fig in partial["figures"].values())  # no PNG drawn while it runs
+    assert not (study.out / REPORT_JSON).exists()
+    assert set(partial["figures"]["scaling"]["data"]) == {"hg_dagger", "rac"}
+    with db.session() as s:
+        first = studies.get_report(s, CONFIG.name)
+        assert first.report == partial and not first.complete
+        assert studies.report_marks(s) == {CONFIG.name: (first.updated_at, False)}
+    with db.session() as s:  # the arms still to come are written over it, in the same row
+        studies.upsert_report(s, CONFIG.name, {**partial, "rows": partial["rows"][:1]}, complete=True)
+    with db.session() as s:
+        [row] = studies.list_reports(s)
+        assert row.id == first.id and row.complete and row.report["rows"] == partial["rows"][:1]
+        assert row.updated_at >= first.updated_at
+
+
+def test_an_unknown_study_and_a_nameless_report_are_refused(sqlite_db):
+    with sqlite_db.session() as s:
+        with pytest.raises(studies.NoStudyReport, match="'nope' has no report"):
+            studies.get_report(s, "nope")
+        with pytest.raises(InvalidInput):
+            studies.upsert_report(s, " ", {}, complete=False)
+        assert studies.list_reports(s) == [] and studies.report_marks(s) == {}
