@@ -196,7 +196,7 @@ def test_the_3d_view_lies_uncovered_between_the_camera_and_control_panels(stack,
 def test_a_wrong_token_is_refused_and_shows_nothing(stack, browser):
     page = browser.new_page()
     try:
-        sign_in(page, stack.console_url, "rac_not-a-token")
+        sign_in(page, stack.console_url, "rac_not-a-token", refused=True)
         page.get_by_text("Unknown or revoked token.").wait_for(timeout=15_000)
         assert page.get_by_text("CLUTCH RELEASED").count() == 0
         assert page.locator("img[src^='blob:']").count() == 0
@@ -300,13 +300,27 @@ def choose(page, label: str, option: str) -> None:
     page.get_by_role("option", name=option, exact=True).click(force=True)
 
 
-def wait_until_redrawn(view, mode: str) -> None:
-    """Wait until the console has ``mode`` for ``view`` and has drawn the redraw a changed mode asks
-    for: later refreshes follow the mode."""
-    wait_until(lambda: view.view_3d.value == mode and not view.scene_pending, 20,
+def page_view(stack, with_3d: bool = False):
+    """The console's view of the page signed in last (the newest client): it is registered once
+    its GUI is built, a moment after the page shows it."""
+    def newest():
+        clients = stack.console.server.get_clients()
+        views = [v for v in stack.console.views() if v.client.client_id in clients]
+        view = max(views, key=lambda v: v.client.client_id, default=None)
+        if view is None or view.client.client_id != max(clients, default=None):
+            return None
+        return view if view.view_3d is not None or not with_3d else None
+
+    return wait_for(newest, lambda view: view is not None, 20, "the signed-in page has no console view", 0.05)
+
+
+def choose_3d_mode(page, view, mode: str) -> None:
+    """Pick ``mode`` in the "3D view" dropdown and wait until the console has acted on it: the
+    redraw the changed mode asks for is drawn, and later refreshes follow the mode."""
+    changes = view.view_3d_changes
+    choose(page, "3D view", mode)
+    wait_until(lambda: view.view_3d_changes > changes and view.view_3d.value == mode, 20,
                f"the 3D view mode {mode!r} did not reach the console", 0.05)
-    with view.refresh_lock:  # a redraw under way when the mode changed has finished
-        pass
 
 
 def view_offset(stack, view) -> float:
@@ -337,24 +351,22 @@ def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, bro
     try:
         sign_in(page, stack.console_url, token)
         page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
-        view = max((v for v in stack.console.views() if v.view_3d is not None), key=lambda v: v.client.client_id)
+        view = page_view(stack, with_3d=True)
         assert view.view_3d.value == "1 Hz"  # the default: the camera views come first
         press(page, "Start episode")
         wait_for_phase(stack, token, "policy")
 
-        choose(page, "3D view", "paused")
-        wait_until_redrawn(view, "paused")
+        choose_3d_mode(page, view, "paused")
         shown, real = tool_positions(stack, view)
         assert np.ptp(real, axis=0).max() > 0.01, "the swaying policy did not move the tool"
         assert np.ptp(shown, axis=0).max() == 0.0, "a paused 3D view still followed the robot"
 
-        choose(page, "3D view", "live")
+        choose_3d_mode(page, view, "live")
         shown, real = tool_positions(stack, view)
         assert np.ptp(shown, axis=0).max() > 0.01, "the live 3D view did not follow the robot"
         assert np.linalg.norm(shown[-1] - real[-1]) < 0.02
 
-        choose(page, "3D view", "paused")
-        wait_until_redrawn(view, "paused")
+        choose_3d_mode(page, view, "paused")
         # the swaying robot leaves the paused view behind: what follows shows it catching up
         stale = wait_for(lambda: view_offset(stack, view), lambda off: off > 0.01, 20,
                          "the robot never moved away from the paused 3D view", 0.1)
@@ -426,7 +438,7 @@ def test_a_round_opened_after_sign_in_can_be_picked_without_a_reload(stack, brow
 
             # the console re-reads the rounds every few seconds
             wait_until(picked, 20, "the new round never appeared in the Round dropdown", 1.0)
-            view = max(stack.console.views(), key=lambda v: v.client.client_id)
+            view = page_view(stack)
             wait_for(lambda: view.round_choice.value, lambda value: value == label, 10,
                      "the pick never reached the console (Start uses it)", 0.1)
         finally:

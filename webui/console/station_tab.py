@@ -100,6 +100,7 @@ class StationTabMixin:
         def _(_e: Any) -> None:
             view.scene_pending = True  # a changed mode shows the robot now
             self.refresh_status(view)
+            view.view_3d_changes += 1
 
     def _build_episode_controls(self, view: _ClientView) -> None:
         gui = view.client.gui

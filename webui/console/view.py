@@ -33,6 +33,7 @@ class _ClientView:
     view_3d: Any = None  # the "3D view" mode dropdown (None: no 3D view)
     scene_at: float = -1e9  # when the 3D view was last refreshed (monotonic s)
     scene_pending: bool = True  # the next status refresh redraws the 3D view whatever its mode
+    view_3d_changes: int = 0  # mode changes acted on: each one's redraw drawn (tests wait for it)
     dashboard: Any = None
     last_html: dict[str, str] = field(default_factory=dict)
     overlays: dict[float, Any] = field(default_factory=dict)
