@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from rac_core.runtime import Policy, PolicyMetadata
+from tests.waiting import wait_for
 
 CHROMIUM = os.environ.get("RAC_CHROMIUM", "/usr/bin/chromium")
 REQUIRE_BROWSER_ENV = "RAC_REQUIRE_BROWSER"  # set (to anything but "" or "0"): a missing Chromium fails
@@ -58,18 +59,31 @@ def stack_policy():
     return None
 
 
+# How long the live stack's station waits for teleop input before it holds the arms and releases
+# the clutch (the product's are 100 ms for a stream and 0.5 s for the gizmo's heartbeat). Here the
+# senders are threads of the test process itself (the console's heartbeat, a test's replayed
+# trace), which a loaded machine can starve for longer than that; a trip then hands the arms back
+# to the swaying policy, and a test about something else fails. The guard's own tests are in
+# tests/rac_core/test_teleop.py and tests/server/test_station_live.py.
+LOADED_MACHINE_STALE_S = 5.0
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory, stack_policy) -> Iterator[object]:
     """API + sim station (three cameras) + console on free loopback ports, data in a tmp dir."""
+    import rac_core.gizmo
     from webui.live import LiveStack
 
     data = tmp_path_factory.mktemp("live") / "data"
-    live = LiveStack(data, policy_factory=stack_policy)
-    live.start()
-    try:
-        yield live
-    finally:
-        live.stop()
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(rac_core.gizmo, "HEARTBEAT_TIMEOUT_S", LOADED_MACHINE_STALE_S)
+        live = LiveStack(data, policy_factory=stack_policy)
+        live.start()
+        live.service.human.guard.timeout_s = LOADED_MACHINE_STALE_S
+        try:
+            yield live
+        finally:
+            live.stop()
 
 
 class SwayPolicy(Policy):
@@ -117,13 +131,39 @@ def gui_input(page, label: str):
     return page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::*[.//input][1]//input").first
 
 
-def sign_in(page, url: str, token: str) -> None:
-    """Open the console and sign in with ``token``."""
+REFUSED = "Unknown or revoked token."  # the console's answer to a token it does not know (or an empty one)
+
+# Resolves once the page has run every timer it had set before: the one of the viser client's
+# message throttle (50 ms, latest message wins) included, so a value it held back is on its way to
+# the server before anything sent later can take its place.
+PAGE_TIMERS_RUN = "() => new Promise(resolve => setTimeout(resolve, 100))"
+
+
+def sign_in(page, url: str, token: str, *, refused: bool = False, timeout_s: float = 60.0) -> None:
+    """Open the console and sign in with ``token``; return once signed in (``refused``: once refused).
+
+    The page gives no sign that the token reached the server before the click: the value and the
+    click share the client's message throttle, so the click can overtake the value on a slow
+    machine and the console then sees an empty token. A refused sign-in that was not expected is
+    therefore typed and clicked again, until ``timeout_s``.
+    """
     page.goto(url)
     field = gui_input(page, "Token")
     field.wait_for(timeout=30_000)
-    field.fill(token)
-    field.press("Enter")
-    field.blur()
-    page.wait_for_timeout(300)  # the value reaches the server on change; then click
-    page.get_by_role("button", name="Sign in").click(force=True)
+    button = page.get_by_role("button", name="Sign in", exact=True)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        field.fill("")
+        field.fill(token)
+        field.blur()
+        page.evaluate(PAGE_TIMERS_RUN)  # the value has left the throttle
+        button.click(force=True)
+        outcome = wait_for(lambda: "signed in" if button.count() == 0 else
+                           "refused" if page.get_by_text(REFUSED).count() else None,
+                           lambda seen: seen is not None, max(1.0, deadline - time.monotonic()),
+                           "the console neither signed in nor refused the token", 0.1)
+        if outcome == "signed in" or refused:
+            return
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"the console refused a token it should know ({timeout_s:g} s of tries)")
+        page.get_by_text(REFUSED).first.wait_for(state="detached", timeout=15_000)  # (it closes after 5 s)
