@@ -20,6 +20,7 @@ HZ = 60.0  # the trace's message rate (a headset's frame rate is 72-120 Hz; 60 i
 START = {"left": (0.25, 1.10, -0.35), "right": (-0.25, 1.05, -0.30)}  # headset frame, far from any robot pose
 QUAT = (0.0, 0.0, 0.0, 1.0)
 MOVE = np.array([0.06, 0.04, -0.05])  # the left controller's motion while engaged (m, headset frame)
+RELEASED_S, STILL_S, MOVE_S, HOLD_S = 0.5, 0.6, 1.5, 1.0  # the trace's parts, before the 0.2 s release
 
 
 def controller_trace() -> list[dict]:
@@ -41,12 +42,16 @@ def controller_trace() -> list[dict]:
                           "buttons": {"grip": grip, "trigger": 0.0, "a_x": False, "b_y": False}},
             })
 
-    add(0.5, False, lambda s: np.zeros(3))
-    add(0.6, True, lambda s: np.zeros(3))
-    add(1.5, True, lambda s: MOVE * (0.5 - 0.5 * math.cos(math.pi * s)))
-    add(1.0, True, lambda s: MOVE)
+    add(RELEASED_S, False, lambda s: np.zeros(3))
+    add(STILL_S, True, lambda s: np.zeros(3))
+    add(MOVE_S, True, lambda s: MOVE * (0.5 - 0.5 * math.cos(math.pi * s)))
+    add(HOLD_S, True, lambda s: MOVE)
     add(0.2, False, lambda s: MOVE)
     return frames
+
+
+def _frames(seconds: float) -> int:
+    return int(round(seconds * HZ))
 
 
 def test_the_trace_is_schema_valid():
@@ -105,16 +110,57 @@ def test_vr_page_builds_messages_in_the_teleop_schema(vr_page):
 
 
 class TickLog(Subscriber):
-    """Every tick's actor, commanded action and measured left tool centre point (base frame)."""
+    """Every tick's actor, commanded action, measured left tool centre point (base frame) and the
+    time it was logged (monotonic s, after the tick read its input)."""
 
     def __init__(self) -> None:
-        self.ticks: list[tuple[Actor, np.ndarray, np.ndarray]] = []
+        self.ticks: list[tuple[Actor, np.ndarray, np.ndarray, float]] = []
         self._left = STATE_NAMES.index("left.ee_pos.x")
 
     def on_step(self, record) -> None:
         state = record.observation.state
         self.ticks.append((record.frame.actor, np.array(record.frame.action, dtype=float),
-                           np.array(state[self._left:self._left + 3], dtype=float)))
+                           np.array(state[self._left:self._left + 3], dtype=float), time.monotonic()))
+
+    def followed(self, since: int, expected: np.ndarray, tolerance: float) -> bool:
+        """Whether the newest tick's tool centre point is ``expected`` away from tick ``since``'s."""
+        ticks = self.ticks[:]
+        return len(ticks) > since and np.linalg.norm(ticks[-1][2] - ticks[since][2] - expected) < tolerance
+
+
+def _replay(ws, trace: list[dict], ticks: TickLog, expected: np.ndarray) -> tuple[list[str], float]:
+    """Send ``trace`` at ``HZ``, each message once its ack for the last came; the hold at the end of
+    the move goes on (the same pose, fresh sequence numbers) until the arm has followed, for at
+    most 20 s: a loaded machine runs the simulation slower than the clock. Returns the acks'
+    phases and when the first moving message was sent (monotonic s)."""
+    phases, move_sent = [], math.inf
+    move_at = _frames(RELEASED_S) + _frames(STILL_S)
+    hold_at = move_at + _frames(MOVE_S)
+    hold_until = math.inf
+    seq, i, t0 = 0, 0, time.monotonic()
+    while i < len(trace):
+        delay = t0 + seq / HZ - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        if i == move_at:
+            move_sent = time.monotonic()
+        if i == hold_at and hold_until == math.inf:
+            hold_until = time.monotonic() + 20.0
+        holding = i == hold_at + _frames(HOLD_S) - 1 and time.monotonic() < hold_until and not ticks.followed(
+            _still_end(ticks.ticks, move_sent), expected, 0.01)
+        seq += 1
+        message = {**trace[i], "seq": seq, "t_client": trace[0]["t_client"] + seq / HZ}
+        ws.send(json.dumps(message))
+        ack = json.loads(ws.recv(timeout=5))
+        assert ack["type"] == "ack", ack
+        phases.append(ack["phase"])
+        i += 0 if holding else 1
+    return phases, move_sent
+
+
+def _still_end(ticks: list, move_sent: float) -> int:
+    """The index of the last tick logged before the first moving message was sent."""
+    return max(0, sum(1 for t in ticks if t[3] < move_sent) - 1)
 
 
 def _wait_for_phase(service, phase: str, timeout: float = 30.0) -> None:
@@ -133,18 +179,11 @@ def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, ar
     ticks = TickLog()
     service.loop.subscribers.append(ticks)  # every tick the loop runs from here on
     url = f"ws://127.0.0.1:{stack.api_port}/ws/teleop/{stack.world.station_id}?token={stack.world.operator_token}"
-    phases = []
+    r_b_v = service.human.clutch.config.headset_to_base.as_matrix()
+    expected = r_b_v @ MOVE
     try:
         with connect(url, open_timeout=10) as ws:
-            t0 = time.monotonic()
-            for i, message in enumerate(trace):
-                delay = t0 + i / HZ - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                ws.send(json.dumps(message))
-                ack = json.loads(ws.recv(timeout=5))
-                assert ack["type"] == "ack", ack
-                phases.append(ack["phase"])
+            phases, move_sent = _replay(ws, trace, ticks, expected)
     finally:
         service.loop.subscribers.remove(ticks)
     service.request(Event.OPERATOR_ABORT)
@@ -156,14 +195,12 @@ def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, ar
     cmd = np.array([t[1] for t in ticks.ticks])
     ee = np.array([t[2] for t in ticks.ticks])
     # no jump on engage: the first human target is the last commanded one, and it stays there
-    # while the controller is still (0.6 s after engaging)
+    # while the controller is still (every tick before the first moving message was sent)
     assert np.linalg.norm(cmd[first, 0:3] - cmd[first - 1, 0:3]) < 1e-4
-    still = first + int(0.4 * HZ)
-    jump = np.abs(cmd[first:still, 0:3] - cmd[first, 0:3]).max()
+    still = max(first, _still_end(ticks.ticks, move_sent))
+    jump = np.abs(cmd[first:still + 1, 0:3] - cmd[first, 0:3]).max()
     assert jump < 1e-4, f"the target moved {jump * 1000:.1f} mm while the controller was still"
     # the target moved by the controller's motion, mapped to the base frame
-    r_b_v = service.human.clutch.config.headset_to_base.as_matrix()
-    expected = r_b_v @ MOVE
     moved_cmd = cmd[last, 0:3] - cmd[first, 0:3]
     assert np.linalg.norm(moved_cmd - expected) < 0.003, (moved_cmd, expected)
     # the right controller stood still: so did its target
