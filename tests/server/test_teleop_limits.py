@@ -23,6 +23,7 @@ from tests.server.conftest import make_settings
 from tests.waiting import wait_for
 
 pytestmark = pytest.mark.slow
+STARVED_STREAM_S = 5.0  # the stale-input guard's limit here (s): longer than a loaded machine starves a thread
 
 
 @pytest.fixture
@@ -44,6 +45,11 @@ def live(tmp_path, sqlite_url):
     backend = SimBackend(SimConfig())
     service = StationService(station_id, db, app.state.frames, backend,
                              policy_for=lambda _exp: WeakExpertPolicy(backend, failure_rate=0.0), max_episode_s=60)
+    # The operator below streams from a thread of this process, beside the station, the API and the
+    # test client: a loaded machine can starve it past the 100 ms stale-input guard, which then
+    # drops the clutch this test watches. Its limit here is one no scheduler stall reaches; the
+    # guard's own tests are in tests/rac_core/test_teleop.py and tests/server/test_station_live.py.
+    service.human.guard.timeout_s = STARVED_STREAM_S
     app.state.stations.add(service)
     with TestClient(app) as client:
         yield {"client": client, "station": station_id, "round": round_id, "token": token}
