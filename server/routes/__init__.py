@@ -19,6 +19,7 @@ from server.routes import (
     segments,
     station_control,
     stations,
+    studies,
     supervisor,
     tasks,
     tokens,
@@ -42,6 +43,7 @@ ROUTERS: tuple[APIRouter, ...] = (
     stations.router,
     station_control.router,
     supervisor.router,
+    studies.router,
     users.router,
     tokens.router,
 )

@@ -61,6 +61,18 @@ def _heatmap_experiment(w: World, app: Any, *, built: bool = True) -> dict[str, 
     return {"id": exp_id}
 
 
+def _study(w: World, app: Any) -> dict[str, Any]:
+    """A study report in the DB (its numbers do not matter here: tests/server/test_routes_studies.py)."""
+    from storage.repositories import studies
+
+    name = _uniq(w, "study")
+    report = {"study": name, "config": {"name": name, "arms": ["rac"]}, "experiments": {}, "rows": [],
+              "findings": [], "figures": {}}
+    with w.db.session() as s:
+        studies.upsert_report(s, name, report, complete=False)
+    return {"id": name}
+
+
 # Routers whose role rules depend on live state, with the test that covers them instead.
 COVERED_ELSEWHERE = {
     id(station_control.router): "tests/server/test_station_live.py (operators drive only their own station)",
@@ -129,6 +141,8 @@ ROUTES: list[Route] = [
     Route("GET", "/stations/{id}", "operator", 200, lambda w, a: {"id": w.station()}),
     Route("PUT", "/stations/{id}/operator", "supervisor", 200, lambda w, a: {"id": w.station(), "json": {"user_id": w.operator_id}}),
     Route("GET", "/supervisor/overview", "supervisor", 200),
+    Route("GET", "/studies", "operator", 200, _study),
+    Route("GET", "/studies/{id}", "operator", 200, _study),
     Route("GET", "/users/me", "operator", 200),
     Route("GET", "/users", "admin", 200),
     Route("POST", "/users", "admin", 201, lambda w, a: {"json": {"name": _uniq(w, "u"), "role": "operator"}}),

@@ -1,0 +1,43 @@
+"""Studies (``rac study run``): everyone who reads experiments reads their reports.
+
+The report of a study is written into the DB after every finished step and at its end
+(``server.study``); these routes serve it as it is, for the supervisor page's Studies section.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Path
+
+from server.deps import AnyUser, SessionDep
+from server.errors import ERROR_RESPONSES
+from server.schemas.studies import StudyArmRounds, StudyReportBody, StudySummary
+from server.study.config import StudyConfig
+from storage.repositories import studies as repo
+
+router = APIRouter(prefix="/studies", tags=["studies"], responses=ERROR_RESPONSES)
+
+StudyName = Annotated[str, Path(min_length=1, max_length=128, description="The study's name (its config's name)")]
+
+
+def study_summary(row: repo.StudyReport) -> StudySummary:
+    """How far a study's report got, arm by arm (its config says how many rounds each will run)."""
+    report = row.report
+    config = StudyConfig.from_mapping(report["config"])
+    arms = [StudyArmRounds(arm=arm, rounds_done=sum(r["arm"] == arm for r in report["rows"]),
+                           rounds_total=config.last_round(arm) + 1) for arm in config.arms]
+    return StudySummary(name=row.name, updated_at=row.updated_at, complete=row.complete, arms=arms,
+                        rounds_done=sum(a.rounds_done for a in arms), rounds_total=sum(a.rounds_total for a in arms))
+
+
+@router.get("", response_model=list[StudySummary])
+def list_studies(session: SessionDep, _: AnyUser) -> list[StudySummary]:
+    """Every study with a report in the DB, by name: when it was written and the rounds done per arm."""
+    return [study_summary(row) for row in repo.list_reports(session)]
+
+
+@router.get("/{name}", response_model=StudyReportBody)
+def get_study(name: StudyName, session: SessionDep, _: AnyUser) -> StudyReportBody:
+    """A study's report as report.json holds it (404 for a study with no report)."""
+    return StudyReportBody.model_validate(repo.get_report(session, name).report)
