@@ -49,6 +49,7 @@ function signOut() {
   state.token = null;
   state.shown = {};
   drawnExperiments.clear();
+  Object.assign(study, { list: [], pick: null, shownAt: null, report: null });
   showSignIn("Signed out.");
 }
 
@@ -100,6 +101,7 @@ async function poll() {
   const data = await response.json();
   const t1 = performance.now();
   render(data);
+  if (data.studies.length || study.list.length) await pollStudies();
   const t2 = performance.now();
   Object.assign(stats, { updates: stats.updates + 1, lastFetchMs: t1 - t0, lastRenderMs: t2 - t1, lastUpdateMs: t2 - t0 });
   state.timer = setTimeout(poll, REFRESH_MS);
@@ -135,6 +137,7 @@ function render(data) {
     drawFigures(data.experiments);
   });
   changed("studies", data.studies, () => renderStudies(data.studies));
+  $("study-report").hidden = !data.studies.length && !study.list.length;
   changed("admin", [data.users, data.tokens], () => renderAdmin(data.users, data.tokens));
 }
 
@@ -315,7 +318,8 @@ function setup(canvas) {
   return { ctx, w, h };
 }
 
-// A line chart: series [{label, colour, points: [{x, y, lo, hi}]}]; bands where lo/hi are given.
+// A line chart: series [{label, colour, points: [{x, y, lo, hi, tag}], line, dots, dash}]; bands where
+// lo/hi are given; line: false draws the points only (a scatter), dots: false the line only.
 function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY }) {
   const { ctx, w, h } = setup(canvas);
   const pad = { l: 64, r: 16, t: 28, b: 44 };
@@ -347,10 +351,12 @@ function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY }) 
       ctx.fill();
     }
     ctx.strokeStyle = c; ctx.fillStyle = c; ctx.lineWidth = 2;
+    ctx.setLineDash(s.dash || []);
     ctx.beginPath();
     p.forEach((q, k) => (k ? ctx.lineTo(X(q.x), Y(q.y)) : ctx.moveTo(X(q.x), Y(q.y))));
-    ctx.stroke();
-    if (p.length <= 40) p.forEach((q) => { ctx.beginPath(); ctx.arc(X(q.x), Y(q.y), 3.5, 0, 7); ctx.fill(); if (q.tag) ctx.fillText(q.tag, X(q.x) + 5, Y(q.y) - 5); });
+    if (s.line !== false) ctx.stroke();
+    ctx.setLineDash([]);
+    if (s.dots !== false && p.length <= 40) p.forEach((q) => { ctx.beginPath(); ctx.arc(X(q.x), Y(q.y), 3.5, 0, 7); ctx.fill(); if (q.tag) ctx.fillText(q.tag, X(q.x) + 5, Y(q.y) - 5); });
   });
   legend(ctx, w, pad, series.map((s, i) => [s.label, s.colour || colour(i)]));
 }
@@ -470,6 +476,186 @@ function drawFigures(experiments) {
   });
 }
 
+// -- studies: the report of `rac study run`, from the database ----------------------------------------
+//
+// GET /api/v1/studies (small: when each report was written) is asked with every poll while the DB
+// holds a study; the picked study's report is fetched and its figures drawn only when its
+// updated_at moved (the runner writes it after every finished step). Every figure is drawn from
+// report.figures.<name>.data, the numbers the PNGs of report.json are drawn from;
+// window.racSupervisor.studyFigures holds what each canvas shows (the tests read it).
+
+const STUDIES_API = "/api/v1/studies";
+const study = { list: [], pick: null, shownAt: null, report: null, drawn: {} };
+stats.studyFigures = study.drawn;
+stats.studyFetches = 0;
+
+async function getJson(url) {
+  const response = await fetch(url, { headers: { Authorization: `Bearer ${state.token}` }, cache: "no-store" });
+  if (!response.ok) throw new Error(`${url}: ${response.status} ${await message(response)}`);
+  return response.json();
+}
+
+async function pollStudies() {
+  try {
+    study.list = await getJson(STUDIES_API);
+    pickStudy();
+    const row = study.list.find((s) => s.name === study.pick);
+    $("study-report").hidden = !study.list.length;
+    if (!row) return;
+    $("study-state").innerHTML = `${row.complete ? "complete" : `<b>running</b> (or stopped)`} · ${row.rounds_done} / ${row.rounds_total} rounds · written ${esc(new Date(row.updated_at).toLocaleTimeString())}`;
+    if (row.updated_at === study.shownAt) return;
+    const report = await getJson(`${STUDIES_API}/${encodeURIComponent(row.name)}`);
+    stats.studyFetches += 1;
+    if (row.name !== study.pick) return;  // picked another while it loaded
+    Object.assign(study, { report, shownAt: row.updated_at });
+    renderStudyReport(report);
+  } catch (err) {
+    stats.errors += 1;
+    $("study-state").textContent = `study report failed: ${err.message}; retrying`;
+  }
+}
+
+function pickStudy() {
+  const names = study.list.map((s) => s.name);
+  if (!names.includes(study.pick)) { study.pick = names[0] ?? null; study.shownAt = null; }
+  const select = $("study-pick");
+  if ([...select.options].map((o) => o.value).join("\n") !== names.join("\n")) {
+    select.innerHTML = names.map((n) => `<option value="${esc(n)}">${esc(n)}</option>`).join("");
+  }
+  select.value = study.pick ?? "";
+}
+
+$("study-pick").addEventListener("change", () => {
+  Object.assign(study, { pick: $("study-pick").value, shownAt: null });
+  pollStudies();
+});
+
+function renderStudyReport(report) {
+  $("study-findings").innerHTML = `<tr><th>finding</th><th>verdict</th><th>p</th><th>numbers</th></tr>` +
+    report.findings.map((f, i) => `<tr data-finding="${i}"><td>${esc(f.finding)}</td><td class="verdict" data-field="verdict">${esc(f.verdict)}</td>
+      <td data-field="p">${num(findingP(f), 3)}</td><td data-field="numbers">${esc(findingNumbers(f))}</td></tr>`).join("");
+  $("study-rows").innerHTML = `<tr><th>arm</th><th>round</th><th>human frames</th><th>success [95% Wilson]</th><th>progress [95% t]</th>
+    <th>sub-task success</th><th>recovery:correction</th><th>interventions</th><th>self-recoveries / rollout</th><th>mean successful length</th></tr>` +
+    report.rows.map((r) => `<tr data-study-row="${esc(r.arm)}-${r.round}"><td>${esc(r.arm)}</td><td>${r.round}</td><td data-field="human-frames">${r.human_frames}</td>
+      <td data-field="success">${num(r.success)} [${num(r.success_low)}, ${num(r.success_high)}]</td>
+      <td data-field="progress">${num(r.progress)} [${num(r.progress_low)}, ${num(r.progress_high)}]</td>
+      <td>${r.subtask_success.map((v) => num(v)).join(" / ")}</td><td data-field="ratio">${ratioText(r)}</td><td>${r.interventions}</td>
+      <td>${num(r.self_recoveries_per_rollout)}</td><td>${num(r.successful_length_mean, 1)}</td></tr>`).join("");
+  drawStudyFigures(report);
+}
+
+const P_KEY = { "mean progress": "progress", "mean successful rollout length": "successful_length" };
+
+function findingP(f) {
+  if (f.comparison) return f.comparison[`${P_KEY[f.measure] || "success"}_p`];
+  if (f.fit) return f.fit.p;
+  return null;
+}
+
+function findingNumbers(f) {
+  const sign = (v, d = 2) => (v == null ? "–" : (v >= 0 ? "+" : "") + Number(v).toFixed(d));
+  if (f.comparison) {
+    const c = f.comparison;
+    return `${c.a} − ${c.b}: success ${sign(c.success_diff)} (p ${num(c.success_p, 3)}), progress ${sign(c.progress_diff)} (p ${num(c.progress_p, 3)}), successful length ${sign(c.successful_length_diff, 1)} (p ${num(c.successful_length_p, 3)})`;
+  }
+  if (f.fit) return `slope ${num(f.fit.slope)}, r ${num(f.fit.r)} (p ${num(f.fit.p, 3)})`;
+  return Object.entries(f.ratios || {}).map(([arm, vs]) => `${arm}: ${vs.map((v) => num(v)).join(", ")}`).join("; ");
+}
+
+function ratioText(r) {
+  if (!r.recovery_frames && !r.correction_frames) return "–";
+  return r.recovery_frames ? `1:${(r.correction_frames / r.recovery_frames).toFixed(2)}` : `0:${r.correction_frames}`;
+}
+
+function armColour(report, arm) {
+  const i = report.config.arms.indexOf(arm);
+  return i < 0 ? "#57606a" : colour(i);
+}
+
+function drawStudy(id, kind, spec) {
+  study.drawn[id] = spec;
+  (kind === "bars" ? barsChart : lineChart)($(id), spec);
+}
+
+function drawStudyFigures(report) {
+  const fig = (name) => report.figures[name]?.data;
+  const c = (arm) => armColour(report, arm);
+  const subtasks = report.rows[0]?.subtask_success.length || 3;
+  const scaling = fig("scaling") || {};
+  const curve = (key, clip) => Object.entries(scaling).map(([arm, s]) => ({ label: arm, colour: c(arm),
+    points: s.human_frames.map((x, i) => ({ x, y: s[key][i], lo: clip(s[`${key}_low`][i]), hi: clip(s[`${key}_high`][i]), tag: `r${s.round[i]}` })) }));
+  drawStudy("study-scaling-success", "line", { title: "Scaling: success (95% Wilson bands)", xLabel: "cumulative human frames",
+    yLabel: "success rate", yMin: 0, yMax: 1, series: curve("success", (v) => v) });
+  drawStudy("study-scaling-progress", "line", { title: "Scaling: mean sub-tasks done (95% t bands)", xLabel: "cumulative human frames",
+    yLabel: "mean sub-tasks done", yMin: 0, yMax: subtasks, series: curve("progress", (v) => Math.min(subtasks, Math.max(0, v))) });
+  const profiles = Object.entries(fig("profiles") || {}).flatMap(([k, arms]) => Object.entries(arms).map(([arm, shares]) => ({
+    label: `${arm} · round ${k}`, colour: c(arm), dash: Number(k) ? [] : [4, 3],
+    points: shares.map((y, i) => ({ x: i + 1, y, tag: i === shares.length - 1 ? `r${k}` : "" })) })));
+  drawStudy("study-profiles", "line", { title: "Performance profiles: share of trials with ≥ k sub-tasks", xLabel: "sub-tasks completed ≥ k",
+    yLabel: "share of trials", yMin: 0, yMax: 1, series: profiles });
+  const comp = Object.entries(fig("composition") || {}).flatMap(([arm, s]) => s.round.map((k, i) => [`${arm} r${k}`, s.recovery_frames[i], s.correction_frames[i]]));
+  drawStudy("study-composition", "bars", { title: "Intervention composition per round", xLabel: "arm, round", yLabel: "human frames", stacked: true,
+    groups: comp.map((g) => g[0]), series: [{ label: "recovery", colour: "#d1242f", values: comp.map((g) => g[1]) },
+      { label: "correction", colour: "#2da44e", values: comp.map((g) => g[2]) }] });
+  drawStudy("study-rule2", "line", { title: "Rule 2 alone against HG-DAgger (95% Wilson)", xLabel: "cumulative human frames",
+    yLabel: "success rate", yMin: 0, yMax: 1, series: Object.entries(fig("rule2_ablation") || {}).map(([arm, s]) => ({ label: arm, colour: c(arm),
+      points: s.human_frames.map((x, i) => ({ x, y: s.success[i], lo: s.success_low[i], hi: s.success_high[i], tag: `r${s.round[i]}` })) })) });
+  drawRecoveries(fig("recoveries_vs_success"), c);
+  const lengths = fig("lengths") || { edges: [], arms: {} };
+  const bins = lengths.edges.slice(0, -1).map((e, i) => `${fmt(e)}–${fmt(lengths.edges[i + 1])}`);
+  drawStudy("study-lengths", "bars", { title: "Rollout lengths at each arm's last round", xLabel: "rollout length (frames)", yLabel: "rollouts",
+    groups: bins, series: Object.entries(lengths.arms).flatMap(([arm, h]) => [{ label: `${arm} (all)`, colour: c(arm) + "55", values: h.all },
+      { label: `${arm} (successful)`, colour: c(arm), values: h.successful, overlay: true }]) });
+}
+
+function drawRecoveries(data, c) {
+  const fit = data || { points: [], slope: null };
+  const arms = [...new Set(fit.points.map((p) => p.arm))];
+  const series = arms.map((arm) => ({ label: arm, colour: c(arm), line: false,
+    points: fit.points.filter((p) => p.arm === arm).map((p) => ({ x: p.recoveries, y: p.success, tag: `r${p.round}` })) }));
+  let title = "Success against self-recoveries per rollout";
+  if (fit.slope != null) {
+    const xs = fit.points.map((p) => p.recoveries), x0 = Math.min(...xs), x1 = Math.max(...xs);
+    series.push({ label: "fitted line", colour: "#1f2328", dash: [6, 4], dots: false,
+      points: [x0, x1].map((x) => ({ x, y: fit.intercept + fit.slope * x })) });
+    title += fit.r != null ? ` (r = ${fit.r.toFixed(2)})` : " (r undefined: constant success)";
+  } else {
+    title += " (too few distinct points for a fit)";
+  }
+  drawStudy("study-recoveries", "line", { title, xLabel: "self-recoveries per rollout", yLabel: "success rate", yMin: 0, yMax: 1, series });
+}
+
+// Bars per group: series [{label, colour, values, overlay}] side by side (overlay: drawn over the
+// series before it, in its slot), or stacked.
+function barsChart(canvas, { groups, series, title, xLabel, yLabel, stacked }) {
+  const { ctx, w, h } = setup(canvas);
+  const pad = { l: 64, r: 16, t: 28, b: 44 };
+  ctx.fillStyle = "#1f2328"; ctx.font = "bold 13px system-ui, sans-serif"; ctx.fillText(title, pad.l, 18);
+  ctx.font = "12px system-ui, sans-serif";
+  if (!groups.length || !series.length) { ctx.fillStyle = "#57606a"; ctx.fillText("no data yet", w / 2 - 30, h / 2); return; }
+  let slots = 0;
+  const slotOf = series.map((s, k) => (stacked ? 0 : s.overlay && k ? slots - 1 : slots++));
+  slots = Math.max(1, slots);
+  const tops = groups.map((_, i) => (stacked ? series.reduce((a, s) => a + (s.values[i] || 0), 0) : Math.max(...series.map((s) => s.values[i] || 0))));
+  const y1 = Math.max(...tops) > 0 ? Math.max(...tops) * 1.05 : 1;
+  const Y = (v) => h - pad.b - v / y1 * (h - pad.t - pad.b);
+  const gw = (w - pad.l - pad.r) / groups.length;
+  const every = Math.max(1, Math.ceil(groups.length * 70 / (w - pad.l - pad.r)));
+  axes(ctx, w, h, pad, groups.map((g, i) => [pad.l + gw * (i + 0.5), i % every ? "" : g]), niceTicks(0, y1, 5).map((v) => [Y(v), fmt(v)]), xLabel, yLabel);
+  const bw = Math.min(60, (gw * 0.8) / slots);
+  const base = groups.map(() => 0);
+  series.forEach((s, k) => {
+    ctx.fillStyle = s.colour || colour(k);
+    s.values.forEach((v, i) => {
+      if (!v) return;
+      const x = pad.l + gw * i + (gw - bw * slots) / 2 + slotOf[k] * bw, b = stacked ? base[i] : 0;
+      ctx.fillRect(x + 1, Y(b + v), bw - 2, Y(b) - Y(b + v));
+      if (stacked) base[i] += v;
+    });
+  });
+  legend(ctx, w, pad, series.map((s, k) => [s.label, s.colour || colour(k)]));
+}
+
 // -- downloads ---------------------------------------------------------------------------------------
 
 function csvText(rows) {
@@ -488,6 +674,9 @@ const CSV = {
   rounds: (d) => [["experiment", "round", "status", "budget", "charged", "overspend", "success", "failure", "aborted", "incomplete", "recording", "excluded", "demo_frames", "recovery_frames", "correction_frames"],
     ...d.experiments.flatMap((e) => e.rounds.map((r) => [e.name, r.index, r.status, r.budget, r.charged, r.overspend, r.episodes.success, r.episodes.failure, r.episodes.aborted, r.episodes.incomplete, r.episodes.recording, r.episodes.excluded, r.composition.demo, r.composition.recovery, r.composition.correction]))],
   jobs: (d) => [["experiment", "job", "round", "status", "step", "loss", "error"], ...d.experiments.flatMap((e) => e.jobs.map((j) => [e.name, j.id, j.round_index, j.status, j.step, j.loss, j.error]))],
+  study_rows: () => [["arm", "round", "human_frames", "trials", "success", "success_low", "success_high", "progress", "progress_low", "progress_high", "subtask_success", "recovery_frames", "correction_frames", "interventions", "self_recoveries_per_rollout", "successful_length_mean"],
+    ...(study.report?.rows || []).map((r) => [r.arm, r.round, r.human_frames, r.trials, r.success, r.success_low, r.success_high, r.progress, r.progress_low, r.progress_high, r.subtask_success.join(" / "), r.recovery_frames, r.correction_frames, r.interventions, r.self_recoveries_per_rollout, r.successful_length_mean])],
+  study_findings: () => [["finding", "verdict", "p", "numbers"], ...(study.report?.findings || []).map((f) => [f.finding, f.verdict, findingP(f), findingNumbers(f)])],
   evaluations: (d) => [["experiment", "evaluation", "round", "status", "trials", "success", "success_low", "success_high", "progress", "progress_low", "progress_high", "self_recoveries_mean"],
     ...d.experiments.flatMap((e) => e.evaluations.map((v) => [e.name, v.id, v.round_index, v.status, v.trials, v.success?.estimate, v.success?.low, v.success?.high, v.progress?.estimate, v.progress?.low, v.progress?.high, v.recoveries_mean]))],
 };
@@ -508,7 +697,10 @@ document.addEventListener("click", (e) => {
   else save(new Blob([csvText(CSV[b.dataset.csv](state.data))], { type: "text/csv" }), `${b.dataset.csv}.csv`);
 });
 
-window.addEventListener("resize", () => { if (state.data) drawFigures(state.data.experiments); });
+window.addEventListener("resize", () => {
+  if (state.data) drawFigures(state.data.experiments);
+  if (study.report) drawStudyFigures(study.report);
+});
 
 state.token = takeToken();
 poll();

@@ -61,14 +61,16 @@ def seed_study(url: str, root: Path, config: StudyConfig = CONFIG, *, arms: tupl
         with db.session() as s:
             task = tasks.create_task(s, name=f"{config.name}-task", subtasks=["reach", "grasp", "place"])
             exp0 = experiments.create_experiment(s, name=f"{config.name}/{ROUND0}", task_id=task.id,
-                                                 protocol=Protocol.RAC, round_budget=100, num_rounds=1)
+                                                 protocol=Protocol.RAC, round_budget=100, num_rounds=1,
+                                                 config={"study": config.name, "arm": ROUND0})
             pi0 = _evaluated_checkpoint(s, config, exp0.id, ROUND0, 0)
             state = {"config": config.as_dict(), "round0": {"experiment_id": exp0.id,
                                                             "row": _row(ROUND0, 0, pi0, 400, 0, 0)}}
             write_atomically(study.out / STATE_FILE, json.dumps(state))
             for arm in arms if arms is not None else config.arms:
                 exp = experiments.create_experiment(s, name=f"{config.name}/{arm}", task_id=task.id,
-                                                    protocol=ARMS[arm][0], round_budget=100, num_rounds=2)
+                                                    protocol=ARMS[arm][0], round_budget=100, num_rounds=2,
+                                                    config={"study": config.name, "arm": arm})
                 shared = checkpoints.create_checkpoint(s, experiment_id=exp.id, path="pi0.pt",
                                                        metrics={"shared_from_checkpoint": pi0})
                 rows = [_row(arm, 0, shared.id, 400, 0, 0)]

@@ -217,3 +217,95 @@ def test_a_change_in_the_database_shows_without_reloading(stack, browser, campai
                 episodes.exclude_episode(s, history.excluded_episode, reason="operator dropped the headset")
     finally:
         page.close()
+
+
+def _drawn(page, canvas: str):
+    return page.evaluate(f"window.racSupervisor.studyFigures[{canvas!r}] || null")
+
+
+def _points(series: dict, key: str = "y") -> list:
+    return [p[key] for p in series["points"]]
+
+
+def _check_study_figures(page, report: dict) -> None:
+    """Every canvas of the Studies section shows the numbers of report.figures.<name>.data."""
+    data = {name: fig["data"] for name, fig in report["figures"].items()}
+    for canvas, key in (("study-scaling-success", "success"), ("study-scaling-progress", "progress")):
+        series = {s["label"]: s for s in _drawn(page, canvas)["series"]}
+        assert set(series) == set(data["scaling"])
+        for arm, s in data["scaling"].items():
+            assert [p["x"] for p in series[arm]["points"]] == s["human_frames"]
+            assert _points(series[arm]) == s[key]
+            if key == "success":  # the 95% band, as stored (progress is clipped to 0..sub-tasks)
+                assert _points(series[arm], "lo") == s["success_low"] and _points(series[arm], "hi") == s["success_high"]
+    profiles = {s["label"]: _points(s) for s in _drawn(page, "study-profiles")["series"]}
+    assert profiles == {f"{arm} · round {k}": shares for k, arms in data["profiles"].items()
+                        for arm, shares in arms.items()}
+    comp = _drawn(page, "study-composition")
+    assert comp["groups"] == [f"{arm} r{k}" for arm, s in data["composition"].items() for k in s["round"]]
+    assert comp["series"][0]["values"] == [v for s in data["composition"].values() for v in s["recovery_frames"]]
+    assert comp["series"][1]["values"] == [v for s in data["composition"].values() for v in s["correction_frames"]]
+    rule2 = {s["label"]: _points(s) for s in _drawn(page, "study-rule2")["series"]}
+    assert rule2 == {arm: s["success"] for arm, s in data["rule2_ablation"].items()}
+    fit = data["recoveries_vs_success"]
+    scatter = _drawn(page, "study-recoveries")
+    dots = [(p["x"], p["y"]) for s in scatter["series"] if s["label"] != "fitted line" for p in s["points"]]
+    assert sorted(dots) == sorted((p["recoveries"], p["success"]) for p in fit["points"])
+    if fit["slope"] is not None:
+        [line] = [s for s in scatter["series"] if s["label"] == "fitted line"]
+        assert all(abs(p["y"] - (fit["intercept"] + fit["slope"] * p["x"])) < 1e-9 for p in line["points"])
+        if fit["r"] is not None:
+            assert f"r = {fit['r']:.2f}" in scatter["title"]
+    lengths = _drawn(page, "study-lengths")
+    assert len(lengths["groups"]) == len(data["lengths"]["edges"]) - 1
+    assert [s["values"] for s in lengths["series"]] == [h[k] for h in data["lengths"]["arms"].values()
+                                                        for k in ("all", "successful")]
+
+
+def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(stack, browser, campaign,
+                                                                                tmp_path, artifacts):
+    from server.study import write_progress, write_report
+    from server.study.runner import ARMS_DIR
+    from tests.server.study_seed import CONFIG, seed_study
+
+    study = seed_study(stack.db.url, tmp_path)
+    later = ("batched", "rac_rule2_only")  # not started yet: their steps are not committed
+    for arm in later:
+        (study.out / ARMS_DIR / f"{arm}.json").rename(tmp_path / f"{arm}.json")
+    running = write_progress(study)
+    page = open_page(browser, stack, stack.world.supervisor_token, {"width": 1920, "height": 1080})
+    try:
+        state = page.locator("#study-state")
+        wait_until(lambda: "running" in state.inner_text(), 60, "the running study's report to show", every=0.2)
+        assert page.locator("#study-pick").input_value() == CONFIG.name
+        _check_study_figures(page, running)
+        assert {s["label"] for s in _drawn(page, "study-scaling-success")["series"]} == {"hg_dagger", "rac"}
+        verdicts = page.locator("#study-findings [data-field=verdict]").all_inner_texts()
+        assert verdicts == [f["verdict"] for f in running["findings"]]
+        assert page.locator("[data-study-row]").count() == len(running["rows"])
+        fetches = page.evaluate("window.racSupervisor.studyFetches")
+        # the other arms finish: the page draws the final report without reloading
+        for arm in later:
+            (tmp_path / f"{arm}.json").rename(study.out / ARMS_DIR / f"{arm}.json")
+        final = write_report(study)
+        wait_until(lambda: "complete" in state.inner_text(), 30, "the final report to show", every=0.2)
+        wait_until(lambda: len(_drawn(page, "study-scaling-success")["series"]) == len(CONFIG.arms), 10,
+                   "every arm to be drawn", every=0.2)
+        _check_study_figures(page, final)
+        findings = page.locator("#study-findings [data-finding]")
+        assert findings.count() == len(final["findings"])
+        for i, f in enumerate(final["findings"]):
+            row = findings.nth(i)
+            assert row.locator("td").first.inner_text() == f["finding"]
+            assert row.locator("[data-field=verdict]").inner_text() == f["verdict"]
+        rac_last = next(r for r in final["rows"] if r["arm"] == "rac" and r["round"] == CONFIG.rounds)
+        assert page.locator(f"[data-study-row='rac-{CONFIG.rounds}'] [data-field=success]").inner_text() == (
+            f"{rac_last['success']:.2f} [{rac_last['success_low']:.2f}, {rac_last['success_high']:.2f}]")
+        # an unchanged report is not fetched again
+        updates = page.evaluate("window.racSupervisor.updates")
+        wait_until(lambda: page.evaluate("window.racSupervisor.updates") >= updates + 2, 30, "two more polls",
+                   every=0.2)
+        assert page.evaluate("window.racSupervisor.studyFetches") == fetches + 1
+        page.locator("#study-report").screenshot(path=str(artifacts / "supervisor-study.png"))
+    finally:
+        page.close()
