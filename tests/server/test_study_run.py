@@ -29,7 +29,7 @@ from server.study.figures import NAMES, SIZE_PX
 from server.study.report import table_line
 from storage.db import Database
 from storage.models import BudgetEntry, Episode, Experiment, Round
-from storage.repositories import budget, evaluations, segments
+from storage.repositories import budget, evaluations, segments, studies
 from tests.waiting import wait_until
 
 RUN_TIMEOUT_S = 900  # one quick study: about 2 minutes on an idle 2-core machine, 5 to 10 on a loaded one
@@ -102,6 +102,8 @@ def test_the_report_table_json_and_figures_show_what_the_db_holds(reference):
     db = Database(reference.url)
     try:
         with db.session() as s:
+            stored = studies.get_report(s, QUICK.name)  # the supervisor page's copy: report.json, complete
+            assert stored.complete and stored.report == report
             d0 = s.scalar(select(func.sum(Episode.human_frames)).join(Round).where(
                 Round.experiment_id == report["experiments"]["round-0"], Round.index == 0))
             for row in rows:
