@@ -6,9 +6,9 @@ The report of a study is written into the DB after every finished step and at it
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Path
+from fastapi import APIRouter, Path, Request
 
 from server.deps import AnyUser, SessionDep
 from server.errors import ERROR_RESPONSES
@@ -31,10 +31,25 @@ def study_summary(row: repo.StudyReport) -> StudySummary:
                         rounds_done=sum(a.rounds_done for a in arms), rounds_total=sum(a.rounds_total for a in arms))
 
 
+def summary_cache(request: Request) -> dict[str, tuple[Any, StudySummary]]:
+    """The app's study summaries by name, each with the (updated_at, complete) it was read at."""
+    cache = getattr(request.app.state, "study_summaries", None)
+    if cache is None:
+        cache = request.app.state.study_summaries = {}
+    return cache
+
+
 @router.get("", response_model=list[StudySummary])
-def list_studies(session: SessionDep, _: AnyUser) -> list[StudySummary]:
+def list_studies(request: Request, session: SessionDep, _: AnyUser) -> list[StudySummary]:
     """Every study with a report in the DB, by name: when it was written and the rounds done per arm."""
-    return [study_summary(row) for row in repo.list_reports(session)]
+    # the supervisor page asks this with every poll: a report is read again only once it was rewritten
+    cache = summary_cache(request)
+    out = []
+    for name, mark in sorted(repo.report_marks(session).items()):
+        if name not in cache or cache[name][0] != mark:
+            cache[name] = (mark, study_summary(repo.get_report(session, name)))
+        out.append(cache[name][1])
+    return out
 
 
 @router.get("/{name}", response_model=StudyReportBody)

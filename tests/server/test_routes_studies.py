@@ -44,3 +44,19 @@ def test_an_unknown_study_is_a_404_and_the_routes_are_documented(app, api, super
     one = paths["/api/v1/studies/{name}"]["get"]
     assert "404" in one["responses"] and one["responses"]["200"]["content"]["application/json"]["schema"]
     assert "/api/v1/studies" in paths
+
+
+def test_the_list_reads_a_report_again_only_once_it_was_written_again(app, sqlite_url, supervisor, tmp_path,
+                                                                      monkeypatch):
+    from storage.repositories import studies
+
+    study = seed_study(sqlite_url, tmp_path / "study", arms=("rac",))
+    write_progress(study)
+    reads = []
+    real = studies.get_report
+    monkeypatch.setattr(studies, "get_report", lambda s, name: reads.append(name) or real(s, name))
+    first = supervisor.get("/studies").json()
+    assert supervisor.get("/studies").json() == first and reads == [CONFIG.name]  # the second poll: no read
+    write_progress(study)  # the study wrote it again (its next step): the next poll reads it and says so
+    [now] = supervisor.get("/studies").json()
+    assert reads == [CONFIG.name, CONFIG.name] and now["updated_at"] > first[0]["updated_at"]
