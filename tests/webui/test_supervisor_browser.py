@@ -173,6 +173,8 @@ def test_an_admin_also_sees_users_and_tokens(stack, browser, campaign, artifacts
 
 
 def test_one_click_from_the_console_and_back(stack, browser, campaign):
+    from playwright.sync_api import Error as PlaywrightError
+
     context = browser.new_context(viewport={"width": 1400, "height": 900})
     console = context.new_page()
     try:
@@ -190,7 +192,10 @@ def test_one_click_from_the_console_and_back(stack, browser, campaign):
         back = page.locator("#to-console")
         assert back.get_attribute("href") == stack.console_url
         with page.expect_event("close"):
-            back.click()  # the page closes: the console's own tab, still signed in, is in front
+            try:
+                back.click()  # the page closes: the console's own tab, still signed in, is in front
+            except PlaywrightError:  # it closed before the click was done (a slow machine): what we wait for
+                pass
         assert console.get_by_role("tab", name="Dashboard").is_visible()
     finally:
         context.close()
