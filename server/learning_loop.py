@@ -26,6 +26,11 @@ the same artifact, so demos are recorded, charged, trained and evaluated once.
 
 A round left half done (a killed run) is taken up where it stopped: collection goes on in a round
 still collecting (with the next seeds), a round already trained keeps its checkpoint.
+
+Training scales out through the claim queue: when another worker on the same database (a
+``rac worker`` on another machine, sharing the data folder) claims a round's job first, the loop
+waits for that job and takes its checkpoint, or fails with its error; a job whose worker stops
+heartbeating is re-queued by the stale-job rule and trained by the loop itself.
 """
 
 from __future__ import annotations
