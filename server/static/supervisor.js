@@ -137,7 +137,6 @@ function render(data) {
     drawFigures(data.experiments);
   });
   changed("studies", data.studies, () => renderStudies(data.studies));
-  $("study-report").hidden = !data.studies.length && !study.list.length;
   changed("admin", [data.users, data.tokens], () => renderAdmin(data.users, data.tokens));
 }
 

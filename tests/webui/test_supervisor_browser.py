@@ -311,6 +311,13 @@ def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(s
         wait_until(lambda: page.evaluate("window.racSupervisor.updates") >= updates + 2, 30, "two more polls",
                    every=0.2)
         assert page.evaluate("window.racSupervisor.studyFetches") == fetches + 1
+        with page.expect_download() as csv:  # the table's numbers, as the report holds them
+            page.get_by_role("button", name="Study table CSV").click()
+        csv.value.save_as(tmp_path / "study.csv")
+        lines = (tmp_path / "study.csv").read_text().splitlines()
+        assert lines[0].startswith("arm,round,human_frames,trials,success,success_low,success_high")
+        assert len(lines) == 1 + len(final["rows"])
+        assert lines[-1].startswith(f"rac,{CONFIG.rounds},{rac_last['human_frames']},{CONFIG.trials},{rac_last['success']},")
         page.locator("#study-report").screenshot(path=str(artifacts / "supervisor-study.png"))
     finally:
         page.close()
