@@ -53,3 +53,34 @@ def test_an_unknown_study_and_a_nameless_report_are_refused(sqlite_db):
         with pytest.raises(InvalidInput):
             studies.upsert_report(s, " ", {}, complete=False)
         assert studies.list_reports(s) == [] and studies.report_marks(s) == {}
+
+
+def test_the_runner_writes_the_report_after_every_finished_step_and_goes_on_when_it_fails(sqlite_db, sqlite_url,
+                                                                                         tmp_path):
+    import queue
+    import threading
+
+    study = seed_study(sqlite_url, tmp_path, arms=("rac",))
+    written = []
+
+    def on_step(s):
+        if len(written) == 1:
+            written.append("failed")
+            raise RuntimeError("disk full")
+        written.append(write_progress(s))
+
+    study.on_step = on_step
+    seen = []
+    study.progress = seen.append
+    events, stop = queue.Queue(), threading.Event()
+    relay = threading.Thread(target=study._relay, args=(events, stop))
+    relay.start()
+    steps = [{"arm": "rac", "kind": "step", "round": k} for k in (1, 2, 3)]
+    for event in (steps[0], {"arm": "rac", "kind": "advance"}, steps[1], steps[2]):
+        events.put(event)
+    stop.set()
+    relay.join(timeout=60)
+    assert not relay.is_alive() and len(seen) == 4  # every event relayed, the failed write too
+    assert len(written) == 3 and written[1] == "failed"  # one write per step event, not per event
+    with sqlite_db.session() as s:
+        assert studies.get_report(s, CONFIG.name).report == written[2]
