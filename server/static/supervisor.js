@@ -543,12 +543,8 @@ function renderStudyReport(report) {
   drawStudyFigures(report);
 }
 
-const P_KEY = { "mean progress": "progress", "mean successful rollout length": "successful_length" };
-
 function findingP(f) {
-  if (f.comparison) return f.comparison[`${P_KEY[f.measure] || "success"}_p`];
-  if (f.fit) return f.fit.p;
-  return null;
+  return f.p ?? null;  // the p-value the verdict rests on (server.study.report.findings); none: descriptive
 }
 
 function findingNumbers(f) {

@@ -149,7 +149,7 @@ def findings(config: StudyConfig, rows: list[dict[str, Any]]) -> list[dict[str, 
     def pair(name: str, a: str, b: str, what: str, key: str) -> None:
         if a in last and b in last:
             c = compare(last[a], last[b])
-            out.append({"finding": name, "comparison": c,
+            out.append({"finding": name, "comparison": c, "tested": key, "p": c[f"{key}_p"],
                         "verdict": _verdict(c[f"{key}_diff"], c[f"{key}_p"]), "measure": what})
 
     pair("RaC scales better than batched demos (success)", "rac", "batched", "success at equal human frames", "success")
@@ -164,7 +164,7 @@ def findings(config: StudyConfig, rows: list[dict[str, Any]]) -> list[dict[str, 
     pair("Rule 2 alone beats HG-DAgger at equal human frames", "rac_rule2_only", "hg_dagger", "success", "success")
     fit = recoveries_fit(rows)
     out.append({"finding": "Success grows with self-recoveries per rollout", "fit": {k: fit[k] for k in
-                ("slope", "intercept", "r", "p")}, "measure": "Pearson r over checkpoints",
+                ("slope", "intercept", "r", "p")}, "p": fit["p"], "measure": "Pearson r over checkpoints",
                 "verdict": _verdict(fit["r"], fit["p"])})
     pair("RaC's successful rollouts are longer", "rac", "hg_dagger", "mean successful rollout length",
          "successful_length")

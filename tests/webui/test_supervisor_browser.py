@@ -303,6 +303,8 @@ def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(s
             row = findings.nth(i)
             assert row.locator("td").first.inner_text() == f["finding"]
             assert row.locator("[data-field=verdict]").inner_text() == f["verdict"]
+            # the p the verdict rests on (none for the descriptive ratio finding)
+            assert row.locator("[data-field=p]").inner_text() == ("–" if f.get("p") is None else f"{f['p']:.3f}")
         rac_last = next(r for r in final["rows"] if r["arm"] == "rac" and r["round"] == CONFIG.rounds)
         assert page.locator(f"[data-study-row='rac-{CONFIG.rounds}'] [data-field=success]").inner_text() == (
             f"{rac_last['success']:.2f} [{rac_last['success_low']:.2f}, {rac_last['success_high']:.2f}]")
