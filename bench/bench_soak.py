@@ -24,6 +24,7 @@ import argparse
 import json
 import os
 import random
+import re
 import signal
 import socket
 import subprocess
@@ -267,10 +268,20 @@ def main() -> None:
             proc.wait(timeout=30)
         except subprocess.TimeoutExpired:
             proc.kill()
-    report(samples, done, {"operator": operator.counts, "polling": poller.counts, "fuzzer": fuzz.counts})
+    report(samples, done, {"operator": operator.counts, "polling": poller.counts, "fuzzer": fuzz.counts},
+           (tmp / "serve.log").read_text(errors="replace"))
 
 
-def report(samples: list[tuple[float, dict[str, float]]], done: Counter, api_counts: dict[str, Counter]) -> None:
+def server_log_findings(log: str) -> dict[str, int]:
+    """What in ``rac serve``'s log says something went wrong: tracebacks, SQLite lock waits, 5xx answers."""
+    lines = log.splitlines()
+    return {"tracebacks": sum(line.startswith("Traceback") for line in lines),
+            "database is locked": sum("database is locked" in line for line in lines),
+            "5xx answers": sum(bool(re.search(r'HTTP/1\.[01]" 5\d\d', line)) for line in lines)}
+
+
+def report(samples: list[tuple[float, dict[str, float]]], done: Counter, api_counts: dict[str, Counter],
+           log: str) -> None:
     start, end = samples[0][1], samples[-1][1]
     at5 = min(samples, key=lambda s: abs(s[0] - 5.0))
     growth = (end["rss_mib"] - at5[1]["rss_mib"]) / at5[1]["rss_mib"] * 100 if at5[1]["rss_mib"] else float("nan")
@@ -281,6 +292,7 @@ def report(samples: list[tuple[float, dict[str, float]]], done: Counter, api_cou
     print(f"clients: {dict(done)}")
     for name, counts in api_counts.items():
         print(f"  {name}: {dict(counts)}")
+    print(f"server log: {server_log_findings(log)}")
 
 
 if __name__ == "__main__":
