@@ -9,7 +9,8 @@ A study is a named set of arms, each a protocol of collection after one shared r
 
 One concept per module: ``config`` (what a study runs, the profiles), ``runner`` (its steps in
 processes, resumable), ``report`` (the rows from the DB, the findings, ``report.md``),
-``figures`` (the PNGs). ``run_study`` runs what is left and writes ``DIR/report.md``,
+``figures`` (the PNGs), ``publish`` (report.json, report.md, the figures and the DB's copy).
+``run_study`` runs what is left and writes ``DIR/report.md``,
 ``DIR/report.json`` (every number of the table, the findings and the data of every figure) and
 the figures, and keeps the same report in the DB (``storage.repositories.studies``), written
 again after every finished step, where the supervisor page (``/supervisor``, Studies) draws it.
@@ -17,72 +18,22 @@ again after every finished step, where the supervisor page (``/supervisor``, Stu
 
 from __future__ import annotations
 
-import json
-from collections.abc import Callable
-from pathlib import Path
+import importlib
 from typing import Any
 
-from storage.db import Database
-from storage.repositories import studies
-
 from server.study.config import ARMS, PROFILES, StudyConfig
-from server.study.figures import draw_figures, figure_data
-from server.study.report import build_rows, findings, render_markdown
-from server.study.runner import Event, Study, StudyPaths, available_cores, write_atomically
 
 __all__ = ["ARMS", "PROFILES", "REPORT_JSON", "REPORT_MD", "Event", "Study", "StudyConfig", "StudyPaths",
            "available_cores", "run_study", "write_progress", "write_report"]
 
-REPORT_MD = "report.md"
-REPORT_JSON = "report.json"
+# The runner and the report import the learning loop, torch and matplotlib; the config does not.
+# They load on first use, so the API (whose study routes read configs) starts without them.
+_LAZY = {"Event": "runner", "Study": "runner", "StudyPaths": "runner", "available_cores": "runner",
+         "REPORT_JSON": "publish", "REPORT_MD": "publish", "run_study": "publish", "write_progress": "publish",
+         "write_report": "publish"}
 
 
-def _report(study: Study, db: Database, *, so_far: bool, out: Path | None) -> dict[str, Any]:
-    """The report from the DB; the figures are drawn into ``out`` (None: not drawn, ``file`` None)."""
-    rows = build_rows(db, study.config, study.steps(so_far=so_far))
-    found = findings(study.config, rows)
-    data = figure_data(study.config, rows)
-    files = draw_figures(data, out) if out is not None else dict.fromkeys(data)
-    return {"study": study.config.name, "config": study.config.as_dict(),
-            "experiments": study.experiments(so_far=so_far), "rows": rows, "findings": found,
-            "figures": {name: {"file": files[name], "data": data[name]} for name in files}}
-
-
-def _store(db: Database, report: dict[str, Any], *, complete: bool) -> None:
-    with db.session() as s:
-        studies.upsert_report(s, report["study"], report, complete=complete)
-
-
-def write_report(study: Study) -> dict[str, Any]:
-    """The report of a finished study from the DB: report.json, the figures, report.md, and the
-    same report in the DB (complete), where the supervisor page reads it."""
-    db, _ = study.paths.open()
-    try:
-        report = _report(study, db, so_far=False, out=study.out)
-        _store(db, report, complete=True)
-    finally:
-        db.dispose()
-    files = {name: fig["file"] for name, fig in report["figures"].items()}
-    write_atomically(study.out / REPORT_JSON, json.dumps(report, indent=1))
-    write_atomically(study.out / REPORT_MD, render_markdown(study.config, report["rows"], report["findings"], files))
-    return report
-
-
-def write_progress(study: Study) -> dict[str, Any]:
-    """The report of the steps committed so far, into the DB only (no files, no figures drawn: the
-    page draws them from their data); the runner calls it after every finished step."""
-    db, _ = study.paths.open()
-    try:
-        report = _report(study, db, so_far=True, out=None)
-        _store(db, report, complete=False)
-    finally:
-        db.dispose()
-    return report
-
-
-def run_study(paths: StudyPaths, config: StudyConfig, out: Path, *, resume: bool = False, jobs: int | None = None,
-              progress: Callable[[Event], None] | None = None) -> dict[str, Any]:
-    """Run every step of the study not done yet, then write its report; returns report.json's content."""
-    study = Study(paths, config, out, resume=resume, jobs=jobs, progress=progress, on_step=write_progress)
-    study.run()
-    return write_report(study)
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"server.study.{_LAZY[name]}"), name)
+    raise AttributeError(f"module 'server.study' has no attribute {name!r}")
