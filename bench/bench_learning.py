@@ -20,6 +20,7 @@ intervened episodes of 15-25 s each.
 Usage:
     python bench/bench_learning.py --json
     python bench/bench_learning.py --demos 10 --rounds 1 --steps 500 --trials 10   # a quick look
+    python bench/bench_learning.py --rounds 1 --policy-overrides '{"action_frame": "absolute"}'  # a variant of the preset
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=10_000)
     ap.add_argument("--batch-size", type=int, default=256)
     ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--policy-overrides", type=json.loads, default=None, metavar="JSON",
+                    help='PolicyConfig fields changed from the preset, e.g. \'{"action_frame": "absolute"}\'')
     ap.add_argument("--workers", type=int, default=None, help="evaluation processes (default: cores)")
     ap.add_argument("--json", action="store_true", help="print the results as one JSON object, last line")
     args = ap.parse_args()
@@ -63,6 +66,8 @@ def main() -> None:
     training = {"policy": args.policy, "steps": args.steps, "batch_size": args.batch_size, "lr": args.lr,
                 "lr_schedule": "cosine", "warmup_steps": min(300, args.steps // 10), "log_every": 100,
                 "checkpoint_every": max(1000, args.steps), "device": "cpu", "seed": 0}
+    if args.policy_overrides:
+        training["policy_overrides"] = args.policy_overrides
     plan = LoopPlan(demos=args.demos, rounds=args.rounds, round_budget=args.budget, trials=args.trials,
                     eval_seed=args.eval_seed, eval_episode_s=args.episode_s, training=training,
                     workers=args.workers)
