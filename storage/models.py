@@ -362,3 +362,4 @@ class StudyReport(Base):
     report: Mapped[dict[str, Any]] = mapped_column(JSON)  # report.json's content
     complete: Mapped[bool] = mapped_column(Boolean, default=False)  # every step done, figures drawn
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column(default=None)  # the running study's last sign of life

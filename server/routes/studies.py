@@ -14,6 +14,8 @@ from server.deps import AnyUser, SessionDep
 from server.errors import ERROR_RESPONSES
 from server.schemas.studies import StudyArmRounds, StudyReportBody, StudySummary
 from server.study.config import StudyConfig
+from server.study.state import study_state
+from storage.models import utcnow
 from storage.repositories import studies as repo
 
 router = APIRouter(prefix="/studies", tags=["studies"], responses=ERROR_RESPONSES)
@@ -22,13 +24,15 @@ StudyName = Annotated[str, Path(min_length=1, max_length=128, description="The s
 
 
 def study_summary(row: repo.StudyReport) -> StudySummary:
-    """How far a study's report got, arm by arm (its config says how many rounds each will run)."""
+    """How far a study's report got, arm by arm (its config says how many rounds each will run); its
+    state is filled in per request (it changes with the clock, not with the report)."""
     report = row.report
     config = StudyConfig.from_mapping(report["config"])
     arms = [StudyArmRounds(arm=arm, rounds_done=sum(r["arm"] == arm for r in report["rows"]),
                            rounds_total=config.last_round(arm) + 1) for arm in config.arms]
-    return StudySummary(name=row.name, updated_at=row.updated_at, complete=row.complete, arms=arms,
-                        rounds_done=sum(a.rounds_done for a in arms), rounds_total=sum(a.rounds_total for a in arms))
+    return StudySummary(name=row.name, updated_at=row.updated_at, complete=row.complete, state="stopped",
+                        heartbeat_at=None, arms=arms, rounds_done=sum(a.rounds_done for a in arms),
+                        rounds_total=sum(a.rounds_total for a in arms))
 
 
 def summary_cache(request: Request) -> dict[str, tuple[Any, StudySummary]]:
@@ -43,12 +47,14 @@ def summary_cache(request: Request) -> dict[str, tuple[Any, StudySummary]]:
 def list_studies(request: Request, session: SessionDep, _: AnyUser) -> list[StudySummary]:
     """Every study with a report in the DB, by name: when it was written and the rounds done per arm."""
     # the supervisor page asks this with every poll: a report is read again only once it was rewritten
-    cache = summary_cache(request)
+    cache, now = summary_cache(request), utcnow()
     out = []
     for name, mark in sorted(repo.report_marks(session).items()):
-        if name not in cache or cache[name][0] != mark:
-            cache[name] = (mark, study_summary(repo.get_report(session, name)))
-        out.append(cache[name][1])
+        written = (mark.updated_at, mark.complete)
+        if name not in cache or cache[name][0] != written:
+            cache[name] = (written, study_summary(repo.get_report(session, name)))
+        out.append(cache[name][1].model_copy(update={
+            "state": study_state(mark.complete, mark.heartbeat_at, now), "heartbeat_at": mark.heartbeat_at}))
     return out
 
 

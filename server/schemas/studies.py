@@ -7,6 +7,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 
+from server.study.state import StudyState
+
 
 class StudyArmRounds(BaseModel):
     """One arm of a study and the rounds its report holds."""
@@ -21,7 +23,9 @@ class StudySummary(BaseModel):
 
     name: str
     updated_at: dt.datetime  # when the report was last written (after a step, or at the study's end)
-    complete: bool  # every step done and the figures drawn (false: the study runs, or stopped)
+    complete: bool  # every step done and the figures drawn
+    state: StudyState  # running while its runner beats (server.study.state)
+    heartbeat_at: dt.datetime | None  # the runner's last sign of life (None: it never beat)
     arms: list[StudyArmRounds]
     rounds_done: int  # over every arm
     rounds_total: int

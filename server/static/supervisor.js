@@ -501,7 +501,10 @@ async function pollStudies() {
     const row = study.list.find((s) => s.name === study.pick);
     $("study-report").hidden = !study.list.length;
     if (!row) return;
-    $("study-state").innerHTML = `${row.complete ? "complete" : `<b>running</b> (or stopped)`} · ${row.rounds_done} / ${row.rounds_total} rounds · written ${esc(new Date(row.updated_at).toLocaleTimeString())}`;
+    const beat = row.heartbeat_at ? ` · last heartbeat ${esc(new Date(row.heartbeat_at).toLocaleTimeString())}` : "";
+    const shown = { complete: "complete", running: "<b>running</b>", stopped: "<b>stopped</b> (resume it with rac study run --resume)" };
+    $("study-state").dataset.state = row.state;
+    $("study-state").innerHTML = `${shown[row.state] ?? esc(row.state)} · ${row.rounds_done} / ${row.rounds_total} rounds · written ${esc(new Date(row.updated_at).toLocaleTimeString())}${row.state === "complete" ? "" : beat}`;
     if (row.updated_at === study.shownAt) return;
     const report = await getJson(`${STUDIES_API}/${encodeURIComponent(row.name)}`);
     stats.studyFetches += 1;

@@ -65,7 +65,21 @@ def write_progress(study: Study) -> dict[str, Any]:
 
 def run_study(paths: StudyPaths, config: StudyConfig, out: Path, *, resume: bool = False, jobs: int | None = None,
               progress: Callable[[Event], None] | None = None) -> dict[str, Any]:
-    """Run every step of the study not done yet, then write its report; returns report.json's content."""
-    study = Study(paths, config, out, resume=resume, jobs=jobs, progress=progress, on_step=write_progress)
-    study.run()
+    """Run every step of the study not done yet, then write its report; returns report.json's content.
+
+    The report so far is in the DB from the start (before round 0 ends it has no rows) and after
+    every step, and the study beats there while it runs, so the supervisor page tells a running
+    study from a stopped one."""
+    db, _ = paths.open()
+    try:
+        def beat(study: Study) -> None:
+            with db.session() as s:
+                studies.beat(s, study.config.name)
+
+        study = Study(paths, config, out, resume=resume, jobs=jobs, progress=progress, on_step=write_progress,
+                      on_beat=beat)
+        write_progress(study)
+        study.run()
+    finally:
+        db.dispose()
     return write_report(study)

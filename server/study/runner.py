@@ -29,6 +29,7 @@ import logging
 import os
 import queue
 import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -43,6 +44,7 @@ from storage.framestore import FrameStore
 from storage.repositories.snapshots import ROUND0_FROM
 
 from server.study.config import ARMS, StudyConfig
+from server.study.state import HEARTBEAT_S
 
 STATE_FILE = "study-state.json"
 ARMS_DIR = "arms"
@@ -190,14 +192,16 @@ class Study:
     kind ``stage`` (``name``, ``total``), ``advance`` (an episode or a trial done), ``train``
     (``step``, ``loss``), ``say`` (``message``) and ``step`` (``round``: committed). After each
     ``step`` event, ``on_step(study)`` (``rac study run``: the report so far into the DB) runs there
-    too; its failure is logged and the study goes on (the final report is written all the same).
+    too, and every ``HEARTBEAT_S`` while it runs ``on_beat(study)`` (the study's heartbeat in the DB);
+    their failures are logged and the study goes on (the final report is written all the same).
     """
 
     def __init__(self, paths: StudyPaths, config: StudyConfig, out: Path, *, resume: bool = False,
                  jobs: int | None = None, progress: Callable[[Event], None] | None = None,
-                 on_step: Callable[[Study], None] | None = None) -> None:
+                 on_step: Callable[[Study], None] | None = None,
+                 on_beat: Callable[[Study], None] | None = None) -> None:
         self.paths, self.config, self.out, self.resume = paths, config, Path(out), resume
-        self.on_step = on_step
+        self.on_step, self.on_beat = on_step, on_beat
         self.jobs = max(1, min(jobs or available_cores(), len(config.arms)))
         self.progress = progress or (lambda _e: None)
         self.state_path = self.out / STATE_FILE
@@ -221,17 +225,24 @@ class Study:
             db.dispose()
 
     def _relay(self, events, stop: threading.Event) -> None:
+        next_beat = 0.0
         while not stop.is_set() or not events.empty():
+            if self.on_beat is not None and time.monotonic() >= next_beat:
+                next_beat = time.monotonic() + HEARTBEAT_S
+                self._call(self.on_beat, "the study's heartbeat")
             try:
                 event = events.get(timeout=0.2)
             except queue.Empty:
                 continue
             self.progress(event)
             if event["kind"] == "step" and self.on_step is not None:
-                try:
-                    self.on_step(self)
-                except Exception:  # a report so far is a view: the study's own work must go on
-                    logging.getLogger(__name__).exception("the report after a step could not be written")
+                self._call(self.on_step, "the report after a step")
+
+    def _call(self, hook: Callable[[Study], None], what: str) -> None:
+        try:
+            hook(self)
+        except Exception:  # the DB's view of a study must never stop the study's own work
+            logging.getLogger(__name__).exception("%s could not be written", what)
 
     def run(self) -> list[dict[str, Any]]:
         """Run every step not done yet; returns every step's record (round 0 first, then arm by arm)."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any
+from typing import Any, NamedTuple
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -49,7 +49,27 @@ def list_reports(session: Session) -> list[StudyReport]:
     return list(session.scalars(select(StudyReport).order_by(StudyReport.name)))
 
 
-def report_marks(session: Session) -> dict[str, tuple[dt.datetime, bool]]:
-    """Study name -> (when its report was last written, complete), without reading the reports."""
-    rows = session.execute(select(StudyReport.name, StudyReport.updated_at, StudyReport.complete))
-    return {name: (at, bool(complete)) for name, at, complete in rows}
+def beat(session: Session, name: str, at: dt.datetime | None = None) -> bool:
+    """Mark the study named ``name`` alive (its runner calls this every few seconds); the report and
+    its ``updated_at`` stay as they are. False when the study has no report yet."""
+    row = session.scalar(select(StudyReport).where(StudyReport.name == name))
+    if row is None:
+        return False
+    row.heartbeat_at = at or utcnow()
+    flush(session, f"heartbeat of study {name!r}")
+    return True
+
+
+class StudyMark(NamedTuple):
+    """What a study's report row says without its report: when it was written, complete, last beat."""
+
+    updated_at: dt.datetime
+    complete: bool
+    heartbeat_at: dt.datetime | None
+
+
+def report_marks(session: Session) -> dict[str, StudyMark]:
+    """Study name -> its StudyMark, without reading the reports."""
+    rows = session.execute(select(StudyReport.name, StudyReport.updated_at, StudyReport.complete,
+                                  StudyReport.heartbeat_at))
+    return {name: StudyMark(at, bool(complete), beat_at) for name, at, complete, beat_at in rows}

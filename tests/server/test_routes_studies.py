@@ -35,6 +35,35 @@ def test_a_running_study_lists_the_rounds_done_so_far(sqlite_url, supervisor, tm
     assert done == {"batched": 0, "hg_dagger": 0, "rac_rule2_only": 0, "rac": CONFIG.rounds + 1}
 
 
+def test_a_study_whose_heartbeat_went_quiet_is_listed_as_stopped(sqlite_url, supervisor, tmp_path):
+    import datetime as dt
+
+    from server.study.state import STALE_AFTER_S
+    from storage.db import Database
+    from storage.models import utcnow
+    from storage.repositories import studies
+
+    study = seed_study(sqlite_url, tmp_path / "study")
+    write_progress(study)
+    assert supervisor.get("/studies").json()[0]["state"] == "stopped"  # written, but it never beat
+    db = Database(sqlite_url)
+    try:
+        def beat(seconds_ago: float) -> dict:
+            with db.session() as s:
+                studies.beat(s, CONFIG.name, utcnow() - dt.timedelta(seconds=seconds_ago))
+            [listed] = supervisor.get("/studies").json()
+            return listed
+
+        alive = beat(1)
+        assert alive["state"] == "running" and alive["heartbeat_at"] is not None
+        assert beat(STALE_AFTER_S + 5)["state"] == "stopped"  # killed: no beat for longer than the limit
+        assert beat(0)["state"] == "running"  # resumed
+        write_report(study)
+        assert supervisor.get("/studies").json()[0]["state"] == "complete"
+    finally:
+        db.dispose()
+
+
 def test_an_unknown_study_is_a_404_and_the_routes_are_documented(app, api, supervisor):
     missing = supervisor.get("/studies/nope")
     assert missing.status_code == 404 and "'nope' has no report" in missing.json()["message"]

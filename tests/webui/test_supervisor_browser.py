@@ -271,6 +271,7 @@ def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(s
                                                                                 tmp_path, artifacts):
     from server.study import write_progress, write_report
     from server.study.runner import ARMS_DIR
+    from storage.repositories import studies
     from tests.server.study_seed import CONFIG, seed_study
 
     study = seed_study(stack.db.url, tmp_path)
@@ -281,7 +282,14 @@ def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(s
     page = open_page(browser, stack, stack.world.supervisor_token, {"width": 1920, "height": 1080})
     try:
         state = page.locator("#study-state")
-        wait_until(lambda: "running" in state.inner_text(), 60, "the running study's report to show", every=0.2)
+        # written but never beat (a study killed before its first heartbeat): stopped, with how to resume
+        wait_until(lambda: state.get_attribute("data-state") == "stopped", 60, "the stopped study to show", every=0.2)
+        assert "rac study run --resume" in state.inner_text()
+        with stack.db.session() as s:
+            studies.beat(s, CONFIG.name)
+        wait_until(lambda: state.get_attribute("data-state") == "running", 30, "the beating study to show as running",
+                   every=0.2)
+        assert "running" in state.inner_text() and "last heartbeat" in state.inner_text()
         assert page.locator("#study-pick").input_value() == CONFIG.name
         _check_study_figures(page, running)
         assert {s["label"] for s in _drawn(page, "study-scaling-success")["series"]} == {"hg_dagger", "rac"}
