@@ -11,6 +11,10 @@ The findings compare arms at their last round, where every arm has spent the sam
 on top of D_0: success with Fisher's exact test, progress and successful-rollout length with
 Welch's t-test, the recoveries-success relation with Pearson's r over every checkpoint. A finding
 is "reproduced" or "not reproduced" only at p < 0.05, else "not significant"; every arm is shown.
+
+Each row also holds its evaluation's milestone rates, and report.md tables them at the last round
+against the batched arm (Fisher's test on counts): finer than the paper's measures, they show where
+protocols differ while no checkpoint completes a sub-task. They are not one of the five findings.
 """
 
 from __future__ import annotations
@@ -72,6 +76,7 @@ def build_row(session, config: StudyConfig, step: dict[str, Any]) -> dict[str, A
         "interventions": step["interventions"],
         "self_recoveries_per_rollout": _mean([t["recoveries"] for t in trials]),
         "successful_length_mean": _mean([t["length"] for t in trials if t["success"]]),
+        "milestones": {name: m["rate"] for name, m in summary.get("milestones", {}).items()},
         "trial_results": trials,
     }
 
@@ -171,6 +176,34 @@ def findings(config: StudyConfig, rows: list[dict[str, Any]]) -> list[dict[str, 
     return out
 
 
+def milestone_table(config: StudyConfig, rows: list[dict[str, Any]], baseline: str = "batched") -> list[dict[str, Any]]:
+    """Each milestone some arm reached at its last round: every arm's rate there and, for every other
+    arm, Fisher's two-sided p against ``baseline`` (counts are rate x trials).
+
+    Finer than the paper's measures (success, sub-tasks): where no checkpoint completes a sub-task,
+    the milestones are where the protocols can still differ. Not one of the paper's findings."""
+    from scipy import stats
+
+    last = final_rows(config, rows)
+    names = list(dict.fromkeys(n for r in last.values() for n in r.get("milestones", {})))
+    out = []
+    for name in names:
+        rates = {arm: r["milestones"].get(name, 0.0) for arm, r in last.items()}
+        if not any(rates.values()):
+            continue
+        p: dict[str, float | None] = {}
+        if baseline in last:
+            base = last[baseline]
+            hits_b = round(rates[baseline] * base["trials"])
+            for arm, r in last.items():
+                if arm != baseline:
+                    hits = round(rates[arm] * r["trials"])
+                    table = [[hits, r["trials"] - hits], [hits_b, base["trials"] - hits_b]]
+                    p[arm] = _p_value(stats.fisher_exact(table).pvalue)
+        out.append({"milestone": name, "rates": rates, "p_vs_" + baseline: p})
+    return out
+
+
 def _num(v: float | None, fmt: str = ".2f") -> str:
     return "-" if v is None else format(v, fmt)
 
@@ -210,6 +243,7 @@ def render_markdown(config: StudyConfig, rows: list[dict[str, Any]], found: list
     ]
     for f in found:
         lines.append(f"- **{f['finding']}**: {f['verdict']}. {_finding_numbers(f)}")
+    lines += _milestone_lines(config, rows)
     lines += ["", "## Figures", ""] + [f"![{name}]({path})" for name, path in figures.items()]
     return "\n".join(lines) + "\n"
 
@@ -224,3 +258,19 @@ def _finding_numbers(f: dict[str, Any]) -> str:
         fit = f["fit"]
         return f"slope {_num(fit['slope'])}, r {_num(fit['r'])} (p {_num(fit['p'], '.3f')})"
     return "; ".join(f"{arm}: " + ", ".join(_num(v) for v in vs) for arm, vs in f["ratios"].items())
+
+
+def _milestone_lines(config: StudyConfig, rows: list[dict[str, Any]]) -> list[str]:
+    table = milestone_table(config, rows)
+    if not table:
+        return []
+    arms = list(final_rows(config, rows))
+    others = [a for a in arms if a != "batched"]
+    head = "| milestone | " + " | ".join(arms) + "".join(f" | {a} vs batched, p" for a in others) + " |"
+    lines = ["", "## Milestones at each arm's last round (finer than the paper's measures; Fisher's p)", "",
+             head, "|" + "---|" * (head.count(" | ") + 1)]
+    for m in table:
+        p = m["p_vs_batched"]
+        lines.append(f"| {m['milestone']} | " + " | ".join(f"{m['rates'][a]:.2f}" for a in arms)
+                     + "".join(f" | {_num(p.get(a), '.3f')}" for a in others) + " |")
+    return lines

@@ -115,6 +115,8 @@ def test_the_report_table_json_and_figures_show_what_the_db_holds(reference):
                 assert (row["success"], row["success_low"], row["success_high"]) == (
                     interval.estimate, interval.low, interval.high)
                 assert row["self_recoveries_per_rollout"] == sum(t.recoveries for t in trials) / len(trials)
+                summary = evaluations.get_evaluation(s, row["evaluation_id"]).summary
+                assert row["milestones"] == {k: m["rate"] for k, m in summary["milestones"].items()}
                 won = [t.length for t in trials if t.success]
                 assert row["successful_length_mean"] == (sum(won) / len(won) if won else None)
                 exp = report["experiments"][row["arm"]]
