@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -88,14 +89,31 @@ def test_a_round_without_frames_fails_the_job_with_a_reason(tmp_path, sqlite_url
 
 
 def _worker_cmd(env, *args):
-    return subprocess.Popen([sys.executable, "-m", "server.cli", "worker", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    """A `rac worker` process; its output goes to a file next to the data (a pipe nobody reads would
+    block the worker once it fills), read back by ``_worker_logs`` when a test fails."""
+    log = Path(env["RAC_DATA_DIR"]) / f"worker-{time.monotonic_ns()}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "w") as out:
+        return subprocess.Popen([sys.executable, "-m", "server.cli", "worker", *args], env=env,
+                                stdout=out, stderr=subprocess.STDOUT, text=True)
+
+
+def _worker_logs(env) -> str:
+    """The last lines of every worker's output under the data folder (for a failure's message)."""
+    tails = [f"--- {p.name}\n" + "\n".join(p.read_text().splitlines()[-15:])
+             for p in sorted(Path(env["RAC_DATA_DIR"]).glob("worker-*.log"))]
+    return "\n".join(tails)
 
 
 def _job(db: Database) -> TrainingJob:
     """The only training job, as the database has it now."""
     with db.session() as s:
         return s.query(TrainingJob).one()
+
+
+def _job_states(db: Database) -> list[tuple[int, str, str | None, int]]:
+    with db.session() as s:
+        return [(j.id, j.status, j.claimed_by, j.attempts) for j in s.query(TrainingJob).order_by(TrainingJob.id)]
 
 
 def _all_jobs_succeeded(db: Database) -> bool:
@@ -149,7 +167,8 @@ def test_two_workers_on_postgres_never_run_the_same_job(tmp_path, postgres_url):
     env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_DATABASE_URL": postgres_url}
     procs = [_worker_cmd(env, "--max-jobs", "4", "--poll", "0.2", "--id", f"w{i}", "--device", "cpu") for i in range(2)]
     try:
-        wait_until(lambda: _all_jobs_succeeded(db), 240, "the workers never finished every job", 0.5)
+        wait_until(lambda: _all_jobs_succeeded(db), 240,
+                   lambda: f"the workers never finished every job: {_job_states(db)}\n{_worker_logs(env)}", 0.5)
     finally:
         for p in procs:
             p.terminate()
