@@ -121,14 +121,18 @@ class LearningLoop:
                  say: Callable[[str], None] = _say,
                  on_stage: Callable[[str, int], None] | None = None,
                  on_episode: Callable[[FinishedEpisode], None] | None = None,
+                 on_episode_start: Callable[[int, int], None] | None = None,
                  on_train: Callable[[TrainProgress], None] | None = None,
                  on_trial: Callable[[TrialResult], None] | None = None) -> None:
         """``on_stage(name, total)`` is told when a stage starts (``collect``: episodes at most,
-        ``train``: steps, ``evaluate``: trials); the other callbacks as its units complete."""
+        ``train``: steps, ``evaluate``: trials); ``on_episode_start(round, position)`` when the
+        episode at ``position`` of a round (0 = its first) is committed as recording; the other
+        callbacks as their units complete."""
         self.db, self.store, self.artifacts, self.plan = db, store, Path(artifacts), plan
         self.say = say
         self.on_stage = on_stage or (lambda _name, _total: None)
         self.on_episode = on_episode
+        self.on_episode_start = on_episode_start
         self.on_trial = on_trial
         self.worker = TrainingWorker(db, store, self.artifacts, WorkerConfig(heartbeat_s=5.0, device="cpu"),
                                      on_progress=(lambda _job, p: on_train(p)) if on_train else None)
@@ -208,7 +212,9 @@ class LearningLoop:
         report = run_collection(self.db, self.store, CollectPlan(
             experiment_id=self.experiment_id, round_index=index, episodes=episodes, seed=seed,
             max_episode_s=p.collect_episode_s, operator=operator), policy=None if demos else policy,
-            on_episode=self.on_episode)
+            on_episode=self.on_episode,
+            on_episode_start=None if self.on_episode_start is None else
+            lambda i, _episode_id: self.on_episode_start(index, done + i))
         with self.db.session() as s:
             if budget.get_round(s, round_id).status == RoundStatus.COLLECTING:
                 budget.close_round(s, round_id)  # queues the round's training job

@@ -74,8 +74,13 @@ def run_collection(
     policy: Policy | None = None,
     recorder: EpisodeRecorder | None = None,
     on_episode: Callable[[FinishedEpisode], None] | None = None,
+    on_episode_start: Callable[[int, int], None] | None = None,
 ) -> CollectReport:
-    """Run scripted episodes into the plan's round until ``episodes`` ran or the round closed."""
+    """Run scripted episodes into the plan's round until ``episodes`` ran or the round closed.
+
+    ``on_episode_start(i, episode_id)`` is told once episode ``i`` of this run is committed as
+    recording, before its first tick; ``on_episode(finished)`` once it is recorded.
+    """
     from rac_core.scripted_policies import WeakExpertPolicy
     from rac_core.sim.env import SimBackend, SimConfig
 
@@ -121,6 +126,8 @@ def run_collection(
             except Conflict as exc:
                 stopped = f"round closed after {i} episodes ({exc})"
                 break
+            if on_episode_start is not None:
+                on_episode_start(i, episode_id)
             loop.run_episode(EpisodeSpec(mode=mode, seed=plan.seed + i, episode_id=episode_id))
             recorder.wait_idle()
             result = recorder.finished[-1]

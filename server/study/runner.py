@@ -50,6 +50,10 @@ STATE_FILE = "study-state.json"
 ARMS_DIR = "arms"
 ROUND0 = "round-0"
 NO_SPLIT = {"recovery": 0, "correction": 0, "interventions": 0}
+# For kill tests only: where this names a file, the first step to start recording the second (or a
+# later) episode of a round after round 0 writes that file and stops there until it is killed, so
+# a test kills the study at a point it knows instead of racing its episodes.
+HOLD_FILE_ENV = "RAC_STUDY_HOLD_FILE"
 
 Event = dict[str, Any]  # {"arm", "kind": stage|advance|train|say|step, ...}; see Study
 
@@ -67,6 +71,19 @@ class StudyPaths:
         """A database and frame store of these paths (one pair per process)."""
         kw = {} if self.chunk_size is None else {"chunk_size": self.chunk_size}
         return Database(self.database_url), FrameStore(self.frames_dir, **kw)
+
+
+def hold_mid_round(round_index: int, position: int) -> None:
+    """Stop here for good (until killed) at the point ``HOLD_FILE_ENV`` asks for, once per file."""
+    hold = os.environ.get(HOLD_FILE_ENV)
+    if not hold or round_index < 1 or position < 1:
+        return
+    try:
+        with open(hold, "x") as f:  # the first step to get here holds; a later one (or run) goes on
+            f.write(f"round {round_index}, episode {position}\n")
+    except FileExistsError:
+        return
+    threading.Event().wait()
 
 
 def write_atomically(path: Path, text: str) -> None:
@@ -101,7 +118,7 @@ class StepRunner:
         return LearningLoop(
             self.db, self.store, self.paths.artifacts_dir, self.config.plan(None if arm == ROUND0 else arm),
             say=event("say", message=str), on_stage=event("stage", name=lambda n, _t: n, total=lambda _n, t: t),
-            on_episode=event("advance"), on_trial=event("advance"),
+            on_episode=event("advance"), on_trial=event("advance"), on_episode_start=hold_mid_round,
             on_train=event("train", step=lambda p: p.step, loss=lambda p: p.loss))
 
     def round0(self) -> dict[str, Any]:

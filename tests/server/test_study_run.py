@@ -2,10 +2,11 @@
 
 One uninterrupted run with two arms at a time (``--jobs 2``) gives the reference report; its
 report.md, report.json and figures are checked against the DB. A second run of the same config,
-serial (``--jobs 1``), is killed with SIGKILL while an episode of a round after round 0 is being
-recorded, then resumed: its report must equal the reference number for number (so resuming loses
-nothing and parallel arms compute what serial ones do), and every round's ledger must equal the
-sum of what its episodes were charged.
+serial (``--jobs 1``), is held at the start of the second episode of a round after round 0
+(``HOLD_FILE_ENV``, so the kill point is certain) and killed there with SIGKILL, then resumed: its
+report must equal the reference number for number (so resuming loses nothing and parallel arms
+compute what serial ones do), and every round's ledger must equal the sum of what its episodes
+were charged.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from rac_core.budget import episode_accounting
 from rac_core.evaluation import wilson_interval
 from rac_core.vocabulary import EpisodeStatus, Outcome
 from server.study import REPORT_JSON, REPORT_MD, StudyConfig
+from server.study.runner import HOLD_FILE_ENV
 from server.study.figures import NAMES, SIZE_PX
 from server.study.report import table_line
 from storage.db import Database
@@ -61,9 +63,11 @@ class Run:
             _kill_group(study.pid)
         return subprocess.CompletedProcess(study.args, study.returncode, out, err)
 
-    def start(self, *args: str) -> subprocess.Popen:
-        return subprocess.Popen(self.command(*args), env=self.env, stdout=subprocess.DEVNULL,
-                                stderr=open(self.root / "killed.log", "w"), start_new_session=True)
+    def start(self, *args: str, hold: Path) -> subprocess.Popen:
+        """Start the study; it stops for good at the hold point (``HOLD_FILE_ENV``) and writes ``hold``."""
+        return subprocess.Popen(self.command(*args), env={**self.env, HOLD_FILE_ENV: str(hold)},
+                                stdout=subprocess.DEVNULL, stderr=open(self.root / "killed.log", "w"),
+                                start_new_session=True)
 
     def report(self) -> dict:
         return json.loads((self.out / REPORT_JSON).read_text())
@@ -193,11 +197,13 @@ def _kill_group(pgid: int) -> None:
 
 def test_a_study_killed_mid_episode_resumes_to_the_uninterrupted_report(reference, tmp_path):
     run = Run(tmp_path / "killed")
-    study = run.start("--jobs", "1")
+    hold = run.root / "held"
+    study = run.start("--jobs", "1", hold=hold)
     try:
-        wait_until(lambda: _mid_round_episode(run.url) or study.poll() is not None, timeout=RUN_TIMEOUT_S,
-                   what="an episode being recorded in a round after round 0", every=0.5)
+        wait_until(lambda: hold.exists() or study.poll() is not None, timeout=RUN_TIMEOUT_S,
+                   what="the study to hold at the second episode of a round after round 0", every=0.5)
         assert study.poll() is None, (run.root / "killed.log").read_text()[-3000:]
+        assert _mid_round_episode(run.url)  # held with an episode recording, another of its round done
         study.send_signal(signal.SIGKILL)
         study.wait(timeout=30)
         # nothing of the study goes on without it: its step processes die with it
