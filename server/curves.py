@@ -1,8 +1,9 @@
 """What the supervisor's figures show, read from the database through the repositories.
 
 Per round, the success rate (95% Wilson interval) and the mean progress (95% Student-t interval)
-of the round's evaluated policy against the cumulative human frames collected up to that round
-(the learning, or scaling, curve); the demo / recovery / correction composition of each round;
+of the round's evaluated policy against the cumulative human frames spent up to that round
+(the learning, or scaling, curve; ``storage.repositories.episodes.cumulative_human_frames`` says
+which frames count); the demo / recovery / correction composition of each round;
 the self-recoveries per rollout against success (test-time scaling); per evaluation, its
 milestone rates; a training job's loss history. The viser dashboard (``webui.dashboard``) and the
 supervisor page (``server.supervisor``) both draw these: one home for each rule.
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from rac_core.evaluation import Interval, mean_interval, milestone_rates, wilson_interval
-from rac_core.vocabulary import EpisodeStatus, EvaluationStatus, LabeledBy, SegmentKind
+from rac_core.vocabulary import EvaluationStatus, LabeledBy, SegmentKind
 from storage.repositories import checkpoints as checkpoints_repo
 from storage.repositories import episodes as episodes_repo
 from storage.repositories import evaluations as evaluations_repo
@@ -32,7 +33,7 @@ class CurvePoint:
     """One round's evaluated policy on the learning curve."""
 
     round_index: int
-    human_frames: int  # cumulative human frames of rounds 0..round_index (excluded episodes left out)
+    human_frames: int  # cumulative human frames of rounds 0..round_index (``episodes.cumulative_human_frames``)
     trials: int
     success_rate: float
     success_lo: float
@@ -46,26 +47,12 @@ def _page(fn, session, **kw):
     return fn(session, offset=0, limit=MAX_ROWS, **kw).items
 
 
-def cumulative_human_frames(session, experiment_id: int) -> dict[int, int]:
-    """Round index -> human frames collected in rounds 0..index (finished, not excluded)."""
-    per_round: dict[int, int] = {}
-    exp = experiments_repo.get_experiment(session, experiment_id)
-    for rnd in exp.rounds:
-        eps = _page(episodes_repo.list_episodes, session, round_id=rnd.id, excluded=False)
-        per_round[rnd.index] = sum(e.human_frames for e in eps if e.status != EpisodeStatus.RECORDING)
-    out, total = {}, 0
-    for index in sorted(per_round):
-        total += per_round[index]
-        out[index] = total
-    return out
-
-
 def learning_curve(session, experiment_id: int) -> list[CurvePoint]:
     """Success rate and mean progress per round against cumulative human frames.
 
     A round's point is the newest complete evaluation of a checkpoint trained on that round.
     """
-    frames = cumulative_human_frames(session, experiment_id)
+    frames = episodes_repo.cumulative_human_frames(session, experiment_id)
     exp = experiments_repo.get_experiment(session, experiment_id)
     index_of_round = {r.id: r.index for r in exp.rounds}
     newest: dict[int, Any] = {}

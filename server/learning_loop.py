@@ -58,7 +58,7 @@ from server.worker import JobOutcome, TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Checkpoint, Episode, Round, TrainingJob, utcnow
-from storage.repositories import budget, checkpoints, experiments, job_queue, segments, snapshots, tasks
+from storage.repositories import budget, checkpoints, episodes, experiments, job_queue, segments, snapshots, tasks
 
 DEMO_ROUND_BUDGET = 10**9  # round 0 is bounded by the number of demos, not by frames
 
@@ -90,7 +90,7 @@ class CheckpointReport:
     round: int
     checkpoint_id: int
     dataset_frames: int  # frames in its training snapshot (D_0..k)
-    human_frames: int  # of those collected so far, frames a human (the scripted operator) drove
+    human_frames: int  # frames a human (the scripted operator) drove in rounds 0..round (excluded ones too)
     intervention_frames: int  # human frames of rounds >= 1 (recoveries and corrections)
     train_wall_s: float
     train_samples_per_s: float
@@ -305,21 +305,12 @@ class LearningLoop:
         with self.db.session() as s:
             return segments.human_frames_by_kind(s, budget.round_by_index(s, self.experiment_id, index).id)
 
-    def _human_frames(self, index: int) -> tuple[int, int]:
+    def human_frames(self, index: int) -> tuple[int, int]:
+        """Human frames spent in rounds 0..``index`` (a shared round 0 included), and of those the
+        ones of rounds >= 1: ``storage.repositories.episodes.cumulative_human_frames`` says which count."""
         with self.db.session() as s:
-            rows = s.execute(
-                select(Round.index, func.coalesce(func.sum(Episode.human_frames), 0))
-                .join(Episode, Episode.round_id == Round.id)
-                .where(Round.experiment_id == self.experiment_id, Round.index <= index)
-                .group_by(Round.index)
-            ).all()
-            source = snapshots.round0_source(s, self.experiment_id)
-            shared = 0 if source is None else int(s.execute(
-                select(func.coalesce(func.sum(Episode.human_frames), 0))
-                .join(Round, Episode.round_id == Round.id)
-                .where(Round.experiment_id == source, Round.index == 0)).scalar_one())
-        total = shared + sum(int(n) for _, n in rows)
-        return total, sum(int(n) for i, n in rows if i >= 1)
+            cumulative = episodes.cumulative_human_frames(s, self.experiment_id)
+        return cumulative[index], cumulative[index] - cumulative.get(0, 0)
 
     def _evaluate(self, checkpoint_id: int) -> tuple[dict[str, Any], list[TrialResult], float]:
         p = self.plan
@@ -344,7 +335,7 @@ class LearningLoop:
         self._collect(index, None if index == 0 else self._policy(previous))
         ckpt_id, train_wall, rate, loss, frames = self._train(index)
         flat, results, eval_wall = self._evaluate(ckpt_id)
-        human, interventions = self._human_frames(index)
+        human, interventions = self.human_frames(index)
         n = len(results)
         report = CheckpointReport(
             round=index, checkpoint_id=ckpt_id, dataset_frames=frames, human_frames=human,

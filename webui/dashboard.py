@@ -31,7 +31,6 @@ from server.curves import (  # noqa: F401  (re-exported: the dashboard's data fu
     EvaluationMilestones,
     _finite,
     _page,
-    cumulative_human_frames,
     evaluation_milestones,
     learning_curve,
     loss_points,

@@ -5,13 +5,14 @@ Starting and finishing episodes charges the budget and lives in ``budget.py``.
 
 from __future__ import annotations
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import Conflict, InvalidInput, NotFound
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome
 from storage.models import Episode, Round
 from storage.repositories.common import Page, flush, paginate
+from storage.repositories.snapshots import round0_source
 
 
 def get_episode(session: Session, episode_id: int) -> Episode:
@@ -84,3 +85,47 @@ def include_episode(session: Session, episode_id: int) -> Episode:
     episode.exclude_reason = None
     flush(session, f"episode {episode_id}")
     return episode
+
+
+def cumulative_human_frames(session: Session, experiment_id: int) -> dict[int, int]:
+    """Round index -> the human frames an operator drove in rounds 0..index of the experiment.
+
+    The one answer to "how many human frames did this cost": the x-axis of the learning curve
+    (``server.curves``), the learning loop's ``CheckpointReport.human_frames`` and, through it,
+    the study report's rows. It counts the frames a human spent, not the frames in the dataset
+    (that is the snapshot's ``num_frames``; the budget ledger's charge is a third number):
+
+    - an **excluded** episode counts: leaving it out of training is curation after the fact and
+      gives the operator's time back to no one, so a curve whose x-axis shrank when a supervisor
+      excluded an episode would understate what a success rate cost;
+    - a **shared round 0** counts (an experiment whose config names ``round0_experiment_id``):
+      every policy of the experiment was trained on those demos, and the study compares arms at
+      equal human frames on top of the same D_0;
+    - an episode still **recording** counts nothing yet: its ``human_frames`` is written when it
+      finishes (``budget.finish_episode``), so one a crash left incomplete counts nothing either;
+      an aborted episode counts the human frames it recorded.
+
+    Every round of the experiment has a key (0 frames if it has none), and so does round 0 when
+    it is shared.
+    """
+    per_round = {int(i): 0 for i in session.scalars(select(Round.index).where(Round.experiment_id == experiment_id))}
+    rows = session.execute(
+        select(Round.index, func.coalesce(func.sum(Episode.human_frames), 0))
+        .join(Episode, Episode.round_id == Round.id)
+        .where(Round.experiment_id == experiment_id, Episode.status != EpisodeStatus.RECORDING)
+        .group_by(Round.index)
+    ).all()
+    for index, frames in rows:
+        per_round[int(index)] = int(frames)
+    source = round0_source(session, experiment_id)
+    if source is not None:
+        shared = session.scalar(
+            select(func.coalesce(func.sum(Episode.human_frames), 0))
+            .join(Round, Episode.round_id == Round.id)
+            .where(Round.experiment_id == source, Round.index == 0, Episode.status != EpisodeStatus.RECORDING))
+        per_round[0] = per_round.get(0, 0) + int(shared)
+    out, total = {}, 0
+    for index in sorted(per_round):
+        total += per_round[index]
+        out[index] = total
+    return out

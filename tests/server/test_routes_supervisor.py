@@ -7,7 +7,7 @@ import pytest
 from rac_core.evaluation import mean_interval, wilson_interval
 from server.supervisor import OverviewCache
 from storage.repositories import jobs
-from tests.webui.history import DEMO_FRAMES, HUMAN, SUCCESSES, TRIALS, build_history
+from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRIALS, build_history
 
 
 def test_operators_are_refused_and_say_why(operator, api):
@@ -63,7 +63,8 @@ def test_supervisor_sees_rounds_jobs_evaluations_and_the_curve(app, supervisor, 
     # the performance profile: share of trials completing at least k sub-tasks, k = 1..3
     assert [p["name"] for p in ev1["profile"]] == ["insert_block", "seat_cap", "place_on_platform"]
     assert ev1["profile"][-1]["estimate"] == pytest.approx(SUCCESSES[1] / TRIALS)
-    assert [p["human_frames"] for p in exp["curve"]] == [2 * DEMO_FRAMES, 2 * DEMO_FRAMES + 3 * sum(HUMAN)]
+    assert [p["human_frames"] for p in exp["curve"]] == [2 * DEMO_FRAMES,
+                                                        2 * DEMO_FRAMES + 3 * sum(HUMAN) + EXCLUDED_HUMAN]
     assert [p["success"]["estimate"] for p in exp["curve"]] == [SUCCESSES[0] / TRIALS, SUCCESSES[1] / TRIALS]
 
 

@@ -12,6 +12,7 @@ SUCCESSES = {0: 3, 1: 7}  # successes out of TRIALS per round's evaluated checkp
 TRIALS = 10
 DEMO_FRAMES = 300  # per round-0 demo (two of them)
 HUMAN = (20, 40)  # recovery, correction frames per round-1 intervention (three of them)
+EXCLUDED_HUMAN = 500  # human frames of round 1's excluded episode (spent all the same)
 
 
 @dataclass(frozen=True)
@@ -53,7 +54,7 @@ def build_history(db: Database, name: str = "dash-exp") -> History:
                     segments.create_segment(s, ep.id, kind=SegmentKind.RECOVERY, first_frame=140, last_frame=199,
                                             labeled_by=LabeledBy.AUTO)
                 bad = budget.start_episode(s, rnd.id, mode=EpisodeMode.INTERVENTION, seed=3)
-                budget.finish_episode(s, bad.id, outcome=Outcome.FAILURE, progress=0, length=900, human_frames=500,
+                budget.finish_episode(s, bad.id, outcome=Outcome.FAILURE, progress=0, length=900, human_frames=EXCLUDED_HUMAN,
                                       intervened=True)
                 segments.create_segment(s, bad.id, kind=SegmentKind.RECOVERY, first_frame=400, last_frame=899)
                 episodes.exclude_episode(s, bad.id, reason="operator dropped the headset")

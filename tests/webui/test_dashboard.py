@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rac_core.vocabulary import EpisodeMode, Outcome
-from tests.webui.history import DEMO_FRAMES, HUMAN, SUCCESSES, TRIALS, build_history
+from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRIALS, build_history
 from rac_core.evaluation import mean_interval, wilson_interval
 from webui.dashboard import (
     learning_curve,
@@ -21,13 +21,14 @@ from webui.dashboard import (
 )
 
 
-def test_learning_curve_counts_cumulative_human_frames_and_leaves_excluded_episodes_out(sqlite_db):
+def test_learning_curve_counts_the_cumulative_human_frames_spent_excluded_episodes_too(sqlite_db):
     h = build_history(sqlite_db)
     with sqlite_db.session() as s:
         points = learning_curve(s, h.experiment_id)
     assert [p.round_index for p in points] == [0, 1]
-    # round 0: two demos; round 1 adds three interventions' human frames, not the excluded one's 500
-    assert [p.human_frames for p in points] == [2 * DEMO_FRAMES, 2 * DEMO_FRAMES + 3 * sum(HUMAN)]
+    # round 0: two demos; round 1 adds three interventions' human frames and the excluded one's:
+    # leaving an episode out of training does not give the operator's time back
+    assert [p.human_frames for p in points] == [2 * DEMO_FRAMES, 2 * DEMO_FRAMES + 3 * sum(HUMAN) + EXCLUDED_HUMAN]
     for p in points:
         k = SUCCESSES[p.round_index]
         assert p.trials == TRIALS and p.success_rate == k / TRIALS
