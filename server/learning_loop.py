@@ -46,12 +46,12 @@ from sqlalchemy import func, select
 
 from rac_core.errors import Conflict, NotFound
 from rac_core.operators import OperatorConfig
-from rac_core.policy.inference import FlowPolicy
 from rac_core.policy.trainer import TrainProgress
 from rac_core.sim.task import SUBTASKS, TASK_NAME
 from rac_core.station import EPISODE_LIMIT_S
 from rac_core.vocabulary import JobStatus, Protocol, RoundStatus
-from server.evaluate import TrialResult, checkpoint_file, evaluate_checkpoint
+from server.evaluate import TrialResult, evaluate_checkpoint
+from server.station.checkpoint_policy import CheckpointPolicy
 from server.station.collect import CollectPlan, run_collection
 from server.station.recorder import FinishedEpisode
 from server.worker import JobOutcome, TrainingWorker, WorkerConfig
@@ -184,7 +184,7 @@ class LearningLoop:
         with self.db.session() as s:
             return Protocol(experiments.get_experiment(s, self.experiment_id).protocol)
 
-    def _collect(self, index: int, policy: FlowPolicy | None) -> None:
+    def _collect(self, index: int, policy: CheckpointPolicy | None) -> None:
         p = self.plan
         demos = index == 0 or self._protocol() == Protocol.BATCHED_DEMOS
         with self.db.session() as s:
@@ -327,8 +327,8 @@ class LearningLoop:
                                          max_episode_s=p.eval_episode_s, on_trial=keep, workers=p.workers)
         return flat, results, time.perf_counter() - started
 
-    def _policy(self, checkpoint_id: int) -> FlowPolicy:
-        return FlowPolicy(checkpoint_file(self.db, self.artifacts, checkpoint_id), seed=0)
+    def _policy(self, checkpoint_id: int) -> CheckpointPolicy:
+        return CheckpointPolicy.load(self.db, self.artifacts, checkpoint_id)  # its episodes record the id
 
     def run_round(self, index: int, previous: int | None) -> CheckpointReport:
         """Collect round ``index`` (demos, or RaC on checkpoint ``previous``), train, evaluate."""

@@ -104,10 +104,9 @@ def register(app: typer.Typer) -> None:
         try:
             policy = None
             if checkpoint is not None:
-                from rac_core.policy.inference import FlowPolicy
-                from server.evaluate import checkpoint_file
+                from server.station.checkpoint_policy import CheckpointPolicy
 
-                policy = FlowPolicy(checkpoint_file(db, settings.artifacts_dir, checkpoint), seed=0)
+                policy = CheckpointPolicy.load(db, settings.artifacts_dir, checkpoint)
             # with --json the console is stderr's: the bar never mixes into the JSON on stdout
             with progress_bar(console, unit="episode", speed_estimate_period=3600.0) as bar:
                 task = bar.add_task("collecting episodes", total=episodes)

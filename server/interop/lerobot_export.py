@@ -14,6 +14,10 @@ operator's label), ``rac.proposed_segment`` (the labeller's), ``rac.actor``, ``r
 ``rac.episode_id`` and ``rac.frame_index`` (where the frame came from), and per camera
 ``rac.image_t.{camera}``, the capture time of the image the row shows (it changes where a new
 camera image starts, so an import stores images on exactly the frames that had them).
+Per episode, ``meta/episodes`` adds where it came from and how it went: ``rac/episode_id``,
+``rac/round_index``, ``rac/mode``, ``rac/outcome``, ``rac/progress``, ``rac/milestone``, ``rac/seed``,
+``rac/failure_reason`` and ``rac/policy_checkpoint_id`` (the checkpoint whose policy drove it;
+null for a demonstration or a scripted policy).
 
 Time: ``timestamp`` is the backend's clock at the observation (``t_sim``) since the episode's first
 exported frame: the simulator's time, which is on the ``1 / fps`` grid lerobot needs to find a
@@ -79,6 +83,11 @@ EXTRA_FEATURES: dict[str, tuple[str, str]] = {
     "rac.t_wall": ("t_wall", "float64"),
     "rac.t_sim": ("t_sim", "float64"),
 }
+
+
+# per-episode metadata of ours in meta/episodes (null where the episode has none)
+EPISODE_META_TYPES = {"rac/progress": pa.int64(), "rac/milestone": pa.int64(), "rac/seed": pa.int64(),
+                      "rac/failure_reason": pa.string(), "rac/policy_checkpoint_id": pa.int64()}
 
 
 def image_key(camera: str) -> str:
@@ -340,7 +349,10 @@ class LeRobotExporter:
                                      f"videos/{key}/to_timestamp": writer.end_episode()})
                     meta.update({"meta/episodes/chunk_index": 0, "meta/episodes/file_index": 0,
                                  "rac/episode_id": item.episode_id, "rac/round_index": item.round_index,
-                                 "rac/mode": item.mode, "rac/outcome": item.outcome or ""})
+                                 "rac/mode": item.mode, "rac/outcome": item.outcome or "",
+                                 "rac/progress": item.progress, "rac/milestone": item.milestone,
+                                 "rac/seed": item.seed, "rac/failure_reason": item.failure_reason,
+                                 "rac/policy_checkpoint_id": item.policy_checkpoint_id})
                     for key, st in ep_stats.items():
                         meta.update({f"stats/{key}/{name}": value for name, value in st.items()})
                     episode_rows.append(meta)
@@ -464,7 +476,7 @@ class LeRobotExporter:
         fmt.write_json(root / fmt.STATS_PATH, stats)
         path = root / fmt.EPISODES_PATH.format(chunk_index=0, file_index=0)
         path.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(pa.Table.from_pylist(episode_rows), path)
+        pq.write_table(_typed(pa.Table.from_pylist(episode_rows)), path)
         info = {
             "codebase_version": fmt.CODEBASE_VERSION,
             "robot_type": ROBOT_TYPE,
@@ -481,6 +493,15 @@ class LeRobotExporter:
             "features": features,
         }
         fmt.write_json(root / fmt.INFO_PATH, info)
+
+
+def _typed(table: pa.Table) -> pa.Table:
+    """``table`` with each all-null column (no episode had a seed, say) given its real type."""
+    for i, f in enumerate(table.schema):
+        if pa.types.is_null(f.type):
+            kind = EPISODE_META_TYPES.get(f.name, pa.string())
+            table = table.set_column(i, pa.field(f.name, kind), table.column(i).cast(kind))
+    return table
 
 
 def _latest_image_index(reader: FrameReader, cam: str) -> np.ndarray:

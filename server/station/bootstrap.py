@@ -16,6 +16,7 @@ import numpy as np
 
 from rac_core.runtime import Policy
 from server.settings import Settings
+from server.station.checkpoint_policy import CheckpointPolicy
 from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -57,7 +58,8 @@ class CheckpointPolicies:
             if ckpt_id not in self._cache:
                 from rac_core.policy.inference import FlowPolicy
 
-                self._cache = {ckpt_id: FlowPolicy(self.checkpoint_path(ckpt_path), device=self.device)}
+                policy = FlowPolicy(self.checkpoint_path(ckpt_path), device=self.device)
+                self._cache = {ckpt_id: CheckpointPolicy(policy, ckpt_id)}
             return self._cache[ckpt_id]
 
 

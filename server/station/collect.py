@@ -16,6 +16,7 @@ from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, R
 from rac_core.runtime import Policy
 from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop
 from rac_core.vocabulary import EpisodeMode, Protocol
+from server.station.checkpoint_policy import checkpoint_id_of
 from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -103,6 +104,7 @@ def run_collection(
     if policy is None and mode != ArbitrationMode.DEMO:
         policy = WeakExpertPolicy(backend, failure_rate=plan.failure_rate, seed=plan.seed)
     recorder = recorder or EpisodeRecorder(db, store, backend=backend)
+    checkpoint_id = None if mode == ArbitrationMode.DEMO else checkpoint_id_of(policy)  # a demo runs no policy
     loop = StationLoop(
         backend,
         policy=policy,
@@ -121,6 +123,7 @@ def run_collection(
                         session, round_id, mode=episode_mode, seed=plan.seed + i,
                         initial_config={"protocol": protocol.value, "operator": "scripted",
                                         "policy": loop.policy_name},
+                        policy_checkpoint_id=checkpoint_id,
                     )
                     episode_id = episode.id
             except Conflict as exc:

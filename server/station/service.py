@@ -34,6 +34,7 @@ from rac_core.station import (
 )
 from rac_core.teleop import TeleopDevice, WebXRTeleopDevice, merged_press_counts
 from rac_core.vocabulary import EpisodeMode, EpisodeStatus, Outcome, Protocol
+from server.station.checkpoint_policy import checkpoint_id_of
 from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from server.station.window import LoopWindow
 from storage.db import Database
@@ -134,6 +135,7 @@ class StationService:
         self._lock = threading.Lock()
         self._round_id: int | None = None
         self._policy_key: object = None
+        self._checkpoint_id: int | None = None  # the registered checkpoint the loop's policy comes from
         self.last_finished: FinishedEpisode | None = None
         self.recorder.on_finished.append(self._on_finished)
         self.swaps: list[tuple[float, str]] = []  # (time, policy name) of every hot swap
@@ -209,10 +211,11 @@ class StationService:
             if arb != ArbitrationMode.DEMO:
                 policy = self.policy_for(experiment_id) if self.policy_for else None
                 if policy is not None:
-                    key = policy.metadata.name
+                    key = (checkpoint_id_of(policy), policy.metadata.name)
                     if key != self._policy_key:
                         self.loop.swap_policy(policy)  # takes effect at this episode's start
                         self._policy_key = key
+                        self._checkpoint_id = key[0]
                 elif self.loop.policy_name is None:
                     raise Conflict("no policy is available for this experiment yet")
             seed = int(seed if seed is not None else np.random.default_rng().integers(2**31))
@@ -220,6 +223,7 @@ class StationService:
                 episode = budget.start_episode(
                     session, round_id, mode=mode, station_id=self.station_id, operator_id=operator_id, seed=seed,
                     initial_config={"protocol": protocol.value, "policy": self.loop.policy_name},
+                    policy_checkpoint_id=None if arb == ArbitrationMode.DEMO else self._checkpoint_id,
                 )
                 episode_id = episode.id
             self._round_id = round_id

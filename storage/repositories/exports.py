@@ -29,6 +29,11 @@ class ExportEpisode:
     mode: str
     outcome: str | None
     ranges: tuple[tuple[int, int], ...]
+    seed: int | None = None  # the episode's initial-configuration seed
+    progress: int = 0  # sub-tasks completed in order
+    milestone: int | None = None  # furthest milestone index (-1: none; None: not tracked)
+    failure_reason: str | None = None
+    policy_checkpoint_id: int | None = None  # the checkpoint whose policy drove it (None: demo or scripted)
 
 
 @dataclass(frozen=True)
@@ -67,7 +72,9 @@ def _episodes(session: Session, experiment_id: int, first_round: int, last_round
 def _export_episode(episode: Episode, round_index: int, ranges) -> ExportEpisode:
     return ExportEpisode(
         episode.id, round_index, episode.mode.value, episode.outcome.value if episode.outcome else None,
-        tuple((int(a), int(b)) for a, b in ranges),
+        tuple((int(a), int(b)) for a, b in ranges), seed=episode.seed, progress=int(episode.progress),
+        milestone=episode.milestone, failure_reason=episode.failure_reason,
+        policy_checkpoint_id=episode.policy_checkpoint_id,
     )
 
 
