@@ -163,17 +163,20 @@ def websockets_clients(base_ws: str, console_ws: str, ids: dict, stop: threading
     from websockets.sync.client import connect
 
     token, sid = ids["token"], ids["station"]
+    protocols = ["rac.v1", f"rac.token.{token}"]  # the token in the handshake, not in a logged URL
     while not stop.is_set():
         kind = random.choice(["teleop", "station", "console"])
         try:
             if kind == "teleop":
-                with connect(f"{base_ws}/ws/teleop/{sid}?token={token}", open_timeout=10, close_timeout=2) as ws:
+                with connect(f"{base_ws}/ws/teleop/{sid}", subprotocols=protocols, open_timeout=10,
+                             close_timeout=2) as ws:
                     for seq in range(random.randint(5, 60)):
                         ws.send(teleop_message(seq, bad=random.random() < 0.2))
                         ws.recv(timeout=10)
                         time.sleep(1 / 60)
             elif kind == "station":
-                with connect(f"{base_ws}/ws/station/{sid}?token={token}", open_timeout=10, close_timeout=2) as ws:
+                with connect(f"{base_ws}/ws/station/{sid}", subprotocols=protocols, open_timeout=10,
+                             close_timeout=2) as ws:
                     for _ in range(random.randint(3, 20)):
                         ws.recv(timeout=10)
             else:

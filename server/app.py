@@ -16,6 +16,7 @@ from fastapi_offline import FastAPIOffline
 
 from server.body_guard import BodyGuard
 from server.errors import install_error_handlers
+from server.log_redaction import install_token_redaction
 from server.metrics import install_metrics
 from server.routes import api_router, station_control, supervisor, vr
 from server.routes.health import VERSION
@@ -83,6 +84,7 @@ def create_app(
         description=DESCRIPTION,
         lifespan=lifespan,
     )
+    install_token_redaction()  # whoever starts uvicorn with this app, no token reaches its log
     app.state.settings = settings
     app.state.db = db
     app.state.frames = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)

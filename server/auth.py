@@ -10,7 +10,7 @@ from __future__ import annotations
 import hashlib
 import hmac
 import secrets
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass
 
@@ -24,6 +24,8 @@ from storage.repositories import users as users_repo
 TOKEN_PREFIX = "rac_"  # makes tokens recognisable in logs and secret scanners
 TOKEN_BYTES = 32  # random bytes per token (256 bits)
 BOOTSTRAP_NAME = "bootstrap-admin"  # the name the bootstrap admin token acts under
+WS_SUBPROTOCOL = "rac.v1"  # the websocket subprotocol the server accepts (and echoes back)
+WS_TOKEN_PROTOCOL = "rac.token."  # offered beside it, this subprotocol carries the token; never echoed
 
 
 @dataclass(frozen=True)
@@ -75,6 +77,39 @@ def principal_for_token(
         if touch:
             users_repo.touch_token(session, row)
         return Principal(user_id=row.user.id, name=row.user.name, role=row.user.role)
+
+
+@dataclass(frozen=True)
+class WebSocketCredentials:
+    """The token a websocket handshake carried, and the subprotocol to accept it with."""
+
+    token: str  # "" when the handshake carried none
+    subprotocol: str | None  # WS_SUBPROTOCOL when the client offered it, else None
+    via: str  # "subprotocol", "header", "query" or "" (none): how the token came
+
+
+def websocket_credentials(headers: Mapping[str, str], query: Mapping[str, str]) -> WebSocketCredentials:
+    """The bearer token of a websocket handshake, from (first found):
+
+    1. the ``Sec-WebSocket-Protocol`` offer ``rac.v1, rac.token.<T>`` (what a browser can send:
+       ``new WebSocket(url, ["rac.v1", "rac.token." + token])``); the server echoes ``rac.v1``
+       only, so the token is in no answer either;
+    2. an ``Authorization: Bearer <T>`` header (other clients);
+    3. the URL's ``?token=<T>``, for old clients only: ``server.log_redaction`` blanks it in the
+       logs, but a URL also ends up in proxies' logs and browser histories.
+
+    No access log prints the first two.
+    """
+    offered = [p.strip() for p in headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+    subprotocol = WS_SUBPROTOCOL if WS_SUBPROTOCOL in offered else None
+    for protocol in offered:
+        if protocol.startswith(WS_TOKEN_PROTOCOL) and len(protocol) > len(WS_TOKEN_PROTOCOL):
+            return WebSocketCredentials(protocol[len(WS_TOKEN_PROTOCOL):], subprotocol, "subprotocol")
+    auth = headers.get("authorization", "")
+    if auth[:7].lower() == "bearer " and auth[7:].strip():
+        return WebSocketCredentials(auth[7:].strip(), subprotocol, "header")
+    token = query.get("token") or ""
+    return WebSocketCredentials(token, subprotocol, "query" if token else "")
 
 
 def unauthorized(message: str) -> HTTPException:

@@ -4,6 +4,9 @@ Operators may drive only the station they are assigned to; supervisors and admin
 The station must be live in this server process (``rac serve`` starts the sim station).
 Also the two websockets: ``/ws/station/{id}`` streams the station state, ``/ws/teleop/{id}``
 takes VR controller messages (schema in ``rac_core.teleop.TeleopMessage``; see README).
+A socket authenticates in its handshake, never in a logged URL: the subprotocols
+``["rac.v1", "rac.token.<T>"]`` (browsers) or ``Authorization: Bearer <T>`` (other clients);
+``server.auth.websocket_credentials`` reads them (and, for old clients, a redacted ``?token=``).
 """
 
 from __future__ import annotations
@@ -20,7 +23,13 @@ from rac_core.arbitration import OPERATOR_EVENTS, Event
 from rac_core.errors import Conflict, InvalidInput, PermissionDenied, RacError
 from rac_core.teleop import SupersededTeleopConnection, refusal_frame, teleop_message_schema
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
-from server.auth import Principal, principal_for_token
+from server.auth import (
+    WS_SUBPROTOCOL,
+    WS_TOKEN_PROTOCOL,
+    Principal,
+    principal_for_token,
+    websocket_credentials,
+)
 from server.deps import AnyUser, PathId, current_principal
 from server.errors import ERROR_RESPONSES
 from server.schemas.common import Id, StrictInt
@@ -217,10 +226,7 @@ def teleop_schema(_: AnyUser) -> dict[str, Any]:
 
 
 def _ws_principal(websocket: WebSocket) -> Principal | None:
-    token = websocket.query_params.get("token") or ""
-    auth = websocket.headers.get("authorization", "")
-    if not token and auth.lower().startswith("bearer "):
-        token = auth[7:]
+    token = websocket_credentials(websocket.headers, websocket.query_params).token
     if not token:
         return None
     return principal_for_token(token, websocket.app.state.settings.admin_token, websocket.app.state.db.session)
@@ -237,12 +243,13 @@ def _check_station(websocket: WebSocket, principal: Principal, station_id: int, 
 
 async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> StationService | None:
     """Authenticate and authorise a websocket; on refusal send an error frame and close."""
-    await websocket.accept()
+    await websocket.accept(subprotocol=websocket_credentials(websocket.headers, websocket.query_params).subprotocol)
     # the database calls run on a worker thread: one waiting for SQLite's lock must not stall
     # the event loop, and with it every other request and socket (bench/bench_soak.py found it)
     principal = await asyncio.to_thread(_ws_principal, websocket)
     if principal is None:
-        await websocket.send_json({"type": "error", "status": 401, "message": "missing or unknown token (?token=...)"})
+        await websocket.send_json({"type": "error", "status": 401, "message": "missing or unknown token (offer the subprotocols "
+                                  f"['{WS_SUBPROTOCOL}', '{WS_TOKEN_PROTOCOL}<token>'])"})
         await websocket.close(code=4401)
         return None
     try:

@@ -2,7 +2,8 @@
 
 A VR headset's browser opens ``/vr?station=<id>``, the operator pastes a token and presses
 "Enter VR"; the page then streams both controllers' poses and buttons over
-``/ws/teleop/{station}?token=...`` once per XR animation frame (the headset's frame rate), in
+``/ws/teleop/{station}`` (the token in the handshake's subprotocol offer
+``["rac.v1", "rac.token.<T>"]``, never in the URL) once per XR animation frame (the headset's frame rate), in
 the ``rac_core.teleop.TeleopMessage`` schema, and shows the clutch state the station reports
 back in every ``ack`` (the whole view turns green while engaged).
 

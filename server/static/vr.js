@@ -50,15 +50,20 @@
     ui.clutch.className = engaged ? "engaged" : "";
   }
 
-  function socketUrl(station, token) {
+  function socketUrl(station) {
     const scheme = location.protocol === "https:" ? "wss:" : "ws:";
-    return scheme + "//" + location.host + "/ws/teleop/" + encodeURIComponent(station) +
-      "?token=" + encodeURIComponent(token);
+    return scheme + "//" + location.host + "/ws/teleop/" + encodeURIComponent(station);
+  }
+
+  // the token travels in the handshake's Sec-WebSocket-Protocol offer, never in the URL (which
+  // servers and proxies log); the server answers with "rac.v1" alone
+  function socketProtocols(token) {
+    return ["rac.v1", "rac.token." + token];
   }
 
   function openSocket(station, token) {
     return new Promise(function (resolve, reject) {
-      const ws = new WebSocket(socketUrl(station, token));
+      const ws = new WebSocket(socketUrl(station), socketProtocols(token));
       ws.onopen = function () { ui.socket.textContent = "connected"; resolve(ws); };
       ws.onerror = function () { ui.socket.textContent = "error"; reject(new Error("websocket error")); };
       ws.onclose = function () {
@@ -179,6 +184,7 @@
     window.racVR.ready = detect();
   }
 
-  window.racVR = { controllerMessage: controllerMessage, teleopMessage: teleopMessage, BUTTON: BUTTON };
+  window.racVR = { controllerMessage: controllerMessage, teleopMessage: teleopMessage, BUTTON: BUTTON,
+                   socketUrl: socketUrl, socketProtocols: socketProtocols };
   if (document.readyState === "loading") document.addEventListener("DOMContentLoaded", init); else init();
 })();

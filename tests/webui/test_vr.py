@@ -178,11 +178,12 @@ def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, ar
     (artifacts / "controller_trace.json").write_text(json.dumps(trace))
     ticks = TickLog()
     service.loop.subscribers.append(ticks)  # every tick the loop runs from here on
-    url = f"ws://127.0.0.1:{stack.api_port}/ws/teleop/{stack.world.station_id}?token={stack.world.operator_token}"
+    url = f"ws://127.0.0.1:{stack.api_port}/ws/teleop/{stack.world.station_id}"
+    protocols = ["rac.v1", f"rac.token.{stack.world.operator_token}"]  # as the page offers them
     r_b_v = service.human.clutch.config.headset_to_base.as_matrix()
     expected = r_b_v @ MOVE
     try:
-        with connect(url, open_timeout=10) as ws:
+        with connect(url, subprotocols=protocols, open_timeout=10) as ws:
             phases, move_sent = _replay(ws, trace, ticks, expected)
     finally:
         service.loop.subscribers.remove(ticks)
