@@ -11,15 +11,19 @@ import math
 from http import HTTPStatus
 from typing import Any
 
-from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
+from fastapi import FastAPI, Request, WebSocket
+from fastapi.exceptions import RequestValidationError, WebSocketRequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, Field
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match, Mount
 
 from rac_core.errors import Conflict, InvalidInput, NotFound, PermissionDenied, RacError
+from server.auth import websocket_credentials
 from server.schemas.common import encodable
+
+WS_INVALID_INPUT = 4422  # the close code of a websocket whose path or query is invalid (4000 + HTTP status)
+MAX_CLOSE_REASON_BYTES = 123  # what a websocket close frame's reason may hold (RFC 6455)
 
 STATUS_OF: dict[type[RacError], int] = {
     NotFound: 404,
@@ -149,10 +153,31 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse(error_body(message, name), status_code=exc.status_code, headers=headers)
 
 
+def close_reason(message: str) -> str:
+    """``message`` cut to what a close frame's reason can carry (whole characters)."""
+    data = message.encode("utf-8")
+    if len(data) <= MAX_CLOSE_REASON_BYTES:
+        return message
+    return data[:MAX_CLOSE_REASON_BYTES - 3].decode("utf-8", "ignore") + "..."
+
+
+async def _websocket_validation_error(websocket: WebSocket, exc: Exception) -> None:
+    """A websocket whose path does not validate (a station id out of 1..2**31-1, not a number):
+    accepted only to hear why, in an error frame as the sockets' other refusals, then closed
+    with 4422 and the same words as the reason (FastAPI's own answer is a bare 1008 before the
+    handshake, which a browser reports as a failed connection)."""
+    assert isinstance(exc, WebSocketRequestValidationError)
+    message = validation_body(list(exc.errors()))["message"]
+    await websocket.accept(subprotocol=websocket_credentials(websocket.headers, websocket.query_params).subprotocol)
+    await websocket.send_json({"type": "error", "status": 422, "message": message})
+    await websocket.close(code=WS_INVALID_INPUT, reason=close_reason(message))
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
     app.add_exception_handler(RacError, _rac_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(WebSocketRequestValidationError, _websocket_validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
 
 

@@ -264,7 +264,7 @@ async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> St
 
 
 @ws_router.websocket("/ws/station/{station_id}")
-async def station_stream(websocket: WebSocket, station_id: int) -> None:
+async def station_stream(websocket: WebSocket, station_id: PathId) -> None:
     """Stream ``{"type": "state", ...}`` frames at 10 Hz (phase, clutch, sub-task, budget, tick stats)."""
     service = await _ws_guard(websocket, station_id, drive=False)
     if service is None:
@@ -279,7 +279,7 @@ async def station_stream(websocket: WebSocket, station_id: int) -> None:
 
 
 @ws_router.websocket("/ws/teleop/{station_id}")
-async def teleop_socket(websocket: WebSocket, station_id: int) -> None:
+async def teleop_socket(websocket: WebSocket, station_id: PathId) -> None:
     """Receive controller messages; answer each with ``ack`` or an ``error`` frame (nothing changes then)."""
     service = await _ws_guard(websocket, station_id, drive=True)
     if service is None:
