@@ -78,6 +78,8 @@ class TeleopLimit(StrEnum):
     SEQ_RANGE = "seq_range"  # seq outside [0, MAX_SEQ] (int64)
     SEQ_ORDER = "seq_order"  # seq not above the connection's last accepted one
     NOT_CONNECTED = "not_connected"  # the device takes no input
+    BINARY = "binary"  # a binary websocket frame: messages are JSON text frames
+    RATE = "rate"  # more messages per second than the socket takes (the excess is dropped unread)
 
 
 class MalformedTeleopMessage(InvalidInput):

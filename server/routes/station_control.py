@@ -21,7 +21,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.arbitration import OPERATOR_EVENTS, Event
 from rac_core.errors import Conflict, InvalidInput, PermissionDenied, RacError
-from rac_core.teleop import SupersededTeleopConnection, refusal_frame, teleop_message_schema
+from rac_core.teleop import (
+    MalformedTeleopMessage,
+    SupersededTeleopConnection,
+    TeleopLimit,
+    refusal_frame,
+    teleop_message_schema,
+)
 from rac_core.vocabulary import EpisodeMode, Outcome, Role
 from server.auth import (
     WS_SUBPROTOCOL,
@@ -303,9 +309,10 @@ async def teleop_socket(websocket: WebSocket, station_id: PathId) -> None:
                     await websocket.close(code=4000 + refusal[0])
                     return
             raw = message.get("text")
-            if raw is None:
-                raw = message.get("bytes") or b""
             try:
+                if raw is None:  # the README promises binary is refused: even one holding JSON
+                    raise MalformedTeleopMessage("binary frames are refused: send each message as a JSON text frame",
+                                                 limit=TeleopLimit.BINARY)
                 sample = device.submit(raw, connection)
             except SupersededTeleopConnection as exc:
                 await websocket.send_json({"type": "error", "status": 409, "message": str(exc)})

@@ -198,6 +198,17 @@ def test_odd_frames_get_an_error_frame_and_the_socket_stays_open(live):
     assert _state(live)["teleop"]["accepted"] == 1
 
 
+def test_a_binary_frame_is_refused_even_when_it_holds_a_good_message(live):
+    c, sid = live["client"], live["station"]
+    with c.websocket_connect(f"/ws/teleop/{sid}", subprotocols=["rac.v1", f"rac.token.{live['op']}"]) as ws:
+        ws.send_bytes(_controller(1, grip=True).encode())
+        frame = ws.receive_json()
+        assert frame["type"] == "error" and frame["limit"] == "binary" and frame["clutch"] == "released", frame
+        ws.send_text(_controller(1, grip=False))  # the refused one used no seq: 1 is still free
+        assert ws.receive_json()["type"] == "ack"
+    assert _state(live)["teleop"]["accepted"] == 1
+
+
 def test_a_token_revoked_mid_session_closes_the_teleop_socket(live, monkeypatch):
     from server.routes import station_control
 
