@@ -9,9 +9,9 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from rac_core.errors import RacError
+from rac_core.errors import Conflict, RacError
 from rac_core.station import EPISODE_LIMIT_S
-from rac_core.vocabulary import Protocol
+from rac_core.vocabulary import EpisodeMode, Protocol
 from server.cli.tables import cli_table, print_table
 
 
@@ -62,6 +62,35 @@ def camera_summary(cameras: tuple[str, ...], rows: list[dict], image_size: tuple
     return f"cameras: recorded {counts} frames ({image_size[0]}x{image_size[1]})"
 
 
+def collection_checkpoint(db, experiment_id: int, round_index: int, protocol: Protocol | None,
+                          checkpoint: int | None, *, baseline: bool) -> int | None:
+    """The checkpoint a collection into round ``round_index`` runs (None: no policy or the baseline).
+
+    Conflict (the command exits 2) when the round does not collect, or when its default policy
+    pi_(k-1) is not trained yet: a collection then would charge the round to another policy.
+    """
+    from rac_core.budget import round_label
+    from rac_core.vocabulary import RoundStatus
+    from server.station.collect import arbitration_for
+    from storage.repositories import budget, checkpoints, experiments
+
+    with db.session() as session:
+        rnd = budget.round_by_index(session, experiment_id, round_index)
+        if rnd.status != RoundStatus.COLLECTING:
+            raise Conflict(f"{round_label(rnd.index, rnd.id, experiment_id)} is {rnd.status.value}: nothing "
+                           f"more is collected into it (rac round open --experiment {experiment_id} opens the next)",
+                           round_id=rnd.id)
+        demo = arbitration_for(protocol or experiments.get_experiment(session, experiment_id).protocol,
+                               round_index)[1] == EpisodeMode.DEMO
+        if demo or baseline or checkpoint is not None:
+            return None if demo or baseline else checkpoint
+        try:
+            return checkpoints.previous_round_checkpoint(session, experiment_id, round_index)
+        except checkpoints.PolicyNotReady as exc:
+            raise checkpoints.PolicyNotReady(f"{exc}; wait for it (rac worker), or pass --checkpoint ID or "
+                                             "--baseline") from None
+
+
 def register(app: typer.Typer) -> None:
     """Add ``rac collect`` to the top-level app."""
 
@@ -77,7 +106,9 @@ def register(app: typer.Typer) -> None:
         max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Episode time limit (s).")] = EPISODE_LIMIT_S,
         checkpoint: Annotated[int | None, typer.Option(
             "--checkpoint", help="Checkpoint id of the policy the operator watches in rounds k >= 1 "
-                                 "(default: the weak scripted baseline).")] = None,
+                                 "(default: pi_(k-1), the checkpoint round k-1 trained).")] = None,
+        baseline: Annotated[bool, typer.Option(
+            "--baseline", help="In rounds k >= 1, watch the weak scripted baseline instead of a checkpoint.")] = False,
         cameras: Annotated[str, typer.Option(
             "--cameras", help="Cameras to record: all, none, or names (overhead,left_wrist,right_wrist).")] = "all",
         as_json: Annotated[bool, typer.Option("--json", help="Print one JSON document instead of tables.")] = False,
@@ -94,9 +125,18 @@ def register(app: typer.Typer) -> None:
             console.print(f"[red]unknown operator {operator!r}: only 'scripted' runs headless[/red]")
             raise typer.Exit(2)
         recorded = camera_choice(cameras, console)
+        if baseline and checkpoint is not None:
+            console.print("[red]--baseline and --checkpoint name two policies: give one[/red]")
+            raise typer.Exit(2)
         settings = get_settings()
         db = Database(settings.resolved_database_url)
         store = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
+        try:
+            checkpoint = collection_checkpoint(db, experiment, round_index, protocol, checkpoint, baseline=baseline)
+        except RacError as exc:
+            db.dispose()
+            console.print(str(exc), style="red", markup=False)
+            raise typer.Exit(2 if isinstance(exc, Conflict) else 1) from None
         plan = CollectPlan(experiment_id=experiment, round_index=round_index, episodes=episodes,
                            protocol=protocol, seed=seed, failure_rate=failure_rate, max_episode_s=max_seconds,
                            cameras=recorded, image_size=(settings.camera_height, settings.camera_width))
@@ -133,7 +173,8 @@ def register(app: typer.Typer) -> None:
                   "ledger_total": report.ledger_total, "status": report.round_status,
                   "stopped_because": report.stopped_because}
         if as_json:
-            typer.echo(json.dumps({"episodes": rows, "ledger": ledger, "cameras": list(recorded)}, indent=2))
+            typer.echo(json.dumps({"episodes": rows, "ledger": ledger, "cameras": list(recorded),
+                                   "checkpoint_id": checkpoint}, indent=2))
             return
         print_table(console, episode_table(f"experiment {experiment}, round {round_index}", rows))
         console.print(
@@ -141,3 +182,7 @@ def register(app: typer.Typer) -> None:
             f"round {ledger['status']}; {ledger['stopped_because']}"
         )
         console.print(camera_summary(recorded, rows, plan.image_size))
+        if round_index >= 1:
+            watched = (policy.metadata.name if policy is not None else
+                       "the weak scripted baseline (--baseline)" if baseline else "none: demonstrations")
+            console.print(f"policy: {watched}", markup=False)

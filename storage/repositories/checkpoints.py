@@ -9,7 +9,8 @@ from sqlalchemy.orm import Session
 
 from rac_core.budget import round_label
 from rac_core.errors import Conflict, InvalidInput, NotFound
-from storage.models import Checkpoint, DatasetSnapshot, Round
+from rac_core.vocabulary import JobStatus
+from storage.models import Checkpoint, DatasetSnapshot, Round, TrainingJob
 from storage.repositories.common import Page, flush, paginate
 from storage.repositories.experiments import get_experiment
 
@@ -98,3 +99,38 @@ def newest_checkpoint(session: Session, experiment_id: int) -> Checkpoint | None
     return session.execute(
         select(Checkpoint).where(Checkpoint.experiment_id == experiment_id).order_by(Checkpoint.id.desc()).limit(1)
     ).scalar_one_or_none()
+
+
+class PolicyNotReady(Conflict):
+    """Round k's policy pi_(k-1) is not trained yet (its job is pending or failed, or none ran)."""
+
+
+def previous_round_checkpoint(session: Session, experiment_id: int, round_index: int) -> int:
+    """pi_(k-1) for a collection in round ``k >= 1``: the checkpoint round k-1's training registered.
+
+    The newest job of round k-1 decides: succeeded, its checkpoint; queued or running, PolicyNotReady
+    (collecting now would charge the round to another policy); failed, PolicyNotReady with its
+    error. A round k-1 without a job (a shared round 0) has the experiment's newest checkpoint.
+    """
+    prev = session.execute(
+        select(Round).where(Round.experiment_id == experiment_id, Round.index == round_index - 1)
+    ).scalar_one_or_none()
+    if round_index < 1 or prev is None:
+        raise NotFound(f"experiment {experiment_id} has no round {round_index - 1}", experiment_id=experiment_id)
+    label = round_label(prev.index, prev.id, experiment_id)
+    job = session.execute(
+        select(TrainingJob).where(TrainingJob.round_id == prev.id).order_by(TrainingJob.id.desc()).limit(1)
+    ).scalar_one_or_none()
+    if job is not None and job.status in (JobStatus.QUEUED, JobStatus.RUNNING):
+        raise PolicyNotReady(f"{label} is still training (job {job.id} {job.status.value}): pi_{prev.index} "
+                             "does not exist yet", job_id=job.id)
+    if job is not None and job.status == JobStatus.FAILED:
+        reason = (job.error or "no reason given").strip().splitlines()[0][:200]
+        raise PolicyNotReady(f"{label}'s training job {job.id} failed ({reason}): no pi_{prev.index}",
+                             job_id=job.id)
+    if job is not None and job.checkpoint_id is not None:
+        return int(job.checkpoint_id)
+    newest = newest_checkpoint(session, experiment_id)
+    if newest is None:
+        raise PolicyNotReady(f"experiment {experiment_id} has no checkpoint yet: {label} was not trained")
+    return int(newest.id)

@@ -30,9 +30,10 @@ class TrainedRound0:
     job_id: int
 
 
-def trained_round0(db: Database, store: FrameStore, artifacts: Path, *, steps: int = 4, demos: int = 2,
-                   seconds: float = 2.0, round_budget: int = 100_000) -> TrainedRound0:
-    """Round 0 of a new RaC experiment: ``demos`` scripted demos, trained by the worker; no round 1 yet."""
+def collected_round0(db: Database, store: FrameStore, *, steps: int = 4, demos: int = 2, seconds: float = 2.0,
+                     round_budget: int = 100_000) -> int:
+    """A new RaC experiment whose round 0 holds ``demos`` scripted demos and is closed: its training
+    job is queued. Returns the experiment's id."""
     with db.session() as s:
         n = len(experiments.list_experiments(s, offset=0, limit=1000).items)
         task = tasks.create_task(s, name=f"assembly-{n}", subtasks=["insert", "seat", "place"])
@@ -44,7 +45,21 @@ def trained_round0(db: Database, store: FrameStore, artifacts: Path, *, steps: i
     run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=0, episodes=demos, max_episode_s=seconds))
     with db.session() as s:
         budget.close_round(s, budget.round_by_index(s, exp_id, 0).id)  # queues its training job
+    return exp_id
+
+
+def train_queued(db: Database, store: FrameStore, artifacts: Path, experiment_id: int) -> tuple[int, int]:
+    """Run the experiment's queued job with the worker: (checkpoint id, job id)."""
     outcome = TrainingWorker(db, store, artifacts, WorkerConfig(heartbeat_s=0.5, device="cpu")).run_once(
-        experiment_id=exp_id)
+        experiment_id=experiment_id)
     assert outcome is not None and outcome.status == "succeeded", outcome
-    return TrainedRound0(exp_id, outcome.checkpoint_id, outcome.job_id)
+    return outcome.checkpoint_id, outcome.job_id
+
+
+def trained_round0(db: Database, store: FrameStore, artifacts: Path, *, steps: int = 4, demos: int = 2,
+                   seconds: float = 2.0, round_budget: int = 100_000) -> TrainedRound0:
+    """Round 0 of a new RaC experiment: ``demos`` scripted demos, trained by the worker; no round 1 yet."""
+    exp_id = collected_round0(db, store, steps=steps, demos=demos, seconds=seconds, round_budget=round_budget)
+    checkpoint_id, job_id = train_queued(db, store, artifacts, exp_id)
+    return TrainedRound0(exp_id, checkpoint_id, job_id)
+

@@ -161,7 +161,7 @@ def test_rac_collect_cli_prints_the_ledger(tmp_path):
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     db.dispose()
     out = subprocess.run(rac + ["collect", "--experiment", str(exp_id), "--round", "1", "--episodes", "2",
-                                "--failure-rate", "1.0", "--max-seconds", "30", "--json"],
+                                "--failure-rate", "1.0", "--max-seconds", "30", "--baseline", "--json"],
                          env=env, check=True, capture_output=True, text=True)
     doc = json.loads(out.stdout)
     assert len(doc["episodes"]) == 2
@@ -174,7 +174,7 @@ def test_rac_collect_json_stays_clean_while_the_progress_bar_draws_on_stderr(sql
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     db.dispose()
     result = rac_cli(["collect", "--experiment", exp_id, "--round", "1", "--episodes", "2",
-                      "--failure-rate", "1.0", "--max-seconds", "1", "--json"], terminal=True)
+                      "--failure-rate", "1.0", "--max-seconds", "1", "--baseline", "--json"], terminal=True)
     assert result.exit_code == 0, result.output
     doc = json.loads(result.stdout)
     assert len(doc["episodes"]) == 2 and doc["ledger"]["stopped_because"] == "ran 2 episodes"
@@ -197,7 +197,7 @@ def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     store = FrameStore(tmp_path / "data" / "frames")
     proc = subprocess.Popen(rac + ["collect", "--experiment", str(exp_id), "--round", "1", "--episodes", "20",
-                                   "--failure-rate", "1.0", "--max-seconds", "30", "--json"],
+                                   "--failure-rate", "1.0", "--max-seconds", "30", "--baseline", "--json"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         # wait until one episode is filed and the next one has committed frames, then kill
