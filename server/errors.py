@@ -189,5 +189,6 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     404: {"model": ErrorBody, "description": "An id in the path or body does not exist"},
     409: {"model": ErrorBody, "description": "The request conflicts with the current state"},
     413: {"model": ErrorBody, "description": "The request body is larger than the server's limit (RAC_MAX_BODY_BYTES)"},
+    415: {"model": ErrorBody, "description": "The body is not JSON (Content-Type) or not UTF-8 without a byte-order mark"},
     422: {"model": ErrorBody, "description": "Invalid input; the message names the field"},
 }

@@ -35,19 +35,22 @@ def test_json_safe_makes_any_echoed_input_renderable():
 
 
 @pytest.mark.parametrize(
-    ("content", "content_type"),
+    ("content", "content_type", "status"),
     [
-        (b"\xff\xfe\x00", "application/octet-stream"),
-        (b"\xff\xfe\x00", "text/plain"),
-        (b"[1, 2]", "application/json"),
-        (b'{"name": "t", "subtasks": ["a"], "description": 1e999}', "application/json"),
-        (b"", "application/json"),
+        (b"\xff\xfe\x00", "application/octet-stream", 415),  # not JSON: the body guard's 415
+        (b"\xff\xfe\x00", "text/plain", 415),
+        (b"[1, 2]", "application/json", 422),
+        (b'{"name": "t", "subtasks": ["a"], "description": 1e999}', "application/json", 422),
+        (b"", "application/json", 422),
     ],
 )
-def test_odd_bodies_are_refused_without_a_server_error(supervisor, content, content_type):
+def test_odd_bodies_are_refused_without_a_server_error(supervisor, content, content_type, status):
     r = supervisor.post("/tasks", content=content, headers={"Content-Type": content_type})
-    assert r.status_code == 422, r.text
-    assert r.json()["message"].startswith("invalid request")
+    assert r.status_code == status, r.text
+    if status == 422:
+        assert r.json()["message"].startswith("invalid request")
+    else:
+        assert content_type in r.json()["message"]
 
 
 def test_unknown_paths_and_methods_keep_the_error_shape(supervisor):

@@ -112,6 +112,41 @@ def test_a_surrogate_in_a_config_field_is_refused_before_it_reaches_the_database
     assert supervisor.get("/training-jobs").json()["total"] == 0
 
 
+# -- media type and encoding ----------------------------------------------------------------------
+
+TASK = {"name": "sorted", "subtasks": ["a", "b"]}
+
+
+@pytest.mark.parametrize("content_type", ["text/plain", "application/x-www-form-urlencoded", "application/xml"])
+def test_a_body_that_is_not_json_gets_415_naming_its_type(supervisor, content_type):
+    r = _send(supervisor, "POST", "/tasks", json.dumps(TASK), **{"Content-Type": content_type})
+    assert r.status_code == 415, r.text
+    assert r.json()["error"] == "UnsupportedMediaType" and content_type in r.json()["message"]
+    assert supervisor.get("/tasks").json()["total"] == 0
+
+
+@pytest.mark.parametrize(("body", "content_type", "says"), [
+    (json.dumps(TASK).encode("utf-16"), "application/json", "UTF-16"),  # with its BOM
+    (json.dumps(TASK).encode("utf-16-le"), "application/json", "UTF-16-LE"),
+    (json.dumps(TASK).encode("utf-32-be"), "application/json", "UTF-32-BE"),
+    (b"\xef\xbb\xbf" + json.dumps(TASK).encode(), "application/json", "byte-order mark"),
+    (json.dumps(TASK).encode(), "application/json; charset=latin-1", "charset=latin-1"),
+])
+def test_json_that_is_not_utf8_is_refused_with_415_saying_why(supervisor, body, content_type, says):
+    r = _send(supervisor, "POST", "/tasks", body, **{"Content-Type": content_type})
+    assert r.status_code == 415, r.text
+    assert "UTF-8" in r.json()["message"] and says in r.json()["message"], r.text
+    assert supervisor.get("/tasks").json()["total"] == 0
+
+
+def test_bytes_that_are_no_utf8_get_400_naming_the_offset(supervisor):
+    r = _send(supervisor, "POST", "/tasks", b'{"name": "caf\xe9", "subtasks": ["a"]}')
+    assert r.status_code == 400 and "not valid UTF-8: byte 13" in r.json()["message"], r.text
+    ok = _send(supervisor, "POST", "/tasks", json.dumps({**TASK, "name": "café"}, ensure_ascii=False).encode(),
+               **{"Content-Type": "application/json; charset=UTF-8"})
+    assert ok.status_code == 201 and ok.json()["name"] == "café", ok.text  # UTF-8 proper still passes
+
+
 # -- size limits -------------------------------------------------------------------------------
 
 
