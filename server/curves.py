@@ -146,14 +146,18 @@ def evaluation_milestones(session, experiment_id: int) -> list[EvaluationMilesto
     return out
 
 
+LOSS_CURVE_KEY = "loss_curve"  # the job progress entry the worker (server.worker) logs [step, loss] pairs in
+
+
 def loss_points(progress: dict[str, Any]) -> list[tuple[float, float]]:
-    """``(step, loss)`` pairs a job reported: its ``history`` list if any, else its latest values."""
-    history = progress.get("history") if isinstance(progress, dict) else None
+    """``(step, loss)`` pairs a job reported: every pair of its ``loss_curve`` (the worker keeps the
+    last 500), else its latest values; pairs that are not two finite numbers are left out."""
+    curve = progress.get(LOSS_CURVE_KEY) if isinstance(progress, dict) else None
     pts = []
-    if isinstance(history, list):
-        for item in history:
-            if isinstance(item, dict) and _finite(item.get("step")) and _finite(item.get("loss")):
-                pts.append((float(item["step"]), float(item["loss"])))
+    if isinstance(curve, list):
+        for item in curve:
+            if isinstance(item, (list, tuple)) and len(item) == 2 and _finite(item[0]) and _finite(item[1]):
+                pts.append((float(item[0]), float(item[1])))
     elif isinstance(progress, dict) and _finite(progress.get("step")) and _finite(progress.get("loss")):
         pts.append((float(progress["step"]), float(progress["loss"])))
     return pts

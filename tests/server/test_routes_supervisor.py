@@ -7,7 +7,7 @@ import pytest
 from rac_core.evaluation import mean_interval, wilson_interval
 from server.supervisor import OverviewCache
 from storage.repositories import jobs
-from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRIALS, build_history
+from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRAIN_STEPS, TRIALS, build_history
 
 
 def test_operators_are_refused_and_say_why(operator, api):
@@ -52,7 +52,13 @@ def test_supervisor_sees_rounds_jobs_evaluations_and_the_curve(app, supervisor, 
     assert r1["composition"] == {"recovery": 3 * HUMAN[0], "correction": 3 * HUMAN[1], "demo": 0}
     by_id = {j["id"]: j for j in exp["jobs"]}
     job, bad = by_id[history.job_id], by_id[failed_id]
-    assert job["status"] == "queued" and job["loss"] == pytest.approx(1.0 / (1 + 300 / 30)) and len(job["losses"]) == 11
+    # the chart holds every loss the worker logged for the job, not just its latest
+    with api_db.session() as s:
+        logged = jobs.get_job(s, history.job_id).progress["loss_curve"]
+    assert job["status"] == "succeeded" and len(logged) == TRAIN_STEPS
+    assert [tuple(p) for p in job["losses"]] == [(float(k), float(v)) for k, v in logged]
+    assert job["step"] == TRAIN_STEPS and job["loss"] == pytest.approx(logged[-1][1])
+    assert by_id[history.round1_job_id]["status"] == "queued" and by_id[history.round1_job_id]["losses"] == []
     assert bad["status"] == "failed" and bad["error"].startswith("CUDA out of memory while training round 1")
     ev0, ev1 = exp["evaluations"]
     want = wilson_interval(SUCCESSES[1], TRIALS)

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from rac_core.vocabulary import EpisodeMode, Outcome
-from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRIALS, build_history
+from storage.repositories import jobs
+from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRAIN_STEPS, TRIALS, build_history
 from rac_core.evaluation import mean_interval, wilson_interval
 from webui.dashboard import (
     learning_curve,
@@ -71,9 +72,18 @@ def test_recovery_scatter_has_every_trial(sqlite_db):
     assert sum(ok for _, ok, _ in trials) == sum(SUCCESSES.values())
 
 
-def test_loss_points_read_the_history_or_the_latest_values():
-    assert loss_points({"history": [{"step": 0, "loss": 1.0}, {"step": 10, "loss": float("nan")},
-                                    {"step": 20, "loss": 0.5}]}) == [(0.0, 1.0), (20.0, 0.5)]
+def test_the_loss_chart_has_every_loss_a_real_training_job_logged(sqlite_db):
+    h = build_history(sqlite_db)  # its round 0 job is trained by the worker, a loss logged each step
+    with sqlite_db.session() as s:
+        logged = jobs.get_job(s, h.job_id).progress["loss_curve"]
+        points = loss_points(jobs.get_job(s, h.job_id).progress)
+    assert len(points) == TRAIN_STEPS and [step for step, _ in points] == [float(k) for k in range(1, TRAIN_STEPS + 1)]
+    assert points == [(float(k), float(v)) for k, v in logged]
+
+
+def test_loss_points_read_the_curve_or_the_latest_values():
+    assert loss_points({"loss_curve": [[0, 1.0], [10, float("nan")], [20, 0.5], ["x", 1]]}) == [(0.0, 1.0),
+                                                                                               (20.0, 0.5)]
     assert loss_points({"step": 5, "loss": 0.25}) == [(5.0, 0.25)]
     assert loss_points({"step": 5}) == []
     assert loss_points({}) == []

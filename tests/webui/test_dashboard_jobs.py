@@ -40,7 +40,8 @@ def test_a_failed_job_shows_its_error_and_its_round_by_index_and_id(sqlite_db, t
             from storage.repositories import jobs
 
             by_id = {j.id: j for j in jobs.list_jobs(s, experiment_id=h.experiment_id, offset=0, limit=500).items}
-        assert {by_id[j].round_id for j in failed} >= set(rounds), "each closed round's job failed"
+        # round 0's job was trained (tests/webui/history.py); round 1's was still queued, and failed
+        assert by_id[h.job_id].status == "succeeded" and h.round1_job_id in failed
         for job_id in failed:
             rnd = by_id[job_id].round_id
             where = f" · round {rounds[rnd]} (id {rnd})" if rnd is not None else ""
