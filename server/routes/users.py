@@ -1,4 +1,9 @@
-"""Users: admins manage them; anyone may ask who they are (``/users/me``)."""
+"""Users: admins manage them; anyone may ask who they are (``/users/me``).
+
+A user's own path is ``/users/{user_id:int}``: only digits match it, so ``/users/me`` is never
+read as an id (``PATCH /users/me`` is a 405 naming GET, not a 422 about ``user_id``). The id
+then goes through the same bounded type as every other path id.
+"""
 
 from __future__ import annotations
 
@@ -37,13 +42,13 @@ def create_user(body: UserCreate, session: SessionDep, _: Admin) -> UserPublic:
     return UserPublic.model_validate(repo.create_user(session, name=body.name, role=body.role))
 
 
-@router.get("/{user_id}", response_model=UserPublic)
+@router.get("/{user_id:int}", response_model=UserPublic)
 def get_user(user_id: PathId, session: SessionDep, _: Admin) -> UserPublic:
     """One user."""
     return UserPublic.model_validate(repo.get_user(session, user_id))
 
 
-@router.patch("/{user_id}", response_model=UserPublic)
+@router.patch("/{user_id:int}", response_model=UserPublic)
 def update_user(user_id: PathId, body: UserUpdate, session: SessionDep, _: Admin) -> UserPublic:
     """Change a user's role or deactivate them (their tokens stop working)."""
     return UserPublic.model_validate(repo.update_user(session, user_id, **body.model_dump(exclude_none=True)))

@@ -54,3 +54,21 @@ def test_head_is_named_where_a_head_request_is_served(app):
 def test_an_unknown_path_is_still_a_404(supervisor: Api):
     missing = supervisor.request("DELETE", "/no-such-thing")
     assert missing.status_code == 404 and "allow" not in missing.headers
+
+
+@pytest.mark.parametrize("method", ["PATCH", "POST", "DELETE", "PUT"])
+def test_users_me_is_not_read_as_a_user_id(admin: Api, method: str):
+    refused = admin.request(method, "/users/me", json={"role": "admin"})
+    assert refused.status_code == 405, refused.text
+    assert allow(refused) == ["GET"]
+    assert admin.get("/users/me").json()["role"] == "admin"
+
+
+def test_a_user_id_path_still_takes_ids_and_bounds_them(admin: Api, world):
+    from tests.server.conftest import MAX_ID
+
+    user_id = world.user()
+    assert admin.get(f"/users/{user_id}").status_code == 200
+    assert set(allow(admin.request("PUT", f"/users/{user_id}"))) == {"GET", "PATCH"}
+    assert admin.get(f"/users/{MAX_ID + 1}").status_code == 422
+    assert admin.get("/users/someone").status_code == 404  # no such path: not an id, not "me"
