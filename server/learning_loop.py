@@ -42,8 +42,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import func, select
-
 from rac_core.errors import Conflict, NotFound
 from rac_core.operators import OperatorConfig
 from rac_core.policy.trainer import TrainProgress
@@ -57,8 +55,9 @@ from server.station.recorder import FinishedEpisode
 from server.worker import JobOutcome, TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
-from storage.models import Checkpoint, Episode, Round, TrainingJob, utcnow
-from storage.repositories import budget, checkpoints, episodes, experiments, job_queue, segments, snapshots, tasks
+from storage.models import TrainingJob, utcnow
+from storage.repositories import budget, checkpoints, experiments, job_queue, jobs, segments, snapshots, tasks
+from storage.repositories import episodes as episodes_repo
 
 DEMO_ROUND_BUDGET = 10**9  # round 0 is bounded by the number of demos, not by frames
 
@@ -196,8 +195,7 @@ class LearningLoop:
                                         None if demos else p.round_budget)
             round_id, status = rnd.id, rnd.status
             # episodes that finished; one a killed run left unfinished is redone with its seed
-            done = s.scalar(select(func.count()).select_from(Episode)
-                            .where(Episode.round_id == round_id, Episode.outcome.is_not(None)))
+            done = episodes_repo.count_finished(s, round_id)
         if status != RoundStatus.COLLECTING:
             return  # collected before (a resumed run)
         episodes = (p.demos if index == 0 else p.max_round_episodes) - done
@@ -234,7 +232,7 @@ class LearningLoop:
                 job_queue.requeue_stale(s, stale_after=dt.timedelta(0), experiment_id=self.experiment_id)
         if trained is not None:  # trained before (a resumed run)
             with self.db.session() as s:
-                ckpt = s.get(Checkpoint, trained)
+                ckpt = checkpoints.get_checkpoint(s, trained)
                 return (trained, float(ckpt.metrics.get("train_wall_s", 0.0)),
                         float(ckpt.metrics.get("samples_per_s") or 0.0), ckpt.metrics.get("final_loss"),
                         int(ckpt.metrics.get("snapshot_frames", 0)))
@@ -247,7 +245,7 @@ class LearningLoop:
                            job_id=outcome.job_id)
         wall = time.perf_counter() - started
         with self.db.session() as s:
-            ckpt = s.get(Checkpoint, outcome.checkpoint_id)
+            ckpt = checkpoints.get_checkpoint(s, outcome.checkpoint_id)
             frames = int(ckpt.metrics.get("snapshot_frames", 0))
             rate = float(ckpt.metrics.get("samples_per_s") or 0.0)
             checkpoints.update_metrics(s, outcome.checkpoint_id, {"train_wall_s": round(wall, 1),
@@ -260,8 +258,7 @@ class LearningLoop:
         """The newest training job of round ``index`` of this experiment, if any."""
         with self.db.session() as s:
             rnd = budget.round_by_index(s, self.experiment_id, index)
-            job = s.scalars(select(TrainingJob).where(TrainingJob.round_id == rnd.id)
-                            .order_by(TrainingJob.id.desc()).limit(1)).first()
+            job = jobs.newest_job_of_round(s, rnd.id)
             if job is not None:
                 s.expunge(job)
             return job
@@ -282,7 +279,7 @@ class LearningLoop:
                 raise Conflict(f"round {index} of experiment {self.experiment_id} has no training job")
             if job.status == JobStatus.SUCCEEDED:
                 with self.db.session() as s:
-                    metrics = s.get(Checkpoint, job.checkpoint_id).metrics
+                    metrics = checkpoints.get_checkpoint(s, job.checkpoint_id).metrics
                 return JobOutcome(job.id, "succeeded", checkpoint_id=job.checkpoint_id,
                                   steps=int(metrics.get("steps", 0)), loss=metrics.get("final_loss"))
             if job.status == JobStatus.FAILED:
@@ -309,7 +306,7 @@ class LearningLoop:
         """Human frames spent in rounds 0..``index`` (a shared round 0 included), and of those the
         ones of rounds >= 1: ``storage.repositories.episodes.cumulative_human_frames`` says which count."""
         with self.db.session() as s:
-            cumulative = episodes.cumulative_human_frames(s, self.experiment_id)
+            cumulative = episodes_repo.cumulative_human_frames(s, self.experiment_id)
         return cumulative[index], cumulative[index] - cumulative.get(0, 0)
 
     def _evaluate(self, checkpoint_id: int) -> tuple[dict[str, Any], list[TrialResult], float]:

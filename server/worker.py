@@ -33,6 +33,7 @@ import numpy as np
 
 from rac_core.errors import Conflict, InvalidInput, RacError
 from rac_core.policy.config import PolicyConfig, named_config
+from rac_core.policy.recipes import training_recipe
 from rac_core.policy.trainer import TrainConfig, Trainer, TrainProgress
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -175,10 +176,12 @@ class TrainingWorker:
         preset = cfg.get("policy", exp_config.get("policy", DEFAULT_POLICY))
         policy_config = named_config(preset, **cfg.get("policy_overrides", {}))
         # the rest is TrainConfig's (unknown keys refused by name); where the job and the experiment
-        # say nothing, the worker's own defaults, then TrainConfig's
+        # say nothing, the preset's recipe (rac_core.policy.recipes), the worker's defaults, then TrainConfig's
         values = {"steps": self.config.default_steps, "batch_size": self.config.default_batch_size,
-                  "device": self.config.device}
+                  "device": self.config.device, **training_recipe(preset)}
         values.update({k: v for k, v in cfg.items() if k not in WORKER_KEYS})
+        if "steps" in cfg and "epochs" not in cfg:
+            values["epochs"] = 0.0  # a job or experiment that names its steps gets those, not the recipe's epochs
         train = TrainConfig.from_dict(_as_field_types(values))
         return policy_config, train, preset
 
@@ -263,7 +266,7 @@ class TrainingWorker:
                     round_id=job.round_id,
                     snapshot_id=snap_id,
                     path=str(result.checkpoint.relative_to(self.artifacts_dir)),
-                    config={"policy": policy_config.to_dict(), "train": train_config.to_dict()},
+                    config={"policy": policy_config.to_dict(), "train": trainer.train_config.to_dict()},
                     metrics={"final_loss": result.loss, "steps": result.step, "wall_s": result.wall_s,
                              "snapshot_frames": frames, "resumed_from": result.resumed_from,
                              "samples_per_s": sum(rates) / len(rates) if rates else None},

@@ -7,8 +7,9 @@ Four presets are named:
 - ``sim-small``: a low-dimensional policy for the simulator (proprio + privileged object
   state, no cameras), small enough to train on a laptop CPU in minutes.
 - ``sim-cpu``: the same inputs as ``sim-small`` through ``FlowMLP`` (one residual MLP over a
-  16-step chunk, actions relative to the tool pose, the last gripper command hidden): the
-  preset that learns the simulated task on one CPU core in minutes.
+  16-step chunk of absolute targets, velocities and the last gripper command hidden): the
+  preset that learns the simulated task on one CPU core; it trains with its recipe
+  (``rac_core.policy.recipes``).
 - ``tiny``: about 0.25M parameters on low-dimensional input, for tests (add a camera with
   ``named_config("tiny", cameras=("overhead",))``: a ResNet-18 on 32x32 images).
 
@@ -196,7 +197,10 @@ _PRESETS: dict[str, PolicyConfig] = {
         heads=8,  # unused by the MLP head
         mlp_ratio=1.0,
         time_frequencies=64,
-        action_frame="relative",
+        # Absolute targets: offsets from the tool pose ("relative") integrate the network's own bias
+        # in closed loop; with the same data and training, absolute targets seated the block on 88%
+        # of unseen seeds against 40% (issue 26's probes, 100 demos, 40,000 steps).
+        action_frame="absolute",
         # Velocities and the last gripper command are hidden: in demos they predict the next action
         # (the commanded target leads the tool along its velocity), so a network that reads them
         # copies its own motion, and in closed loop a small drift feeds itself (the arms flew off).
@@ -204,7 +208,7 @@ _PRESETS: dict[str, PolicyConfig] = {
         # per object (10 each): linvel 7-9.
         state_dropped=(6, 7, 8, 9, 10, 11, 13, 15, 22, 23, 24, 25, 26, 27, 29, 31),
         privileged_dropped=(7, 8, 9, 17, 18, 19, 27, 28, 29),
-        pose_index=(0, 16),
+        pose_index=(0, 16),  # for a "relative" variant (policy_overrides); unused by absolute targets
     ),
     "tiny": PolicyConfig(
         name="tiny",

@@ -19,6 +19,7 @@ class TrainConfig:
     """Optimisation settings of one training run (the paper: AdamW, lr 1e-4 constant, batch 512)."""
 
     steps: int = 10_000  # optimizer steps in total; a resumed run continues up to this count
+    epochs: float = 0.0  # > 0: the run's length in passes over its dataset, which then sets steps (for_dataset); 0: steps as given
     batch_size: int = 64  # samples per optimizer step, summed over all DDP processes
     lr: float = 1e-4  # AdamW peak learning rate
     lr_schedule: str = "constant"  # "constant" (the paper) or "cosine": linear warm-up, then cosine decay to lr_min_ratio x lr at the last step
@@ -32,7 +33,7 @@ class TrainConfig:
     checkpoint_every: int = 500  # steps between checkpoints (one is always written at the end)
     seed: int = 0  # seeds the initial weights, the sample order and the flow noise
     device: str = "auto"  # "auto" (CUDA if available), "cpu", "cuda" or "cuda:N"
-    bf16: bool = False  # bfloat16 autocast on CUDA (ignored on the CPU)
+    bf16: bool = False  # bfloat16 autocast of the network's matmuls (CUDA, and CPUs: oneDNN's bf16 kernels); weights, loss and optimiser stay float32
     observation_noise: float = 0.0  # std of Gaussian noise added to the normalised state and privileged inputs of each training sample (targets unchanged); 0: none (the paper)
     ema_decay: float = 0.0  # > 0: the checkpoint deploys a moving average of the weights (rac_core.policy.ema); 0: the last weights (the paper)
     in_memory: bool = True  # a camera-free dataset trained by one process is read once and batched from memory
@@ -51,8 +52,18 @@ class TrainConfig:
             raise InvalidInput("warmup_steps must be >= 0 and lr_min_ratio in [0, 1]", field="warmup_steps")
         if not self.observation_noise >= 0.0:
             raise InvalidInput(f"observation_noise must be >= 0, got {self.observation_noise}", field="observation_noise")
+        if not (math.isfinite(self.epochs) and 0.0 <= self.epochs <= 1e6):
+            raise InvalidInput(f"epochs must be a number in [0, 1e6], got {self.epochs}", field="epochs")
         if not 0.0 <= self.ema_decay < 1.0:
             raise InvalidInput(f"ema_decay must be in [0, 1), got {self.ema_decay}", field="ema_decay")
+
+    def for_dataset(self, size: int) -> TrainConfig:
+        """This config for a dataset of ``size`` samples: with ``epochs`` > 0, ``steps`` becomes
+        ``ceil(epochs x size / batch_size)`` (at least 1), so a run is sized to its data, not to a
+        fixed count that over-trains a small snapshot and under-trains a large one."""
+        if self.epochs <= 0:
+            return self
+        return dataclasses.replace(self, steps=max(1, math.ceil(self.epochs * size / self.batch_size)))
 
     def lr_at(self, step: int) -> float:
         """Learning rate of optimizer step ``step`` (0-based): a pure function of the step, so a

@@ -176,7 +176,6 @@ class Trainer:
                 "the trainer takes a map-style Dataset (len + indexing), not a DataLoader or iterable dataset"
             )
         self.policy_config = policy_config
-        self.train_config = train_config
         if policy_config.action_frame != "absolute":
             dataset = PolicyFrameDataset(dataset, policy_config)
         single = int(os.environ.get("WORLD_SIZE", "1")) == 1
@@ -185,6 +184,7 @@ class Trainer:
             # held in memory (under DDP each rank reads only its share through a DataLoader).
             dataset = CachedRows(dataset)
         self.dataset = dataset
+        self.train_config = train_config.for_dataset(len(dataset))  # epochs, when given, set the steps
         self.checkpoint_dir = Path(checkpoint_dir)
         self.normalizer = normalizer
         self.progress = progress
@@ -298,8 +298,9 @@ class Trainer:
             torch.manual_seed(tc.seed)
             model = build_model(build_config)
         model = model.to(device)
-        optimizer = torch.optim.AdamW(
-            model.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay
+        optimizer = torch.optim.AdamW(  # fused: one kernel for all parameters instead of one per tensor
+            model.parameters(), lr=tc.lr, betas=tc.betas, weight_decay=tc.weight_decay,
+            fused=device.type in ("cpu", "cuda"),
         )
         start_step = 0
         if state is not None:
@@ -359,8 +360,8 @@ class Trainer:
         generator = _step_generator(tc.seed, step, run.ctx.rank)
         if tc.observation_noise > 0:
             batch["observation"] = jitter_lowdim(batch["observation"], tc.observation_noise, generator)
-        autocast = run.device.type == "cuda" and tc.bf16
-        with torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=autocast):
+        autocast = run.device.type in ("cuda", "cpu") and tc.bf16
+        with torch.autocast(device_type=run.device.type, dtype=torch.bfloat16, enabled=autocast):
             loss = flow_matching_loss(
                 run.net,
                 batch["observation"],

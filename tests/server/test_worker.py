@@ -364,6 +364,22 @@ def test_job_settings_take_every_train_config_field_and_the_worker_defaults(tmp_
     assert omitted.steps == 123 and omitted.lr == TrainConfig().lr
 
 
+def test_a_preset_trains_with_its_recipe_unless_the_experiment_says_otherwise(tmp_path, sqlite_url):
+    from rac_core.policy.recipes import training_recipe
+
+    recipe = training_recipe("sim-cpu")
+    train, _ = _settings_of(tmp_path, sqlite_url, {"policy": "sim-cpu"}, {}, default_steps=123, default_batch_size=7)
+    assert (train.batch_size, train.lr, train.lr_schedule, train.epochs) == (
+        recipe["batch_size"], recipe["lr"], recipe["lr_schedule"], recipe["epochs"])  # the README's recipe runs
+    assert train.epochs > 0 and train.for_dataset(160_000).steps == -(-160_000 * int(train.epochs) // 256)
+    counted, _ = _settings_of(tmp_path, sqlite_url, {"policy": "sim-cpu", "steps": 50}, {})
+    assert counted.steps == 50 and counted.epochs == 0 and counted.for_dataset(10**6).steps == 50  # named steps win
+    sized, _ = _settings_of(tmp_path, sqlite_url, {"policy": "sim-cpu", "steps": 50}, {"epochs": 2})
+    assert sized.epochs == 2.0
+    plain, _ = _settings_of(tmp_path, sqlite_url, {"policy": "tiny"}, {}, default_steps=123, default_batch_size=7)
+    assert (plain.steps, plain.batch_size, plain.epochs) == (123, 7, 0.0)  # no recipe: the worker's defaults
+
+
 def test_a_job_with_an_unknown_training_key_fails_and_says_which(tmp_path, sqlite_url):
     from rac_core.errors import InvalidInput
 

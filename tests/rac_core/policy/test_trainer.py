@@ -251,3 +251,27 @@ def test_observation_noise_trains_differently_and_resumes_exactly(tmp_path):
         assert torch.equal(noisy_w[key], resumed[key]), key
     with pytest.raises(InvalidInput, match="observation_noise"):
         TrainConfig(observation_noise=-1.0)
+
+
+def test_epochs_size_the_run_to_its_dataset(tmp_path):
+    data = SyntheticChunks(CFG, 10)
+    result = _train(tmp_path, "epochs", 1, dataset=data, batch_size=4, epochs=3.0)
+    assert result.step == 8  # ceil(3 passes x 10 samples / 4 per step), whatever `steps` said
+    assert load_checkpoint(result.checkpoint)["train_config"]["steps"] == 8  # the schedule ran on those steps
+    assert TrainConfig(steps=7, epochs=0.0).for_dataset(10_000).steps == 7  # 0: steps as given
+    with pytest.raises(InvalidInput, match="epochs"):
+        TrainConfig(epochs=float("nan"))
+
+
+def test_bf16_autocast_trains_on_the_cpu_and_resumes_exactly(tmp_path):
+    full = load_checkpoint(_train(tmp_path, "fp32", 6, lr=1e-2).checkpoint)["model"]
+    half = _train(tmp_path, "bf16", 6, lr=1e-2, bf16=True, checkpoint_every=3)
+    half_w = load_checkpoint(half.checkpoint)["model"]
+    assert all(w.dtype == torch.float32 for w in half_w.values())  # the weights stay float32
+    assert any(not torch.equal(full[k], half_w[k]) for k in full)  # bf16 matmuls: another run
+    assert half.loss is not None and half.loss == half.loss  # finite, not NaN
+    with pytest.raises(Crash):
+        _train(tmp_path, "again", 6, lr=1e-2, bf16=True, checkpoint_every=3, progress=crash_at(5))
+    again = load_checkpoint(_train(tmp_path, "again", 6, lr=1e-2, bf16=True).checkpoint)["model"]
+    for key in half_w:
+        assert torch.equal(half_w[key], again[key]), key
