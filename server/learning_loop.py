@@ -66,9 +66,11 @@ DEMO_ROUND_BUDGET = 10**9  # round 0 is bounded by the number of demos, not by f
 class LoopPlan:
     """Sizes of one run of the learning loop."""
 
-    demos: int = 50  # round-0 scripted demonstrations
+    demos: int = 100  # round-0 scripted demonstrations (N, fixed in advance as in the paper)
     rounds: int = 2  # RaC rounds after round 0
-    round_budget: int = 12_000  # frames charged per RaC round (Algorithm 1: an intervened episode charges its length)
+    # Frames charged per round k >= 1 (Algorithm 1: an intervened episode charges its length); None:
+    # what round 0's demos charged, as the paper sizes its rounds (batched demos then spend K times that)
+    round_budget: int | None = None
     max_round_episodes: int = 200  # a RaC round also stops after this many episodes
     trials: int = 50  # evaluation trials per checkpoint
     eval_seed: int = 10_000  # trial i uses eval_seed + i (demos use demo_seed.., rounds round_seed * k ..)
@@ -143,7 +145,8 @@ class LearningLoop:
         with self.db.session() as s:
             task = tasks.create_task(s, name=f"{TASK_NAME}-{name}", subtasks=list(SUBTASKS))
             exp = experiments.create_experiment(s, name=name, task_id=task.id, protocol=protocol,
-                                                round_budget=self.plan.round_budget, num_rounds=self.plan.rounds,
+                                                round_budget=self.plan.round_budget or DEMO_ROUND_BUDGET,
+                                                num_rounds=self.plan.rounds,
                                                 config={"training": self.plan.training, **(config or {})})
             self.experiment_id = exp.id
         return self.experiment_id
@@ -183,6 +186,15 @@ class LearningLoop:
         with self.db.session() as s:
             return Protocol(experiments.get_experiment(s, self.experiment_id).protocol)
 
+    def _size_rounds(self, s) -> None:
+        """The experiment's per-round budget B: the plan's, or what its round 0's demos charged."""
+        b = self.plan.round_budget
+        if b is None:
+            source = snapshots.round0_source(s, self.experiment_id) or self.experiment_id
+            b = budget.round_by_index(s, source, 0).charged
+        if b > 0 and experiments.get_experiment(s, self.experiment_id).round_budget != b:
+            experiments.update_experiment(s, self.experiment_id, round_budget=b)
+
     def _collect(self, index: int, policy: CheckpointPolicy | None) -> None:
         p = self.plan
         demos = index == 0 or self._protocol() == Protocol.BATCHED_DEMOS
@@ -190,9 +202,10 @@ class LearningLoop:
             try:
                 rnd = budget.round_by_index(s, self.experiment_id, index)
             except NotFound:
-                # batched_demos: None lets the protocol's rule size the round (K*B in its round 1)
-                rnd = budget.open_round(s, self.experiment_id, budget=DEMO_ROUND_BUDGET if index == 0 else
-                                        None if demos else p.round_budget)
+                if index >= 1:
+                    self._size_rounds(s)
+                # None: the protocol's rule sizes the round from the experiment's (B; batched: K*B in its round 1)
+                rnd = budget.open_round(s, self.experiment_id, budget=DEMO_ROUND_BUDGET if index == 0 else None)
             round_id, status = rnd.id, rnd.status
             # episodes that finished; one a killed run left unfinished is redone with its seed
             done = episodes_repo.count_finished(s, round_id)

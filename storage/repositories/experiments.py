@@ -86,9 +86,14 @@ def update_experiment(
     name: str | None = None,
     status: ExperimentStatus | None = None,
     config: dict[str, Any] | None = None,
+    round_budget: int | None = None,
 ) -> Experiment:
-    """Rename, change status or replace the config of an experiment."""
+    """Rename, change status, replace the config or the per-round budget (frames) of an experiment."""
     exp = get_experiment(session, experiment_id)
+    if round_budget is not None:
+        if isinstance(round_budget, bool) or not isinstance(round_budget, int) or round_budget <= 0:
+            raise InvalidInput(f"round_budget must be > 0 frames, got {round_budget}", field="round_budget")
+        exp.round_budget = round_budget
     if name is not None and name != exp.name:
         _check_name_free(session, name, except_id=experiment_id)
         exp.name = name

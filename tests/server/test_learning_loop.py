@@ -53,3 +53,23 @@ def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url,
     out = json.loads(run.stdout)
     assert out["trials"] == 2 and set(out["milestones"]) == set(MILESTONES)
     assert out["success_rate"] == second.success and out["progress_mean"] == second.progress  # same seeds, same trials
+
+
+def test_rounds_are_sized_by_what_round_0s_demos_charged(sqlite_url, tmp_path):
+    from rac_core.vocabulary import Protocol
+    from storage.repositories import budget, experiments
+
+    plan = LoopPlan(demos=2, rounds=2, max_round_episodes=10, collect_episode_s=2.0, training={"policy": "tiny"})
+    assert plan.round_budget is None  # the default: the paper's sizing
+    db = Database(sqlite_url)
+    loop = LearningLoop(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", plan, say=lambda _m: None)
+    loop.create_experiment("sized", protocol=Protocol.BATCHED_DEMOS)
+    loop._collect(0, None)
+    loop._collect(1, None)  # batched demos: no policy rolls out
+    with db.session() as s:
+        spent = budget.round_by_index(s, loop.experiment_id, 0).charged
+        assert spent > 0 and experiments.get_experiment(s, loop.experiment_id).round_budget == spent  # B
+        first = budget.round_by_index(s, loop.experiment_id, 1)
+        assert first.budget == plan.rounds * spent  # batched spends K * B on full demos in its one round
+        assert first.charged >= first.budget and first.status != RoundStatus.COLLECTING  # spent, then closed
+    db.dispose()
