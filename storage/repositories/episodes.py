@@ -129,3 +129,10 @@ def cumulative_human_frames(session: Session, experiment_id: int) -> dict[int, i
         total += per_round[index]
         out[index] = total
     return out
+
+
+def count_finished(session: Session, round_id: int) -> int:
+    """Episodes of the round that have an outcome (one left recording by a killed run has none)."""
+    return int(session.scalar(
+        select(func.count()).select_from(Episode).where(Episode.round_id == round_id, Episode.outcome.is_not(None))
+    ))

@@ -68,3 +68,10 @@ def cancel_job(session: Session, job_id: int, *, by: str) -> TrainingJob:
     job.finished_at = utcnow()
     flush(session, f"training job {job_id}")
     return job
+
+
+def newest_job_of_round(session: Session, round_id: int) -> TrainingJob | None:
+    """The round's most recently queued training job (a re-queued round has several), or None."""
+    return session.scalars(
+        select(TrainingJob).where(TrainingJob.round_id == round_id).order_by(TrainingJob.id.desc()).limit(1)
+    ).first()
