@@ -1,7 +1,9 @@
 """Dependencies point one way: rac_core <- storage <- server <- webui, wired together by rac_app.
 
 Every import of every module is read with ``ast`` (those inside functions too), so a lazy import
-cannot hide a dependency against the direction (see ARCHITECTURE.md).
+cannot hide a dependency against the direction (see ARCHITECTURE.md). Two more rules are read the
+same way: only ``storage`` (and ``migrations``) import SQLAlchemy, and no two modules import each
+other (a lazy import that breaks the circle at run time still leaves two homes tangled).
 """
 
 from __future__ import annotations
@@ -20,8 +22,12 @@ FORBIDDEN = {
     "server": {"webui", "rac_app"},
     "webui": {"rac_app"},
 }
-# third-party packages a layer must not import (DESIGN.md: rac_core is pure)
-FORBIDDEN_THIRD_PARTY = {"rac_core": {"fastapi", "sqlalchemy", "viser", "starlette", "alembic"}}
+# third-party packages a layer must not import (DESIGN.md: rac_core is pure; storage is the only
+# package that talks SQL, so sqlalchemy stays in storage and migrations)
+FORBIDDEN_THIRD_PARTY = {"rac_core": {"fastapi", "sqlalchemy", "viser", "starlette", "alembic"},
+                         "server": {"sqlalchemy"}, "webui": {"sqlalchemy"}, "rac_app": {"sqlalchemy"},
+                         "bench": {"sqlalchemy"}}
+CODE = ("rac_core", "storage", "migrations", "server", "webui", "rac_app", "bench")  # non-test code
 
 
 def imported_packages(path: Path) -> set[tuple[str, int]]:
@@ -37,7 +43,7 @@ def imported_packages(path: Path) -> set[tuple[str, int]]:
 
 
 def violations(package: str) -> list[str]:
-    banned = FORBIDDEN[package] | FORBIDDEN_THIRD_PARTY.get(package, set())
+    banned = FORBIDDEN.get(package, set()) | FORBIDDEN_THIRD_PARTY.get(package, set())
     out = []
     for path in sorted((ROOT / package).rglob("*.py")):
         for name, line in sorted(imported_packages(path)):
@@ -46,9 +52,76 @@ def violations(package: str) -> list[str]:
     return out
 
 
-@pytest.mark.parametrize("package", sorted(FORBIDDEN))
+@pytest.mark.parametrize("package", sorted(FORBIDDEN.keys() | FORBIDDEN_THIRD_PARTY.keys()))
 def test_imports_point_one_way(package):
     assert violations(package) == []
+
+
+def test_every_package_of_code_is_checked():
+    found = {p.name for p in ROOT.iterdir() if p.is_dir() and any(p.glob("*.py"))} - {"tests"}
+    assert found <= set(CODE), f"new package(s) {sorted(found - set(CODE))}: add them to the layer rules"
+
+
+def module_graph(root: Path, packages: tuple[str, ...]) -> dict[str, set[str]]:
+    """Module -> the project modules it imports (lazy ones too), read from the files under ``root``.
+
+    ``from a.b import c`` names module ``a.b.c`` when that file exists, else ``a.b``; relative
+    imports are resolved against the importing module's package.
+    """
+    files = {}
+    for package in packages:
+        for path in (root / package).rglob("*.py"):
+            parts = path.relative_to(root).with_suffix("").parts
+            files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+
+    def module_of(name: str) -> str | None:
+        while name and name not in files:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph = {}
+    for module, path in files.items():
+        package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        names = []
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                names += [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - (node.level - 1)]
+                    base = ".".join(up + ([node.module] if node.module else []))
+                names += [f"{base}.{alias.name}" for alias in node.names]
+        graph[module] = {m for m in map(module_of, names) if m is not None and m != module}
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[tuple[str, str]]:
+    """Pairs of modules that import each other."""
+    return sorted({tuple(sorted((a, b))) for a, deps in graph.items() for b in deps if a in graph.get(b, ())})
+
+
+def test_no_two_modules_import_each_other():
+    assert circles(module_graph(ROOT, CODE)) == []
+
+
+def test_the_circle_scan_sees_lazy_and_relative_imports(tmp_path):
+    (tmp_path / "pkg" / "sub").mkdir(parents=True)
+    (tmp_path / "pkg" / "__init__.py").write_text("")
+    (tmp_path / "pkg" / "sub" / "__init__.py").write_text("")
+    (tmp_path / "pkg" / "sub" / "a.py").write_text("from . import b\n")
+    (tmp_path / "pkg" / "sub" / "b.py").write_text("def f():\n    from pkg.sub.a import thing\n")
+    (tmp_path / "pkg" / "c.py").write_text("import pkg.sub.a\n")
+    graph = module_graph(tmp_path, ("pkg",))
+    assert graph["pkg.c"] == {"pkg.sub.a"}
+    assert circles(graph) == [("pkg.sub.a", "pkg.sub.b")]
+
+
+def test_the_scan_sees_sqlalchemy_outside_storage(tmp_path, monkeypatch):
+    (tmp_path / "server").mkdir()
+    (tmp_path / "server" / "loop.py").write_text("def f():\n    from sqlalchemy import select\n")
+    monkeypatch.setitem(globals(), "ROOT", tmp_path)
+    assert violations("server") == ["server/loop.py:2 imports sqlalchemy"]
 
 
 def test_the_scan_sees_lazy_imports(tmp_path):

@@ -24,7 +24,7 @@ import torch
 from torch import Tensor, nn
 
 from rac_core.policy.config import PolicyConfig
-from rac_core.policy.model import camera_encoders, check_noised_chunk, observation_inputs, timestep_embedding
+from rac_core.policy.inputs import camera_encoders, check_noised_chunk, observation_inputs, timestep_embedding
 
 
 class _ResidualBlock(nn.Module):
