@@ -104,6 +104,10 @@ class CheckpointReport:
     eval_wall_s: float
     eval_realtime_factor: float  # simulated seconds of all trials per wall second
     summary: dict[str, Any]  # the stored evaluation summary (intervals included)
+    # the scripted operator's interventions in this round's collection, and how many it finished
+    # before its limit (None: round 0, or a round collected by an earlier run)
+    interventions: int | None = None
+    interventions_completed: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -138,6 +142,7 @@ class LearningLoop:
         self.worker = TrainingWorker(db, store, self.artifacts, WorkerConfig(heartbeat_s=5.0, device="cpu"),
                                      on_progress=(lambda _job, p: on_train(p)) if on_train else None)
         self.experiment_id: int | None = None
+        self.interventions: dict[int, tuple[int, int]] = {}  # round -> (interventions, completed), this run's
 
     def create_experiment(self, name: str, *, protocol: Protocol = Protocol.RAC,
                           config: dict[str, Any] | None = None) -> int:
@@ -231,6 +236,8 @@ class LearningLoop:
                 budget.close_round(s, round_id)  # queues the round's training job
         human = sum(e.summary.human_frames for e in report.episodes)
         failed = sum(any(iv.get("completed") is False for iv in ivs) for ivs in report.interventions)
+        every = [iv for ivs in report.interventions for iv in ivs]
+        self.interventions[index] = (len(every), sum(iv.get("completed") is True for iv in every))
         self.say(f"round {index}: {len(report.episodes)} episodes ({failed} left out: correction timed out), "
                  f"{human} human frames, "
                  f"{report.charged} of {report.budget} budget frames charged, "
@@ -355,6 +362,8 @@ class LearningLoop:
             milestones={name: m["rate"] for name, m in flat["milestones"].items()}, trials=n,
             eval_wall_s=round(eval_wall, 1),
             eval_realtime_factor=round(sum(r.length for r in results) / 60.0 / eval_wall, 2), summary=flat,
+            **dict(zip(("interventions", "interventions_completed"), self.interventions.get(index, (None, None)),
+                       strict=True)) if index >= 1 else {},
         )
         self.say(f"round {index}: checkpoint {ckpt_id}: success {report.success:.2f}, progress "
                  f"{report.progress:.2f}, sub-task success {report.subtask_success}, evaluation "

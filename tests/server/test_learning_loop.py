@@ -31,6 +31,8 @@ def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url,
     first, second = reports
     assert first.checkpoint_id != second.checkpoint_id
     assert first.intervention_frames == 0 and second.intervention_frames > 0
+    assert first.interventions is None and second.interventions >= 1  # the operator's count, round 1 only
+    assert 0 <= second.interventions_completed <= second.interventions
     assert second.dataset_frames > first.dataset_frames  # D_0..1 holds the round's human frames too
     assert second.human_frames == first.human_frames + second.intervention_frames
     for r in reports:
