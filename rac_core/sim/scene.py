@@ -3,8 +3,9 @@
 Two 7-DoF arms with the kinematics and joint limits of a UFACTORY xArm 7 (modified
 Denavit-Hartenberg figures of the public user manual), built from capsules and cylinders,
 each ending in a parallel-jaw gripper with high-friction pads. A table, the three task
-objects (white block, blue socket with a handle, pink cap), a platform, an overhead camera
-and one wrist camera per arm.
+objects (white block, blue socket with a handle, pink cap; the rims of the socket's and the
+cap's cavities have a 45-degree lead-in, ``LEAD_IN``), a platform, an overhead camera and one
+wrist camera per arm.
 
 The same generator writes a single-arm MJCF (``arm_mjcf``) that Pinocchio loads for the
 inverse kinematics, so the IK and the simulator share one kinematic description.
@@ -65,6 +66,17 @@ SOCKET_DEPTH = 0.040  # depth of the blue socket's cavity (m)
 HANDLE_HALF = (0.012, 0.035, 0.020)  # blue socket handle half sizes (m), along +y of the socket
 CAP_TOP = 0.008  # thickness of the pink cap's top plate (m)
 CAP_DEPTH = 0.035  # depth of the pink cap's cavity (m)
+# Lead-in (chamfer) on the inner edge of the socket's rim and of the cap's rim, as machined parts
+# have: each wall's inner edge is cut back by a thin plate on a 45-degree slope, so that a part
+# arriving a few mm or degrees off slides into the cavity. Below the chamfer the cavity keeps its
+# SOCKET_INNER clearance; the mouth widens to SOCKET_INNER + LEAD_IN_WIDTH at the rim.
+LEAD_IN = 0.010  # length of each chamfer plate along its slope (m); 0 = no lead-in
+LEAD_IN_ANGLE = math.pi / 4  # slope of the chamfer from the vertical (rad)
+LEAD_IN_WIDTH = LEAD_IN * math.sin(LEAD_IN_ANGLE)  # how far the chamfer cuts into the wall, horizontally (m)
+LEAD_IN_DEPTH = LEAD_IN * math.cos(LEAD_IN_ANGLE)  # how far below the rim the chamfer reaches (m)
+LEAD_IN_PLATE = 0.002  # thickness of a chamfer plate (m)
+LEAD_IN_FRICTION = 0.3  # sliding friction of the chamfer faces (they take precedence in their contacts)
+LEAD_IN_ON_CAP = True  # the pink cap's rim has the same lead-in
 PLATFORM_HALF = (0.085, 0.085, 0.015)  # platform half sizes (m); top at 2 x half z
 PLATFORM_POS = np.array([0.60, 0.42])  # platform centre (m), in front of the left arm only
 
@@ -214,11 +226,65 @@ def _box(name: str, half, pos, rgba: str, extra: str = "") -> str:
     return f'<geom name="{name}" type="box" size="{_fmt(half)}" pos="{_fmt(pos)}" rgba="{rgba}" {extra}/>'
 
 
+def _walls(prefix: str, z0: float, depth: float, rim_up: bool, lead_in: float, rgba: str, contact: str,
+           friction: str) -> list[str]:
+    """Four walls round a square cavity of half width ``SOCKET_INNER``, from ``z0`` up to ``z0 + depth``.
+
+    The cavity's mouth is at the top (``rim_up``: the socket) or at the bottom (the cap). With a
+    ``lead_in`` > 0 the inner edge of each wall at the mouth is chamfered, from three convex boxes
+    that overlap: a full-thickness part away from the mouth, a thinner outer part along the mouth,
+    and a plate tilted ``LEAD_IN_ANGLE`` whose face is the chamfer (the space behind it is closed
+    by the other two). The plates of neighbouring walls run past each other at the corners, so
+    their faces meet in the funnel's corner valleys. MJCF of the geoms, in the object's frame.
+    """
+    i, t = SOCKET_INNER, WALL
+    s_out = i + t
+    w, h = lead_in * math.sin(LEAD_IN_ANGLE), lead_in * math.cos(LEAD_IN_ANGLE)  # chamfer width, depth (m)
+    if w >= t or h >= depth:
+        raise ValueError(f"a {lead_in} m lead-in does not fit a {t} m wall {depth} m deep")
+    mouth_z = z0 + depth if rim_up else z0
+    up = 1.0 if rim_up else -1.0  # from the chamfer's inner edge towards the mouth, in z
+    out = []
+    # (sign, axis) of each wall's outward normal; the x walls span the full outer width.
+    for k, (sg, ax) in enumerate(((1, 0), (-1, 0), (1, 1), (-1, 1))):
+        def vec(u: float, v: float, z: float) -> tuple[float, float, float]:
+            """(across the wall, along it, z) -> the body frame."""
+            return (sg * u, v, z) if ax == 0 else (v, sg * u, z)
+
+        def size(hu: float, hv: float, hz: float) -> tuple[float, float, float]:
+            return (hu, hv, hz) if ax == 0 else (hv, hu, hz)
+
+        along = s_out if ax == 0 else i  # half length of the full-thickness part along the wall
+        col = f'{contact} friction="{friction}"'
+        if lead_in <= 0:
+            out.append(_box(f"{prefix}_wall{k}", size(t / 2, along, depth / 2), vec(i + t / 2, 0, z0 + depth / 2),
+                            rgba, col))
+            continue
+        body_z = (z0, z0 + depth - h) if rim_up else (z0 + h, z0 + depth)  # full-thickness part
+        out.append(_box(f"{prefix}_wall{k}", size(t / 2, along, (body_z[1] - body_z[0]) / 2),
+                        vec(i + t / 2, 0, sum(body_z) / 2), rgba, col))
+        rim_z = sorted((mouth_z - up * h, mouth_z))  # outer part beside the chamfer
+        out.append(_box(f"{prefix}_rim{k}", size((t - w) / 2, s_out, h / 2), vec(i + w + (t - w) / 2, 0, sum(rim_z) / 2),
+                        rgba, col))
+        slope = np.array([w, up * h]) / lead_in  # (across, z) up the chamfer's face towards the mouth
+        normal = up * np.array([-slope[1], slope[0]])  # the face's normal, into the cavity
+        centre = np.array([i + w / 2, mouth_z - up * h / 2]) - normal * LEAD_IN_PLATE / 2
+        x_axis, z_axis = np.array(vec(slope[0], 0.0, slope[1])), np.array(vec(normal[0], 0.0, normal[1]))
+        y_axis = np.cross(z_axis, x_axis)
+        out.append(
+            f'<geom name="{prefix}_lead_in{k}" type="box" size="{_fmt((lead_in / 2, i + w, LEAD_IN_PLATE / 2))}" '
+            f'pos="{_fmt(vec(centre[0], 0, centre[1]))}" xyaxes="{_fmt(np.concatenate([x_axis, y_axis]))}" '
+            f'rgba="{rgba}" {contact} friction="{LEAD_IN_FRICTION} 0.02 0.001" priority="1"/>'
+        )
+    return out
+
+
 def _objects_xml() -> str:
     """The three free task objects, placed by ``Physics.set_object_pose`` at reset."""
     hb = BLOCK_HALF
     s_out = SOCKET_INNER + WALL
-    obj = 'contype="1" conaffinity="7" condim="4" friction="1.0 0.02 0.001"'
+    contact, friction = 'contype="1" conaffinity="7" condim="4"', "1.0 0.02 0.001"
+    obj = f'{contact} friction="{friction}"'
     white = "0.95 0.95 0.93 1"
     blue = "0.15 0.35 0.85 1"
     pink = "0.95 0.45 0.65 1"
@@ -231,14 +297,7 @@ def _objects_xml() -> str:
     out.append('<body name="blue_socket" pos="0.4 0.2 0"><freejoint name="blue_socket"/>')
     out.append(f'<inertial pos="0 0.01 0.02" mass="{SOCKET_MASS}" diaginertia="0.00015 0.00015 0.0002"/>')
     out.append(_box("blue_socket_floor", (s_out, s_out, SOCKET_FLOOR / 2), (0, 0, SOCKET_FLOOR / 2), blue, obj))
-    wz = SOCKET_FLOOR + SOCKET_DEPTH / 2
-    for k, (dx, dy, hx, hy) in enumerate((
-        (SOCKET_INNER + WALL / 2, 0, WALL / 2, s_out),
-        (-(SOCKET_INNER + WALL / 2), 0, WALL / 2, s_out),
-        (0, SOCKET_INNER + WALL / 2, SOCKET_INNER, WALL / 2),
-        (0, -(SOCKET_INNER + WALL / 2), SOCKET_INNER, WALL / 2),
-    )):
-        out.append(_box(f"blue_socket_wall{k}", (hx, hy, SOCKET_DEPTH / 2), (dx, dy, wz), blue, obj))
+    out += _walls("blue_socket", SOCKET_FLOOR, SOCKET_DEPTH, True, LEAD_IN, blue, contact, friction)
     out.append(_box("blue_socket_handle", HANDLE_HALF, (0, s_out + HANDLE_HALF[1], HANDLE_HALF[2] + 0.004), blue, obj))
     out.append('<site name="blue_socket" size="0.004" group="4"/>')
     out.append('</body>')
@@ -247,13 +306,8 @@ def _objects_xml() -> str:
     out.append(f'<body name="pink_cap" pos="0.5 -0.3 0"><freejoint name="pink_cap"/>')
     out.append(f'<inertial pos="0 0 {ch * 0.6:.4g}" mass="{CAP_MASS}" diaginertia="0.00005 0.00005 0.00006"/>')
     out.append(_box("pink_cap_top", (s_out, s_out, CAP_TOP / 2), (0, 0, CAP_DEPTH + CAP_TOP / 2), pink, obj))
-    for k, (dx, dy, hx, hy) in enumerate((
-        (SOCKET_INNER + WALL / 2, 0, WALL / 2, s_out),
-        (-(SOCKET_INNER + WALL / 2), 0, WALL / 2, s_out),
-        (0, SOCKET_INNER + WALL / 2, SOCKET_INNER, WALL / 2),
-        (0, -(SOCKET_INNER + WALL / 2), SOCKET_INNER, WALL / 2),
-    )):
-        out.append(_box(f"pink_cap_wall{k}", (hx, hy, CAP_DEPTH / 2), (dx, dy, CAP_DEPTH / 2), pink, obj))
+    out += _walls("pink_cap", 0.0, CAP_DEPTH, False, LEAD_IN if LEAD_IN_ON_CAP else 0.0, pink, contact,
+                  friction)
     out.append('<site name="pink_cap" size="0.004" group="4"/>')
     out.append('</body>')
     return "\n".join(out)

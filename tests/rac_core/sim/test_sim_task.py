@@ -211,9 +211,16 @@ def test_brief_contact_between_arms_is_not_a_lock(phys: Physics) -> None:
     assert not task.state().failed
 
 
-@pytest.mark.parametrize(("offset", "fits"), [(0.0, True), (0.0015, True), (0.008, False)])
-def test_the_clearance_is_physical_an_offset_block_does_not_go_in(phys: Physics, offset: float, fits: bool) -> None:
-    """Drop the block 1 cm above the socket: centred within the 3 mm clearance it drops in, 8 mm off it does not."""
-    place(phys, block=(offset, 0.0, scene.SOCKET_FLOOR + scene.SOCKET_DEPTH + scene.BLOCK_HALF[2] + 0.01, 0.0))
+@pytest.mark.parametrize(
+    ("offset", "turn", "fits"),
+    [(0.0, 0.0, True), (0.0015, 0.0, True), (0.010, 0.0, True), (0.016, 0.0, False), (0.0, np.pi / 4, False)],
+    ids=["centred", "in-the-clearance", "on-the-lead-in", "past-the-lead-in", "turned-45-degrees"],
+)
+def test_the_clearance_is_physical_an_offset_block_does_not_go_in(phys: Physics, offset: float, turn: float,
+                                                                  fits: bool) -> None:
+    """Drop the block 1 cm above the socket: within the 3 mm clearance, or landing on the rim's
+    lead-in (up to about ``LEAD_IN_WIDTH`` + 3 mm off), it drops in; 16 mm off, or turned 45
+    degrees (its diagonal wider than the cavity), it does not."""
+    place(phys, block=(offset, 0.0, scene.SOCKET_FLOOR + scene.SOCKET_DEPTH + scene.BLOCK_HALF[2] + 0.01, turn))
     phys.step(1000)  # about 2 s
     assert block_inserted(phys) == fits
