@@ -11,7 +11,21 @@ config = context.config
 target_metadata = Base.metadata
 
 
+def _pragma(connection, pragma: str) -> list:  # type: ignore[no-untyped-def]
+    """Run a PRAGMA on the driver's connection, outside any transaction (SQLite ignores
+    ``foreign_keys`` inside one, and a SQLAlchemy execute would begin one)."""
+    if connection.in_transaction():
+        raise RuntimeError(f"PRAGMA {pragma} needs a connection outside a transaction")
+    return connection.connection.driver_connection.execute(f"PRAGMA {pragma}").fetchall()
+
+
 def _run(connection) -> None:  # type: ignore[no-untyped-def]
+    sqlite = connection.dialect.name == "sqlite"
+    if sqlite:
+        # A batch migration rebuilds a SQLite table (copy, drop, rename); with foreign keys enforced
+        # the drop would first delete (cascade) every row that references the table. SQLite's own
+        # procedure for a table rebuild: foreign keys off before the transaction, checked at its end.
+        _pragma(connection, "foreign_keys=OFF")
     context.configure(
         connection=connection,
         target_metadata=target_metadata,
@@ -20,6 +34,12 @@ def _run(connection) -> None:  # type: ignore[no-untyped-def]
     )
     with context.begin_transaction():
         context.run_migrations()
+        if sqlite:  # inside the transaction: a broken reference rolls the migration back
+            broken = connection.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+            if broken:
+                raise RuntimeError(f"the migration left rows whose foreign keys point nowhere: {broken[:5]}")
+    if sqlite and not connection.in_transaction():
+        _pragma(connection, "foreign_keys=ON")
 
 
 def run_migrations_online() -> None:

@@ -170,3 +170,36 @@ def test_0003_adds_nullable_milestone_columns_and_downgrades(empty_sqlite_url):
             assert conn.execute(text("SELECT count(*) FROM evaluation_trials")).scalar_one() == 1
     finally:
         engine.dispose()
+
+
+def test_0007_admits_protocol_dagger_and_keeps_every_row_that_references_experiments(empty_url):
+    from alembic import command
+
+    migrate.upgrade(empty_url, "0006")
+    engine = create_engine(empty_url)
+    try:
+        with engine.begin() as conn:  # an experiment with a round, recorded before dagger existed
+            conn.execute(text("INSERT INTO tasks (name, description, subtasks, created_at) "
+                              "VALUES ('t', '', '[]', '2026-01-01')"))
+            conn.execute(text("INSERT INTO experiments (name, task_id, protocol, round_budget, num_rounds, config, "
+                              "status, created_at) VALUES ('e', 1, 'rac', 10, 1, '{}', 'active', '2026-01-01')"))
+            conn.execute(text("INSERT INTO rounds (experiment_id, \"index\", status, budget, charged, opened_at) "
+                              "VALUES (1, 0, 'collecting', 10, 0, '2026-01-01')"))
+        dagger = text("INSERT INTO experiments (name, task_id, protocol, round_budget, num_rounds, config, status, "
+                      "created_at) VALUES ('d', 1, 'dagger', 10, 1, '{}', 'active', '2026-01-01')")
+        with pytest.raises(Exception, match="(?i)check"), engine.begin() as conn:
+            conn.execute(dagger)  # 0006's CHECK refuses the new protocol
+        migrate.upgrade(empty_url)
+        with engine.begin() as conn:
+            conn.execute(dagger)
+            # SQLite rebuilt the table: the round that references it survived (no cascade on the drop)
+            assert conn.execute(text("SELECT count(*) FROM rounds")).scalar_one() == 1
+            assert conn.execute(text("SELECT count(*) FROM experiments")).scalar_one() == 2
+            conn.execute(text("DELETE FROM experiments WHERE protocol = 'dagger'"))
+        command.downgrade(migrate.alembic_config(empty_url), "0006")
+        with engine.connect() as conn:
+            assert conn.execute(text("SELECT count(*) FROM rounds")).scalar_one() == 1
+    finally:
+        engine.dispose()
+    assert _db("upgrade", "--database-url", empty_url).exit_code == 0
+    assert _db("check", "--database-url", empty_url).exit_code == 0
