@@ -146,6 +146,64 @@ def evaluation_milestones(session, experiment_id: int) -> list[EvaluationMilesto
     return out
 
 
+@dataclass(frozen=True)
+class Axis:
+    """A figure's axis: its range and its labelled ticks, no two labels alike."""
+
+    lo: float
+    hi: float
+    ticks: tuple[tuple[float, str], ...]  # (value, label)
+
+
+def _nice_step(raw: float) -> float:
+    mag = 10.0 ** math.floor(math.log10(raw))
+    return next(m * mag for m in (1.0, 2.0, 2.5, 5.0, 10.0) if m * mag >= raw * (1 - 1e-12))
+
+
+def tick_label(value: float, step: float) -> str:
+    """``value`` as short as the ticks ``step`` apart allow: 4600 by 1000 is "5k" only if its
+    neighbours also round apart; by 200 it is "4.6k", by 20 "4.62k"."""
+    scale, suffix = (1e6, "M") if step >= 1e6 else (1e3, "k") if step >= 1e3 else (1.0, "")
+    unit = step / scale
+    decimals = 0
+    while decimals < 6 and abs(round(unit, decimals) - unit) > 1e-9 * max(1.0, unit):
+        decimals += 1
+    text = f"{value / scale:.{decimals}f}"
+    return ("0" if float(text) == 0 else text) + (suffix if float(text) != 0 else "")
+
+
+def nice_axis(values: list[float], *, floor: float | None = None, ceiling: float | None = None,
+              ticks: int = 6) -> Axis:
+    """An axis over ``values`` with about ``ticks`` round ticks; ``floor``/``ceiling`` pin its ends.
+
+    One value alone (one evaluated round) gets a range around it, not a sliver of +-1 whose every
+    tick reads the same.
+    """
+    finite = [float(v) for v in values if _finite(v)]
+    lo = floor if floor is not None else min(finite, default=0.0)
+    hi = ceiling if ceiling is not None else max(finite, default=1.0)
+    if floor is not None and finite:
+        hi = max(hi, max(finite))
+    if not hi > lo:
+        span = abs(hi) * 0.5 or 1.0
+        lo, hi = (lo if floor is not None else lo - span), (hi if ceiling is not None else hi + span)
+    step = _nice_step((hi - lo) / ticks)
+    lo = floor if floor is not None else math.floor(lo / step + 1e-9) * step
+    hi = ceiling if ceiling is not None else math.ceil(hi / step - 1e-9) * step
+    first = math.ceil(lo / step - 1e-9)
+    marks = []
+    k = first
+    while k * step <= hi + 1e-9 * step:
+        marks.append((round(k * step, 12), tick_label(k * step, step)))
+        k += 1
+    return Axis(round(float(lo), 12), round(float(hi), 12), tuple(marks))
+
+
+def curve_axis(human_frames: list[float]) -> Axis:
+    """The learning curve's x-axis (cumulative human frames): from 0 to past the largest."""
+    return nice_axis(human_frames, floor=0.0)
+
+
 LOSS_CURVE_KEY = "loss_curve"  # the job progress entry the worker (server.worker) logs [step, loss] pairs in
 
 

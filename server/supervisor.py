@@ -27,12 +27,14 @@ from server.auth import Principal
 from server.curves import (
     MAX_ROWS,
     _page,
+    curve_axis,
     evaluation_milestones,
     learning_curve,
     loss_points,
     segment_composition,
 )
 from server.schemas.supervisor import (
+    AxisPublic,
     CurvePointPublic,
     EvaluationRow,
     ExperimentCard,
@@ -318,6 +320,12 @@ class OverviewCache:
         self._cards = fresh
         cards = [card for _, card in fresh.values()]
         return cards, study_progress(cards)
+
+
+def curve_x_axis(cards: list[ExperimentCard]) -> AxisPublic:
+    """The x-axis the page's learning-curve figures share: every experiment's points on it."""
+    axis = curve_axis([p.human_frames for card in cards for p in card.curve])
+    return AxisPublic(lo=axis.lo, hi=axis.hi, ticks=list(axis.ticks))
 
 
 def viewer_sees_admin(principal: Principal) -> bool:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import html
 import io
 import threading
+from functools import partial
 from typing import Any
 from urllib.parse import quote
 
@@ -31,6 +32,7 @@ from server.curves import (  # noqa: F401  (re-exported: the dashboard's data fu
     EvaluationMilestones,
     _finite,
     _page,
+    curve_axis,
     evaluation_milestones,
     learning_curve,
     loss_points,
@@ -102,20 +104,28 @@ def png_to_rgb(png: bytes) -> np.ndarray:
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
 
-def plot_learning_curve(points: list[CurvePoint], title: str) -> bytes:
-    """PNG: success rate and mean progress vs cumulative human frames, with 95% bands."""
+def learning_curve_figure(points: list[CurvePoint], title: str, subtasks: int | None = None):
+    """The figure of :func:`plot_learning_curve` (its axes: success [0, 1], progress [0, sub-tasks],
+    cumulative human frames on ``server.curves.curve_axis``)."""
     fig = _figure()
     ax = fig.add_subplot(1, 1, 1)
     if points:
         x = np.array([p.human_frames for p in points], dtype=float)
         s = np.array([p.success_rate for p in points])
-        ax.fill_between(x, [p.success_lo for p in points], [p.success_hi for p in points], alpha=0.25,
-                        color="tab:blue", label="95% Wilson")
-        ax.plot(x, s, "o-", color="tab:blue", label="success rate")
+        lo, hi = np.array([p.success_lo for p in points]), np.array([p.success_hi for p in points])
+        ax.fill_between(x, lo, hi, alpha=0.25, color="tab:blue", label="95% Wilson")
+        # whiskers too: a band over one round has no width
+        ax.errorbar(x, s, yerr=np.clip([s - lo, hi - s], 0, None), fmt="o-", color="tab:blue", capsize=4,
+                    label="success rate")
         ax2 = ax.twinx()
-        ax2.fill_between(x, [p.progress_lo for p in points], [p.progress_hi for p in points], alpha=0.2,
-                         color="tab:orange")
-        ax2.plot(x, [p.mean_progress for p in points], "s--", color="tab:orange", label="mean progress")
+        m = np.array([p.mean_progress for p in points])
+        plo, phi = np.array([p.progress_lo for p in points]), np.array([p.progress_hi for p in points])
+        top = float(subtasks) if subtasks else max(1.0, float(np.nanmax(phi)))
+        plo, phi = np.clip(plo, 0, top), np.clip(phi, 0, top)
+        ax2.fill_between(x, plo, phi, alpha=0.2, color="tab:orange")
+        ax2.errorbar(x, m, yerr=np.clip([m - plo, phi - m], 0, None), fmt="s--", color="tab:orange", capsize=4,
+                     label="mean progress")
+        ax2.set_ylim(0, top)  # progress 0 sits on the axis, not half-way up a range matplotlib guessed
         ax2.set_ylabel("mean progress (sub-tasks)")
         for p in points:
             ax.annotate(f"r{p.round_index}", (p.human_frames, p.success_rate), textcoords="offset points",
@@ -125,10 +135,18 @@ def plot_learning_curve(points: list[CurvePoint], title: str) -> bytes:
     else:
         ax.text(0.5, 0.5, "no complete evaluation yet", ha="center", va="center", transform=ax.transAxes)
     ax.set_ylim(0, 1)
+    axis = curve_axis([p.human_frames for p in points])
+    ax.set_xlim(axis.lo, axis.hi)
+    ax.set_xticks([v for v, _ in axis.ticks], [label for _, label in axis.ticks])
     ax.set_xlabel("cumulative human frames")
     ax.set_ylabel("success rate")
     ax.set_title(title)
-    return _png(fig)
+    return fig
+
+
+def plot_learning_curve(points: list[CurvePoint], title: str, subtasks: int | None = None) -> bytes:
+    """PNG: success rate and mean progress vs cumulative human frames, with 95% intervals."""
+    return _png(learning_curve_figure(points, title, subtasks))
 
 
 def plot_composition(composition: dict[int, dict[str, int]], title: str) -> bytes:
@@ -290,6 +308,7 @@ class DashboardView:
                 except RacError:
                     return
                 title = html.escape(exp.name)  # markdown passes raw HTML through
+                subtasks = len(exp.task.subtasks or []) or None
                 rounds = [(r.index, r.status.value, budget_repo.budget_summary(session, r.id)) for r in exp.rounds]
                 jobs = _page(jobs_repo.list_jobs, session, experiment_id=exp_id)
                 for job in jobs:
@@ -319,7 +338,7 @@ class DashboardView:
             self.bars.content = "\n\n".join(job_lines) if job_lines else "no training jobs"
             if self.milestones.content != milestones:
                 self.milestones.content = milestones
-            renderers = {"learning_curve": plot_learning_curve, "composition": plot_composition,
+            renderers = {"learning_curve": partial(plot_learning_curve, subtasks=subtasks), "composition": plot_composition,
                          "recoveries": plot_scatter, "losses": plot_losses}
             for plot, value in data.items():
                 key = repr(value)

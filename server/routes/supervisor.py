@@ -20,7 +20,7 @@ from server.deps import SessionDep, SettingsDep, Supervisor
 from server.errors import ERROR_RESPONSES
 from server.routes.vr import STATIC_DIR
 from server.schemas.supervisor import Overview, Viewer
-from server.supervisor import OverviewCache, admin_rows, now_utc, station_cards, viewer_sees_admin
+from server.supervisor import OverviewCache, admin_rows, curve_x_axis, now_utc, station_cards, viewer_sees_admin
 
 router = APIRouter(prefix="/supervisor", tags=["supervisor"], responses=ERROR_RESPONSES)
 page_router = APIRouter(tags=["supervisor"])
@@ -50,7 +50,7 @@ def overview(request: Request, session: SessionDep, settings: SettingsDep, princ
         generated_at=now_utc(), viewer=Viewer(name=principal.name, role=principal.role.value),
         console_url=f"{request.url.scheme}://{host}:{settings.viser_port}",
         stations=station_cards(session, getattr(request.app.state, "stations", None)),
-        experiments=experiments, studies=studies, users=users, tokens=tokens)
+        experiments=experiments, curve_x=curve_x_axis(experiments), studies=studies, users=users, tokens=tokens)
 
 
 @page_router.get("/supervisor", include_in_schema=False)

@@ -108,6 +108,14 @@ class CurvePointPublic(BaseModel):
     progress: Rate
 
 
+class AxisPublic(BaseModel):
+    """A figure's axis as the page draws it: range and labelled ticks (``server.curves.nice_axis``)."""
+
+    lo: float
+    hi: float
+    ticks: list[tuple[float, str]]  # (value, label); no two labels alike
+
+
 class ExperimentCard(BaseModel):
     """One experiment with its rounds, jobs, evaluations and scaling curve."""
 
@@ -181,6 +189,7 @@ class Overview(BaseModel):
     console_url: str  # where the viser console runs (the page's way back)
     stations: list[StationCard]
     experiments: list[ExperimentCard]
+    curve_x: AxisPublic  # the x-axis (cumulative human frames) of the success and progress figures
     studies: list[StudyProgress]
     users: list[UserRow] | None  # admins only
     tokens: list[TokenRow] | None  # admins only

@@ -134,7 +134,7 @@ function render(data) {
   // the database part changes slowly: redraw it only when it changed
   changed("experiments", data.experiments, () => {
     renderExperiments(data.experiments);
-    drawFigures(data.experiments);
+    drawFigures(data.experiments, data.curve_x);
   });
   changed("studies", data.studies, () => renderStudies(data.studies));
   changed("admin", [data.users, data.tokens], () => renderAdmin(data.users, data.tokens));
@@ -319,7 +319,9 @@ function setup(canvas) {
 
 // A line chart: series [{label, colour, points: [{x, y, lo, hi, tag}], line, dots, dash}]; bands where
 // lo/hi are given; line: false draws the points only (a scatter), dots: false the line only.
-function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY }) {
+// xAxis {lo, hi, ticks: [[value, label]]}: the server's axis (server.curves.nice_axis) instead of one
+// from the points.
+function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY, xAxis }) {
   const { ctx, w, h } = setup(canvas);
   const pad = { l: 64, r: 16, t: 28, b: 44 };
   const pts = series.flatMap((s) => s.points);
@@ -329,13 +331,13 @@ function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY }) 
   ctx.font = "12px system-ui, sans-serif";
   if (!pts.length) { ctx.fillStyle = "#57606a"; ctx.fillText("no data yet", w / 2 - 30, h / 2); return; }
   const fy = logY ? (v) => Math.log10(Math.max(v, 1e-12)) : (v) => v;
-  let x0 = Math.min(...pts.map((p) => p.x)), x1 = Math.max(...pts.map((p) => p.x));
-  if (x1 === x0) { x0 -= 1; x1 += 1; }
+  let x0 = xAxis ? xAxis.lo : Math.min(...pts.map((p) => p.x)), x1 = xAxis ? xAxis.hi : Math.max(...pts.map((p) => p.x));
+  if (x1 === x0) { const s = Math.abs(x0) * 0.5 || 1; x0 -= s; x1 += s; }  // one point: a span around it
   let y0 = yMin ?? Math.min(...pts.map((p) => fy(p.lo ?? p.y))), y1 = yMax ?? Math.max(...pts.map((p) => fy(p.hi ?? p.y)));
   if (y1 === y0) { y0 -= 0.5; y1 += 0.5; }
   const X = (v) => pad.l + (v - x0) / (x1 - x0) * (w - pad.l - pad.r);
   const Y = (v) => h - pad.b - (fy(v) - y0) / (y1 - y0) * (h - pad.t - pad.b);
-  axes(ctx, w, h, pad, niceTicks(x0, x1).map((v) => [X(v), fmt(v)]),
+  axes(ctx, w, h, pad, xAxis ? xAxis.ticks.map(([v, label]) => [X(v), label]) : niceTicks(x0, x1).map((v) => [X(v), fmt(v)]),
        (logY ? logTicks(y0, y1).map((v) => [Y(v), fmt(v)]) : niceTicks(y0, y1).map((v) => [Y(v), fmt(v)])),
        xLabel, yLabel);
   series.forEach((s, i) => {
@@ -348,6 +350,9 @@ function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY }) 
       [...p].reverse().forEach((q) => ctx.lineTo(X(q.x), Y(q.lo)));
       ctx.closePath();
       ctx.fill();
+      // a band of one point has no width: its interval is a whisker
+      ctx.strokeStyle = c; ctx.lineWidth = 2;
+      if (p.length === 1) p.forEach((q) => { const x = X(q.x); ctx.beginPath(); ctx.moveTo(x, Y(q.lo)); ctx.lineTo(x, Y(q.hi)); ctx.moveTo(x - 5, Y(q.lo)); ctx.lineTo(x + 5, Y(q.lo)); ctx.moveTo(x - 5, Y(q.hi)); ctx.lineTo(x + 5, Y(q.hi)); ctx.stroke(); });
     }
     ctx.strokeStyle = c; ctx.fillStyle = c; ctx.lineWidth = 2;
     ctx.setLineDash(s.dash || []);
@@ -452,15 +457,15 @@ function profileRows(experiments) {
   return experiments.map((e) => [e, [...e.evaluations].reverse().find((ev) => ev.profile.length)]).filter(([, ev]) => ev);
 }
 
-function drawFigures(experiments) {
+function drawFigures(experiments, curveX) {
   const withCurve = experiments.filter((e) => e.curve.length);
   lineChart($("fig-success"), {
-    title: "Success rate", xLabel: "cumulative human frames", yLabel: "success rate", yMin: 0, yMax: 1,
+    title: "Success rate", xLabel: "cumulative human frames", yLabel: "success rate", yMin: 0, yMax: 1, xAxis: curveX,
     series: withCurve.map((e) => ({ label: e.name, points: e.curve.map((p) => ({ x: p.human_frames, y: p.success.estimate, lo: p.success.low, hi: p.success.high, tag: `r${p.round_index}` })) })),
   });
   const maxSub = Math.max(1, ...experiments.map((e) => e.subtasks.length));
   lineChart($("fig-progress"), {
-    title: "Mean progress", xLabel: "cumulative human frames", yLabel: "sub-tasks completed", yMin: 0, yMax: maxSub,
+    title: "Mean progress", xLabel: "cumulative human frames", yLabel: "sub-tasks completed", yMin: 0, yMax: maxSub, xAxis: curveX,
     series: withCurve.map((e) => ({ label: e.name, points: e.curve.map((p) => ({ x: p.human_frames, y: p.progress.estimate, lo: Math.max(0, p.progress.low), hi: Math.min(maxSub, p.progress.high), tag: `r${p.round_index}` })) })),
   });
   const rows = profileRows(experiments);
@@ -696,7 +701,7 @@ document.addEventListener("click", (e) => {
 });
 
 window.addEventListener("resize", () => {
-  if (state.data) drawFigures(state.data.experiments);
+  if (state.data) drawFigures(state.data.experiments, state.data.curve_x);
   if (study.report) drawStudyFigures(study.report);
 });
 

@@ -7,7 +7,16 @@ import pytest
 from rac_core.evaluation import mean_interval, wilson_interval
 from server.supervisor import OverviewCache
 from storage.repositories import jobs
-from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRAIN_STEPS, TRIALS, build_history
+from tests.webui.history import (
+    DEMO_FRAMES,
+    EXCLUDED_HUMAN,
+    HUMAN,
+    SUCCESSES,
+    TRAIN_STEPS,
+    TRIALS,
+    build_history,
+    build_one_round,
+)
 
 
 def test_operators_are_refused_and_say_why(operator, api):
@@ -72,6 +81,18 @@ def test_supervisor_sees_rounds_jobs_evaluations_and_the_curve(app, supervisor, 
     assert [p["human_frames"] for p in exp["curve"]] == [2 * DEMO_FRAMES,
                                                         2 * DEMO_FRAMES + 3 * sum(HUMAN) + EXCLUDED_HUMAN]
     assert [p["success"]["estimate"] for p in exp["curve"]] == [SUCCESSES[0] / TRIALS, SUCCESSES[1] / TRIALS]
+
+
+def test_one_evaluated_round_gets_an_x_axis_that_reads_as_numbers(app, supervisor, api_db):
+    build_one_round(api_db)
+    app.state.supervisor_cache = OverviewCache(ttl_s=0)
+    body = supervisor.get("/supervisor/overview").json()
+    (point,) = next(e for e in body["experiments"] if e["name"] == "one-round")["curve"]
+    assert point["human_frames"] == 4600 and point["success"]["high"] == pytest.approx(0.28, abs=0.01)
+    axis = body["curve_x"]
+    labels = [label for _, label in axis["ticks"]]
+    assert labels == ["0", "1k", "2k", "3k", "4k", "5k"]  # was "4.6k" five times over 4599..4601
+    assert axis["lo"] == 0 and axis["lo"] < point["human_frames"] < axis["hi"]
 
 
 def test_admin_also_sees_users_and_tokens_without_secrets(admin, callers):

@@ -104,3 +104,27 @@ def build_history(db: Database, name: str = "dash-exp") -> History:
     with db.session() as s:
         queued = [j.id for j in jobs.list_jobs(s, experiment_id=exp_id, offset=0, limit=50).items if j.round_id == round1]
     return History(exp_id, name, bad.id, outcome.job_id, queued[-1])
+
+
+ONE_ROUND_DEMO_FRAMES = 2300  # per demo of build_one_round (two of them: 4,600 human frames)
+
+
+def build_one_round(db: Database, name: str = "one-round") -> int:
+    """An experiment with one evaluated round: two demos, its checkpoint failing all ten trials
+    (success 0, Wilson [0, 0.28]; progress 0). Returns the experiment's id."""
+    with db.session() as s:
+        task = tasks.create_task(s, name=f"{name}-task", subtasks=["insert_block", "seat_cap", "place_on_platform"])
+        exp = experiments.create_experiment(s, name=name, task_id=task.id, protocol=Protocol.RAC,
+                                            round_budget=100_000, num_rounds=2)
+        rnd = budget.open_round(s, exp.id)
+        for _ in range(2):
+            ep = budget.start_episode(s, rnd.id, mode=EpisodeMode.DEMO, seed=1)
+            budget.finish_episode(s, ep.id, outcome=Outcome.SUCCESS, progress=3, length=ONE_ROUND_DEMO_FRAMES,
+                                  human_frames=ONE_ROUND_DEMO_FRAMES, intervened=False)
+        budget.close_round(s, rnd.id)
+        ckpt = checkpoints.create_checkpoint(s, experiment_id=exp.id, round_id=rnd.id, path="ckpt-0.pt")
+        ev = evaluations.create_evaluation(s, checkpoint_id=ckpt.id, num_trials=TRIALS, seed=100)
+        for i in range(TRIALS):
+            evaluations.add_trial(s, ev.id, seed=100 + i, progress=0, success=False, length=600, recoveries=0)
+        evaluations.finish_evaluation(s, ev.id, summary={"success_rate": 0.0})
+        return exp.id

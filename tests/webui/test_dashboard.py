@@ -7,7 +7,16 @@ import pytest
 
 from rac_core.vocabulary import EpisodeMode, Outcome
 from storage.repositories import jobs
-from tests.webui.history import DEMO_FRAMES, EXCLUDED_HUMAN, HUMAN, SUCCESSES, TRAIN_STEPS, TRIALS, build_history
+from tests.webui.history import (
+    DEMO_FRAMES,
+    EXCLUDED_HUMAN,
+    HUMAN,
+    SUCCESSES,
+    TRAIN_STEPS,
+    TRIALS,
+    build_history,
+    build_one_round,
+)
 from rac_core.evaluation import mean_interval, wilson_interval
 from webui.dashboard import (
     learning_curve,
@@ -196,3 +205,27 @@ def test_the_dashboard_shows_milestone_rates_and_an_episodes_milestone(sqlite_db
         assert "progress 1, milestone cap_over_block," in view.episode_info.content
     finally:
         server.stop()
+
+
+def test_one_evaluated_round_reads_on_its_axes(sqlite_db):
+    """One round evaluated at success 0 [0, 0.28] and progress 0: the axis reads as numbers, the
+    interval is drawn, and progress 0 sits on the axis."""
+    from matplotlib.container import ErrorbarContainer
+
+    from webui.dashboard import learning_curve_figure
+
+    exp_id = build_one_round(sqlite_db)
+    with sqlite_db.session() as s:
+        points = learning_curve(s, exp_id)
+    assert [(p.human_frames, p.success_rate, p.mean_progress) for p in points] == [(4600, 0.0, 0.0)]
+    fig = learning_curve_figure(points, "t", subtasks=3)
+    success_ax, progress_ax = fig.axes
+    labels = [t.get_text() for t in success_ax.get_xticklabels()]
+    assert len(set(labels)) == len(labels) >= 3, labels  # not "4.6k" five times
+    lo, hi = success_ax.get_xlim()
+    assert lo == 0 and 4600 < hi <= 10_000
+    assert progress_ax.get_ylim() == (0.0, 3.0)  # 0.00 on the axis, not at half height
+    whiskers = [c for c in success_ax.containers if isinstance(c, ErrorbarContainer)]
+    (segment,) = whiskers[0].lines[2][0].get_segments()
+    assert segment[:, 1] == pytest.approx([0.0, wilson_interval(0, TRIALS).high])  # the [0, 0.28] interval
+    assert wilson_interval(0, TRIALS).high == pytest.approx(0.28, abs=0.01)
