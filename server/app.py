@@ -22,6 +22,7 @@ from server.routes import api_router, station_control, supervisor, vr
 from server.routes.health import VERSION
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
+from server.station.sockets import ObserverSlots
 from storage.db import Database
 from storage.framestore import FrameStore
 
@@ -62,12 +63,9 @@ def create_app(
         try:
             with ExitStack() as running:
                 if start_stations:
-                    from rac_core.gizmo import GizmoTeleopDevice
-                    from rac_core.se3 import SO3
-                    from server.station.bootstrap import WEBXR_TO_BASE, start_sim_station
+                    from server.station.bootstrap import start_sim_station
 
-                    gizmo = GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
-                    start_sim_station(settings, db, app.state.frames, stations, gizmo=gizmo)
+                    start_sim_station(settings, db, app.state.frames, stations)  # with the desktop gizmo
                 for service in services:
                     running.enter_context(service(app))
                 yield
@@ -89,6 +87,9 @@ def create_app(
     app.state.db = db
     app.state.frames = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
     app.state.stations = stations
+    # the open /ws/station sockets, capped, and each station's one state feed they all read
+    app.state.observers = ObserverSlots(settings.observers_per_user, settings.observers_per_station,
+                                        hz=station_control.STATE_STREAM_HZ)
     install_error_handlers(app)
     app.add_middleware(BodyGuard, max_bytes=settings.max_body_bytes)
     app.include_router(api_router())

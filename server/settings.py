@@ -54,6 +54,15 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1024 * 1024, ge=1024, le=2**31 - 1,
         description="Largest HTTP request body accepted (bytes); a larger one, chunked or not, gets 413")
+    observers_per_user: int = Field(
+        4, ge=1, le=1000, description="Open /ws/station sockets one user may hold (all stations together); "
+                                      "past it a socket is closed with 4429")
+    observers_per_station: int = Field(
+        16, ge=1, le=1000, description="Open /ws/station sockets one station serves (all users together); "
+                                       "past it a socket is closed with 4429")
+    teleop_max_hz: float = Field(
+        120.0, ge=1, le=120, description="Messages per second one /ws/teleop socket may send (Hz, above a "
+                                         "headset's 72-90); the excess is answered with a 'rate' error, unread")
     sam2_checkpoint: Path | None = Field(None, description="Local SAM2 checkpoint file (never downloaded)")
     sam2_config: str = Field("configs/sam2.1/sam2.1_hiera_t.yaml", description="SAM2 model config name")
 

@@ -12,7 +12,6 @@ A socket authenticates in its handshake, never in a logged URL: the subprotocols
 from __future__ import annotations
 
 import asyncio
-import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Request, WebSocket, WebSocketDisconnect, status
@@ -37,9 +36,17 @@ from server.auth import (
     websocket_credentials,
 )
 from server.deps import AnyUser, PathId, current_principal
-from server.errors import ERROR_RESPONSES
+from server.errors import ERROR_RESPONSES, close_reason
 from server.schemas.common import Id, StrictInt
 from server.station.service import StationManager, StationService, validate_event_name
+from server.station.sockets import (
+    OBSERVER_CLOSE_CODE,
+    MessageRate,
+    ObserverSlots,
+    StateFeed,
+    TooManyObservers,
+    rate_refusal,
+)
 from storage.repositories import stations as stations_repo
 
 router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR_RESPONSES)
@@ -247,8 +254,11 @@ def _check_station(websocket: WebSocket, principal: Principal, station_id: int, 
             stations_repo.get_station(session, station_id)
 
 
-async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> StationService | None:
-    """Authenticate and authorise a websocket; on refusal send an error frame and close."""
+async def _ws_guard(
+    websocket: WebSocket, station_id: int, *, drive: bool
+) -> tuple[StationService, Principal] | None:
+    """Authenticate and authorise a websocket: the live station and the caller; on refusal send
+    an error frame, close, and None."""
     await websocket.accept(subprotocol=websocket_credentials(websocket.headers, websocket.query_params).subprotocol)
     # the database calls run on a worker thread: one waiting for SQLite's lock must not stall
     # the event loop, and with it every other request and socket (bench/bench_soak.py found it)
@@ -261,7 +271,7 @@ async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> St
     try:
         await asyncio.to_thread(_check_station, websocket, principal, station_id, drive)
         manager = getattr(websocket.app.state, "stations", None) or StationManager()
-        return manager.get(station_id)
+        return manager.get(station_id), principal
     except RacError as exc:
         code = 403 if isinstance(exc, PermissionDenied) else 404
         await websocket.send_json({"type": "error", "status": code, "message": str(exc)})
@@ -271,15 +281,37 @@ async def _ws_guard(websocket: WebSocket, station_id: int, *, drive: bool) -> St
 
 @ws_router.websocket("/ws/station/{station_id}")
 async def station_stream(websocket: WebSocket, station_id: PathId) -> None:
-    """Stream ``{"type": "state", ...}`` frames at 10 Hz (phase, clutch, sub-task, budget, tick stats)."""
-    service = await _ws_guard(websocket, station_id, drive=False)
-    if service is None:
+    """Stream ``{"type": "state", ...}`` frames at 10 Hz (phase, clutch, sub-task, budget, tick stats).
+
+    Every socket of a station reads one shared feed (``server.station.sockets``), each at its own
+    pace: the frame is built once per period, whoever reads it, and a slow reader only skips
+    frames. Past the caps on open streams (per user, per station) the socket closes with 4429.
+    """
+    guarded = await _ws_guard(websocket, station_id, drive=False)
+    if guarded is None:
         return
+    service, principal = guarded
+    slots: ObserverSlots = websocket.app.state.observers
+    try:
+        with slots.slot(station_id, principal):
+            await _stream_state(websocket, slots.feed(service))
+    except TooManyObservers as exc:
+        await websocket.send_json({"type": "error", "status": 429, "message": str(exc)})
+        await websocket.close(code=OBSERVER_CLOSE_CODE, reason=close_reason(str(exc)))
+
+
+async def _stream_state(websocket: WebSocket, feed: StateFeed) -> None:
+    """Send the feed's newest frame once a period, until the client leaves."""
+    loop = asyncio.get_running_loop()
+    sent = 0  # the version last sent: a frame is never sent twice
     try:
         while True:
-            state = await asyncio.to_thread(service.state)
-            await websocket.send_text(json.dumps({"type": "state", **state.__dict__}, default=str))
-            await asyncio.sleep(1.0 / STATE_STREAM_HZ)
+            due = loop.time() + feed.period_s
+            version, frame = feed.fresh() or await asyncio.to_thread(feed.latest)
+            if version != sent:
+                sent = version
+                await websocket.send_text(frame)
+            await asyncio.sleep(max(0.0, due - loop.time()))
     except (WebSocketDisconnect, RuntimeError):
         return
 
@@ -287,10 +319,12 @@ async def station_stream(websocket: WebSocket, station_id: PathId) -> None:
 @ws_router.websocket("/ws/teleop/{station_id}")
 async def teleop_socket(websocket: WebSocket, station_id: PathId) -> None:
     """Receive controller messages; answer each with ``ack`` or an ``error`` frame (nothing changes then)."""
-    service = await _ws_guard(websocket, station_id, drive=True)
-    if service is None:
+    guarded = await _ws_guard(websocket, station_id, drive=True)
+    if guarded is None:
         return
+    service, _ = guarded
     device = service.teleop
+    rate = MessageRate(websocket.app.state.settings.teleop_max_hz)  # this socket's own budget
     connection = device.connect()  # replaces an earlier connection to this station (told at its next message)
     loop = asyncio.get_running_loop()
     checked_at = loop.time()
@@ -299,6 +333,9 @@ async def teleop_socket(websocket: WebSocket, station_id: PathId) -> None:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 return
+            if not rate.take():  # past the socket's rate: answered, not read (the cheapest answer there is)
+                await websocket.send_json(rate_refusal(rate))
+                continue
             if loop.time() - checked_at >= TELEOP_RECHECK_S:
                 # a revoked token or a station taken away ends the session (the station then
                 # sees no input, and its stale-input guard releases the clutch within 100 ms)
