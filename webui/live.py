@@ -2,8 +2,9 @@
 
 ``LiveStack`` is what the browser tests and ``bench/bench_console.py`` run, wired like ``rac
 serve`` (``rac_app.serve``): the FastAPI app (the ``/vr`` page included), a ``StationManager``
-holding a ``StationService`` on the MuJoCo sim (three cameras) with the desktop gizmo as an extra
-teleop device, and the ``OperatorConsole`` on its own port. ``seed_world`` adds the users, the station
+holding a station on the MuJoCo sim (three cameras) built by the same
+``server.station.bootstrap.live_station`` as ``rac serve``'s (the WebXR device and the desktop
+gizmo, the clutch's WebXR-to-base frame), and the ``OperatorConsole`` on its own port. ``seed_world`` adds the users, the station
 and a collecting intervention round it needs.
 """
 
@@ -103,12 +104,12 @@ class LiveStack:
         import uvicorn
 
         from rac_core.backend import CAMERA_NAMES
-        from rac_core.gizmo import GizmoTeleopDevice
         from rac_core.scripted_policies import WeakExpertPolicy
         from rac_core.sim import SimBackend, SimConfig
         from rac_core.sim_view import SimRobotView
         from server.app import create_app
-        from server.station.service import StationManager, StationService
+        from server.station.bootstrap import live_station
+        from server.station.service import StationManager
         from storage import migrate
         from webui.console import OperatorConsole
 
@@ -120,13 +121,12 @@ class LiveStack:
         self.world = seed_world(self.db)
         backend = SimBackend(SimConfig(cameras=CAMERA_NAMES, episode_seconds=self.settings.max_episode_s,
                                        image_size=(self.camera_size, self.camera_size)))
-        self.gizmo = GizmoTeleopDevice()
         policy = (self.policy_factory or (lambda b: WeakExpertPolicy(b, failure_rate=0.0, seed=0)))(backend)
-        self.service = StationService(self.world.station_id, self.db, self.store, backend,
-                                      policy_for=lambda _exp: policy, max_episode_s=self.settings.max_episode_s,
-                                      extra_devices={"gizmo": self.gizmo}, view=SimRobotView(backend))
         self.manager = StationManager()
-        self.manager.add(self.service)
+        self.service = live_station(self.world.station_id, self.db, self.store, backend, self.manager,
+                                    policy_for=lambda _exp: policy, max_episode_s=self.settings.max_episode_s,
+                                    view=SimRobotView(backend))  # wired as `rac serve` wires sim-1
+        self.gizmo = self.service.devices["gizmo"]
         self.app.state.stations = self.manager
         config = uvicorn.Config(self.app, host="127.0.0.1", port=self.api_port, log_level="warning", lifespan="off")
         self._server = uvicorn.Server(config)

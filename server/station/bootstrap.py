@@ -3,6 +3,10 @@
 The policy of an episode is the newest checkpoint registered for its experiment (hot-swapped in
 between episodes by the loop), or, before any training, the weak scripted baseline so that
 interventions happen for real.
+
+``live_station`` is the one place a live station is wired (its teleop devices, the clutch's
+WebXR-to-base frame, its 3D view): the sim station here, the xArm station (``robot.py``) and the
+browser tests' ``webui.live.LiveStack`` all call it, so they drive the same headset frame.
 """
 
 from __future__ import annotations
@@ -27,6 +31,49 @@ log = logging.getLogger(__name__)
 SIM_STATION_NAME = "sim-1"  # the station row ``rac serve`` drives with the simulator
 # WebXR ``local-floor`` axes (x right, y up, z back) in the robot base frame (x forward, y left, z up)
 WEBXR_TO_BASE = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+
+
+def desktop_gizmo() -> Any:
+    """The desktop teleop device (``rac_core.gizmo``), its poses given in the WebXR axes the clutch
+    maps to the base, so the gizmo and a headset move the arms the same way."""
+    from rac_core.gizmo import GizmoTeleopDevice
+    from rac_core.se3 import SO3
+
+    return GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
+
+
+def live_station(
+    station_id: int,
+    db: Database,
+    store: FrameStore,
+    backend: Any,
+    manager: StationManager,
+    *,
+    policy_for: Any,
+    max_episode_s: float,
+    gizmo: Any = None,
+    view: Any = None,
+) -> StationService:
+    """Start the live station of ``backend`` for row ``station_id`` and add it to ``manager``.
+
+    Wired as every live station is: the WebXR device and the desktop ``gizmo`` (default: a new
+    ``desktop_gizmo()``; read it back as ``service.devices["gizmo"]``), the clutch mapping WebXR
+    ``local-floor`` axes to the robot base (``WEBXR_TO_BASE``), ``view`` for the 3D view (a sim's
+    ``SimRobotView``; None on a robot). ``policy_for``: experiment id -> the episode's policy. The
+    backend is closed if the station cannot be added.
+    """
+    from rac_core.clutch import ClutchConfig
+    from rac_core.se3 import SO3
+
+    service = StationService(station_id, db, store, backend, policy_for=policy_for, max_episode_s=max_episode_s,
+                             extra_devices={"gizmo": gizmo if gizmo is not None else desktop_gizmo()},
+                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)), view=view)
+    try:
+        manager.add(service)
+    except BaseException:
+        backend.close()
+        raise
+    return service
 
 
 class CheckpointPolicies:
@@ -68,13 +115,10 @@ def start_sim_station(
 ) -> StationService:
     """Create (or reuse) the ``sim-1`` station row and start a live simulated station for it.
 
-    ``gizmo``: the desktop teleop device (``rac_core.gizmo``) the console drives, added beside the
-    WebXR device.
+    ``gizmo``: the desktop teleop device the console drives (default: ``desktop_gizmo()``).
     """
     from rac_core.backend import CAMERA_NAMES
-    from rac_core.clutch import ClutchConfig
     from rac_core.scripted_policies import WeakExpertPolicy
-    from rac_core.se3 import SO3
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim_view import SimRobotView
 
@@ -89,11 +133,7 @@ def start_sim_station(
         episode_seconds=settings.max_episode_s,
     ))
     policies = CheckpointPolicies(db, settings.artifacts_dir, fallback=lambda: WeakExpertPolicy(backend))
-    service = StationService(station_id, db, store, backend, policy_for=policies,
-                             max_episode_s=settings.max_episode_s,
-                             extra_devices={"gizmo": gizmo} if gizmo is not None else None,
-                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)),
-                             view=SimRobotView(backend))
-    manager.add(service)
+    service = live_station(station_id, db, store, backend, manager, policy_for=policies,
+                           max_episode_s=settings.max_episode_s, gizmo=gizmo, view=SimRobotView(backend))
     log.info("simulated station %s (id %s) is live", SIM_STATION_NAME, station_id)
     return service

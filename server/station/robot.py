@@ -11,13 +11,11 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING, Any
 
-from rac_core.clutch import ClutchConfig
 from rac_core.scripted_policies import HoldPose
 from rac_core.robot.config import RobotConfig
 from rac_core.robot.xarm import XArmBackend, xarm_backend
-from rac_core.se3 import SO3
 from server.settings import Settings
-from server.station.bootstrap import WEBXR_TO_BASE, CheckpointPolicies
+from server.station.bootstrap import CheckpointPolicies, live_station
 from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -53,20 +51,14 @@ def start_xarm_station(
     """Connect both arms (held), create or reuse ``xarm-1`` and start its live station.
 
     ``stand_in``: the MuJoCo stand-in for the SDK instead of real controllers; ``backend``: one
-    built by the caller (tests inject faults into its stand-in); ``gizmo``: the desktop teleop device.
+    built by the caller (tests inject faults into its stand-in); ``gizmo``: the desktop teleop device
+    (default: ``desktop_gizmo()``).
     """
     station_id = station_row(db, XARM_STATION_NAME, "robot")
     backend = backend or xarm_backend(config, stand_in=stand_in)
     policies = CheckpointPolicies(db, settings.artifacts_dir, fallback=HoldPose)
-    service = StationService(station_id, db, store, backend, policy_for=policies,
-                             max_episode_s=settings.max_episode_s,
-                             extra_devices={"gizmo": gizmo} if gizmo is not None else None,
-                             clutch=ClutchConfig(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE)))
-    try:
-        manager.add(service)
-    except BaseException:
-        backend.close()
-        raise
+    service = live_station(station_id, db, store, backend, manager, policy_for=policies,
+                           max_episode_s=settings.max_episode_s, gizmo=gizmo)
     log.info("xArm station %s (id %s) is live, held until an operator presses Resume", XARM_STATION_NAME, station_id)
     return service
 
@@ -81,13 +73,10 @@ def xarm_station_service(config: RobotConfig, *, stand_in: bool = False) -> AppS
 
     from fastapi import FastAPI
 
-    from rac_core.gizmo import GizmoTeleopDevice
-
     @contextmanager
     def run(app: FastAPI):
         state = app.state
-        gizmo = GizmoTeleopDevice(headset_to_base=SO3.from_matrix(WEBXR_TO_BASE))
         yield start_xarm_station(state.settings, state.db, state.frames, state.stations, config,
-                                 stand_in=stand_in, gizmo=gizmo)
+                                 stand_in=stand_in)
 
     return run

@@ -59,6 +59,44 @@ def test_the_trace_is_schema_valid():
     assert [parse_teleop_message(m).seq for m in trace] == list(range(1, len(trace) + 1))
 
 
+@pytest.fixture(scope="module")
+def rac_serve_headset_frame(tmp_path_factory) -> np.ndarray:
+    """The WebXR-to-base rotation of the clutch of the sim station that ``rac serve`` starts
+    (``rac_app.serve.create_app``, the console left out), read from the running station."""
+    from contextlib import contextmanager
+
+    from fastapi.testclient import TestClient
+
+    from rac_app import serve
+    from storage import migrate
+    from tests.server.conftest import make_settings
+
+    root = tmp_path_factory.mktemp("rac-serve")
+    url = f"sqlite:///{root / 'rac.db'}"
+    migrate.upgrade(url)
+    settings = make_settings(root / "data", url).model_copy(
+        update={"sim_station": True, "camera_width": 64, "camera_height": 64})
+
+    @contextmanager
+    def no_console(_app):
+        yield None
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(serve, "console_service", no_console)
+        app = serve.create_app(settings)
+        with TestClient(app):
+            (station_id,) = app.state.stations.ids()  # sim-1, the one station `rac serve` starts
+            return app.state.stations.get(station_id).human.clutch.config.headset_to_base.as_matrix()
+
+
+@pytest.mark.slow
+def test_the_stack_maps_the_headset_to_the_base_as_rac_serve_does(stack, rac_serve_headset_frame):
+    """The browser tests drive the headset frame ``rac serve`` drives, not a frame of their own."""
+    stack_frame = stack.service.human.clutch.config.headset_to_base.as_matrix()
+    assert not np.allclose(rac_serve_headset_frame, np.eye(3))  # WebXR's y-up axes are not the base's z-up ones
+    np.testing.assert_allclose(stack_frame, rac_serve_headset_frame)
+
+
 @pytest.fixture
 def vr_page(stack, browser):
     page = browser.new_page()
@@ -168,7 +206,7 @@ def _wait_for_phase(service, phase: str, timeout: float = 30.0) -> None:
 
 
 @pytest.mark.slow
-def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, artifacts):
+def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, artifacts, rac_serve_headset_frame):
     from websockets.sync.client import connect
 
     service = stack.service
@@ -180,7 +218,7 @@ def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, ar
     service.loop.subscribers.append(ticks)  # every tick the loop runs from here on
     url = f"ws://127.0.0.1:{stack.api_port}/ws/teleop/{stack.world.station_id}"
     protocols = ["rac.v1", f"rac.token.{stack.world.operator_token}"]  # as the page offers them
-    r_b_v = service.human.clutch.config.headset_to_base.as_matrix()
+    r_b_v = rac_serve_headset_frame  # the controller's motion must reach the base as under `rac serve`
     expected = r_b_v @ MOVE
     try:
         with connect(url, subprotocols=protocols, open_timeout=10) as ws:
