@@ -18,6 +18,9 @@ The modes and the method's rules they encode:
   intervention) hands back to the policy, which resumes; there may be many interventions.
 - ``demo``: every frame is human and labelled ``demo``; the clutch only pauses/resumes the arms.
 - ``eval``: no human input at all.
+- ``dagger`` (the simulator's oracle arm): the policy drives every tick and no human input is
+  taken, as in ``eval``; the scripted expert only labels the states the policy visits
+  (``rac_core.operators.DaggerOperator``), so the table is eval's under its own name.
 
 Task success, task failure and operator abort end the episode from any live phase.
 """
@@ -66,6 +69,7 @@ class ArbitrationMode(StrEnum):
     HG_DAGGER = "hg_dagger"
     DEMO = "demo"
     EVAL = "eval"
+    DAGGER = "dagger"
 
 
 _P, _E = Phase, Event
@@ -101,6 +105,9 @@ TRANSITIONS: dict[ArbitrationMode, dict[tuple[Phase, Event], Phase]] = {
     ArbitrationMode.EVAL: {
         **_endings(_P.POLICY),
     },
+    ArbitrationMode.DAGGER: {  # the oracle never takes over: only the task and the time limit end it
+        **_endings(_P.POLICY),
+    },
 }
 
 INITIAL_PHASE: dict[ArbitrationMode, Phase] = {
@@ -108,6 +115,7 @@ INITIAL_PHASE: dict[ArbitrationMode, Phase] = {
     ArbitrationMode.HG_DAGGER: Phase.POLICY,
     ArbitrationMode.DEMO: Phase.DEMO,
     ArbitrationMode.EVAL: Phase.POLICY,
+    ArbitrationMode.DAGGER: Phase.POLICY,
 }
 
 _SEGMENT = {
@@ -123,6 +131,8 @@ _REASONS: dict[tuple[ArbitrationMode | None, Event], str] = {
     (ArbitrationMode.EVAL, Event.CLUTCH_RELEASE): "eval episodes take no human input",
     (ArbitrationMode.EVAL, Event.MARK_CORRECTING): "eval episodes take no human input",
     (ArbitrationMode.EVAL, Event.END_INTERVENTION): "eval episodes take no human input",
+    **{(ArbitrationMode.DAGGER, event): "dagger episodes take no human input: the oracle labels every frame "
+       "and never takes over" for event in OPERATOR_EVENTS},
     (ArbitrationMode.HG_DAGGER, Event.MARK_CORRECTING): (
         "hg_dagger has no recovery segment: every human frame is a correction"
     ),
@@ -174,7 +184,7 @@ def transition(mode: ArbitrationMode, phase: Phase, event: Event, *, clutch_enga
     if event == Event.CLUTCH_ENGAGE and clutch_engaged:
         return TransitionResult(event, False, phase, phase, "the clutch is already engaged")
     if event == Event.CLUTCH_RELEASE and not clutch_engaged and phase != Phase.ENDED:
-        if mode != ArbitrationMode.EVAL:
+        if mode not in (ArbitrationMode.EVAL, ArbitrationMode.DAGGER):
             return TransitionResult(event, False, phase, phase, "the clutch is not engaged")
     nxt = TRANSITIONS[mode].get((phase, event))
     if nxt is None:

@@ -14,6 +14,9 @@ the VR clutch uses, and follow the protocols' rules the way a trained operator w
 - :class:`HgDaggerOperator` engages on the same signals, corrects from the current state and
   releases the clutch when the sub-task is done: the policy resumes.
 - :class:`DemoOperator` drives the whole episode with the expert (round-0 demonstrations).
+- :class:`DaggerOperator` never takes over: it is the oracle of protocol ``dagger`` (simulator
+  only), which labels every state the policy visits with the expert's action there;
+  :class:`OracleLabels` puts those labels into the recorded frames (each one a human frame).
 
 Every operator records where it marked correcting (``marks``) so the automatic labeller's
 proposals can be scored against the operator's true split.
@@ -21,14 +24,17 @@ proposals can be scored against the operator's true split.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from rac_core.arbitration import Event, Phase
-from rac_core.backend import Backend, Observation, TaskState
+from rac_core.backend import ARM_ACTION_DIM, ARMS, Backend, Observation, TaskState
 from rac_core.errors import InvalidInput
-from rac_core.station import EpisodeSpec, HumanInput
+from rac_core.safety import SafetyConfig, SafetyFilter
+from rac_core.se3 import SO3
+from rac_core.station import EpisodeSpec, EpisodeSummary, HumanInput, Subscriber, TickRecord
+from rac_core.vocabulary import Actor, SegmentKind
 
 
 @dataclass(frozen=True)
@@ -239,3 +245,144 @@ class DemoOperator(_ExpertOperator):
 
     def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:
         return self.expert.act(observation)
+
+
+# A label "differs" from the executed action past these gaps (m on a tool position, rad on a tool
+# rotation, gripper units): well above float32 rounding, well below a grasp's clearance.
+LABEL_DIFF_M = 0.001
+LABEL_DIFF_RAD = 0.01
+LABEL_DIFF_GRIP = 0.05
+
+
+@dataclass
+class LabelStats:
+    """How the oracle's labels of one dagger episode compare with the actions the policy executed."""
+
+    frames: int = 0  # frames labelled
+    differing: int = 0  # frames whose label differs from the executed action (LABEL_DIFF_*)
+    gap_mm_sum: float = 0.0  # sum over frames of the larger tool-position gap of the two arms (mm)
+
+    @property
+    def mean_gap_mm(self) -> float:
+        """Mean tool-position gap between label and executed action (mm; 0 with no frames)."""
+        return self.gap_mm_sum / self.frames if self.frames else 0.0
+
+    def as_dict(self) -> dict[str, float | int]:
+        """``{"frames", "differing", "mean_gap_mm"}`` (JSON types)."""
+        return {"frames": self.frames, "differing": self.differing, "mean_gap_mm": round(self.mean_gap_mm, 3)}
+
+
+class DaggerOperator(_ExpertOperator):
+    """The oracle of protocol ``dagger``: never takes over, labels every state the policy visits.
+
+    The policy drives every tick of a dagger episode (arbitration mode ``dagger`` takes no human
+    input; the episode ends at task success, failure or the time limit, as an evaluation does).
+    :meth:`label` asks the scripted expert for the action it would command from the tick's
+    observation (its ``act`` on the same observation the policy acted on, for the sub-task of that
+    tick), as a DAgger expert labels the learner's states.
+
+    The expert is stateful: its commanded targets move with speed and acceleration limits, and its
+    step memory carries a grasp's closing and a seat's dwell from one call to the next. So that its
+    plan follows the real scene, not a trajectory of its own:
+
+    - it is ``reset`` at the start of each episode (``begin_episode``), as every operator's is;
+    - before each label but the episode's first (which starts from the tools' poses, as a
+      demonstration's first action does) its commanded targets are set to the command the robot
+      holds, i.e. the action executed on the previous tick (the policy's): the label continues
+      from where the robot is commanded to be, as ``correct_from_here`` makes a RaC correction
+      start from the actual poses. Unlike ``correct_from_here`` it keeps the step memory and the commanded velocity:
+      forgetting them every tick would restart each grasp and never finish a seat's dwell. Where
+      the held command is far from the tool (5 cm) the expert takes the tool's pose, as it always
+      does. With the expert itself driving, each label is the expert's own next action;
+    - the label passes the safety limits (the workspace box, the per-tick rates from the held
+      command) that a demonstration's actions pass on their way to the robot, so labels and demo
+      actions are the same kind of target.
+
+    ``stats`` compares the episode's labels with the executed actions. The labels are computed on
+    the loop's thread (a headless simulation's: a live station has no oracle).
+    """
+
+    def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
+        super().begin_episode(spec, backend)
+        action_spec = backend.action_spec
+        self._filter = SafetyFilter(SafetyConfig.from_bounds(action_spec.low, action_spec.high))
+        self._held = np.asarray(backend.current_action(), dtype=np.float64)  # what the robot holds now
+        self._last_subtask = backend.task_state().n_subtasks - 1
+        self.stats = LabelStats()
+
+    def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:
+        return None  # never asked: the policy drives every tick of a dagger episode
+
+    def label(self, observation: Observation, subtask: int, executed: np.ndarray) -> np.ndarray:
+        """The expert's 14-D action from ``observation`` in ``subtask`` (float64), given that the
+        robot holds the previous tick's executed action; ``executed`` is this tick's (the policy's)."""
+        from rac_core.sim.env import rotvec_to_mat
+        from rac_core.sim.scene import ARM_BASES
+
+        for a, arm in enumerate(ARMS):  # the expert's commanded targets := the robot's held command
+            i = a * ARM_ACTION_DIM
+            target = self.expert.arms[arm]
+            if target.pos is None:  # its first call of the episode: it starts from the tools, as in a demo
+                continue
+            target.pos = self._held[i : i + 3] + ARM_BASES[arm]
+            target.rot = rotvec_to_mat(self._held[i + 3 : i + 6])
+        proposed = self.expert.act(observation, subtask=min(int(subtask), self._last_subtask))
+        self._filter.reset(self._held)
+        label = self._filter.filter(proposed, Actor.HUMAN).action
+        executed = np.asarray(executed, dtype=np.float64)
+        self._held = executed
+        self._count(label, executed)
+        return label
+
+    def _count(self, label: np.ndarray, executed: np.ndarray) -> None:
+        gaps_m, differs = [], False
+        for a in range(len(ARMS)):
+            i = a * ARM_ACTION_DIM
+            gap_m = float(np.linalg.norm(label[i : i + 3] - executed[i : i + 3]))
+            gap_rad = (SO3.exp(executed[i + 3 : i + 6]).inverse() @ SO3.exp(label[i + 3 : i + 6])).angle()
+            gap_grip = abs(float(label[i + 6] - executed[i + 6]))
+            differs |= gap_m > LABEL_DIFF_M or gap_rad > LABEL_DIFF_RAD or gap_grip > LABEL_DIFF_GRIP
+            gaps_m.append(gap_m)
+        self.stats.frames += 1
+        self.stats.differing += differs
+        self.stats.gap_mm_sum += 1000.0 * max(gaps_m)
+
+    def labelling(self, inner: Subscriber) -> OracleLabels:
+        """``inner`` (the recorder) behind this oracle: it records the labelled frames."""
+        return OracleLabels(self, inner)
+
+
+class OracleLabels(Subscriber):
+    """A subscriber in front of another (the recorder) that hands it each tick as the oracle labelled it.
+
+    Design: the label replaces the action. Each frame keeps what the loop recorded (state,
+    privileged state, cameras, sub-task, phase ``policy``, clutch released, the safety limits that
+    acted on the executed action) but for three fields:
+
+    - ``action`` is the oracle's label, the training target; **the policy's executed action is
+      not stored** (``LabelStats`` summarises how far apart they were);
+    - ``actor`` is ``human``: the stored action is the oracle's, and its time is a human's;
+    - ``segment`` is ``correction`` (the expert's "correct from here", in every state): a human
+      kind, so dataset snapshots take the frame.
+
+    The episode's summary then says every frame was human and the episode intervened, so
+    Algorithm 1 (``rac_core.budget``) charges its full length to the round and adds all of it to
+    the dataset: a labelled frame costs what a RaC operator's frame costs. ``interventions`` stays
+    0: the oracle never took over.
+    """
+
+    def __init__(self, operator: DaggerOperator, inner: Subscriber) -> None:
+        self.operator = operator
+        self.inner = inner
+
+    def on_episode_start(self, spec: EpisodeSpec, first: Observation) -> None:
+        self.inner.on_episode_start(spec, first)
+
+    def on_step(self, record: TickRecord) -> None:
+        frame = record.frame
+        label = self.operator.label(record.observation, frame.subtask, frame.action)
+        labelled = replace(frame, action=label.astype(np.float32), actor=Actor.HUMAN, segment=SegmentKind.CORRECTION)
+        self.inner.on_step(replace(record, frame=labelled))
+
+    def on_episode_end(self, summary: EpisodeSummary) -> None:
+        self.inner.on_episode_end(replace(summary, human_frames=summary.length, intervened=summary.length > 0))

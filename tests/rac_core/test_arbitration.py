@@ -157,6 +157,19 @@ def test_eval_takes_no_human_input() -> None:
     assert end.ended and end.end_event == E.TASK_FAILURE
 
 
+def test_dagger_policy_drives_every_tick_and_no_operator_event_takes_over() -> None:
+    arbiter = Arbiter(M.DAGGER)
+    futures = [arbiter.request(e) for e in (E.CLUTCH_ENGAGE, E.CLUTCH_RELEASE, E.MARK_CORRECTING,
+                                             E.END_INTERVENTION)]
+    decision = arbiter.tick()
+    for future in futures:
+        result = future.result(timeout=1)
+        assert not result.accepted and "oracle labels every frame" in result.reason
+    assert decision.actor == Actor.POLICY and decision.phase == P.POLICY and arbiter.interventions == 0
+    (end,) = run(arbiter, E.TASK_SUCCESS)
+    assert end.ended and end.end_event == E.TASK_SUCCESS
+
+
 @pytest.mark.parametrize("mode", list(M))
 def test_abort_ends_any_mode_and_an_ended_episode_refuses_everything(mode) -> None:
     arbiter = Arbiter(mode)
