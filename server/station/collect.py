@@ -3,6 +3,11 @@
 One simulator, one station loop on a virtual clock (faster than real time), a scripted operator
 and a policy: the same loop, arbitration, safety filter, recorder and budget accounting that a
 live station uses, only with a scripted human.
+
+Protocol ``dagger`` (simulator only) runs the policy alone in every episode of rounds k >= 1,
+with the scripted expert as an oracle that labels every tick: ``DaggerOperator`` in front of the
+recorder (``OracleLabels``) stores each frame with the expert's label as its action, a human
+frame, so the round's budget is charged one frame per label and every label enters the dataset.
 """
 
 from __future__ import annotations
@@ -12,7 +17,7 @@ from dataclasses import dataclass, field
 
 from rac_core.arbitration import ArbitrationMode
 from rac_core.errors import Conflict, InvalidInput
-from rac_core.operators import DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
+from rac_core.operators import DaggerOperator, DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
 from rac_core.runtime import Policy
 from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop
 from rac_core.vocabulary import EpisodeMode, Protocol
@@ -55,6 +60,8 @@ class CollectReport:
     ledger_total: int
     round_status: str
     interventions: list[list[dict]] = field(default_factory=list)  # the operator's true splits per episode
+    # dagger: per episode, how the oracle's labels compared with the executed actions (LabelStats)
+    labels: list[dict] = field(default_factory=list)
 
 
 def arbitration_for(protocol: Protocol, round_index: int) -> tuple[ArbitrationMode, EpisodeMode]:
@@ -63,6 +70,8 @@ def arbitration_for(protocol: Protocol, round_index: int) -> tuple[ArbitrationMo
         return ArbitrationMode.DEMO, EpisodeMode.DEMO
     if protocol == Protocol.HG_DAGGER:
         return ArbitrationMode.HG_DAGGER, EpisodeMode.INTERVENTION
+    if protocol == Protocol.DAGGER:  # the policy drives; its episodes are filed as intervened (every frame human)
+        return ArbitrationMode.DAGGER, EpisodeMode.INTERVENTION
     return ArbitrationMode.RAC, EpisodeMode.INTERVENTION
 
 
@@ -99,21 +108,24 @@ def run_collection(
     if not backend.is_connected:
         backend.connect()
     operator_cls = {ArbitrationMode.DEMO: DemoOperator, ArbitrationMode.RAC: RacOperator,
-                    ArbitrationMode.HG_DAGGER: HgDaggerOperator}[mode]
+                    ArbitrationMode.HG_DAGGER: HgDaggerOperator, ArbitrationMode.DAGGER: DaggerOperator}[mode]
     operator = operator_cls(backend, plan.operator)
     if policy is None and mode != ArbitrationMode.DEMO:
         policy = WeakExpertPolicy(backend, failure_rate=plan.failure_rate, seed=plan.seed)
     recorder = recorder or EpisodeRecorder(db, store, backend=backend)
+    # dagger: the recorder stores the oracle's labels, not the executed actions
+    recording = operator.labelling(recorder) if isinstance(operator, DaggerOperator) else recorder
     checkpoint_id = None if mode == ArbitrationMode.DEMO else checkpoint_id_of(policy)  # a demo runs no policy
     loop = StationLoop(
         backend,
         policy=policy,
         human=operator,
         config=StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=plan.max_episode_s),
-        subscribers=[recorder],
+        subscribers=[recording],
     )
     finished: list[FinishedEpisode] = []
     interventions: list[list[dict]] = []
+    labels: list[dict] = []
     stopped = f"ran {plan.episodes} episodes"
     try:
         for i in range(plan.episodes):
@@ -136,6 +148,8 @@ def run_collection(
             result = recorder.finished[-1]
             finished.append(result)
             interventions.append([vars(iv).copy() for iv in operator.interventions])
+            if isinstance(operator, DaggerOperator):
+                labels.append(operator.stats.as_dict())
             if plan.exclude_failed_corrections and any(iv.completed is False for iv in operator.interventions):
                 with db.session() as session:
                     episode_repo.exclude_episode(session, episode_id, reason=FAILED_CORRECTION)
@@ -157,4 +171,5 @@ def run_collection(
         ledger_total=total,
         round_status=summary.status.value,
         interventions=interventions,
+        labels=labels,
     )
