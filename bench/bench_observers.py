@@ -1,0 +1,255 @@
+"""Observers against the control loop: the loop's dropped and late ticks while 0, 20 or 100
+``/ws/station`` sockets watch the station, of an operator not assigned to it and of its own.
+
+The server (the API on uvicorn and a sim station with three cameras, recording an intervention
+episode of the hold-pose policy) runs in this process, pinned to CPU 0; the clients run in a
+second process pinned to CPU 1 (``taskset -c 1``), so the figures measure what the sockets cost
+the server, not what the clients cost the machine. Each window: the clients open N sockets at
+once, keep reading every frame for ``--seconds``, and ask ``GET /state`` once a second; the
+loop's ticks over the window give the dropped and late ticks and the p99 lateness. Sockets past
+the caps (``RAC_OBSERVERS_PER_USER``, ``RAC_OBSERVERS_PER_STATION``) are refused with 4429, and
+the table says how many and with which message.
+
+Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+SERVER_CPU, CLIENT_CPU = 0, 1
+
+
+# -- the clients (a second process) ----------------------------------------------------------------
+
+
+def _resolved(result: dict, opened: asyncio.Event, outcome: str) -> None:
+    """Count one socket's answer (accepted, refused, failed); the window opens once all have one."""
+    result[outcome] += 1
+    if result["accepted"] + result["refused"] + result["failed"] >= result["n"]:
+        opened.set()
+
+
+async def _observe(url: str, token: str, seconds: float, result: dict, opened: asyncio.Event) -> None:
+    from websockets.asyncio.client import connect
+    from websockets.exceptions import ConnectionClosed
+
+    try:
+        async with connect(url, subprotocols=["rac.v1", f"rac.token.{token}"], open_timeout=30, max_size=None) as ws:
+            first = json.loads(await ws.recv())
+            if first.get("type") == "error":
+                result["message"] = first.get("message")
+                _resolved(result, opened, "refused")
+                try:
+                    await ws.recv()
+                except ConnectionClosed as exc:
+                    result["codes"].add(exc.rcvd.code if exc.rcvd else None)
+                return
+            _resolved(result, opened, "accepted")
+            result["frames"] += 1
+            await opened.wait()
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                try:
+                    await asyncio.wait_for(ws.recv(), timeout=max(0.01, end - time.monotonic()))
+                    result["frames"] += 1
+                except TimeoutError:
+                    break
+    except (OSError, ConnectionClosed) as exc:
+        result["message"] = f"{type(exc).__name__}: {exc}"
+        _resolved(result, opened, "failed")
+
+
+async def _state_latency(api: str, station: int, token: str, seconds: float, result: dict) -> None:
+    import httpx
+
+    async with httpx.AsyncClient(headers={"Authorization": f"Bearer {token}"}, timeout=30) as client:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            t0 = time.monotonic()
+            r = await client.get(f"{api}/api/v1/stations/{station}/state")
+            if r.status_code == 200:
+                result["state_ms"].append((time.monotonic() - t0) * 1000)
+            await asyncio.sleep(1.0)
+
+
+async def _clients(api: str, station: int, token: str, n: int, seconds: float) -> dict:
+    ws_url = api.replace("http://", "ws://") + f"/ws/station/{station}"
+    result = {"n": n, "accepted": 0, "refused": 0, "failed": 0, "frames": 0, "message": None, "codes": set(),
+              "state_ms": []}
+    opened = asyncio.Event()
+    if n == 0:
+        opened.set()
+    tasks = [asyncio.create_task(_observe(ws_url, token, seconds, result, opened)) for _ in range(n)]
+    await asyncio.wait_for(opened.wait(), timeout=60)
+    print(json.dumps({"ready": True}), flush=True)  # the server's window starts now
+    await _state_latency(api, station, token, seconds, result)
+    await asyncio.gather(*tasks)
+    result["codes"] = sorted(c for c in result["codes"] if c is not None)
+    return result
+
+
+def client_main(api: str, station: int, token: str, n: int, seconds: float) -> None:
+    print(json.dumps(asyncio.run(_clients(api, station, token, n, seconds))), flush=True)
+
+
+# -- the server (this process) --------------------------------------------------------------------------
+
+
+class Server:
+    """The API and a live sim station on a free loopback port, in this process."""
+
+    def __init__(self, root: Path, camera_size: int) -> None:
+        import uvicorn
+
+        from rac_core.backend import CAMERA_NAMES
+        from rac_core.scripted_policies import HoldPose
+        from rac_core.sim import SimBackend, SimConfig
+        from rac_core.sim_view import SimRobotView
+        from server.app import create_app
+        from server.settings import Settings
+        from server.station.service import StationManager, StationService
+        from storage import migrate
+        from webui.live import free_port, seed_world
+
+        self.port = free_port()
+        self.settings = Settings(data_dir=root, admin_token="bench-observers-admin-token", host="127.0.0.1",
+                                 port=self.port, max_episode_s=3600)
+        migrate.upgrade(self.settings.resolved_database_url)
+        self.app = create_app(self.settings)
+        self.world = seed_world(self.app.state.db)
+        backend = SimBackend(SimConfig(cameras=CAMERA_NAMES, episode_seconds=3600,
+                                       image_size=(camera_size, camera_size)))
+        self.service = StationService(self.world.station_id, self.app.state.db, self.app.state.frames, backend,
+                                      policy_for=lambda _exp: HoldPose(), max_episode_s=3600,
+                                      view=SimRobotView(backend))
+        manager = StationManager()
+        manager.add(self.service)
+        self.app.state.stations = self.manager = manager
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
+                                                    lifespan="off"))
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn", daemon=True)
+        self.thread.start()
+        deadline = time.monotonic() + 60
+        while not self.server.started:
+            if time.monotonic() > deadline:
+                raise TimeoutError("uvicorn did not start")
+            time.sleep(0.1)
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def stop(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(10)
+        self.manager.stop_all()
+        self.app.state.db.dispose()
+
+
+def window(server: Server, token: str, n: int, seconds: float, pin: bool) -> dict:
+    """Run the clients for one window; the loop's figures over it and what the clients saw."""
+    stats = server.service.loop.stats
+    command = [sys.executable, __file__, "--client", server.url, str(server.world.station_id), token, str(n),
+               str(seconds)]
+    if pin:
+        command = ["taskset", "-c", str(CLIENT_CPU), *command]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
+    ready = proc.stdout.readline()
+    if not ready.strip():
+        raise RuntimeError("the clients did not start")
+    t0, ticks0, dropped0, late0 = time.monotonic(), stats.ticks, stats.dropped_ticks, stats.late_ticks
+    out = proc.stdout.readline()
+    elapsed = time.monotonic() - t0
+    ticks, dropped, late = stats.ticks - ticks0, stats.dropped_ticks - dropped0, stats.late_ticks - late0
+    lateness = list(stats.late_ms)[-ticks:] if ticks else []
+    proc.wait(30)
+    clients = json.loads(out)
+    return {"n": n, "hz": ticks / elapsed, "ticks": ticks, "dropped": dropped, "late": late,
+            "p50": float(np.percentile(lateness, 50)) if lateness else float("nan"),
+            "p99": float(np.percentile(lateness, 99)) if lateness else float("nan"), **clients}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seconds", type=float, default=30.0, help="length of each window (s)")
+    parser.add_argument("--counts", default="0,20,100", help="observer sockets per window, comma-separated")
+    parser.add_argument("--camera-size", type=int, default=224, help="camera image size (pixels)")
+    parser.add_argument("--client", nargs=5, metavar=("API", "STATION", "TOKEN", "N", "SECONDS"),
+                        help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.client:
+        api, station, token, n, seconds = args.client
+        client_main(api, int(station), token, int(n), float(seconds))
+        return
+
+    from rac_core.vocabulary import EpisodeMode
+
+    pin = (os.cpu_count() or 1) >= 2 and shutil.which("taskset") is not None
+    if pin:
+        os.sched_setaffinity(0, {SERVER_CPU})  # before any thread starts: they all inherit it
+    counts = [int(c) for c in args.counts.split(",")]
+    root = Path(tempfile.mkdtemp(prefix="bench-observers-"))
+    server = Server(root, args.camera_size)
+    rows = []
+    try:
+        world = server.world
+        server.service.start_episode(world.round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
+        deadline = time.monotonic() + 60
+        while not server.service.loop.snapshot().running:
+            if time.monotonic() > deadline:
+                raise TimeoutError("the episode did not start")
+            time.sleep(0.1)
+        time.sleep(2.0)  # past the episode's first ticks (reset, first chunk)
+        plan = [("-", 0)] if 0 in counts else []
+        plan += [(who, n) for who in ("unassigned", "assigned") for n in counts if n]
+        for who, n in plan:
+            token = world.operator_token if who == "assigned" else world.other_operator_token
+            row = window(server, token, n, args.seconds, pin)
+            row["who"] = who
+            rows.append(row)
+            print(f"  {who:>10} {n:>4} sockets: {row['dropped']} dropped, p99 {row['p99']:.2f} ms", flush=True)
+    finally:
+        server.stop()
+        shutil.rmtree(root, ignore_errors=True)
+
+    print(f"\nObservers and the 60 Hz loop: {args.seconds:g} s per window, cameras {args.camera_size}px, "
+          f"server on CPU {SERVER_CPU}, clients on CPU {CLIENT_CPU}" if pin else "\n(not pinned: fewer than 2 CPUs)")
+    print(f"caps: {server.settings.observers_per_user} per user, {server.settings.observers_per_station} per station")
+    head = (f"{'observer':>10} {'sockets':>7} {'open':>5} {'refused':>7} {'loop Hz':>7} {'dropped':>7} {'late':>5} "
+            f"{'p50 ms':>6} {'p99 ms':>6} {'GET /state p50/max ms':>22}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        state = f"{np.median(r['state_ms']):.1f} / {max(r['state_ms']):.1f}" if r["state_ms"] else "-"
+        print(f"{r['who']:>10} {r['n']:>7} {r['accepted']:>5} {r['refused']:>7} {r['hz']:>7.1f} {r['dropped']:>7} "
+              f"{r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {state:>22}")
+    base = rows[0] if rows and rows[0]["n"] == 0 else None
+    if base is not None:
+        for r in rows[1:]:
+            print(f"{r['who']} x{r['n']}: p99 {r['p99'] - base['p99']:+.2f} ms against 0 sockets, "
+                  f"{r['dropped']} dropped ticks")
+    refusals = {r["message"] for r in rows if r["refused"]}
+    for message in refusals:
+        codes = sorted({c for r in rows for c in r["codes"]})
+        print(f"refused with {codes}: {message}")
+
+
+if __name__ == "__main__":
+    main()
