@@ -92,6 +92,12 @@ def import_lerobot(
     round_index: Annotated[int, typer.Option("--round", min=0, help="Round the demos go into (0).")] = 0,
     mapping: Annotated[Path | None, typer.Option("--mapping", help="JSON file naming the dataset's state, action, "
                                                  "privileged and camera features.")] = None,
+    resample: Annotated[bool, typer.Option(
+        "--resample", help="Write a dataset of another frame rate at the control rate (each tick takes the newest "
+                           "row at or before it); without it such a dataset is refused.")] = False,
+    drop_unmapped_cameras: Annotated[bool, typer.Option(
+        "--drop-unmapped-cameras", help="Import without the dataset's videos that no camera of ours takes; "
+                                        "without it such a dataset is refused.")] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the summary as JSON on stdout.")] = False,
 ) -> None:
     """Import a LeRobot v3.0 dataset as demonstration episodes (all or nothing)."""
@@ -102,23 +108,30 @@ def import_lerobot(
 
     settings = _settings()
     db = Database(settings.resolved_database_url)
-    importer = LeRobotImporter(db, FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size))
+    importer = LeRobotImporter(db, FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size),
+                               control_hz=settings.control_hz)
     try:
         feature_mapping = FeatureMapping.from_file(mapping) if mapping else None
         with progress_bar(Console(stderr=True), unit="frame") as bar:
             task = bar.add_task("import", total=None)
             summary = importer.import_dataset(
                 directory, experiment, round_index=round_index, mapping=feature_mapping,
-                progress=lambda done, total: bar.update(task, completed=done, total=total))
+                progress=lambda done, total: bar.update(task, completed=done, total=total),
+                drop_unmapped_cameras=drop_unmapped_cameras, resample=resample)
     except RacError as exc:
-        err.print(f"[red]error:[/red] {exc.message} (nothing was imported)")
+        err.print(f"error: {exc.message} (nothing was imported)", style="red", markup=False)
         raise typer.Exit(1) from None
     finally:
         db.dispose()
     if as_json:
         typer.echo(json.dumps({"episode_ids": list(summary.episode_ids), "frames": summary.frames,
                                "charged": summary.charged, "round_id": summary.round_id,
-                               "seconds": round(summary.seconds, 3)}))
+                               "seconds": round(summary.seconds, 3), "dropped_cameras": list(summary.dropped_cameras),
+                               "resampled_from_fps": summary.resampled_from_fps}))
     else:
         typer.echo(f"{len(summary.episode_ids)} demo episodes, {summary.frames} frames, {summary.charged} "
                    f"charged to round {round_index}")
+        if summary.dropped_cameras:
+            typer.echo(f"left out the dataset's videos {', '.join(summary.dropped_cameras)} (--drop-unmapped-cameras)")
+        if summary.resampled_from_fps is not None:
+            typer.echo(f"resampled from {summary.resampled_from_fps:g} fps to {settings.control_hz:g} Hz (--resample)")

@@ -16,14 +16,16 @@ operator's label), ``rac.proposed_segment`` (the labeller's), ``rac.actor``, ``r
 camera image starts, so an import stores images on exactly the frames that had them).
 Per episode, ``meta/episodes`` adds where it came from and how it went: ``rac/episode_id``,
 ``rac/round_index``, ``rac/mode``, ``rac/outcome``, ``rac/progress``, ``rac/milestone``, ``rac/seed``,
-``rac/failure_reason`` and ``rac/policy_checkpoint_id`` (the checkpoint whose policy drove it;
-null for a demonstration or a scripted policy).
+``rac/failure_reason``, ``rac/policy_checkpoint_id`` (the checkpoint whose policy drove it;
+null for a demonstration or a scripted policy) and ``rac/t_wall_origin``, the epoch time (s) of the
+recorded episode's first tick: ``rac.t_wall`` counts seconds from it (epoch seconds do not survive
+the float32 lerobot reads them as; the origin plus the offset gives the recorded time exactly).
 
 Time: ``timestamp`` is the backend's clock at the observation (``t_sim``) since the episode's first
 exported frame: the simulator's time, which is on the ``1 / fps`` grid lerobot needs to find a
 row's video frame. An episode whose clock strays off that grid by more than lerobot's tolerance
 gets the grid times instead (counted in the summary); the wall-clock time each tick actually ran
-is always kept in ``rac.t_wall``.
+is always kept in ``rac.t_wall`` (seconds since the episode's first tick, see below).
 
 Cameras run slower than the control loop (15 Hz against 60 Hz): a row's video frame is the newest
 image recorded at or before it (before the first one, the first one). Videos are encoded with
@@ -87,7 +89,8 @@ EXTRA_FEATURES: dict[str, tuple[str, str]] = {
 
 # per-episode metadata of ours in meta/episodes (null where the episode has none)
 EPISODE_META_TYPES = {"rac/progress": pa.int64(), "rac/milestone": pa.int64(), "rac/seed": pa.int64(),
-                      "rac/failure_reason": pa.string(), "rac/policy_checkpoint_id": pa.int64()}
+                      "rac/failure_reason": pa.string(), "rac/policy_checkpoint_id": pa.int64(),
+                      "rac/t_wall_origin": pa.float64()}
 
 
 def image_key(camera: str) -> str:
@@ -352,7 +355,8 @@ class LeRobotExporter:
                                  "rac/mode": item.mode, "rac/outcome": item.outcome or "",
                                  "rac/progress": item.progress, "rac/milestone": item.milestone,
                                  "rac/seed": item.seed, "rac/failure_reason": item.failure_reason,
-                                 "rac/policy_checkpoint_id": item.policy_checkpoint_id})
+                                 "rac/policy_checkpoint_id": item.policy_checkpoint_id,
+                                 "rac/t_wall_origin": float(columns["t_wall"][0])})
                     for key, st in ep_stats.items():
                         meta.update({f"stats/{key}/{name}": value for name, value in st.items()})
                     episode_rows.append(meta)
@@ -447,6 +451,9 @@ class LeRobotExporter:
         for name, (column, dtype) in EXTRA_FEATURES.items():
             values = columns[column][rows]
             out[name] = values.astype(str).tolist() if dtype == "string" else values.astype(dtype)
+        # seconds since the recorded episode's first tick (its epoch time is the episode's
+        # rac/t_wall_origin): epoch seconds read as float32, as lerobot reads them, are all alike
+        out["rac.t_wall"] = columns["t_wall"][rows] - columns["t_wall"][0]
         out["rac.episode_id"] = np.full(n, episode_id, dtype=np.int64)
         out["rac.frame_index"] = columns["frame_index"][rows].astype(np.int64)
         return out, on_grid
