@@ -66,7 +66,13 @@ class TokenRedaction(logging.Filter):
             record.args = tuple(_redacted_arg(a) for a in record.args)
         elif isinstance(record.args, dict):
             record.args = {k: _redacted_arg(v) for k, v in record.args.items()}
+        if record.exc_info and not record.exc_text:
+            # a traceback's text (an exception's message may quote a URL); formatters reuse exc_text
+            record.exc_text = redact(_TRACEBACKS.formatException(record.exc_info))
         return True
+
+
+_TRACEBACKS = logging.Formatter()
 
 
 def _redacted_arg(value: object) -> object:

@@ -129,3 +129,19 @@ def test_the_handshake_names_the_token_and_the_subprotocol_to_echo():
     assert (header.token, header.subprotocol, header.via) == ("T2", None, "header")
     assert websocket_credentials({}, {"token": "T3"}).via == "query"
     assert websocket_credentials({"sec-websocket-protocol": "rac.v1"}, {}).token == ""
+
+
+def test_a_traceback_quoting_a_token_is_redacted_too(caplog):
+    import logging
+
+    from server.log_redaction import install_token_redaction
+
+    install_token_redaction()
+    token = "rac_" + secrets.token_urlsafe(32)
+    with caplog.at_level(logging.ERROR, logger="uvicorn.error"):
+        try:
+            raise ValueError(f"bad url /ws/teleop/1?token={token}")
+        except ValueError:
+            logging.getLogger("uvicorn.error").exception("Exception in ASGI application")
+    assert "Exception in ASGI application" in caplog.text and "ValueError: bad url" in caplog.text
+    assert token not in caplog.text and "token=<redacted>" in caplog.text
