@@ -18,8 +18,10 @@ different experiments stay comparable. The cost is one full training per round.
 
 Other protocols (``rac study``): the experiment's protocol picks the station mode of rounds >= 1
 (``arbitration_for``): ``hg_dagger`` hands back to the policy, ``batched_demos`` records full
-demonstrations (its one round 1 spends K*B frames), and ``LoopPlan.rule1=False`` makes the RaC
-operator skip the recovery ("rule 2 only"). ``share_round0`` gives an experiment the round 0 and
+demonstrations (its one round 1 spends K*B frames), ``dagger`` rolls pi_(k-1) out alone with the
+scripted expert labelling every state it visits (each label a charged human frame: the upper
+bound of on-policy data), and ``LoopPlan.rule1=False`` makes the RaC operator skip the recovery
+("rule 2 only"). ``share_round0`` gives an experiment the round 0 and
 pi_0 of another one instead of collecting and training its own: its snapshots take D_0 from that
 experiment (``storage.repositories.snapshots.ROUND0_FROM``) and its round-0 checkpoint row names
 the same artifact, so demos are recorded, charged, trained and evaluated once.
@@ -238,8 +240,12 @@ class LearningLoop:
         failed = sum(any(iv.get("completed") is False for iv in ivs) for ivs in report.interventions)
         every = [iv for ivs in report.interventions for iv in ivs]
         self.interventions[index] = (len(every), sum(iv.get("completed") is True for iv in every))
+        labelled = ""
+        if report.labels:  # dagger: how often the oracle disagreed with the policy it watched
+            differing = sum(label["differing"] for label in report.labels)
+            labelled = f" ({differing} of them labelled unlike the policy's action)"
         self.say(f"round {index}: {len(report.episodes)} episodes ({failed} left out: correction timed out), "
-                 f"{human} human frames, "
+                 f"{human} human frames{labelled}, "
                  f"{report.charged} of {report.budget} budget frames charged, "
                  f"{time.perf_counter() - started:.0f} s ({report.stopped_because})")
 

@@ -75,3 +75,35 @@ def test_rounds_are_sized_by_what_round_0s_demos_charged(sqlite_url, tmp_path):
         assert first.budget == plan.rounds * spent  # batched spends K * B on full demos in its one round
         assert first.charged >= first.budget and first.status != RoundStatus.COLLECTING  # spent, then closed
     db.dispose()
+
+
+def test_a_dagger_round_rolls_out_the_previous_checkpoint_and_trains_on_every_label(sqlite_url, tmp_path):
+    from rac_core.vocabulary import EpisodeMode, Protocol
+    from storage.models import Episode
+    from storage.repositories import budget
+
+    training = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 20,
+                "batch_size": 32, "lr": 1e-3, "log_every": 10, "checkpoint_every": 1000, "device": "cpu"}
+    plan = LoopPlan(demos=2, rounds=1, round_budget=600, max_round_episodes=5, trials=1, eval_episode_s=2.0,
+                    collect_episode_s=4.0, training=training, workers=1)
+    db = Database(sqlite_url)
+    said: list[str] = []
+    loop = LearningLoop(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", plan, say=said.append)
+    loop.create_experiment("dagger-test", protocol=Protocol.DAGGER)
+    first = loop.run_round(0, None)
+    second = loop.run_round(1, first.checkpoint_id)
+
+    with db.session() as s:
+        rnd = budget.round_by_index(s, loop.experiment_id, 1)
+        episodes = s.query(Episode).filter_by(round_id=rnd.id).all()
+        # 240-frame episodes until the 600-frame budget is charged, each driven by pi_0 alone
+        assert len(episodes) == 3 and rnd.charged == sum(e.length for e in episodes) == 720
+        assert all(e.policy_checkpoint_id == first.checkpoint_id and e.mode == EpisodeMode.INTERVENTION
+                   and e.intervened and e.human_frames == e.length == 240 for e in episodes)
+        assert rnd.status == RoundStatus.TRAINED
+    # every label is a human frame on the study's axis, and every one is in pi_1's dataset
+    assert second.intervention_frames == 720 and second.human_frames == first.human_frames + 720
+    assert second.dataset_frames == first.dataset_frames + 720
+    assert second.interventions == 0  # the oracle never took over
+    assert any(line.startswith("round 1:") and "labelled unlike the policy's action" in line for line in said)
+    db.dispose()
