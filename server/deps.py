@@ -14,10 +14,10 @@ from rac_core.vocabulary import Role
 from server.auth import Principal, principal_for_token, require_role, unauthorized
 from server.settings import Settings
 from storage.db import Database, Session
+from storage.models import MAX_INT32
 
 MAX_PAGE = 500  # the largest page a list route returns (items)
 DEFAULT_PAGE = 50  # page size when ``limit`` is not given (items)
-MAX_ID = 2**31 - 1  # ids are INTEGER columns: beyond a signed 32-bit value none can exist (PostgreSQL would refuse the query)
 
 
 def get_settings(request: Request) -> Settings:
@@ -71,8 +71,8 @@ def require(role: Role) -> Callable[[Principal], Principal]:
 
 
 # An id in a path or a query filter: positive and within a signed 32-bit integer.
-PathId = Annotated[int, Path(ge=1, le=MAX_ID)]
-FilterId = Annotated[int | None, Query(ge=1, le=MAX_ID)]
+PathId = Annotated[int, Path(ge=1, le=MAX_INT32)]  # beyond it no id exists (PostgreSQL would refuse the query)
+FilterId = Annotated[int | None, Query(ge=1, le=MAX_INT32)]
 
 AnyUser = Annotated[Principal, Depends(require(Role.OPERATOR))]
 Supervisor = Annotated[Principal, Depends(require(Role.SUPERVISOR))]
@@ -88,7 +88,7 @@ class PageParams:
 
 
 def page_params(
-    offset: Annotated[int, Query(ge=0, le=2**31 - 1, description="Items to skip")] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_INT32, description="Items to skip")] = 0,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE, description=f"Items per page (at most {MAX_PAGE})")] = DEFAULT_PAGE,
 ) -> PageParams:
     """Pagination parameters."""

@@ -11,6 +11,7 @@ from pydantic import Field, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from rac_core.station import LIVE_EPISODE_LIMIT_S
+from storage.models import MAX_INT32
 
 DEFAULT_ADMIN_TOKEN = "rac-dev-admin-token"  # development only; refused on a non-loopback host
 
@@ -52,7 +53,7 @@ class Settings(BaseSettings):
                                  description="Episode time limit on a live station (s)")
     frame_chunk_size: int = Field(60, ge=1, le=10_000, description="Frames per fsync'd frame-store chunk")
     max_body_bytes: int = Field(
-        1024 * 1024, ge=1024, le=2**31 - 1,
+        1024 * 1024, ge=1024, le=MAX_INT32,
         description="Largest HTTP request body accepted (bytes); a larger one, chunked or not, gets 413")
     observers_per_user: int = Field(
         4, ge=1, le=1000, description="Open /ws/station sockets one user may hold (all stations together); "

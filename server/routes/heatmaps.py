@@ -18,6 +18,7 @@ from server.errors import ERROR_RESPONSES
 from server.heatmap_service import BuildRequest, HeatmapService
 from server.routes._pages import to_page
 from server.schemas.common import Id, Page, PublicModel, StrictFloat, StrictInt
+from storage.models import MAX_INT32
 from storage.repositories import heatmaps as repo
 
 router = APIRouter(prefix="/experiments", tags=["heatmaps"], responses=ERROR_RESPONSES)
@@ -66,7 +67,7 @@ class HeatmapBuild(BaseModel):
         extra="forbid",
         json_schema_extra={"examples": [{"round_index": 0, "tracker": "sim", "stride": 2, "sigma_px": 6.0}]},
     )
-    round_index: StrictInt = Field(0, ge=0, le=2**31 - 1, description="Round k whose demo episodes are used")
+    round_index: StrictInt = Field(0, ge=0, le=MAX_INT32, description="Round k whose demo episodes are used")
     tracker: HeatmapTracker = Field(HeatmapTracker.SIM, description="sim: exact projection; sam2: SAM2 video tracking")
     stride: StrictInt = Field(1, ge=1, le=MAX_STRIDE, description="Track every stride-th frame (sam2: stored image)")
     sigma_px: StrictFloat = Field(HeatmapParams.sigma_px, ge=0.0, le=MAX_SIGMA_PX, description="Gaussian smoothing (pixels)")
@@ -113,7 +114,7 @@ def heatmap_png(
         str | None, Query(pattern=f"^({'|'.join(ARMS)})$", description="One gripper's map; omitted = both")
     ] = None,
     round_index: Annotated[
-        int | None, Query(alias="round", ge=0, le=2**31 - 1, description="Newest heatmap of this round")
+        int | None, Query(alias="round", ge=0, le=MAX_INT32, description="Newest heatmap of this round")
     ] = None,
     heatmap_id: FilterId = None,
 ) -> Response:

@@ -47,6 +47,7 @@ from server.station.sockets import (
     TooManyObservers,
     rate_refusal,
 )
+from storage.models import MAX_INT32
 from storage.repositories import stations as stations_repo
 
 router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR_RESPONSES)
@@ -62,7 +63,7 @@ class EpisodeStart(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"round_id": 2, "mode": "intervention"}]})
     round_id: Id = Field(description="Round to record into (must be collecting)")
     mode: EpisodeMode = Field(EpisodeMode.INTERVENTION, description="demo | intervention | eval")
-    seed: StrictInt | None = Field(None, ge=0, le=2**31 - 1, description="Initial-configuration seed (random if absent)")
+    seed: StrictInt | None = Field(None, ge=0, le=MAX_INT32, description="Initial-configuration seed (random if absent)")
 
 
 class EpisodeStarted(BaseModel):

@@ -9,7 +9,8 @@ from typing import Annotated, Any, Generic, TypeVar
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
 
-MAX_INT32 = 2**31 - 1  # largest value of an INTEGER column on PostgreSQL
+from storage.models import MAX_INT32
+
 MAX_JSON_DEPTH = 32  # levels of nested objects/arrays a free-form JSON field may have
 MAX_JSON_CHARS = 64 * 1024  # characters a free-form JSON field may take as compact JSON
 

@@ -8,7 +8,8 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.vocabulary import ExperimentStatus, Protocol
-from server.schemas.common import MAX_INT32, Id, JsonObject, Name, PublicModel, StrictInt
+from server.schemas.common import Id, JsonObject, Name, PublicModel, StrictInt
+from storage.models import MAX_INT32
 
 
 class ExperimentCreate(BaseModel):

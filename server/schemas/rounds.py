@@ -7,7 +7,8 @@ import datetime as dt
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.vocabulary import RoundStatus
-from server.schemas.common import MAX_INT32, PublicModel, StrictInt
+from server.schemas.common import PublicModel, StrictInt
+from storage.models import MAX_INT32
 
 
 class RoundOpen(BaseModel):

@@ -39,6 +39,7 @@ from server.station.recorder import EpisodeRecorder, FinishedEpisode
 from server.station.window import LoopWindow
 from storage.db import Database
 from storage.framestore import FrameStore
+from storage.models import MAX_INT32
 from storage.repositories import budget
 
 EVENT_WAIT_S = 1.0  # how long an API call waits for the loop to consume its event (s)
@@ -218,7 +219,7 @@ class StationService:
                         self._checkpoint_id = key[0]
                 elif self.loop.policy_name is None:
                     raise Conflict("no policy is available for this experiment yet")
-            seed = int(seed if seed is not None else np.random.default_rng().integers(2**31))
+            seed = int(seed if seed is not None else np.random.default_rng().integers(MAX_INT32 + 1))
             with self.db.session() as session:
                 episode = budget.start_episode(
                     session, round_id, mode=mode, station_id=self.station_id, operator_id=operator_id, seed=seed,

@@ -10,6 +10,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from rac_core.errors import Conflict, InvalidInput
+from storage.models import MAX_INT32
 
 T = TypeVar("T")
 
@@ -46,7 +47,7 @@ def flush(session: Session, what: str) -> None:
 def check_milestone(milestone: int | None) -> None:
     """A furthest-milestone index is ``None`` (not tracked), -1 (none reached) or a milestone's index."""
     if milestone is not None and (isinstance(milestone, bool) or not isinstance(milestone, int)
-                                  or not -1 <= milestone < 2**31):
+                                  or not -1 <= milestone <= MAX_INT32):
         raise InvalidInput(f"milestone must be None or an index >= -1, got {milestone!r}", field="milestone")
 
 

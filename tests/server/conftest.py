@@ -24,7 +24,6 @@ from storage.repositories import budget, checkpoints, evaluations, experiments, 
 
 ADMIN_TOKEN = "test-bootstrap-admin-token"  # the bootstrap admin token of the test apps
 API = "/api/v1"
-MAX_ID = 2**31 - 1  # the largest id a path accepts (ids are INTEGER columns)
 
 
 def make_settings(data_dir, database_url: str) -> Settings:

@@ -65,10 +65,10 @@ def test_users_me_is_not_read_as_a_user_id(admin: Api, method: str):
 
 
 def test_a_user_id_path_still_takes_ids_and_bounds_them(admin: Api, world):
-    from tests.server.conftest import MAX_ID
+    from storage.models import MAX_INT32
 
     user_id = world.user()
     assert admin.get(f"/users/{user_id}").status_code == 200
     assert set(allow(admin.request("PUT", f"/users/{user_id}"))) == {"GET", "PATCH"}
-    assert admin.get(f"/users/{MAX_ID + 1}").status_code == 422
+    assert admin.get(f"/users/{MAX_INT32 + 1}").status_code == 422
     assert admin.get("/users/someone").status_code == 404  # no such path: not an id, not "me"

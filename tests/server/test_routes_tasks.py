@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from tests.server.conftest import MAX_ID
+from storage.models import MAX_INT32
 
 
 def _fields(response) -> set[str]:
@@ -72,7 +72,7 @@ def test_unknown_ids_are_404(operator, path):
     assert r.status_code == 404 and "999" in r.json()["message"]
 
 
-@pytest.mark.parametrize("bad", ["0", "-3", "abc", str(MAX_ID + 1)])
+@pytest.mark.parametrize("bad", ["0", "-3", "abc", str(MAX_INT32 + 1)])
 def test_out_of_range_path_ids_are_422(operator, bad):
     assert operator.get(f"/tasks/{bad}").status_code == 422
 

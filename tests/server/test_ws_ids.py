@@ -10,9 +10,10 @@ import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 
-from tests.server.conftest import ADMIN_TOKEN, MAX_ID
+from storage.models import MAX_INT32
+from tests.server.conftest import ADMIN_TOKEN
 
-OUT_OF_RANGE = ["9223372036854775808", str(MAX_ID + 1), "0", "-1", "abc", "1.5"]
+OUT_OF_RANGE = ["9223372036854775808", str(MAX_INT32 + 1), "0", "-1", "abc", "1.5"]
 
 
 @pytest.mark.parametrize("kind", ["teleop", "station"])
@@ -33,8 +34,8 @@ def test_an_id_out_of_range_is_refused_with_422_and_a_reason(app, kind, station_
 def test_the_rest_routes_and_the_sockets_draw_the_line_at_the_same_id(app):
     client = TestClient(app)
     headers = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
-    assert client.get(f"/api/v1/stations/{MAX_ID + 1}/state", headers=headers).status_code == 422
-    assert client.get(f"/api/v1/stations/{MAX_ID}/state", headers=headers).status_code == 404
-    with client.websocket_connect(f"/ws/station/{MAX_ID}", headers=headers) as ws:
+    assert client.get(f"/api/v1/stations/{MAX_INT32 + 1}/state", headers=headers).status_code == 422
+    assert client.get(f"/api/v1/stations/{MAX_INT32}/state", headers=headers).status_code == 404
+    with client.websocket_connect(f"/ws/station/{MAX_INT32}", headers=headers) as ws:
         frame = ws.receive_json()  # a valid id: past the type, to the station lookup
         assert frame["status"] == 404, frame

@@ -9,6 +9,7 @@ import numpy as np
 from rac_core.arbitration import Event
 from rac_core.errors import RacError
 from rac_core.vocabulary import EpisodeMode, Protocol, RoundStatus
+from storage.models import MAX_INT32
 from storage.repositories import experiments as experiments_repo
 from webui.console.config import CAMERAS, NO_ROUND, VIEW_3D_MODES
 from webui.console.panels import CAMERA_LAYOUT_HTML, clutch_html, phase_html
@@ -108,7 +109,7 @@ class StationTabMixin:
         labels = [label for label, _ in rounds] or [NO_ROUND]
         choice = gui.add_dropdown("Round", labels, initial_value=labels[0])
         view.round_choice = choice
-        seed = gui.add_number("Seed (-1 random)", initial_value=-1, min=-1, max=2**31 - 1, step=1)
+        seed = gui.add_number("Seed (-1 random)", initial_value=-1, min=-1, max=MAX_INT32, step=1)
         start = gui.add_button("Start episode", color="blue")
         start.on_click(lambda _e: self._start_episode(view, choice.value, seed.value))
 
