@@ -51,7 +51,6 @@ STEP_TIMEOUT_S = 600.0  # the longest one README command may take at the test's 
 # Every key must be in the block, so a README edit that drops one fails here and names it.
 FAST = {
     ". .venv/bin/activate": "{activate}",
-    "http://127.0.0.1:8000": "http://127.0.0.1:{port}",
     "--steps 2000": "--steps 20",
     "--round 0 --episodes 20": "--round 0 --episodes 2 --max-seconds 4",
     "--episodes 10": "--episodes 1 --max-seconds 4",
@@ -62,7 +61,8 @@ FAST = {
 CHECKS = [
     (". .venv/bin/activate", []),
     ("rac user create ana", [r"created user 'ana' \(id 1, role operator\)", r"(?m)^rac_[\w-]{20,}$"]),
-    ("curl", [r'"id":1,"name":"bimanual-assembly"', r'"subtasks":\["insert_block","seat_cap","place_on_platform"\]']),
+    ("rac station assign sim-1", [r"station 'sim-1' \(id 1\) now has operator 'ana' \(operator\)"]),
+    ("rac task create", [r"created task 'bimanual-assembly' \(id 1\): insert_block -> seat_cap -> place_on_platform"]),
     ("rac experiment create first", [r"created experiment 'first' \(id 1\) on task 1: rac", r"training sim-cpu, 20 steps"]),
     ("rac round open", [r"opened round 0 \(id 1\) of experiment 1: collecting, budget 40000 frames"]),
     ("rac collect --experiment 1 --round 0", [r"demo\[0-\d+\]", r"ran 2 episodes",

@@ -1,7 +1,8 @@
-"""``rac experiment``, ``rac round`` and ``rac station``: what a newcomer sets up before collecting.
+"""``rac task``, ``rac experiment``, ``rac round`` and ``rac station``: what a newcomer sets up before collecting.
 
-The same repositories as the REST routes (``POST /experiments``, ``POST /experiments/{id}/rounds``,
-``POST /rounds/{id}/close``, ``POST /stations``), on the database of the environment's settings.
+The same repositories as the REST routes (``POST /tasks``, ``POST /experiments``, ``POST
+/experiments/{id}/rounds``, ``POST /rounds/{id}/close``, ``POST /stations``, ``PUT
+/stations/{id}/operator``), on the database of the environment's settings.
 """
 
 from __future__ import annotations
@@ -88,7 +89,14 @@ def create_experiment(
     """Create an experiment on a task; then open its round 0 with `rac round open`."""
     from storage.repositories import experiments
 
+    from server.training_config import check_experiment_config
+
     cfg = training_config(_json_object(config, "--config"), policy, steps)
+    try:
+        check_experiment_config(cfg)
+    except RacError as exc:
+        err.print(f"error: {exc.message}", style="red", markup=False)
+        raise typer.Exit(2) from None
     with _session() as session:
         exp = experiments.create_experiment(session, name=name.strip(), task_id=task, protocol=protocol,
                                             round_budget=round_budget, num_rounds=rounds, config=cfg)
@@ -174,7 +182,52 @@ def create_station(
         out.print(f"created station {station.name!r} (id {station.id}, {station.backend}{who})")
 
 
+@station_app.command("assign")
+def assign_station(
+    station: Annotated[str, typer.Argument(help="Station name (or numeric id), e.g. sim-1.")],
+    operator: Annotated[str | None, typer.Option("--operator", help="User name (or id) of who may drive it.")] = None,
+    unassign: Annotated[bool, typer.Option("--unassign", help="Leave the station without an operator.")] = False,
+) -> None:
+    """Give a station its operator (the one user who may drive it), or take it away with --unassign."""
+    from storage.repositories import stations, users
+
+    if (operator is None) == (not unassign):
+        err.print("error: give --operator USER or --unassign", style="red", markup=False)
+        raise typer.Exit(2)
+    with _session() as session:
+        row = stations.get_station(session, int(station)) if station.isdigit() else stations.get_station_by_name(
+            session, station)
+        user = None
+        if operator is not None:
+            user = users.get_user(session, int(operator)) if operator.isdigit() else users.get_user_by_name(
+                session, operator)
+        stations.assign_operator(session, row.id, user.id if user is not None else None)
+        who = f"operator {user.name!r} ({user.role.value})" if user is not None else "no operator"
+        out.print(f"station {row.name!r} (id {row.id}) now has {who}", markup=False)
+
+
+task_app = typer.Typer(no_args_is_help=True)
+
+
+@task_app.command("create")
+def create_task(
+    name: Annotated[str, typer.Argument(help="Unique task name.")],
+    subtasks: Annotated[str, typer.Option(
+        "--subtasks", help="The ordered sub-tasks, comma-separated, e.g. insert_block,seat_cap,place_on_platform.")],
+    description: Annotated[str, typer.Option("--description", help="What the task is, in words.")] = "",
+) -> None:
+    """Create a task (its ordered sub-tasks); then an experiment on it with `rac experiment create`."""
+    from storage.repositories import tasks
+
+    names = [n.strip() for n in subtasks.split(",")]
+    with _session() as session:
+        task = tasks.create_task(session, name=name.strip(), subtasks=names, description=description)
+        out.print(f"created task {task.name!r} (id {task.id}): {' -> '.join(task.subtasks)}", markup=False)
+        out.print(f"next: rac experiment create NAME --task {task.id} --round-budget B", markup=False)
+
+
 COMMANDS: dict[str, tuple[typer.Typer, str]] = {
+    "task": (task_app, "Create tasks: the ordered sub-tasks an experiment's episodes attempt."),
     "experiment": (experiment_app, "Create experiments: a task, a protocol, a frame budget per round."),
     "round": (round_app, "Open, close and list an experiment's rounds."),
     "station": (station_app, "Create stations and give them an operator."),
@@ -182,6 +235,6 @@ COMMANDS: dict[str, tuple[typer.Typer, str]] = {
 
 
 def register(app: typer.Typer) -> None:
-    """Add ``rac experiment``, ``rac round`` and ``rac station`` to the top-level app."""
+    """Add ``rac task``, ``rac experiment``, ``rac round`` and ``rac station`` to the top-level app."""
     for name, (sub, help_text) in COMMANDS.items():
         app.add_typer(sub, name=name, help=help_text)

@@ -5,10 +5,12 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
+from rac_core.errors import InvalidInput
 from rac_core.vocabulary import ExperimentStatus, Protocol
 from server.schemas.common import Id, JsonObject, Name, PublicModel, StrictInt
+from server.training_config import check_experiment_config
 from storage.models import MAX_INT32
 
 
@@ -34,7 +36,23 @@ class ExperimentCreate(BaseModel):
     protocol: Protocol
     round_budget: StrictInt = Field(ge=1, le=MAX_INT32, description="Frames each round may charge (B)")
     num_rounds: StrictInt = Field(ge=1, le=10_000, description="Intervention rounds after round 0 (K)")
-    config: JsonObject = Field(default_factory=dict)
+    config: JsonObject = Field(default_factory=dict, description="Free-form; its `training` section is checked "
+                                                                 "against the policy preset and TrainConfig")
+
+    @field_validator("config")
+    @classmethod
+    def _training_trains(cls, value: dict[str, Any]) -> dict[str, Any]:
+        return _checked(value)
+
+
+def _checked(config: dict[str, Any] | None) -> dict[str, Any] | None:
+    """``config`` if its training section would train (server.training_config), else a 422's ValueError."""
+    if config is not None:
+        try:
+            check_experiment_config(config)
+        except InvalidInput as exc:
+            raise ValueError(exc.message) from None
+    return config
 
 
 class ExperimentUpdate(BaseModel):
@@ -44,6 +62,11 @@ class ExperimentUpdate(BaseModel):
     name: Name | None = None
     status: ExperimentStatus | None = None
     config: JsonObject | None = None
+
+    @field_validator("config")
+    @classmethod
+    def _training_trains(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        return _checked(value)
 
 
 class ExperimentPublic(PublicModel):

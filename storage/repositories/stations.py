@@ -34,6 +34,14 @@ def get_station(session: Session, station_id: int) -> Station:
     return station
 
 
+def get_station_by_name(session: Session, name: str) -> Station:
+    """The station named ``name``, or NotFound."""
+    station = session.scalar(select(Station).where(Station.name == name))
+    if station is None:
+        raise NotFound(f"no station is named {name!r}", name=name)
+    return station
+
+
 def list_stations(session: Session, *, offset: int = 0, limit: int = 50) -> Page[Station]:
     """Stations by id."""
     return paginate(session, select(Station).order_by(Station.id), offset=offset, limit=limit)

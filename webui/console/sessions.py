@@ -14,6 +14,9 @@ from storage.repositories import users as users_repo
 from webui.console.view import _ClientView
 
 
+TOKEN_HINT = "rac_... (from `rac token create YOUR_NAME`)"  # the sign-in field's hint: where a token comes from
+
+
 def drivable_stations(db: Database, principal: Principal, live: list[int]) -> list[int]:
     """The live stations ``principal`` may drive: supervisors all, operators their own."""
     if principal.has_role(Role.SUPERVISOR):
@@ -30,7 +33,7 @@ class SessionsMixin:
         folder = client.gui.add_folder("Sign in")
         with folder:
             client.gui.add_markdown("**RaC operator console.** Paste your API token to sign in.")
-            token = client.gui.add_text("Token", initial_value="", hint="rac_... (from `rac users token`)")
+            token = client.gui.add_text("Token", initial_value="", hint=TOKEN_HINT)
             button = client.gui.add_button("Sign in", color="green")
 
         signing_in = threading.Lock()  # a double click must not build the console twice
