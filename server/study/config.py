@@ -29,6 +29,9 @@ ARMS: dict[str, tuple[Protocol, bool]] = {  # arm -> (the experiment's protocol,
     "hg_dagger": (Protocol.HG_DAGGER, True),
     "rac_rule2_only": (Protocol.RAC, False),
     "rac": (Protocol.RAC, True),
+    # the oracle: the expert labels every state the policy visits (each label a human frame); the upper
+    # bound of on-policy data, which tells whether the learner or the operator limits RaC
+    "dagger": (Protocol.DAGGER, True),
 }
 
 _TINY_TRAINING = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 20,

@@ -25,7 +25,7 @@ CONFIG = StudyConfig.from_mapping({"name": "tiny", "arms": list(ARMS), "rounds":
 
 def _trials(arm: str, round_index: int, n: int) -> list[dict]:
     """Deterministic trials that differ by arm and round (more success and recoveries later, for rac)."""
-    bonus = {"batched": 0, "hg_dagger": 1, "rac_rule2_only": 2, "rac": 3, ROUND0: 0}[arm] * round_index
+    bonus = {"batched": 0, "hg_dagger": 1, "rac_rule2_only": 2, "rac": 3, "dagger": 2, ROUND0: 0}[arm] * round_index
     out = []
     for i in range(n):
         progress = min(3, (i + bonus) % 4)
@@ -75,7 +75,8 @@ def seed_study(url: str, root: Path, config: StudyConfig = CONFIG, *, arms: tupl
                                                        metrics={"shared_from_checkpoint": pi0})
                 rows = [_row(arm, 0, shared.id, 400, 0, 0)]
                 for k in range(1, config.last_round(arm) + 1):
-                    rec = 0 if arm in ("batched", "hg_dagger", "rac_rule2_only") else 30 * k
+                    # dagger's labels are all corrections: like hg_dagger, no recovery split
+                    rec = 0 if arm in ("batched", "hg_dagger", "rac_rule2_only", "dagger") else 30 * k
                     rows.append(_row(arm, k, _evaluated_checkpoint(s, config, exp.id, arm, k), 400 + 100 * k,
                                      rec, 100 - rec if arm != "batched" else 0))
                 write_atomically(study.out / ARMS_DIR / f"{arm}.json",

@@ -32,7 +32,7 @@ def test_a_running_study_lists_the_rounds_done_so_far(sqlite_url, supervisor, tm
     [listed] = supervisor.get("/studies").json()
     done = {a["arm"]: a["rounds_done"] for a in listed["arms"]}
     assert listed["complete"] is False
-    assert done == {"batched": 0, "hg_dagger": 0, "rac_rule2_only": 0, "rac": CONFIG.rounds + 1}
+    assert done == {"batched": 0, "hg_dagger": 0, "rac_rule2_only": 0, "rac": CONFIG.rounds + 1, "dagger": 0}
 
 
 def test_a_study_whose_heartbeat_went_quiet_is_listed_as_stopped(sqlite_url, supervisor, tmp_path):

@@ -9,10 +9,10 @@ import pytest
 from rac_core.errors import InvalidInput
 from server.study import PROFILES, StudyConfig
 
-ARMS = ["batched", "hg_dagger", "rac_rule2_only", "rac"]
+ARMS = ["batched", "hg_dagger", "rac_rule2_only", "rac", "dagger"]
 CONFIG = """
 name = "quick"
-arms = ["batched", "hg_dagger", "rac_rule2_only", "rac"]
+arms = ["batched", "hg_dagger", "rac_rule2_only", "rac", "dagger"]
 demos = 2
 rounds = 1
 round_budget = 1500
@@ -36,7 +36,7 @@ device = "cpu"
 
 @pytest.mark.parametrize(("raw", "field"), [
     ({"arms": ["rac"]}, "name"),
-    ({"name": "s", "arms": ["rac", "dagger"]}, "arms"),
+    ({"name": "s", "arms": ["rac", "dagger2"]}, "arms"),
     ({"name": "s", "arms": []}, "arms"),
     ({"name": "s", "arms": ["rac"], "rounds": 0}, "rounds"),
     ({"name": "s", "arms": ["rac"], "round_budget": "many"}, "round_budget"),
