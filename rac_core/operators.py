@@ -37,6 +37,13 @@ from rac_core.station import EpisodeSpec, EpisodeSummary, HumanInput, Subscriber
 from rac_core.vocabulary import Actor, SegmentKind
 
 
+# The scripted expert's per-episode variation (grasp offsets, hover, speed) when it records
+# demonstrations: round-0 demos that all looked alike would teach a policy one path and nothing
+# about the states around it. Interventions are the expert acting from the policy's states, so
+# they need none (OperatorConfig.noise).
+DEMO_NOISE = 1.0
+
+
 @dataclass(frozen=True)
 class OperatorConfig:
     """When a scripted operator steps in and how long it tries."""

@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Any
 
 from rac_core.errors import Conflict, NotFound
-from rac_core.operators import OperatorConfig
+from rac_core.operators import DEMO_NOISE, OperatorConfig
 from rac_core.policy.trainer import TrainProgress
 from rac_core.sim.task import SUBTASKS, TASK_NAME
 from rac_core.station import EPISODE_LIMIT_S
@@ -79,7 +79,7 @@ class LoopPlan:
     eval_episode_s: float = 40.0  # evaluation time limit (a demo takes about 27 s)
     demo_seed: int = 0
     round_seed: int = 1_000  # episode i of round k uses round_seed * k + i
-    demo_noise: float = 1.0  # the expert's per-episode variation in the demos
+    demo_noise: float = DEMO_NOISE  # the expert's per-episode variation in the demos
     collect_episode_s: float = EPISODE_LIMIT_S
     rule1: bool = True  # rounds >= 1: the RaC operator recovers before correcting (False: "rule 2 only")
     training: dict[str, Any] = field(default_factory=dict)  # the experiment's config.training

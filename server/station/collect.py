@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 from rac_core.arbitration import ArbitrationMode
 from rac_core.errors import Conflict, InvalidInput
-from rac_core.operators import DaggerOperator, DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
+from rac_core.operators import DEMO_NOISE, DaggerOperator, DemoOperator, HgDaggerOperator, OperatorConfig, RacOperator
 from rac_core.runtime import Policy
 from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop
 from rac_core.vocabulary import EpisodeMode, Protocol
@@ -42,7 +42,7 @@ class CollectPlan:
     seed: int = 0  # episode i uses seed + i
     failure_rate: float = 0.3  # the weak baseline policy's mistakes per sub-task
     max_episode_s: float = EPISODE_LIMIT_S  # episode time limit (s)
-    operator: OperatorConfig = field(default_factory=OperatorConfig)
+    operator: OperatorConfig | None = None  # None: demos with DEMO_NOISE, interventions with none
     exclude_failed_corrections: bool = True  # leave out of training an episode whose correction timed out
     cameras: tuple[str, ...] = ()  # cameras to render and record (rac_core.sim.scene.CAMERAS); () = none
     image_size: tuple[int, int] = (224, 224)  # recorded image (height, width) (pixels)
@@ -92,7 +92,8 @@ def run_collection(
     recording, before its first tick; ``on_episode(finished)`` once it is recorded.
     """
     from rac_core.scripted_policies import WeakExpertPolicy
-    from rac_core.sim.env import SimBackend, SimConfig
+    from rac_core.sim.env import SimConfig
+    from server.station.sim_cameras import SteppedCameraSim, camera_every
 
     if plan.episodes < 1:
         raise InvalidInput(f"episodes must be >= 1, got {plan.episodes}", field="episodes")
@@ -103,13 +104,15 @@ def run_collection(
         round_id = rnd.id
     mode, episode_mode = arbitration_for(protocol, plan.round_index)
     own_backend = backend is None
-    backend = backend or SimBackend(SimConfig(episode_seconds=plan.max_episode_s, cameras=plan.cameras,
-                                              image_size=plan.image_size))
+    if backend is None:  # its cameras render in step with the virtual clock, at the rate the loop records them
+        sim = SimConfig(episode_seconds=plan.max_episode_s, cameras=plan.cameras, image_size=plan.image_size)
+        backend = SteppedCameraSim(sim, camera_every(sim.control_hz, StationConfig.record_camera_hz))
     if not backend.is_connected:
         backend.connect()
     operator_cls = {ArbitrationMode.DEMO: DemoOperator, ArbitrationMode.RAC: RacOperator,
                     ArbitrationMode.HG_DAGGER: HgDaggerOperator, ArbitrationMode.DAGGER: DaggerOperator}[mode]
-    operator = operator_cls(backend, plan.operator)
+    operator = operator_cls(backend, plan.operator or OperatorConfig(
+        noise=DEMO_NOISE if mode == ArbitrationMode.DEMO else 0.0))
     if policy is None and mode != ArbitrationMode.DEMO:
         policy = WeakExpertPolicy(backend, failure_rate=plan.failure_rate, seed=plan.seed)
     recorder = recorder or EpisodeRecorder(db, store, backend=backend)
