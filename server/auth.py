@@ -19,6 +19,7 @@ from fastapi import HTTPException, status
 from rac_core.errors import PermissionDenied
 from rac_core.vocabulary import ROLE_RANK, Role
 from storage.db import Session
+from storage.repositories import stations as stations_repo
 from storage.repositories import users as users_repo
 
 TOKEN_PREFIX = "rac_"  # makes tokens recognisable in logs and secret scanners
@@ -39,6 +40,14 @@ class Principal:
     def has_role(self, role: Role) -> bool:
         """True when this principal's role ranks at least ``role``."""
         return ROLE_RANK[self.role] >= ROLE_RANK[role]
+
+
+def may_drive(session: Session, principal: Principal, station_id: int) -> bool:
+    """Who may drive a station (start episodes, send events, teleoperate): a supervisor or an admin
+    any station, an operator only the one assigned to them. The API's routes and sockets and the
+    console's station list all ask this."""
+    return principal.has_role(Role.SUPERVISOR) or stations_repo.is_station_operator(
+        session, station_id, principal.user_id)
 
 
 def new_token() -> str:

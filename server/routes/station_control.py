@@ -27,18 +27,19 @@ from rac_core.teleop import (
     refusal_frame,
     teleop_message_schema,
 )
-from rac_core.vocabulary import EpisodeMode, Outcome, Role
+from rac_core.vocabulary import EpisodeMode, Outcome
 from server.auth import (
     WS_SUBPROTOCOL,
     WS_TOKEN_PROTOCOL,
     Principal,
+    may_drive,
     principal_for_token,
     websocket_credentials,
 )
 from server.deps import AnyUser, PathId, current_principal
 from server.errors import ERROR_RESPONSES, close_reason
 from server.schemas.common import Id, StrictInt
-from server.station.service import StationManager, StationService, validate_event_name
+from server.station.service import StationManager, StationService, StationState, validate_event_name
 from server.station.sockets import (
     OBSERVER_CLOSE_CODE,
     MessageRate,
@@ -104,17 +105,6 @@ class EventResult(BaseModel):
     reason: str | None = None
 
 
-class StationStatePublic(BaseModel):
-    """The live state of a station."""
-
-    station_id: int
-    snapshot: dict[str, Any]
-    round_id: int | None
-    budget: dict[str, Any] | None
-    teleop: dict[str, Any]
-    last_episode: dict[str, Any] | None
-
-
 _bearer = HTTPBearer(auto_error=False)
 
 
@@ -133,11 +123,6 @@ def _caller(
 Caller = Annotated[Principal, Depends(_caller)]
 
 
-def _check_drivable(request: Request, principal: Principal, station_id: int) -> None:
-    with request.app.state.db.session() as session:
-        _drivable(session, principal, station_id)
-
-
 def _manager(request: Request) -> StationManager:
     manager = getattr(request.app.state, "stations", None)
     if manager is None:
@@ -146,17 +131,22 @@ def _manager(request: Request) -> StationManager:
 
 
 def _drivable(session, principal: Principal, station_id: int) -> None:
-    station = stations_repo.get_station(session, station_id)
-    if principal.has_role(Role.SUPERVISOR):
-        return
-    if station.operator_id is None or station.operator_id != principal.user_id:
+    """NotFound for an unknown station, PermissionDenied unless ``server.auth.may_drive``."""
+    stations_repo.get_station(session, station_id)
+    if not may_drive(session, principal, station_id):
         raise PermissionDenied(
             f"operators may drive only their own station; station {station_id} is not assigned to {principal.name}"
         )
 
 
-def _live(request: Request, station_id: int) -> StationService:
+def _driven(station_id: PathId, request: Request, principal: Caller) -> StationService:
+    """The live station the caller may drive: 404 if unknown or not live here, 403 if not theirs."""
+    with request.app.state.db.session() as session:
+        _drivable(session, principal, station_id)
     return _manager(request).get(station_id)
+
+
+Driven = Annotated[StationService, Depends(_driven)]  # every route that drives a station takes it
 
 
 def _result(result) -> EventResult:
@@ -167,67 +157,55 @@ def _result(result) -> EventResult:
 
 
 @router.post("/{station_id}/episodes", response_model=EpisodeStarted, status_code=status.HTTP_201_CREATED)
-def start_episode(station_id: PathId, body: EpisodeStart, request: Request, principal: Caller) -> EpisodeStarted:
+def start_episode(station_id: PathId, body: EpisodeStart, service: Driven, principal: Caller) -> EpisodeStarted:
     """Start an episode (409 if one is running, the round is closed or refuses the mode)."""
-    _check_drivable(request, principal, station_id)
-    service = _live(request, station_id)
     episode_id = service.start_episode(body.round_id, mode=body.mode, operator_id=principal.user_id, seed=body.seed)
     return EpisodeStarted(episode_id=episode_id, station_id=station_id, mode=body.mode)
 
 
 @router.post("/{station_id}/events", response_model=EventResult)
-def post_event(station_id: PathId, body: EventRequest, request: Request, principal: Caller) -> EventResult:
+def post_event(station_id: PathId, body: EventRequest, service: Driven) -> EventResult:
     """Apply an operator event; 409 with the reason when the state machine refuses it."""
-    _check_drivable(request, principal, station_id)
-    event = validate_event_name(body.event)
-    return _result(_live(request, station_id).request(event))
+    return _result(service.request(validate_event_name(body.event)))
 
 
 @router.post("/{station_id}/mark", response_model=EventResult)
-def mark_correcting(station_id: PathId, request: Request, principal: Caller) -> EventResult:
+def mark_correcting(station_id: PathId, service: Driven) -> EventResult:
     """"Recovered, now correcting" (409 outside a recovery)."""
-    _check_drivable(request, principal, station_id)
-    return _result(_live(request, station_id).request(Event.MARK_CORRECTING))
+    return _result(service.request(Event.MARK_CORRECTING))
 
 
 @router.post("/{station_id}/end-intervention", response_model=EventResult)
-def end_intervention(station_id: PathId, request: Request, principal: Caller) -> EventResult:
+def end_intervention(station_id: PathId, service: Driven) -> EventResult:
     """End the intervention (rac: ends the episode; hg_dagger: hands back to the policy)."""
-    _check_drivable(request, principal, station_id)
-    return _result(_live(request, station_id).request(Event.END_INTERVENTION))
+    return _result(service.request(Event.END_INTERVENTION))
 
 
 @router.post("/{station_id}/outcome", response_model=EventResult)
-def set_outcome(station_id: PathId, body: OutcomeRequest, request: Request, principal: Caller) -> EventResult:
+def set_outcome(station_id: PathId, body: OutcomeRequest, service: Driven) -> EventResult:
     """End the episode with the operator's verdict."""
-    _check_drivable(request, principal, station_id)
-    event = Event.TASK_SUCCESS if body.outcome == Outcome.SUCCESS else Event.TASK_FAILURE
-    return _result(_live(request, station_id).request(event))
+    return _result(service.request(Event.TASK_SUCCESS if body.outcome == Outcome.SUCCESS else Event.TASK_FAILURE))
 
 
 @router.post("/{station_id}/abort", response_model=EventResult)
-def abort(station_id: PathId, request: Request, principal: Caller) -> EventResult:
+def abort(station_id: PathId, service: Driven) -> EventResult:
     """Abort the running episode (it is filed as aborted)."""
-    _check_drivable(request, principal, station_id)
-    return _result(_live(request, station_id).request(Event.OPERATOR_ABORT))
+    return _result(service.request(Event.OPERATOR_ABORT))
 
 
-@router.post("/{station_id}/resume", response_model=StationStatePublic)
-def resume(station_id: PathId, request: Request, principal: Caller) -> StationStatePublic:
+@router.post("/{station_id}/resume", response_model=StationState)
+def resume(station_id: PathId, service: Driven) -> StationState:
     """The operator's Resume: a held robot (start-up, after a fault) may move again; 409 with the reason if not."""
-    _check_drivable(request, principal, station_id)
-    service = _live(request, station_id)
     service.resume()
-    return StationStatePublic(**service.state().__dict__)
+    return service.state()
 
 
-@router.get("/{station_id}/state", response_model=StationStatePublic)
-def get_state(station_id: PathId, request: Request, _: Caller) -> StationStatePublic:
+@router.get("/{station_id}/state", response_model=StationState)
+def get_state(station_id: PathId, request: Request, _: Caller) -> StationState:
     """Phase, clutch, sub-task, progress, budget and tick statistics of a live station."""
     with request.app.state.db.session() as session:
         stations_repo.get_station(session, station_id)
-    state = _live(request, station_id).state()
-    return StationStatePublic(**state.__dict__)
+    return _manager(request).get(station_id).state()
 
 
 @router.get("/teleop/schema", response_model=dict[str, Any])

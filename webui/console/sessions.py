@@ -7,9 +7,8 @@ import threading
 from typing import Any
 
 from rac_core.vocabulary import Role
-from server.auth import Principal, hash_token, is_bootstrap_token, principal_for_token
+from server.auth import Principal, hash_token, is_bootstrap_token, may_drive, principal_for_token
 from storage.db import Database
-from storage.repositories import stations as stations_repo
 from storage.repositories import users as users_repo
 from webui.console.view import _ClientView
 
@@ -18,11 +17,10 @@ TOKEN_HINT = "rac_... (from `rac token create YOUR_NAME`)"  # the sign-in field'
 
 
 def drivable_stations(db: Database, principal: Principal, live: list[int]) -> list[int]:
-    """The live stations ``principal`` may drive: supervisors all, operators their own."""
-    if principal.has_role(Role.SUPERVISOR):
-        return list(live)
+    """The live stations ``principal`` may drive (``server.auth.may_drive``: supervisors all,
+    operators their own)."""
     with db.session() as session:
-        return [sid for sid in live if stations_repo.is_station_operator(session, sid, principal.user_id)]
+        return [sid for sid in live if may_drive(session, principal, sid)]
 
 
 class SessionsMixin:
