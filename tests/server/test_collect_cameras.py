@@ -58,3 +58,25 @@ def test_an_unknown_camera_is_refused_by_name(rac_cli, sqlite_url):
     exp_id = _round_zero(sqlite_url)
     shown = rac_cli(["collect", "--experiment", exp_id, "--round", 0, "--cameras", "overhead,top"])
     assert shown.exit_code == 2 and "--cameras: unknown camera top" in shown.output
+
+
+def test_headless_cameras_are_recorded_at_their_rate_in_step_with_the_frames(tmp_path, sqlite_url):
+    """15 Hz images over 60 Hz frames, each showing its own frame's state: the virtual clock waits
+    for the renderer instead of running ahead of it."""
+    from server.station.collect import CollectPlan, run_collection
+
+    exp_id = _round_zero(sqlite_url)
+    db = Database(sqlite_url)
+    store = FrameStore(tmp_path / "frames")
+    report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=0, episodes=1, max_episode_s=4,
+                                                   cameras=("overhead", "left_wrist"), image_size=(32, 48)))
+    db.dispose()
+    reader = store.reader(report.episodes[0].episode_id)
+    frames, t_sim = len(reader), reader.column("t_sim")
+    assert frames >= 200
+    for cam in ("overhead", "left_wrist"):
+        times = reader.camera_times(cam)
+        have = np.flatnonzero(np.isfinite(times))
+        assert abs(len(have) - frames * 15 / 60) <= 1, (cam, len(have), frames)
+        lag = t_sim[have] - times[have]
+        assert np.all(np.abs(lag) <= 1 / 60 + 1e-9), (cam, float(np.abs(lag).max()))
