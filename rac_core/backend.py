@@ -251,8 +251,10 @@ class RobotView(abc.ABC):
         """World poses of the end-effector targets of a 14-D ``action``, one per arm in ``ARMS`` order."""
 
 
-def validate_action(action: Any) -> np.ndarray:
-    """The action as a float64 (14,) array, or ``InvalidAction`` saying what was expected."""
+def action_array(action: Any) -> np.ndarray:
+    """The action as a float64 (14,) array, NaN and inf let through, or ``InvalidAction`` saying
+    what shape was expected. The safety filter reads actions with it (it turns a non-finite one
+    into a hold); ``validate_action`` adds the finiteness a backend needs."""
     try:
         arr = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -263,6 +265,12 @@ def validate_action(action: Any) -> np.ndarray:
             expected=(ACTION_DIM,),
             got=arr.shape,
         )
+    return arr
+
+
+def validate_action(action: Any) -> np.ndarray:
+    """The action as a finite float64 (14,) array, or ``InvalidAction`` saying what was expected."""
+    arr = action_array(action)
     bad = np.flatnonzero(~np.isfinite(arr))
     if bad.size:
         raise InvalidAction(

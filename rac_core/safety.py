@@ -24,7 +24,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from rac_core.backend import ACTION_DIM, ARM_ACTION_DIM, ARMS
+from rac_core.backend import ARM_ACTION_DIM, ARMS, action_array, validate_action
 from rac_core.errors import Conflict, InvalidInput
 from rac_core.se3 import SO3, vector_norm
 from rac_core.vocabulary import Actor
@@ -40,10 +40,6 @@ class SafetyLimit(StrEnum):
     ROTATION_RATE = "rotation_rate"
     GRIPPER_RATE = "gripper_rate"
     GRIPPER_RANGE = "gripper_range"
-
-
-class InvalidActionShape(InvalidInput):
-    """An action source produced something that is not a 14-D vector (a bug in that source)."""
 
 
 @dataclass(frozen=True)
@@ -138,9 +134,7 @@ class SafetyFilter:
 
     def reset(self, current_action: np.ndarray) -> None:
         """Start an episode from the robot's current command; counters start from zero."""
-        action = self._check_shape(current_action)
-        if not np.all(np.isfinite(action)):
-            raise InvalidInput("the initial action must be finite")
+        action = validate_action(current_action)  # the robot's own command: 14-D and finite
         self._last = self._clip_workspace(action.copy())[0]
         self._last_rotations = [None] * len(ARMS)
         self._last_actor = None
@@ -150,7 +144,7 @@ class SafetyFilter:
         """The safe version of ``action`` from ``actor`` for this tick."""
         if self._last is None:
             raise Conflict("the safety filter has not been reset for an episode")
-        proposed = self._check_shape(action)
+        proposed = action_array(action)  # InvalidAction: not a 14-D vector (a bug in its source)
         limits: set[SafetyLimit] = set()
         handover = self._last_actor is not None and actor != self._last_actor
         self._last_actor = actor
@@ -238,14 +232,3 @@ class SafetyFilter:
             action[i + 6] = np.clip(action[i + 6], 0.0, 1.0)
         return action, clipped
 
-    @staticmethod
-    def _check_shape(action: np.ndarray) -> np.ndarray:
-        try:
-            arr = np.asarray(action, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise InvalidActionShape(f"action must be a numeric ({ACTION_DIM},) array: {exc}") from None
-        if arr.shape != (ACTION_DIM,):
-            raise InvalidActionShape(
-                f"action must have shape ({ACTION_DIM},) = 2 arms x [x, y, z, rx, ry, rz, gripper], got {arr.shape}"
-            )
-        return arr

@@ -7,9 +7,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from rac_core.backend import InvalidAction
 from rac_core.clutch import arm_gripper, arm_pose, make_action
 from rac_core.errors import Conflict, InvalidInput
-from rac_core.safety import InvalidActionShape, SafetyConfig, SafetyFilter, SafetyLimit
+from rac_core.safety import SafetyConfig, SafetyFilter, SafetyLimit
 from rac_core.se3 import SE3, SO3
 from rac_core.vocabulary import Actor
 
@@ -125,7 +126,7 @@ def test_counters_are_per_episode() -> None:
 def test_misuse_is_refused_with_a_reason() -> None:
     with pytest.raises(Conflict, match="reset"):
         SafetyFilter(CFG).filter(action(), Actor.POLICY)
-    with pytest.raises(InvalidActionShape, match=r"\(14,\)"):
+    with pytest.raises(InvalidAction, match=r"\(14,\)"):
         fresh().filter(np.zeros(7), Actor.POLICY)
     with pytest.raises(InvalidInput, match="max_translation"):
         SafetyConfig(max_translation=0.0)
