@@ -68,3 +68,20 @@ def test_station_create_with_its_operator(rac_cli, sqlite_url):
         db.dispose()
     taken = rac_cli(["station", "create", "bench-2"])
     assert taken.exit_code == 1 and "a station named 'bench-2' already exists" in taken.output
+
+
+def test_experiment_create_takes_the_dagger_oracle_and_refuses_an_unknown_protocol(rac_cli, sqlite_url):
+    task_id = _task(sqlite_url)
+    made = rac_cli(["experiment", "create", "oracle", "--task", task_id, "--round-budget", 10, "--protocol", "dagger"])
+    assert made.exit_code == 0, made.output
+    assert "created experiment 'oracle' (id 1)" in made.output and "dagger" in made.output
+    unknown = rac_cli(["experiment", "create", "x", "--task", task_id, "--round-budget", 10, "--protocol", "oracle"])
+    assert unknown.exit_code == 2 and "dagger" in unknown.output  # the choices are listed
+    db = Database(sqlite_url)
+    try:
+        with db.session() as session:
+            from storage.repositories import experiments
+
+            assert [e.name for e in experiments.list_experiments(session, offset=0, limit=10).items] == ["oracle"]
+    finally:
+        db.dispose()

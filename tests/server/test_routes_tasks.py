@@ -92,17 +92,22 @@ def test_create_filter_and_update_experiments(supervisor, operator, world):
     assert [e["name"] for e in operator.get("/experiments", params={"protocol": "hg_dagger"}).json()["items"]] == [
         "baseline"
     ]
-    assert operator.get("/experiments", params={"task_id": task_id}).json()["total"] == 2
+    oracle = supervisor.post("/experiments", json={**EXP, "name": "oracle", "protocol": "dagger", "task_id": task_id})
+    assert oracle.status_code == 201 and oracle.json()["protocol"] == "dagger"  # the simulator's oracle arm
+    assert [e["name"] for e in operator.get("/experiments", params={"protocol": "dagger"}).json()["items"]] == [
+        "oracle"
+    ]
+    assert operator.get("/experiments", params={"task_id": task_id}).json()["total"] == 3
     updated = supervisor.patch(f"/experiments/{exp['id']}", json={"status": "finished"}).json()
     assert updated["status"] == "finished"
-    assert operator.get("/experiments", params={"status": "active"}).json()["total"] == 1
+    assert operator.get("/experiments", params={"status": "active"}).json()["total"] == 2
     assert operator.patch(f"/experiments/{exp['id']}", json={"status": "archived"}).status_code == 403
 
 
 @pytest.mark.parametrize(
     ("change", "field"),
     [
-        ({"protocol": "dagger"}, "body.protocol"),
+        ({"protocol": "oracle"}, "body.protocol"),
         ({"round_budget": 0}, "body.round_budget"),
         ({"round_budget": -5}, "body.round_budget"),
         ({"num_rounds": 0}, "body.num_rounds"),
