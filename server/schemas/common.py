@@ -7,7 +7,7 @@ import math
 from collections.abc import Iterator
 from typing import Annotated, Any, Generic, TypeVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StringConstraints
 
 from storage.models import MAX_INT32
 
@@ -16,18 +16,30 @@ MAX_JSON_CHARS = 64 * 1024  # characters a free-form JSON field may take as comp
 
 # A name: 1-128 printable characters after trimming (no control characters), not all spaces
 # (the pattern says so too, so a client reading the schema knows that " " is no name).
-Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128,
-                                        pattern=r"^[^\x00-\x1f\x7f]*[^\x00-\x1f\x7f\s][^\x00-\x1f\x7f]*$")]
+NAME_PATTERN = r"^[^\x00-\x1f\x7f]*[^\x00-\x1f\x7f\s][^\x00-\x1f\x7f]*$"
+Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128, pattern=NAME_PATTERN)]
 # Free text without NUL bytes (PostgreSQL refuses them), at most 10 000 characters.
 Text = Annotated[str, StringConstraints(max_length=10_000, pattern=r"^[^\x00]*$")]
 # A non-empty free text.
 NonEmptyText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=10_000,
                                                 pattern=r"^[^\x00]*[^\x00\s][^\x00]*$")]
+
+
+def _integral_number(value: Any) -> Any:
+    """``140.0`` as ``140``: JSON has one number type, and JSON Schema's ``integer`` (what the
+    OpenAPI document says) is any number whose fraction is zero; ``140.5`` stays refused."""
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    return value
+
+
 # Numbers and flags in request bodies are strict: JSON's own type only (no "3" or true for a
-# number, no 0 or "yes" for a flag; an integer is still a valid float).
-Id = Annotated[int, Field(strict=True, ge=1, le=MAX_INT32)]  # ids are INTEGER columns
-FrameIndex = Annotated[int, Field(strict=True, ge=0, le=MAX_INT32, description="Frame index, 0-based")]
-StrictInt = Annotated[int, Field(strict=True)]
+# number, no 0 or "yes" for a flag; an integer is still a valid float, and a number with a zero
+# fraction, 140.0, a valid integer, as the schema's "integer" says).
+_Integral = BeforeValidator(_integral_number)
+Id = Annotated[int, _Integral, Field(strict=True, ge=1, le=MAX_INT32)]  # ids are INTEGER columns
+FrameIndex = Annotated[int, _Integral, Field(strict=True, ge=0, le=MAX_INT32, description="Frame index, 0-based")]
+StrictInt = Annotated[int, _Integral, Field(strict=True)]
 StrictFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]  # finite
 StrictBool = Annotated[bool, Field(strict=True)]
 

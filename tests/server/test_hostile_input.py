@@ -248,7 +248,7 @@ def test_json_nested_past_what_the_parser_reads_is_refused_not_a_crash(superviso
 
 WRONG = {
     "boolean": [0, 1, "true", None],
-    "integer": [False, True, "3", 3.0, 3.5],
+    "integer": [False, True, "3", 3.5],  # 3.0 is the JSON number 3: see the test below
     "number": [False, True, "1.5"],
 }
 
@@ -277,6 +277,32 @@ def test_numbers_and_flags_of_every_request_body_take_only_their_own_json_type(a
             checked.add((kinds.pop(), name))
     names = {name for _, name in checked}
     assert {"is_active", "score", "budget", "round_budget", "experiment_id", "sigma_px"} <= names, checked
+
+
+def test_an_integer_written_with_a_zero_fraction_is_that_integer(supervisor, world):
+    # JSON has one number type and the schema's "integer" takes any number with a zero fraction
+    # (schemathesis sends 140.0 as a valid integer): the server takes what its schema promises
+    task = world.task()
+    r = supervisor.post("/experiments", json={"name": "e", "task_id": float(task), "protocol": "rac",
+                                              "round_budget": 140.0, "num_rounds": 2.0})
+    assert r.status_code == 201, r.text
+    assert r.json()["round_budget"] == 140 and r.json()["task_id"] == task
+    refused = supervisor.post("/experiments", json={"name": "f", "task_id": task, "protocol": "rac",
+                                                    "round_budget": 140.5, "num_rounds": 2})
+    assert refused.status_code == 422 and "round_budget" in refused.json()["message"]
+    too_big = supervisor.post("/experiments", json={"name": "g", "task_id": task, "protocol": "rac",
+                                                    "round_budget": 1e300, "num_rounds": 2})
+    assert too_big.status_code == 422 and "round_budget" in too_big.json()["message"]
+
+
+def test_a_path_name_with_a_control_character_is_refused_as_the_schema_says(app, supervisor):
+    import re
+
+    spec = app.openapi()["paths"]["/api/v1/studies/{name}"]["get"]["parameters"]
+    pattern = next(p for p in spec if p["name"] == "name")["schema"]["pattern"]
+    assert not re.fullmatch(pattern, "a\x00b") and re.fullmatch(pattern, "pilot study")
+    r = supervisor.get("/studies/a%00b")
+    assert r.status_code == 422 and "name" in r.json()["message"], r.text
 
 
 def test_the_openapi_document_lists_the_answers_a_body_can_get(app):
