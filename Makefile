@@ -10,12 +10,16 @@ export RAC_TEST_POSTGRES_URL ?= postgresql+psycopg://postgres@127.0.0.1:5432/tes
 
 .PHONY: run test install migrate bench clean
 
+# -qq: pip says nothing but errors (a fresh install printed about 190 lines of build warnings)
+PIP := $(BIN)/pip --disable-pip-version-check
+
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
+	$(PIP) install -qq --upgrade pip
 
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[test]'
+	@echo "installing the project and its dependencies into $(VENV) (a few minutes the first time)"
+	$(PIP) install -qq -e '.[test]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -4,6 +4,8 @@ the API with the simulated (or, ``--backend xarm``, the real) station and the op
 
 from __future__ import annotations
 
+import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal
 
@@ -39,8 +41,23 @@ def serve(
     if robot is not None:
         err.print(f"xArm station xarm-1{' on the stand-in' if stand_in or robot.stand_in else ''}: "
                   "the arms are held until an operator presses Resume in the console")
-    uvicorn.run(create_app(settings, robot=robot, stand_in=stand_in), host=settings.host, port=settings.port,
-                log_level="info")
+    server = uvicorn.Server(uvicorn.Config(create_app(settings, robot=robot, stand_in=stand_in), host=settings.host,
+                                          port=settings.port, log_level="info"))
+    threading.Thread(target=announce_when_serving, args=(server, settings, robot is not None or settings.sim_station),
+                     name="startup-banner", daemon=True).start()
+    server.run()
+
+
+def announce_when_serving(server, settings, console: bool, poll_s: float = 0.2) -> None:  # type: ignore[no-untyped-def]
+    """Print the start-up banner (``rac_app.serve.startup_banner``) once uvicorn says it serves: the
+    last thing start-up prints, so it is what a newcomer reads."""
+    from rac_app.serve import startup_banner
+
+    while not server.started:
+        if server.should_exit:
+            return
+        time.sleep(poll_s)
+    err.print("\n".join(startup_banner(settings, console=console)), markup=False, highlight=False)
 
 
 def load_robot(path: Path | None) -> RobotConfig:

@@ -33,6 +33,28 @@ def create_app(settings: Settings | None = None, robot: RobotConfig | None = Non
     return create_api_app(settings, start_stations=settings.sim_station, services=services)
 
 
+def startup_banner(settings: Settings, *, console: bool) -> list[str]:
+    """What ``rac serve`` prints once it serves: where each page is and which token signs in.
+
+    The development admin token is public (it is refused off loopback), so it is shown; any other
+    is a secret and only named.
+    """
+    from server.settings import DEFAULT_ADMIN_TOKEN
+
+    host = "127.0.0.1" if settings.host in ("0.0.0.0", "::") else settings.host
+    base = f"http://{host}:{settings.port}"
+    token = (f"{DEFAULT_ADMIN_TOKEN} (the development admin token)" if settings.admin_token == DEFAULT_ADMIN_TOKEN
+             else "the RAC_ADMIN_TOKEN you set (admin)")
+    lines = ["RaC is serving:"]
+    if console:
+        lines.append(f"  operator console  http://{host}:{settings.viser_port}")
+    lines += [f"  supervisor page   {base}/supervisor",
+              f"  VR headset page   {base}/vr",
+              f"  REST API          {base}/api/v1 (docs: {base}/docs)",
+              f"  sign in with      {token}; an operator's own: rac token create NAME"]
+    return lines
+
+
 @contextmanager
 def console_service(app: FastAPI) -> Iterator[object]:
     """Run the operator console over ``app``'s stations while the app serves."""
