@@ -23,8 +23,9 @@ from rac_core.sim.batch_eval import CheckpointSource, RolloutSettings, TrialResu
 from rac_core.sim.milestones import MILESTONES, MilestoneSubscriber
 from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EvaluationStatus, Outcome
+from server.station.checkpoint_policy import checkpoint_file
 from storage.db import Database
-from storage.repositories import checkpoints, evaluations
+from storage.repositories import evaluations
 
 __all__ = ["TrialResult", "checkpoint_file", "evaluate_checkpoint", "run_trials", "summary_dict"]
 
@@ -77,13 +78,6 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
         if own:
             backend.close()
     return results
-
-
-def checkpoint_file(db: Database, artifacts_dir: Path, checkpoint_id: int) -> Path:
-    """The file of a registered checkpoint (a relative path lies in the artifacts folder)."""
-    with db.session() as session:
-        path = Path(checkpoints.get_checkpoint(session, checkpoint_id).path)
-    return path if path.is_absolute() else Path(artifacts_dir) / path
 
 
 def summary_dict(results: list[TrialResult]) -> tuple[EvaluationSummary, dict]:

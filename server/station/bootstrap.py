@@ -20,7 +20,7 @@ import numpy as np
 
 from rac_core.runtime import Policy
 from server.settings import Settings
-from server.station.checkpoint_policy import CheckpointPolicy
+from server.station.checkpoint_policy import CheckpointPolicy, artifact_path
 from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -88,11 +88,6 @@ class CheckpointPolicies:
         self._cache: dict[int, Policy] = {}
         self._fallback: Policy | None = None
 
-    def checkpoint_path(self, path: str) -> Path:
-        """Checkpoint paths are stored relative to the artifacts folder (absolute ones kept)."""
-        p = Path(path)
-        return p if p.is_absolute() else self.artifacts_dir / p
-
     def __call__(self, experiment_id: int) -> Policy | None:
         with self.db.session() as session:
             ckpt = checkpoints.newest_checkpoint(session, experiment_id)
@@ -105,7 +100,7 @@ class CheckpointPolicies:
             if ckpt_id not in self._cache:
                 from rac_core.policy.inference import FlowPolicy
 
-                policy = FlowPolicy(self.checkpoint_path(ckpt_path), device=self.device)
+                policy = FlowPolicy(artifact_path(self.artifacts_dir, ckpt_path), device=self.device)
                 self._cache = {ckpt_id: CheckpointPolicy(policy, ckpt_id)}
             return self._cache[ckpt_id]
 

@@ -20,6 +20,21 @@ from rac_core.runtime import Policy, PolicyMetadata
 CHECKPOINT_ID_KEY = "checkpoint_id"  # the metadata.extra entry that names the registered checkpoint
 
 
+def artifact_path(artifacts_dir: Path, stored: str | Path) -> Path:
+    """Where a path stored with a checkpoint row points: a relative one lies in the artifacts
+    folder (the worker stores them so), an absolute one (an imported file) is kept."""
+    path = Path(stored)
+    return path if path.is_absolute() else Path(artifacts_dir) / path
+
+
+def checkpoint_file(db: Any, artifacts_dir: Path, checkpoint_id: int) -> Path:
+    """The file of registered checkpoint ``checkpoint_id`` (NotFound for an unknown id)."""
+    from storage.repositories import checkpoints
+
+    with db.session() as session:
+        return artifact_path(artifacts_dir, checkpoints.get_checkpoint(session, checkpoint_id).path)
+
+
 def network_name(action_head: str) -> str:
     """What people call a policy network with this action head (``PolicyConfig.action_head``)."""
     return "flow-mlp" if action_head == "mlp" else "flow-mmdit"
@@ -45,7 +60,6 @@ class CheckpointPolicy(Policy):
              seed: int = 0) -> CheckpointPolicy:
         """The policy of a registered checkpoint (NotFound for an unknown id)."""
         from rac_core.policy.inference import FlowPolicy
-        from server.evaluate import checkpoint_file
 
         return cls(FlowPolicy(checkpoint_file(db, artifacts_dir, checkpoint_id), device=device, seed=seed),
                    checkpoint_id)
