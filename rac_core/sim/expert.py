@@ -40,6 +40,11 @@ CARRY_Z = 0.21  # tool height while carrying parts over the table (m)
 SAFE_Z = 0.17  # tool height recovery rises to before moving sideways (m)
 SEATED_TOL_Z = 0.0025  # a part this close above its seat counts as seated (m)
 SEAT_DWELL_S = 0.1  # how long a seated part is held closed before the gripper opens (s)
+# How far off a held part may be (centre from the target's axis, yaw from square) when the expert
+# starts lowering it into a cavity: the rims' lead-in guides in what the 3 mm clearance alone
+# would stop, so with one the expert lowers sooner instead of aligning to a millimetre first.
+LOWER_TOL_XY = 0.005 if scene.LEAD_IN > 0 else 0.0015  # (m)
+LOWER_TOL_YAW = 0.08 if scene.LEAD_IN > 0 else 0.02  # (rad)
 
 
 def _wrap(a: float) -> float:
@@ -382,11 +387,11 @@ class ScriptedExpert:
             if tcp[2] > CARRY_Z - 0.02:
                 wait[:2] = ASSEMBLY_XY + np.array([-0.03, -0.13]) + self.hover
             return Goal(wait, yaw, 1.0, 0.25, f"wait_{name}")
-        if bottom < entry_z + 0.004 and xy_err < 0.004:
-            # Inside the cavity: keep lowering, re-centring as it goes.
+        if bottom < entry_z + 0.004 and xy_err < max(LOWER_TOL_XY, 0.004):
+            # Inside the cavity (or on its lead-in): keep lowering, re-centring as it goes.
             z = final_bottom_z + tool_minus_bottom - 0.004
             return Goal(np.array([goal_xy[0], goal_xy[1], z]), yaw, 1.0, 0.04, f"lower_{name}")
-        if xy_err < 0.0015 and yaw_err < 0.02 and bottom < entry_z + 0.03:
+        if xy_err < LOWER_TOL_XY and yaw_err < LOWER_TOL_YAW and bottom < entry_z + 0.03:
             z = final_bottom_z + tool_minus_bottom - 0.004
             return Goal(np.array([goal_xy[0], goal_xy[1], z]), yaw, 1.0, 0.04, f"lower_{name}")
         if bottom < entry_z + 0.01:
