@@ -76,19 +76,10 @@ def start_console(settings: Settings, db: Database, store: FrameStore, manager: 
 
     The overhead overlay shows the newest heatmap built for any experiment (``rac heatmap build``).
     """
-    from rac_core.heatmap import Heatmap
-    from storage.repositories import heatmaps
+    from server.heatmap_service import HeatmapService
     from webui.console import ConsoleConfig, OperatorConsole
 
-    heatmap = None
-    with db.session() as session:
-        row = heatmaps.newest_of_any_experiment(session)
-        path = settings.artifacts_dir / row.path if row is not None else None
-    if path is not None and path.is_file():
-        try:
-            heatmap = Heatmap.load(path)
-        except Exception:  # a broken artifact must not keep the console from starting
-            log.exception("could not load heatmap %s", path)
+    heatmap = HeatmapService(db, store, settings.artifacts_dir).newest_of_any_experiment()
     console = OperatorConsole(manager, db, store, settings, heatmap=heatmap,
                               config=ConsoleConfig(view_3d=settings.console_view_3d))
     console.start()

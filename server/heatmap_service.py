@@ -464,6 +464,25 @@ class HeatmapService:
                 self._heatmaps.popitem(last=False)
         return hm
 
+    def newest_of_any_experiment(self) -> Heatmap | None:
+        """The most recently built heatmap of any experiment, loaded (what a fresh console overlays).
+
+        None when none was built or its artifact cannot be read: a missing or broken file is
+        logged and must not keep the console from starting.
+        """
+        with self.db.session() as s:
+            row = repo.newest_of_any_experiment(s)
+            info = HeatmapInfo.of(row) if row is not None else None
+        if info is None:
+            return None
+        try:
+            return self.heatmap(info)
+        except MissingArtifact as exc:
+            log.warning("%s", exc)
+        except Exception:
+            log.exception("could not load heatmap %s (%s)", info.id, info.path)
+        return None
+
     def load(
         self,
         experiment_id: int,

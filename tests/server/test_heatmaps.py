@@ -343,6 +343,21 @@ def test_live_overlay_follows_the_subtask_and_picks_up_a_rebuild(service, camera
     assert np.abs(after[v2, u2].astype(int) - 90).max() > 60
 
 
+def test_a_fresh_console_overlays_the_newest_heatmap_and_starts_without_a_broken_one(service, caplog):
+    """What ``rac serve`` hands the console at start-up (``HeatmapService.newest_of_any_experiment``)."""
+    assert service.newest_of_any_experiment() is None  # nothing built yet
+    exp_id, round_id = make_experiment(service.db, "newest")
+    ids = [record_demo(service.db, service.store, round_id, seed) for seed in range(2)]
+    info = service.build(exp_id, BuildRequest(sigma_px=2.0, episode_ids=tuple(ids)))
+    fresh = HeatmapService(service.db, service.store, service.artifacts_dir)  # the console's own, cold cache
+    shown = fresh.newest_of_any_experiment()
+    np.testing.assert_array_equal(shown.counts, Heatmap.load(service.artifacts_dir / info.path).counts)
+
+    (service.artifacts_dir / info.path).unlink()
+    assert HeatmapService(service.db, service.store, service.artifacts_dir).newest_of_any_experiment() is None
+    assert "missing from the artifacts folder" in caplog.text
+
+
 # --------------------------------------------------------------------------- API
 
 @pytest.fixture
