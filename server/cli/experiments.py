@@ -57,6 +57,22 @@ def _json_object(text: str | None, option: str) -> dict[str, Any]:
     return value
 
 
+def _training_line(cfg: dict[str, Any]) -> str:
+    """How the experiment's rounds train, in words: the preset, and its steps or epochs."""
+    from rac_core.policy.recipes import training_recipe
+
+    training = cfg.get("training", {})
+    preset = training.get("policy", cfg.get("policy"))
+    if preset is None:
+        return "the worker's default preset"
+    length = {**training_recipe(preset), **training}
+    if "steps" in training and "epochs" not in training:
+        return f"{preset}, {training['steps']} steps"
+    if length.get("epochs"):
+        return f"{preset}, {length['epochs']:g} epochs of its data (the preset's recipe)"
+    return f"{preset}, {length.get('steps', 'the worker default')} steps"
+
+
 def training_config(config: dict[str, Any], policy: str | None, steps: int | None) -> dict[str, Any]:
     """The experiment config with ``--policy``/``--steps`` written into its ``training`` section."""
     from rac_core.policy.config import PRESET_NAMES
@@ -100,10 +116,8 @@ def create_experiment(
     with _session() as session:
         exp = experiments.create_experiment(session, name=name.strip(), task_id=task, protocol=protocol,
                                             round_budget=round_budget, num_rounds=rounds, config=cfg)
-        training = cfg.get("training", {})
         out.print(f"created experiment {exp.name!r} (id {exp.id}) on task {task}: {protocol.value}, round 0 and "
-                  f"{rounds} round(s) after it, {round_budget} frames each; training "
-                  f"{training.get('policy', 'the worker default')}, {training.get('steps', 'default')} steps")
+                  f"{rounds} round(s) after it, {round_budget} frames each; training {_training_line(cfg)}")
         out.print(f"next: rac round open --experiment {exp.id}")
 
 

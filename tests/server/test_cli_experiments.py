@@ -25,6 +25,9 @@ def test_a_newcomer_creates_an_experiment_and_walks_its_rounds(rac_cli, sqlite_u
     assert "created experiment 'first' (id 1)" in made.output
     assert "training sim-cpu, 300 steps" in made.output and "rac round open --experiment 1" in made.output
 
+    recipe = rac_cli(["experiment", "create", "sized", "--task", task_id, "--round-budget", 5000, "--policy", "sim-cpu"])
+    assert recipe.exit_code == 0 and "training sim-cpu, 64 epochs of its data (the preset's recipe)" in recipe.output
+
     opened = rac_cli(["round", "open", "--experiment", 1])
     assert opened.exit_code == 0, opened.output
     assert "opened round 0 (id 1) of experiment 1: collecting, budget 5000 frames" in opened.output
