@@ -38,7 +38,7 @@ from server.auth import (
 )
 from server.deps import AnyUser, PathId, current_principal
 from server.errors import ERROR_RESPONSES, close_reason
-from server.schemas.common import Id, StrictInt
+from server.schemas.common import Id, NonNegativeInt32
 from server.station.service import StationManager, StationService, StationState, validate_event_name
 from server.station.sockets import (
     OBSERVER_CLOSE_CODE,
@@ -48,7 +48,6 @@ from server.station.sockets import (
     TooManyObservers,
     rate_refusal,
 )
-from storage.models import MAX_INT32
 from storage.repositories import stations as stations_repo
 
 router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR_RESPONSES)
@@ -64,7 +63,7 @@ class EpisodeStart(BaseModel):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [{"round_id": 2, "mode": "intervention"}]})
     round_id: Id = Field(description="Round to record into (must be collecting)")
     mode: EpisodeMode = Field(EpisodeMode.INTERVENTION, description="demo | intervention | eval")
-    seed: StrictInt | None = Field(None, ge=0, le=MAX_INT32, description="Initial-configuration seed (random if absent)")
+    seed: NonNegativeInt32 | None = Field(None, description="Initial-configuration seed (random if absent)")
 
 
 class EpisodeStarted(BaseModel):

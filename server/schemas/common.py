@@ -36,10 +36,15 @@ def _integral_number(value: Any) -> Any:
 # Numbers and flags in request bodies are strict: JSON's own type only (no "3" or true for a
 # number, no 0 or "yes" for a flag; an integer is still a valid float, and a number with a zero
 # fraction, 140.0, a valid integer, as the schema's "integer" says).
+# (the validator after the Field: so the bounds stay on the integer, and the schema's minimum/maximum with them)
 _Integral = BeforeValidator(_integral_number)
-Id = Annotated[int, _Integral, Field(strict=True, ge=1, le=MAX_INT32)]  # ids are INTEGER columns
-FrameIndex = Annotated[int, _Integral, Field(strict=True, ge=0, le=MAX_INT32, description="Frame index, 0-based")]
-StrictInt = Annotated[int, _Integral, Field(strict=True)]
+Id = Annotated[int, Field(strict=True, ge=1, le=MAX_INT32), _Integral]  # ids are INTEGER columns
+FrameIndex = Annotated[int, Field(strict=True, ge=0, le=MAX_INT32, description="Frame index, 0-based"), _Integral]
+StrictInt = Annotated[int, Field(strict=True), _Integral]
+# bounds given to a StrictInt later (``StrictInt | None = Field(None, ge=...)``) would land after
+# the validator and vanish from the schema: a bounded optional integer takes one of these
+PositiveInt32 = Annotated[int, Field(strict=True, ge=1, le=MAX_INT32), _Integral]
+NonNegativeInt32 = Annotated[int, Field(strict=True, ge=0, le=MAX_INT32), _Integral]
 StrictFloat = Annotated[float, Field(strict=True, allow_inf_nan=False)]  # finite
 StrictBool = Annotated[bool, Field(strict=True)]
 

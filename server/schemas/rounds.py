@@ -7,15 +7,14 @@ import datetime as dt
 from pydantic import BaseModel, ConfigDict, Field
 
 from rac_core.vocabulary import RoundStatus
-from server.schemas.common import PublicModel, StrictInt
-from storage.models import MAX_INT32
+from server.schemas.common import PositiveInt32, PublicModel
 
 
 class RoundOpen(BaseModel):
     """Open the experiment's next round; the budget defaults to the protocol's rule."""
 
     model_config = ConfigDict(json_schema_extra={"examples": [{}, {"budget": 3000}]})
-    budget: StrictInt | None = Field(None, ge=1, le=MAX_INT32, description="Frames this round may charge")
+    budget: PositiveInt32 | None = Field(None, description="Frames this round may charge")
 
 
 class RoundPublic(PublicModel):

@@ -295,6 +295,14 @@ def test_an_integer_written_with_a_zero_fraction_is_that_integer(supervisor, wor
     assert too_big.status_code == 422 and "round_budget" in too_big.json()["message"]
 
 
+def test_every_bound_the_server_checks_is_in_the_schema_as_json_schema_says_it(app):
+    # pydantic writes bounds it cannot place as its own "ge"/"le" keys, which no client reads
+    text = json.dumps(app.openapi())
+    assert '"ge":' not in text and '"le":' not in text
+    seed = app.openapi()["components"]["schemas"]["EpisodeStart"]["properties"]["seed"]["anyOf"][0]
+    assert (seed["minimum"], seed["maximum"]) == (0, 2**31 - 1)
+
+
 def test_a_path_name_with_a_control_character_is_refused_as_the_schema_says(app, supervisor):
     import re
 
