@@ -167,12 +167,14 @@ class TrainingWorker:
         return outcomes
 
     # -- one job -----------------------------------------------------------------------------------
-    def _job_settings(self, job: TrainingJob) -> tuple[Any, TrainConfig, str]:
+    def _job_settings(self, job: TrainingJob) -> JobSettings:
+        """The job's policy and training settings, from the job and its experiment's config (read once)."""
         with self.db.session() as session:
             from storage.repositories.experiments import get_experiment
 
             exp_config = dict(get_experiment(session, job.experiment_id).config or {})
-        cfg = {**exp_config.get("training", {}), **(job.config or {})}
+        exp_training = dict(exp_config.get("training", {}))
+        cfg = {**exp_training, **(job.config or {})}
         preset = cfg.get("policy", exp_config.get("policy", DEFAULT_POLICY))
         policy_config = named_config(preset, **cfg.get("policy_overrides", {}))
         # the rest is TrainConfig's (unknown keys refused by name); where the job and the experiment
@@ -183,7 +185,10 @@ class TrainingWorker:
         if "steps" in cfg and "epochs" not in cfg:
             values["epochs"] = 0.0  # a job or experiment that names its steps gets those, not the recipe's epochs
         train = TrainConfig.from_dict(_as_field_types(values))
-        return policy_config, train, preset
+        # a size the (job's or experiment's) policy_overrides name, and that made it into the config
+        named = {**exp_training.get("policy_overrides", {}), **(job.config or {}).get("policy_overrides", {})}
+        explicit = {k: v for k, v in named.items() if getattr(policy_config, k, None) == v}
+        return JobSettings(policy_config, train, preset, explicit)
 
     def _snapshot(self, job: TrainingJob) -> tuple[int, list[dict[str, Any]], int]:
         if job.round_id is None:
@@ -199,92 +204,124 @@ class TrainingWorker:
     def process(self, job: TrainingJob) -> JobOutcome:
         """Run a claimed job to its end (see the module docstring)."""
         started = time.perf_counter()
-        worker_id = self.config.worker_id
-        lost = threading.Event()
-        progress: dict[str, Any] = dict(job.progress or {})
-        progress_lock = threading.Lock()
-
-        def beat(update: dict[str, Any] | None = None) -> None:
-            with progress_lock:
-                if update:
-                    progress.update(update)
-                current = dict(progress)
-            try:
-                with self.db.session() as session:
-                    job_queue.heartbeat(session, job.id, worker_id, current)
-            except Conflict:
-                lost.set()
-
-        heartbeat_stop = threading.Event()
-
-        def heartbeat_loop() -> None:
-            while not heartbeat_stop.wait(self.config.heartbeat_s):
-                beat()
-
+        beat = _Heartbeat(self.db, job, self.config.worker_id, self.config.heartbeat_s)
         try:
-            policy_config, train_config, preset = self._job_settings(job)
+            settings = self._job_settings(job)
             snap_id, episodes, frames = self._snapshot(job)
-            progress.update({"snapshot_id": snap_id, "snapshot_frames": frames, "policy": preset,
-                             "steps": train_config.steps})
+            beat.progress.update({"snapshot_id": snap_id, "snapshot_frames": frames, "policy": settings.preset,
+                                  "steps": settings.train.steps})
             if frames == 0:
                 raise InvalidInput(f"the snapshot of round {job.round_id} holds no frames to train on")
+            policy_config = settings.policy
             dataset = SnapshotWindows(self.store, episodes, horizon=policy_config.chunk,
                                       cameras=policy_config.cameras, with_privileged=policy_config.privileged_dim > 0)
             if len(dataset):
-                with self.db.session() as session:
-                    from storage.repositories.experiments import get_experiment
-
-                    exp_training = dict((get_experiment(session, job.experiment_id).config or {}).get("training", {}))
-                # a size the (job's or experiment's) policy_overrides name, and that made it into the config
-                named = {**exp_training.get("policy_overrides", {}), **(job.config or {}).get("policy_overrides", {})}
-                explicit = {k: v for k, v in named.items() if getattr(policy_config, k, None) == v}
-                policy_config = fit_sizes_to_data(policy_config, dataset.lowdim(0), explicit)
-            ckpt_dir = self.artifacts_dir / "checkpoints" / f"job-{job.id:06d}"
-            history: list[list[float]] = list(progress.get("loss_curve", []))
-
-            rates: list[float] = []  # samples/s of every report: their mean is the run's training throughput
-
-            def on_progress(p: TrainProgress) -> None:
-                history.append([p.step, round(p.loss, 6)])
-                rates.append(p.samples_per_s)
-                beat({"step": p.step, "steps": p.steps, "loss": p.loss, "samples_per_s": p.samples_per_s,
-                      "data_wait_share": p.data_wait_share, "epoch": p.epoch, "loss_curve": history[-500:]})
-                if self.on_progress is not None:
-                    self.on_progress(job.id, p)
-
-            threading.Thread(target=heartbeat_loop, name=f"heartbeat-{job.id}", daemon=True).start()
-            trainer = Trainer(policy_config, train_config, dataset, ckpt_dir, progress=on_progress,
-                              should_stop=lost.is_set, resume=True)
-            result = trainer.fit()
-            if lost.is_set():
+                policy_config = fit_sizes_to_data(policy_config, dataset.lowdim(0), settings.explicit)
+            trainer, result, rate = self._train(job, policy_config, settings.train, dataset, beat)
+            if beat.lost.is_set():
                 return JobOutcome(job.id, "lost", error="the job was re-queued while this worker ran it",
                                   steps=result.step, wall_s=time.perf_counter() - started)
-            with self.db.session() as session:
-                ckpt = checkpoints.create_checkpoint(
-                    session,
-                    experiment_id=job.experiment_id,
-                    round_id=job.round_id,
-                    snapshot_id=snap_id,
-                    path=str(result.checkpoint.relative_to(self.artifacts_dir)),
-                    config={"policy": policy_config.to_dict(), "train": trainer.train_config.to_dict()},
-                    metrics={"final_loss": result.loss, "steps": result.step, "wall_s": result.wall_s,
-                             "snapshot_frames": frames, "resumed_from": result.resumed_from,
-                             "samples_per_s": sum(rates) / len(rates) if rates else None},
-                )
-                job_queue.succeed(session, job.id, worker_id, checkpoint_id=ckpt.id)
-                if job.round_id is not None:
-                    budget.mark_trained(session, job.round_id)
-                ckpt_id = ckpt.id
+            ckpt_id = self._register(job, snap_id, frames, policy_config, trainer, result, rate)
             return JobOutcome(job.id, "succeeded", checkpoint_id=ckpt_id, steps=result.step, loss=result.loss,
                               wall_s=time.perf_counter() - started)
         except Exception as exc:
-            message = str(exc) if isinstance(exc, RacError) else f"{type(exc).__name__}: {exc}"
-            log.error("training job %s failed: %s\n%s", job.id, message, traceback.format_exc())
-            try:
-                with self.db.session() as session:
-                    job_queue.fail(session, job.id, worker_id, error=message)
-            except Conflict:
-                return JobOutcome(job.id, "lost", error=message, wall_s=time.perf_counter() - started)
-            return JobOutcome(job.id, "failed", error=message, wall_s=time.perf_counter() - started)
+            return self._fail(job, exc, started)
         finally:
-            heartbeat_stop.set()
+            beat.stop()
+
+    def _train(self, job: TrainingJob, policy_config: PolicyConfig, train_config: TrainConfig,
+               dataset: SnapshotWindows, beat: _Heartbeat) -> tuple[Trainer, Any, float | None]:
+        """Train (resuming the job's folder), reporting progress into the job row: the trainer, its
+        result and the mean samples/s of its reports (the run's training throughput)."""
+        ckpt_dir = self.artifacts_dir / "checkpoints" / f"job-{job.id:06d}"
+        history: list[list[float]] = list(beat.progress.get("loss_curve", []))
+        rates: list[float] = []
+
+        def on_progress(p: TrainProgress) -> None:
+            history.append([p.step, round(p.loss, 6)])
+            rates.append(p.samples_per_s)
+            beat({"step": p.step, "steps": p.steps, "loss": p.loss, "samples_per_s": p.samples_per_s,
+                  "data_wait_share": p.data_wait_share, "epoch": p.epoch, "loss_curve": history[-500:]})
+            if self.on_progress is not None:
+                self.on_progress(job.id, p)
+
+        beat.start()
+        trainer = Trainer(policy_config, train_config, dataset, ckpt_dir, progress=on_progress,
+                          should_stop=beat.lost.is_set, resume=True)
+        result = trainer.fit()
+        return trainer, result, sum(rates) / len(rates) if rates else None
+
+    def _register(self, job: TrainingJob, snap_id: int, frames: int, policy_config: PolicyConfig,
+                  trainer: Trainer, result: Any, rate: float | None) -> int:
+        """Register the trained checkpoint, mark the job succeeded and its round trained; its id."""
+        with self.db.session() as session:
+            ckpt = checkpoints.create_checkpoint(
+                session,
+                experiment_id=job.experiment_id,
+                round_id=job.round_id,
+                snapshot_id=snap_id,
+                path=str(result.checkpoint.relative_to(self.artifacts_dir)),
+                config={"policy": policy_config.to_dict(), "train": trainer.train_config.to_dict()},
+                metrics={"final_loss": result.loss, "steps": result.step, "wall_s": result.wall_s,
+                         "snapshot_frames": frames, "resumed_from": result.resumed_from, "samples_per_s": rate},
+            )
+            job_queue.succeed(session, job.id, self.config.worker_id, checkpoint_id=ckpt.id)
+            if job.round_id is not None:
+                budget.mark_trained(session, job.round_id)
+            return ckpt.id
+
+    def _fail(self, job: TrainingJob, exc: Exception, started: float) -> JobOutcome:
+        """Write the error to the job (``failed``), or ``lost`` when the job is no longer this worker's."""
+        message = str(exc) if isinstance(exc, RacError) else f"{type(exc).__name__}: {exc}"
+        log.error("training job %s failed: %s\n%s", job.id, message, traceback.format_exc())
+        try:
+            with self.db.session() as session:
+                job_queue.fail(session, job.id, self.config.worker_id, error=message)
+        except Conflict:
+            return JobOutcome(job.id, "lost", error=message, wall_s=time.perf_counter() - started)
+        return JobOutcome(job.id, "failed", error=message, wall_s=time.perf_counter() - started)
+
+
+@dataclass(frozen=True)
+class JobSettings:
+    """What a job trains: the policy, the training config, the preset's name, and the network sizes
+    its policy_overrides name (``fit_sizes_to_data`` keeps those)."""
+
+    policy: PolicyConfig
+    train: TrainConfig
+    preset: str
+    explicit: dict[str, Any]
+
+
+class _Heartbeat:
+    """A running job's progress, written into its row on every report and every ``interval_s``;
+    ``lost`` is set once the row says the job is no longer this worker's."""
+
+    def __init__(self, db: Database, job: TrainingJob, worker_id: str, interval_s: float) -> None:
+        self.db, self.job_id, self.worker_id, self.interval_s = db, job.id, worker_id, interval_s
+        self.progress: dict[str, Any] = dict(job.progress or {})
+        self.lost = threading.Event()
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+
+    def __call__(self, update: dict[str, Any] | None = None) -> None:
+        with self._lock:
+            if update:
+                self.progress.update(update)
+            current = dict(self.progress)
+        try:
+            with self.db.session() as session:
+                job_queue.heartbeat(session, self.job_id, self.worker_id, current)
+        except Conflict:
+            self.lost.set()
+
+    def start(self) -> None:
+        """Beat every ``interval_s`` on a thread of its own until ``stop``."""
+        def loop() -> None:
+            while not self._stop.wait(self.interval_s):
+                self()
+
+        threading.Thread(target=loop, name=f"heartbeat-{self.job_id}", daemon=True).start()
+
+    def stop(self) -> None:
+        self._stop.set()

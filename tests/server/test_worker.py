@@ -341,10 +341,10 @@ def _settings_of(tmp_path, sqlite_url, training, job_config, **worker):
         exp_id = exp.id
     worker = TrainingWorker(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", WorkerConfig(**worker))
     try:
-        _policy, train, preset = worker._job_settings(SimpleNamespace(experiment_id=exp_id, config=job_config))
+        settings = worker._job_settings(SimpleNamespace(experiment_id=exp_id, config=job_config))
     finally:
         db.dispose()
-    return train, preset
+    return settings.train, settings.preset
 
 
 def test_job_settings_take_every_train_config_field_and_the_worker_defaults(tmp_path, sqlite_url):
