@@ -44,22 +44,21 @@ QUICK: dict[str, Any] = {
 }
 
 # The paper profile, and why these sizes.
-# - M = 50 trials per checkpoint: the final-round comparison of two arms is a two-proportion test;
-#   at alpha = 0.05 (two-sided) it has 80% power for a success difference of 0.30 around 0.35
-#   (38 trials per arm needed) and, for mean progress (0..3 sub-tasks, s.d. about 1), for a
-#   difference of 0.6 sub-tasks (44 per arm). 50 leaves margin; smaller differences are reported
-#   as not significant, not hidden.
-# - The recoveries-vs-success fit pools every checkpoint (1 + 3 arms x K + 1 points) and its
-#   trials; r is reported with its p-value.
-# - K = 3 rounds of B = 15 000 human frames on N = 20 demos (about 32 000 frames): the arms'
-#   intervention data (3 x 15 000) outweighs D_0, so the protocols' data, not the shared demos,
-#   drive the comparison; 3 rounds show the ratio trend over rounds.
-# - training: the learning loop's CPU policy at a size one round trains in minutes.
+# - N = 100 demos, fixed in advance as the paper fixes its round 0: with fewer, pi_0 is too weak for
+#   any protocol to show a difference (20 demos: 0 of 50 trials anywhere, issue 16's run); with 100
+#   the default policy finishes the whole task on about a third of unseen seeds (issue 26).
+# - K = 2 rounds, each charging what round 0's demos charged (round_budget None, the paper's
+#   sizing); batched spends the same K x B on 100 more full demos in its one round.
+# - M = 100 trials per checkpoint: the last rounds' two-proportion test then has 80% power at
+#   alpha = 0.05 for a success difference of about 0.2 around 0.4, and Wilson intervals of about
+#   +-0.09; smaller differences are reported as not significant, not hidden.
+# - The recoveries-vs-success fit pools every checkpoint and its trials; r is reported with its p.
+# - training: sim-cpu with its recipe (64 epochs of each round's aggregate, batch 256, lr 1e-3
+#   cosine), the policy and training the learning loop and bench use.
 PAPER: dict[str, Any] = {
-    "name": "paper", "arms": list(ARMS), "demos": 20, "rounds": 3, "round_budget": 15_000,
-    "max_round_episodes": 60, "trials": 50, "eval_episode_s": 40.0, "collect_episode_s": EPISODE_LIMIT_S,
-    "training": {"policy": "sim-cpu", "steps": 3000, "batch_size": 256, "lr": 1e-3, "lr_schedule": "cosine",
-                 "warmup_steps": 100, "log_every": 100, "checkpoint_every": 100_000, "device": "cpu"},
+    "name": "paper", "arms": list(ARMS), "demos": 100, "rounds": 2, "round_budget": None,
+    "max_round_episodes": 200, "trials": 100, "eval_episode_s": 40.0, "collect_episode_s": EPISODE_LIMIT_S,
+    "training": {"policy": "sim-cpu", "log_every": 100, "device": "cpu"},
 }
 
 PROFILES: dict[str, dict[str, Any]] = {"quick": QUICK, "paper": PAPER}
@@ -73,7 +72,7 @@ class StudyConfig:
     arms: tuple[str, ...]  # protocols compared, among ARMS
     demos: int = 10  # round-0 scripted demonstrations, shared by every arm
     rounds: int = 2  # rounds K after round 0 (batched: one round of K*B frames)
-    round_budget: int = 12_000  # human frames B charged per round (Algorithm 1's ledger)
+    round_budget: int | None = None  # frames B charged per round (Algorithm 1's ledger); None: what round 0's demos charged
     max_round_episodes: int = 200  # a round also stops after this many episodes
     trials: int = 20  # evaluation trials M per checkpoint
     eval_seed: int = 10_000  # trial i uses eval_seed + i (collection never uses these seeds)
@@ -96,6 +95,8 @@ class StudyConfig:
         _check_arms(raw["arms"])
         ints = {"demos": 1, "rounds": 1, "round_budget": 1, "max_round_episodes": 1, "trials": 1, "eval_seed": 0}
         for name, least in ints.items():
+            if name == "round_budget" and raw.get(name, 0) is None:
+                continue  # the paper's sizing: what round 0's demos charged
             if name in raw and (isinstance(raw[name], bool) or not isinstance(raw[name], int) or raw[name] < least):
                 raise InvalidInput(f"{name} must be an integer >= {least}, got {raw[name]!r}", field=name)
         for name in ("eval_episode_s", "collect_episode_s"):

@@ -33,6 +33,14 @@ from server.study.config import StudyConfig
 ALPHA = 0.05
 
 
+
+def _budget_words(config: StudyConfig) -> str:
+    """How much each round charged, in the report's words."""
+    if config.round_budget is None:
+        return ("what round 0's demos charged each (batched: one round of "
+                f"{config.rounds} times that)")
+    return f"{config.round_budget} human frames each (batched: one round of {config.rounds * config.round_budget})"
+
 def evaluated_checkpoint(session, checkpoint_id: int) -> int:
     """The checkpoint whose evaluation a row shows: an arm's round 0 names pi_0's."""
     ckpt = checkpoints.get_checkpoint(session, checkpoint_id)
@@ -235,7 +243,7 @@ def render_markdown(config: StudyConfig, rows: list[dict[str, Any]], found: list
     lines = [
         f"# Study {config.name}", "",
         f"{config.demos} shared round-0 demos and one pi_0; {config.rounds} round(s) per arm of "
-        f"{config.round_budget} human frames each (batched: one round of {config.rounds * config.round_budget}); "
+        f"{_budget_words(config)}; "
         f"every checkpoint evaluated on the same {config.trials} seeds from {config.eval_seed}. "
         "Intervals are 95% (success: Wilson; progress: Student t).", "",
         TABLE_HEADER, "|" + "---|" * TABLE_HEADER.count(" | ") + "---|",

@@ -73,3 +73,12 @@ def test_the_profiles_are_valid_configs_of_every_arm():
 def test_the_batched_arm_spends_its_rounds_in_one():
     config = StudyConfig.profile("quick")
     assert config.last_round("batched") == 1 and config.last_round("rac") == config.rounds
+
+
+def test_the_paper_profile_sizes_rounds_by_round_0_and_trains_by_the_recipe():
+    paper = StudyConfig.profile("paper")
+    assert paper.demos == 100 and paper.round_budget is None and paper.trials == 100
+    assert paper.plan("rac").round_budget is None  # the loop gives each round what round 0's demos charged
+    assert "steps" not in paper.training and paper.training["policy"] == "sim-cpu"  # the recipe's epochs
+    assert "dagger" in paper.arms
+    assert StudyConfig.from_mapping({"name": "s", "arms": ["rac"], "round_budget": None}).round_budget is None
