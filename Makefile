@@ -17,9 +17,11 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(PIP) install -qq --upgrade pip
 
+# the robot extra too: tests/rac_core/robot/test_xarm_contract.py checks the xArm backend and its
+# stand-in against the real SDK (pure Python, about 200 kB)
 $(STAMP): pyproject.toml | $(BIN)/python
 	@echo "installing the project and its dependencies into $(VENV) (a few minutes the first time)"
-	$(PIP) install -qq -e '.[test]'
+	$(PIP) install -qq -e '.[test,robot]'
 	touch $(STAMP)
 
 install: $(STAMP)
