@@ -28,6 +28,7 @@ from tests.waiting import wait_until
 pytestmark = pytest.mark.slow
 
 PER_USER, PER_STATION = 2, 3
+TELEOP_HZ = 2.0  # low, so that how fast this machine answers a flood cannot refill the bucket in time
 
 
 def _user(db, name: str, role: Role) -> tuple[int, str]:
@@ -41,7 +42,7 @@ def _user(db, name: str, role: Role) -> tuple[int, str]:
 @pytest.fixture
 def live(tmp_path, sqlite_url):
     settings = make_settings(tmp_path, sqlite_url).model_copy(
-        update={"observers_per_user": PER_USER, "observers_per_station": PER_STATION})
+        update={"observers_per_user": PER_USER, "observers_per_station": PER_STATION, "teleop_max_hz": TELEOP_HZ})
     app = create_app(settings)
     db = app.state.db
     ana_id, ana = _user(db, "ana", Role.OPERATOR)
@@ -118,11 +119,10 @@ def _message(seq: int) -> str:
 
 
 def test_teleop_messages_past_the_rate_get_a_rate_error_and_change_nothing(live):
-    hz = live["app"].state.settings.teleop_max_hz
     accepted_before = live["service"].teleop.accepted
     with live["client"].websocket_connect(f"/ws/teleop/{live['station']}",
                                           subprotocols=["rac.v1", f"rac.token.{live['ana']}"]) as ws:
-        n = 200
+        n = 100
         started = time.monotonic()
         for seq in range(1, n + 1):  # a flood: all sent before any answer is read
             ws.send_text(_message(seq))
@@ -131,23 +131,40 @@ def test_teleop_messages_past_the_rate_get_a_rate_error_and_change_nothing(live)
         acks = [a for a in answers if a["type"] == "ack"]
         refused = [a for a in answers if a["type"] == "error"]
         assert len(acks) + len(refused) == n  # every message is answered
-        assert len(acks) <= hz * 0.25 + hz * elapsed + 1, (len(acks), elapsed)
-        assert refused and all(r["limit"] == "rate" and r["status"] == 429 for r in refused), refused[:2]
-        assert refused[-1]["dropped"] == len(refused) and "messages per second" in refused[-1]["message"]
+        assert 1 <= len(acks) <= 1 + TELEOP_HZ * elapsed, (len(acks), elapsed)
+        assert all(r["limit"] == "rate" and r["status"] == 429 for r in refused), refused[:2]
+        assert refused[-1]["dropped"] == len(refused) and "more than 2 messages per second" in refused[-1]["message"]
         # the refused ones were not read: the device took exactly the acked ones
         assert live["service"].teleop.accepted - accepted_before == len(acks)
-        # at the headset's pace the socket takes messages again
+        # once the bucket refilled, the socket takes a message again
         seq = n + 1
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 20
         while True:
-            time.sleep(1 / 72)
             ws.send_text(_message(seq))
             seq += 1
             if ws.receive_json()["type"] == "ack":
                 break
             assert time.monotonic() < deadline, "the rate never let a message through again"
-        for _ in range(30):
-            time.sleep(1 / 72)
-            ws.send_text(_message(seq))
-            seq += 1
-            assert ws.receive_json()["type"] == "ack"
+            time.sleep(0.1)
+
+
+def test_a_headset_stream_passes_the_default_rate_and_a_flood_is_held_to_it():
+    from server.settings import Settings
+    from server.station.sockets import MessageRate
+
+    hz = Settings(admin_token="x" * 16).teleop_max_hz
+    assert hz == 120.0
+    now = [0.0]
+    headset = MessageRate(hz, clock=lambda: now[0])
+    passed = 0
+    for k in range(int(90 * 10)):  # a 90 Hz headset for 10 s, with 5 ms of jitter
+        now[0] = k / 90 + (0.005 if k % 2 else 0.0)
+        passed += headset.take()
+    assert passed == 900 and headset.dropped == 0
+    now[0] = 0.0
+    flood = MessageRate(hz, clock=lambda: now[0])
+    passed = 0
+    for k in range(10_000):  # 1000 messages a second for 10 s
+        now[0] = k / 1000
+        passed += flood.take()
+    assert passed <= hz * 10 + hz * 0.25 + 1 and flood.dropped >= 10_000 - passed
