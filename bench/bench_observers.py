@@ -123,7 +123,8 @@ class Server:
         from rac_core.sim_view import SimRobotView
         from server.app import create_app
         from server.settings import Settings
-        from server.station.service import StationManager, StationService
+        from server.station.bootstrap import live_station
+        from server.station.service import StationManager
         from storage import migrate
         from webui.live import free_port, seed_world
 
@@ -135,11 +136,10 @@ class Server:
         self.world = seed_world(self.app.state.db)
         backend = SimBackend(SimConfig(cameras=CAMERA_NAMES, episode_seconds=3600,
                                        image_size=(camera_size, camera_size)))
-        self.service = StationService(self.world.station_id, self.app.state.db, self.app.state.frames, backend,
-                                      policy_for=lambda _exp: HoldPose(), max_episode_s=3600,
-                                      view=SimRobotView(backend))
         manager = StationManager()
-        manager.add(self.service)
+        self.service = live_station(self.world.station_id, self.app.state.db, self.app.state.frames, backend,
+                                    manager, policy_for=lambda _exp: HoldPose(), max_episode_s=3600,
+                                    view=SimRobotView(backend))  # wired as `rac serve` wires sim-1
         self.app.state.stations = self.manager = manager
         self.server = uvicorn.Server(uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning",
                                                     lifespan="off"))
