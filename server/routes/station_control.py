@@ -145,7 +145,10 @@ def _driven(station_id: PathId, request: Request, principal: Caller) -> StationS
     return _manager(request).get(station_id)
 
 
-Driven = Annotated[StationService, Depends(_driven)]  # every route that drives a station takes it
+# Every route that drives a station takes it. A route with a body calls _driven in its own body
+# instead: a dependency runs before FastAPI validates the body, and a malformed body is a 422
+# whatever the station's state, as on every other route.
+Driven = Annotated[StationService, Depends(_driven)]
 
 
 def _result(result) -> EventResult:
@@ -156,16 +159,17 @@ def _result(result) -> EventResult:
 
 
 @router.post("/{station_id}/episodes", response_model=EpisodeStarted, status_code=status.HTTP_201_CREATED)
-def start_episode(station_id: PathId, body: EpisodeStart, service: Driven, principal: Caller) -> EpisodeStarted:
+def start_episode(station_id: PathId, body: EpisodeStart, request: Request, principal: Caller) -> EpisodeStarted:
     """Start an episode (409 if one is running, the round is closed or refuses the mode)."""
+    service = _driven(station_id, request, principal)
     episode_id = service.start_episode(body.round_id, mode=body.mode, operator_id=principal.user_id, seed=body.seed)
     return EpisodeStarted(episode_id=episode_id, station_id=station_id, mode=body.mode)
 
 
 @router.post("/{station_id}/events", response_model=EventResult)
-def post_event(station_id: PathId, body: EventRequest, service: Driven) -> EventResult:
+def post_event(station_id: PathId, body: EventRequest, request: Request, principal: Caller) -> EventResult:
     """Apply an operator event; 409 with the reason when the state machine refuses it."""
-    return _result(service.request(validate_event_name(body.event)))
+    return _result(_driven(station_id, request, principal).request(validate_event_name(body.event)))
 
 
 @router.post("/{station_id}/mark", response_model=EventResult)
@@ -181,9 +185,9 @@ def end_intervention(station_id: PathId, service: Driven) -> EventResult:
 
 
 @router.post("/{station_id}/outcome", response_model=EventResult)
-def set_outcome(station_id: PathId, body: OutcomeRequest, service: Driven) -> EventResult:
+def set_outcome(station_id: PathId, body: OutcomeRequest, request: Request, principal: Caller) -> EventResult:
     """End the episode with the operator's verdict."""
-    return _result(service.request(Event.TASK_SUCCESS if body.outcome == Outcome.SUCCESS else Event.TASK_FAILURE))
+    return _result(_driven(station_id, request, principal).request(Event.TASK_SUCCESS if body.outcome == Outcome.SUCCESS else Event.TASK_FAILURE))
 
 
 @router.post("/{station_id}/abort", response_model=EventResult)
