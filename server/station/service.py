@@ -55,6 +55,11 @@ def arbitration_mode(protocol: Protocol, episode_mode: EpisodeMode) -> Arbitrati
         return ArbitrationMode.DEMO
     if episode_mode == EpisodeMode.EVAL:
         return ArbitrationMode.EVAL
+    if protocol == Protocol.DAGGER:
+        # the oracle labels every tick from the simulator's expert: no person can, so a live
+        # station refuses it rather than record RaC episodes into a dagger round
+        raise Conflict("a dagger round is labelled by the simulator's scripted expert, not at a station: "
+                       "collect it with rac collect")
     return ArbitrationMode.HG_DAGGER if protocol == Protocol.HG_DAGGER else ArbitrationMode.RAC
 
 

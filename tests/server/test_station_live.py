@@ -298,3 +298,13 @@ def test_the_api_state_leaves_out_what_only_the_3d_view_draws(tmp_path, sqlite_u
         json.dumps(state)  # what the API and the state stream send
     finally:
         db.dispose()
+
+
+def test_a_live_station_refuses_a_dagger_round_and_names_the_command():
+    from rac_core.errors import Conflict
+    from rac_core.vocabulary import EpisodeMode, Protocol
+    from server.station.service import arbitration_mode
+
+    with pytest.raises(Conflict, match="rac collect"):
+        arbitration_mode(Protocol.DAGGER, EpisodeMode.INTERVENTION)
+    assert arbitration_mode(Protocol.DAGGER, EpisodeMode.DEMO).value == "demo"  # its round 0 is demos as usual
