@@ -45,7 +45,10 @@ def serve(
                                           port=settings.port, log_level="info"))
     threading.Thread(target=announce_when_serving, args=(server, settings, robot is not None or settings.sim_station),
                      name="startup-banner", daemon=True).start()
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:  # uvicorn re-raises the Ctrl-C it shut down on; as uvicorn.run, a clean exit
+        pass
 
 
 def announce_when_serving(server, settings, console: bool, poll_s: float = 0.2) -> None:  # type: ignore[no-untyped-def]
