@@ -169,7 +169,8 @@ def start_episode(station_id: PathId, body: EpisodeStart, request: Request, prin
 @router.post("/{station_id}/events", response_model=EventResult)
 def post_event(station_id: PathId, body: EventRequest, request: Request, principal: Caller) -> EventResult:
     """Apply an operator event; 409 with the reason when the state machine refuses it."""
-    return _result(_driven(station_id, request, principal).request(validate_event_name(body.event)))
+    event = validate_event_name(body.event)  # the body first: a wrong name is a 422 on any station
+    return _result(_driven(station_id, request, principal).request(event))
 
 
 @router.post("/{station_id}/mark", response_model=EventResult)
