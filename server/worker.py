@@ -194,9 +194,11 @@ class TrainingWorker:
         if job.round_id is None:
             raise InvalidInput(f"training job {job.id} names no round: nothing to train on")
         with self.db.session() as session:
+            # The round's row lock first: inserting the snapshot takes a key-share lock on it, and two
+            # workers that each held one and then asked for the update lock deadlocked on PostgreSQL.
+            budget.mark_training(session, job.round_id)
             snap_id = (job.progress or {}).get("snapshot_id")
             snap = snapshots.get_snapshot(session, snap_id) if snap_id else snapshots.create_snapshot(session, job.round_id)
-            budget.mark_training(session, job.round_id)
             job_queue.heartbeat(session, job.id, self.config.worker_id,
                                 {**(job.progress or {}), "snapshot_id": snap.id, "snapshot_frames": snap.num_frames})
             return snap.id, list(snap.episodes), snap.num_frames
@@ -255,6 +257,8 @@ class TrainingWorker:
                   trainer: Trainer, result: Any, rate: float | None) -> int:
         """Register the trained checkpoint, mark the job succeeded and its round trained; its id."""
         with self.db.session() as session:
+            if job.round_id is not None:  # the round's row lock before the checkpoint row that refers to it
+                budget.mark_trained(session, job.round_id)  # (see _snapshot); all of it commits together
             ckpt = checkpoints.create_checkpoint(
                 session,
                 experiment_id=job.experiment_id,
@@ -266,8 +270,6 @@ class TrainingWorker:
                          "snapshot_frames": frames, "resumed_from": result.resumed_from, "samples_per_s": rate},
             )
             job_queue.succeed(session, job.id, self.config.worker_id, checkpoint_id=ckpt.id)
-            if job.round_id is not None:
-                budget.mark_trained(session, job.round_id)
             return ckpt.id
 
     def _fail(self, job: TrainingJob, exc: Exception, started: float) -> JobOutcome:
