@@ -292,7 +292,8 @@ def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(s
         assert "running" in state.inner_text() and "last heartbeat" in state.inner_text()
         assert page.locator("#study-pick").input_value() == CONFIG.name
         _check_study_figures(page, running)
-        assert {s["label"] for s in _drawn(page, "study-scaling-success")["series"]} == {"hg_dagger", "rac"}
+        started = set(CONFIG.arms) - set(later)  # hg_dagger, rac and the dagger oracle
+        assert {s["label"] for s in _drawn(page, "study-scaling-success")["series"]} == started
         verdicts = page.locator("#study-findings [data-field=verdict]").all_inner_texts()
         assert verdicts == [f["verdict"] for f in running["findings"]]
         assert page.locator("[data-study-row]").count() == len(running["rows"])
@@ -327,7 +328,9 @@ def test_a_studys_figures_and_findings_come_from_the_db_and_fill_in_as_it_runs(s
         lines = (tmp_path / "study.csv").read_text().splitlines()
         assert lines[0].startswith("arm,round,human_frames,trials,success,success_low,success_high")
         assert len(lines) == 1 + len(final["rows"])
-        assert lines[-1].startswith(f"rac,{CONFIG.rounds},{rac_last['human_frames']},{CONFIG.trials},{rac_last['success']},")
+        rac_line = [line for line in lines if line.startswith(f"rac,{CONFIG.rounds},")]  # rows in the report's order
+        assert len(rac_line) == 1 and rac_line[0].startswith(
+            f"rac,{CONFIG.rounds},{rac_last['human_frames']},{CONFIG.trials},{rac_last['success']},")
         page.locator("#study-report").screenshot(path=str(artifacts / "supervisor-study.png"))
     finally:
         page.close()
