@@ -6,23 +6,37 @@ same reading here refuses, at ``POST /experiments`` and ``rac experiment create`
 would refuse hours later (an unknown preset or key, a bad value) and what it would run on forever
 or blow up on (2**70 steps, lr 1e308), with a message naming the field.
 
-Checking loads the policy package (and with it torch), so it happens only for a config that has a
-training section: an API that never creates one stays small.
+It reads only ``rac_core.policy.config`` and ``rac_core.policy.train_config``, which are plain
+Python: the API checks a config without loading torch (``tests/server/test_startup_imports.py``).
+The worker takes the names of how a job's config is read (``DEFAULT_POLICY``, ``WORKER_KEYS``,
+``as_field_types``) from here, so the check and the run read it the same way.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from typing import Any
 
 from rac_core.errors import InvalidInput
+from rac_core.policy.config import named_config
+from rac_core.policy.train_config import TrainConfig
+
+DEFAULT_POLICY = "sim-small"  # policy preset when neither the job nor the experiment names one
+WORKER_KEYS = ("policy", "policy_overrides")  # job config keys the worker reads; the others are TrainConfig's
 
 # what a sane run stays within (the paper's run: 10^5 steps at batch 512, lr 1e-4)
 MAX_STEPS = 100_000_000  # optimizer steps of one round's training
 MAX_BATCH = 1_000_000  # samples per step
 MAX_LR = 1.0  # AdamW's peak learning rate
 MAX_EPOCHS = 1_000_000.0
+
+
+def as_field_types(values: Mapping[str, Any]) -> dict[str, Any]:
+    """Numbers and strings of a JSON job config as TrainConfig's fields take them (``"steps": 2.0`` -> 2)."""
+    kinds = {f.name: type(f.default) for f in dataclasses.fields(TrainConfig)}
+    return {k: kinds[k](v) if kinds.get(k) in (int, float, str) else v for k, v in values.items()}
 
 
 def check_experiment_config(config: Mapping[str, Any]) -> None:
@@ -38,10 +52,6 @@ def check_experiment_config(config: Mapping[str, Any]) -> None:
 
 def check_training_config(training: Mapping[str, Any]) -> None:
     """InvalidInput naming the field when the worker could not (or should not) train on ``training``."""
-    from rac_core.policy.config import named_config
-    from rac_core.policy.train_config import TrainConfig
-    from server.worker import DEFAULT_POLICY, WORKER_KEYS, _as_field_types
-
     preset = training.get("policy", DEFAULT_POLICY)
     overrides = training.get("policy_overrides", {})
     if not isinstance(preset, str):
@@ -67,7 +77,7 @@ def check_training_config(training: Mapping[str, Any]) -> None:
             raise InvalidInput(f"config.training.{name} must be a number in [0, {top:g}], got {value!r}",
                                field=f"config.training.{name}")
     try:
-        TrainConfig.from_dict(_as_field_types(values))
+        TrainConfig.from_dict(as_field_types(values))
     except InvalidInput as exc:
         raise InvalidInput(f"config.training: {exc.message}", field="config.training") from None
     except (TypeError, ValueError, OverflowError) as exc:

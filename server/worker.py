@@ -16,7 +16,6 @@ One job, start to end:
 
 from __future__ import annotations
 
-import dataclasses
 import datetime as dt
 import logging
 import os
@@ -35,6 +34,7 @@ from rac_core.errors import Conflict, InvalidInput, RacError
 from rac_core.policy.config import PolicyConfig, named_config
 from rac_core.policy.recipes import training_recipe
 from rac_core.policy.trainer import TrainConfig, Trainer, TrainProgress
+from server.training_config import DEFAULT_POLICY, WORKER_KEYS, as_field_types
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import TrainingJob
@@ -43,8 +43,6 @@ from storage.training_data import SnapshotWindows
 
 log = logging.getLogger(__name__)
 
-DEFAULT_POLICY = "sim-small"  # policy preset when neither the job nor the experiment names one
-WORKER_KEYS = ("policy", "policy_overrides")  # job config keys the worker reads; the others are TrainConfig's
 
 
 @dataclass(frozen=True)
@@ -106,12 +104,6 @@ def fit_sizes_to_data(
             )
         changes[name] = data_size
     return config.replace(**changes) if changes else config
-
-
-def _as_field_types(values: Mapping[str, Any]) -> dict[str, Any]:
-    """Numbers and strings of a JSON job config as TrainConfig's fields take them (``"steps": 2.0`` -> 2)."""
-    kinds = {f.name: type(f.default) for f in dataclasses.fields(TrainConfig)}
-    return {k: kinds[k](v) if kinds.get(k) in (int, float, str) else v for k, v in values.items()}
 
 
 class TrainingWorker:
@@ -184,7 +176,7 @@ class TrainingWorker:
         values.update({k: v for k, v in cfg.items() if k not in WORKER_KEYS})
         if "steps" in cfg and "epochs" not in cfg:
             values["epochs"] = 0.0  # a job or experiment that names its steps gets those, not the recipe's epochs
-        train = TrainConfig.from_dict(_as_field_types(values))
+        train = TrainConfig.from_dict(as_field_types(values))
         # a size the (job's or experiment's) policy_overrides name, and that made it into the config
         named = {**exp_training.get("policy_overrides", {}), **(job.config or {}).get("policy_overrides", {})}
         explicit = {k: v for k, v in named.items() if getattr(policy_config, k, None) == v}
