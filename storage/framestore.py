@@ -31,6 +31,14 @@ A crash therefore leaves at most a temp file or a chunk that no manifest names;
 :meth:`FrameStore.recover` removes both. Readers only ever open chunks the manifest
 names, so every committed frame stays readable whatever moment the crash hit.
 
+Compacted episodes (``storage.compaction``: committed episodes whose cameras were turned into
+video in the background) have a manifest of format 2 instead: one Arrow file ``frames.arrow``
+with every per-frame column but the JPEG ones, and per camera one MP4 file ``camera_<name>.mp4``
+(``storage.video``) holding one picture per image, listed under the manifest's ``videos``.
+Readers serve both forms the same way; the JPEG chunks are removed only after the format-2
+manifest has replaced the old one, and everything the current manifest does not name is a
+leftover that recovery removes.
+
 Encoding and disk writes run on a background writer thread: :meth:`FrameWriter.append`
 validates and enqueues, which is cheap enough for a 60 Hz control loop.
 """
@@ -62,12 +70,16 @@ from rac_core.backend import ACTION_DIM, CAMERA_NAMES
 from rac_core.errors import Conflict, InvalidInput, NotFound, RacError
 from rac_core.frame import Frame  # the record the station produces; stored here as it is
 from rac_core.vocabulary import Actor, SegmentKind
+from storage.video import VideoStream
 
-FORMAT_VERSION = 1  # version of the manifest / chunk layout
+FORMAT_VERSION = 1  # version of the manifest / chunk layout the live writer writes (JPEG chunks)
+VIDEO_FORMAT_VERSION = 2  # version of a compacted episode's manifest (one Arrow file, cameras as video)
+READABLE_FORMATS = (FORMAT_VERSION, VIDEO_FORMAT_VERSION)
 JPEG_QUALITY = 90  # OpenCV JPEG quality (0-100) of stored camera frames
 READER_CACHE_CHUNKS = 16  # chunks a reader keeps decoded per-frame columns of
 
 MANIFEST = "manifest.json"
+VIDEO_TABLE = "frames.arrow"  # a compacted episode's per-frame columns (no JPEG columns)
 LOCK = ".lock"
 TMP_PREFIX = ".tmp-"
 
@@ -139,6 +151,23 @@ def _write_durably(directory: Path, name: str, data: bytes | memoryview) -> None
 
 def _chunk_name(first: int) -> str:
     return f"chunk_{first:08d}.arrow"
+
+
+def video_name(camera: str) -> str:
+    """The file name of a compacted episode's video of ``camera``."""
+    return f"camera_{camera}.mp4"
+
+
+def manifest_files(manifest: dict[str, Any] | None) -> set[str]:
+    """Every file a manifest names (chunks, and a compacted episode's videos)."""
+    if manifest is None:
+        return set()
+    return {c["file"] for c in manifest["chunks"]} | {v["file"] for v in (manifest.get("videos") or {}).values()}
+
+
+def encode_jpeg(rgb: np.ndarray) -> bytes:
+    """Encode a uint8 HxWx3 RGB image as the store's JPEG (quality :data:`JPEG_QUALITY`)."""
+    return _encode_jpeg(rgb)
 
 
 def _encode_jpeg(rgb: np.ndarray) -> bytes:
@@ -509,22 +538,65 @@ class FrameReader:
     """Random access to an episode's committed frames, for trainers, exports and the console.
 
     The reader sees the frames committed when it was opened (``len(reader)``); chunks are
-    memory-mapped and the most recently used ones keep their columns decoded. Safe to
-    share between threads.
+    memory-mapped and the most recently used ones keep their columns decoded. An episode
+    reads the same whether its cameras are still JPEG chunks or already compacted to video
+    (``form``); images of a compacted one come decoded from its videos. Safe to share
+    between threads.
     """
 
     def __init__(self, directory: Path, episode_id: int, manifest: dict[str, Any]) -> None:
         self.episode_id = episode_id
         self.directory = directory
         self.manifest = manifest
-        self._chunks_meta: list[dict[str, Any]] = manifest["chunks"]
-        self._firsts = [c["first"] for c in self._chunks_meta]
+        # (chunk entries, their first frames): replaced together when the episode gets compacted
+        self._layout: tuple[list[dict[str, Any]], list[int]] = (manifest["chunks"], [c["first"] for c in manifest["chunks"]])
         self._len = int(manifest["committed_frames"])
         self._cache: OrderedDict[int, _Chunk] = OrderedDict()
         self._lock = threading.Lock()
+        self._videos_meta: dict[str, dict[str, Any]] = manifest.get("videos") or {}
+        self._videos: dict[str, VideoStream] = {}
+        self._pictures: dict[str, np.ndarray] = {}
 
     def __len__(self) -> int:
         return self._len
+
+    @property
+    def form(self) -> str:
+        """How the camera images are kept: ``"jpeg"`` (chunks, as recorded) or ``"video"`` (compacted)."""
+        return "video" if self.manifest.get("format_version") == VIDEO_FORMAT_VERSION else "jpeg"
+
+    def video(self, name: str) -> VideoStream | None:
+        """The video of camera ``name`` of a compacted episode (None: JPEG form or no images)."""
+        _check_camera(name)
+        meta = self._videos_meta.get(name)
+        if meta is None:
+            return None
+        with self._lock:
+            stream = self._videos.get(name)
+        if stream is None:
+            stream = VideoStream(self.directory / meta["file"])
+            with self._lock:
+                stream = self._videos.setdefault(name, stream)
+        return stream
+
+    def picture_index(self, name: str) -> np.ndarray:
+        """Per frame, the number of camera ``name``'s image in capture order (its picture in the
+        video); -1 on frames without an image."""
+        with self._lock:
+            cached = self._pictures.get(name)
+        if cached is None:
+            have = ~np.isnan(self.camera_times(name))
+            cached = np.where(have, np.cumsum(have) - 1, -1)
+            with self._lock:
+                self._pictures[name] = cached
+        return cached
+
+    def _video_image(self, name: str, i: int) -> np.ndarray | None:
+        k = int(self.picture_index(name)[i])
+        stream = self.video(name)
+        if k < 0 or stream is None:
+            return None
+        return stream.image(k)
 
     @property
     def state_dim(self) -> int:
@@ -552,18 +624,55 @@ class FrameReader:
             )
         return int(i)
 
-    def _open_table(self, chunk_no: int) -> pa.Table:
-        meta = self._chunks_meta[chunk_no]
+    def _open_table(self, meta: dict[str, Any]) -> pa.Table:
         with pa.memory_map(str(self.directory / meta["file"]), "r") as source:
             return pa.ipc.open_file(source).read_all()
 
-    def _chunk(self, chunk_no: int) -> _Chunk:
+    def _switch_to_compacted(self) -> bool:
+        """A chunk file is gone: if the episode was compacted since this reader opened, read the
+        compacted form from now on (same frames); False if that is not what happened."""
+        try:
+            manifest = json.loads((self.directory / MANIFEST).read_bytes())
+        except FileNotFoundError:
+            return False
+        if manifest.get("format_version") != VIDEO_FORMAT_VERSION:
+            return False
         with self._lock:
-            cached = self._cache.get(chunk_no)
+            if self.form != "video":
+                self.manifest = manifest
+                self._videos_meta = manifest.get("videos") or {}
+                self._layout = (manifest["chunks"], [c["first"] for c in manifest["chunks"]])
+                self._cache.clear()
+        return True
+
+    def _chunks(self) -> list[_Chunk]:
+        """Every chunk, in frame order."""
+        for attempt in (0, 1):
+            try:
+                return [self._chunk(meta) for meta in self._layout[0]]
+            except FileNotFoundError:
+                if attempt or not self._switch_to_compacted():
+                    raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def table(self) -> pa.Table:
+        """Every committed frame's stored columns as one Arrow table (JPEG columns only in JPEG form)."""
+        for attempt in (0, 1):
+            try:
+                return pa.concat_tables([self._open_table(meta) for meta in self._layout[0]])
+            except FileNotFoundError:
+                if attempt or not self._switch_to_compacted():
+                    raise
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def _chunk(self, meta: dict[str, Any]) -> _Chunk:
+        key = meta["file"]
+        with self._lock:
+            cached = self._cache.get(key)
             if cached is not None:
-                self._cache.move_to_end(chunk_no)
+                self._cache.move_to_end(key)
                 return cached
-        table = self._open_table(chunk_no)
+        table = self._open_table(meta)
         scalars = {
             name: _column_values(table.column(name), name, self.state_dim, self.privileged_dim) for name in COLUMNS
         }
@@ -571,14 +680,21 @@ class FrameReader:
             scalars[f"camera.{cam}.t"] = table.column(f"camera.{cam}.t").to_pylist()
         chunk = _Chunk(table=table, scalars=scalars)
         with self._lock:
-            self._cache[chunk_no] = chunk
+            self._cache[key] = chunk
             while len(self._cache) > READER_CACHE_CHUNKS:
                 self._cache.popitem(last=False)
         return chunk
 
     def _locate(self, i: int) -> tuple[_Chunk, int]:
-        chunk_no = bisect.bisect_right(self._firsts, i) - 1
-        return self._chunk(chunk_no), i - self._firsts[chunk_no]
+        for attempt in (0, 1):
+            metas, firsts = self._layout
+            chunk_no = bisect.bisect_right(firsts, i) - 1
+            try:
+                return self._chunk(metas[chunk_no]), i - firsts[chunk_no]
+            except FileNotFoundError:
+                if attempt or not self._switch_to_compacted():
+                    raise
+        raise AssertionError("unreachable")  # pragma: no cover
 
     def frame(self, i: int, *, decode_cameras: bool = True) -> Frame:
         """Frame ``i``; its camera images decoded (or left out with ``decode_cameras=False``)."""
@@ -593,7 +709,12 @@ class FrameReader:
                 continue
             times[cam] = t
             if decode_cameras:
-                cameras[cam] = decode_jpeg(chunk.table.column(f"camera.{cam}.jpeg")[row].as_py())
+                if self.form == "video":
+                    image = self._video_image(cam, i)
+                    if image is not None:
+                        cameras[cam] = image
+                else:
+                    cameras[cam] = decode_jpeg(chunk.table.column(f"camera.{cam}.jpeg")[row].as_py())
         privileged = s["privileged"][row]
         proposed = s["proposed_segment"][row]
         return Frame(
@@ -626,7 +747,7 @@ class FrameReader:
         """
         if name not in COLUMNS:
             raise UnknownColumn(f"unknown column {name!r}; columns are {list(COLUMNS)}", column=name)
-        parts = [self._chunk(c).scalars[name] for c in range(len(self._chunks_meta))]
+        parts = [chunk.scalars[name] for chunk in self._chunks()]
         if name == "safety":
             out = np.empty(self._len, dtype=object)
             out[:] = [row for part in parts for row in part]
@@ -636,20 +757,34 @@ class FrameReader:
     def camera_times(self, name: str) -> np.ndarray:
         """Capture times (s) of camera ``name`` per frame; NaN where it delivered no image."""
         _check_camera(name)
-        times = [t for c in range(len(self._chunks_meta)) for t in self._chunk(c).scalars[f"camera.{name}.t"]]
+        times = [t for chunk in self._chunks() for t in chunk.scalars[f"camera.{name}.t"]]
         return np.array([np.nan if t is None else t for t in times], dtype=np.float64)
 
     def camera_jpeg(self, name: str, i: int) -> bytes | None:
-        """The stored JPEG bytes of camera ``name`` at frame ``i``, or None if it had no image."""
+        """Camera ``name`` at frame ``i`` as JPEG bytes, or None if it had no image.
+
+        The stored bytes unchanged for an episode in JPEG form; for a compacted one, the decoded
+        video picture encoded as JPEG (quality :data:`JPEG_QUALITY`).
+        """
         _check_camera(name)
         i = self._check_index(i)
-        chunk, row = self._locate(i)
-        return chunk.table.column(f"camera.{name}.jpeg")[row].as_py()
+        if self.form == "jpeg":
+            chunk, row = self._locate(i)
+            if self.form == "jpeg":  # (locating may find the episode compacted since the reader opened)
+                return chunk.table.column(f"camera.{name}.jpeg")[row].as_py()
+        image = self._video_image(name, i)
+        return None if image is None else _encode_jpeg(image)
 
     def camera(self, name: str, i: int) -> np.ndarray | None:
         """Camera ``name`` at frame ``i`` decoded to uint8 HxWx3 RGB, or None if it had no image."""
-        data = self.camera_jpeg(name, i)
-        return None if data is None else decode_jpeg(data)
+        _check_camera(name)
+        i = self._check_index(i)
+        if self.form == "jpeg":
+            chunk, row = self._locate(i)
+            if self.form == "jpeg":
+                data = chunk.table.column(f"camera.{name}.jpeg")[row].as_py()
+                return None if data is None else decode_jpeg(data)
+        return self._video_image(name, i)
 
     def __iter__(self) -> Iterator[Frame]:
         for i in range(self._len):
@@ -705,6 +840,21 @@ class FrameStore:
         except FileNotFoundError:
             return None
 
+    def manifest(self, episode_id: int) -> dict[str, Any] | None:
+        """The episode's committed manifest as stored (None when it has none yet)."""
+        return self._manifest(episode_id)
+
+    def episode_ids(self) -> list[int]:
+        """Every episode with a folder in the store, in id order (committed frames or not)."""
+        if not self.root.is_dir():
+            return []
+        ids = []
+        for path in self.root.iterdir():
+            name = path.name
+            if name.startswith("episode_") and name[8:].isdigit() and path.is_dir():
+                ids.append(int(name[8:]))
+        return sorted(ids)
+
     def committed_frames(self, episode_id: int) -> int:
         """Frames durably committed for the episode (0 if it has none)."""
         manifest = self._manifest(episode_id)
@@ -730,7 +880,7 @@ class FrameStore:
         """Remove temp files and chunks the manifest does not name; the caller holds the lock."""
         directory = self.episode_dir(episode_id)
         manifest = self._manifest(episode_id)
-        keep = {MANIFEST, LOCK} | {c["file"] for c in (manifest or {"chunks": []})["chunks"]}
+        keep = {MANIFEST, LOCK} | manifest_files(manifest)
         dropped = []
         for path in directory.iterdir():
             if path.name not in keep:
@@ -764,10 +914,10 @@ class FrameStore:
         manifest = self._manifest(episode_id)
         if manifest is None or not manifest["committed_frames"]:
             raise NotFound(f"episode {episode_id} has no committed frames", episode_id=episode_id)
-        if manifest.get("format_version") != FORMAT_VERSION:
+        if manifest.get("format_version") not in READABLE_FORMATS:
             raise Conflict(
                 f"episode {episode_id} uses frame-store format {manifest.get('format_version')}, "
-                f"this code reads {FORMAT_VERSION}",
+                f"this code reads {', '.join(map(str, READABLE_FORMATS))}",
                 episode_id=episode_id,
             )
         return FrameReader(self.episode_dir(episode_id), int(episode_id), manifest)
@@ -788,6 +938,25 @@ class FrameStore:
         finally:
             os.close(fd)
 
+    def is_held(self, episode_id: int) -> bool:
+        """Whether a writer (or recovery, or a compaction) holds the episode right now.
+
+        Takes and drops the lock when free: call it only for an episode with committed frames
+        (a writer never opens one of those), or it may make a writer's ``open_writer`` fail.
+        """
+        directory = self.episode_dir(episode_id)
+        try:
+            fd = os.open(directory / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        except FileNotFoundError:
+            return False
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        finally:
+            os.close(fd)
+        return False
+
     def recover(self, episode_id: int) -> int:
         """Drop partial and temp chunk files left by a crash; returns the committed frame count."""
         with self.recovery_lock(episode_id) as (committed, _dropped):
@@ -799,13 +968,13 @@ class FrameStore:
         Members: ``manifest.json`` (episode id, frame count, shapes, columns),
         ``frames.parquet`` (every per-frame column plus ``camera.<name>.t`` capture
         times, null where a camera had no image) and ``cameras/<name>/<index>.jpg``
-        (the stored JPEG bytes, unchanged). NotFound if the episode has no frames.
+        (the stored JPEG bytes, unchanged; for a compacted episode its decoded video pictures as
+        JPEG). NotFound if the episode has no frames.
         """
         reader = self.reader(episode_id)
-        tables = [reader._open_table(c) for c in range(len(reader._chunks_meta))]
-        frames = pa.concat_tables(tables)
+        frames = reader.table()
         jpeg_columns = [f"camera.{cam}.jpeg" for cam in CAMERA_NAMES]
-        per_frame = frames.drop_columns(jpeg_columns)
+        per_frame = frames.drop_columns([c for c in jpeg_columns if c in frames.column_names])
         parquet = io.BytesIO()
         pq.write_table(per_frame, parquet)
         manifest = {
@@ -824,6 +993,11 @@ class FrameStore:
             zf.writestr("frames.parquet", parquet.getvalue(), compress_type=zipfile.ZIP_STORED)
             indices = frames.column("frame_index").to_pylist()
             for cam, col in zip(CAMERA_NAMES, jpeg_columns, strict=True):
-                for index, data in zip(indices, frames.column(col).to_pylist(), strict=True):
+                if col in frames.column_names:
+                    images = frames.column(col).to_pylist()
+                else:  # compacted: the video's pictures, one per frame that had an image
+                    have = ~np.isnan(reader.camera_times(cam))
+                    images = [reader.camera_jpeg(cam, i) if have[i] else None for i in range(len(reader))]
+                for index, data in zip(indices, images, strict=True):
                     if data is not None:
                         zf.writestr(f"cameras/{cam}/{index}.jpg", data, compress_type=zipfile.ZIP_STORED)
