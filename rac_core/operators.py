@@ -288,22 +288,21 @@ class DaggerOperator(_ExpertOperator):
     observation (its ``act`` on the same observation the policy acted on, for the sub-task of that
     tick), as a DAgger expert labels the learner's states.
 
-    The expert is stateful: its commanded targets move with speed and acceleration limits, and its
-    step memory carries a grasp's closing and a seat's dwell from one call to the next. So that its
-    plan follows the real scene, not a trajectory of its own:
+    The expert is stateful: its commanded targets move with speed and acceleration limits ahead
+    of the tools, and its step memory carries a grasp's closing and a seat's dwell from one call to
+    the next. So that each label is what the expert would command from the state the policy reached:
 
     - it is ``reset`` at the start of each episode (``begin_episode``), as every operator's is;
-    - before each label but the episode's first (which starts from the tools' poses, as a
-      demonstration's first action does) its commanded targets are set to the command the robot
-      holds, i.e. the action executed on the previous tick (the policy's): the label continues
-      from where the robot is commanded to be, as ``correct_from_here`` makes a RaC correction
-      start from the actual poses. Unlike ``correct_from_here`` it keeps the step memory and the commanded velocity:
-      forgetting them every tick would restart each grasp and never finish a seat's dwell. Where
-      the held command is far from the tool (5 cm) the expert takes the tool's pose, as it always
-      does. With the expert itself driving, each label is the expert's own next action;
-    - the label passes the safety limits (the workspace box, the per-tick rates from the held
-      command) that a demonstration's actions pass on their way to the robot, so labels and demo
-      actions are the same kind of target.
+    - each label is ``ScriptedExpert.act_from_state``: the action the expert would command from
+      the state the policy reached had it been driving there (moving towards its goals at its
+      planned speed), not a continuation of the policy's command: an earlier version continued
+      from the command the robot held, so the policy's errors carried into its labels, and one
+      round of them left the policy worse than pi_0 (issue 26: success 0.28 -> 0.10). The step
+      memory is kept: forgetting it every tick would restart each grasp and never finish a
+      seat's dwell;
+    - the label passes the workspace box and the gripper's per-tick rate from the gripper command
+      the robot holds, as a demonstration's actions do; its tools' rates are the expert's own
+      (speed and acceleration limited, far inside the safety limits).
 
     ``stats`` compares the episode's labels with the executed actions. The labels are computed on
     the loop's thread (a headless simulation's: a live station has no oracle).
@@ -321,20 +320,13 @@ class DaggerOperator(_ExpertOperator):
         return None  # never asked: the policy drives every tick of a dagger episode
 
     def label(self, observation: Observation, subtask: int, executed: np.ndarray) -> np.ndarray:
-        """The expert's 14-D action from ``observation`` in ``subtask`` (float64), given that the
-        robot holds the previous tick's executed action; ``executed`` is this tick's (the policy's)."""
-        from rac_core.sim.env import rotvec_to_mat
-        from rac_core.sim.scene import ARM_BASES
-
-        for a, arm in enumerate(ARMS):  # the expert's commanded targets := the robot's held command
-            i = a * ARM_ACTION_DIM
-            target = self.expert.arms[arm]
-            if target.pos is None:  # its first call of the episode: it starts from the tools, as in a demo
-                continue
-            target.pos = self._held[i : i + 3] + ARM_BASES[arm]
-            target.rot = rotvec_to_mat(self._held[i + 3 : i + 6])
-        proposed = self.expert.act(observation, subtask=min(int(subtask), self._last_subtask))
-        self._filter.reset(self._held)
+        """The expert's 14-D action from ``observation`` in ``subtask`` (float64), from the tools'
+        observed motion; ``executed`` is this tick's action (the policy's)."""
+        proposed = self.expert.act_from_state(observation, subtask=min(int(subtask), self._last_subtask))
+        origin = proposed.copy()  # the tools' rates are the expert's own; the gripper's count from the robot's
+        grips = [a * ARM_ACTION_DIM + ARM_ACTION_DIM - 1 for a in range(len(ARMS))]
+        origin[grips] = self._held[grips]
+        self._filter.reset(origin)
         label = self._filter.filter(proposed, Actor.HUMAN).action
         executed = np.asarray(executed, dtype=np.float64)
         self._held = executed

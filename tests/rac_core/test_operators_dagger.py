@@ -45,8 +45,9 @@ def _replay(backend, spec, records):
     return oracle, [oracle.label(r.observation, r.frame.subtask, r.frame.action) for r in records]
 
 
-def test_the_oracle_labels_the_experts_own_states_with_the_experts_own_actions(backend):
-    # the expert drives a demonstration; labelling its states gives back what it did (a fixed point)
+def test_the_oracle_labels_the_experts_own_states_with_about_the_experts_own_actions(backend):
+    # the expert drives a demonstration; labelling its states as if it had been driving there
+    # gives back about what it did: the same gripper, targets mostly within a few millimetres
     raw = Collect()
     config = StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=8.0)
     loop = StationLoop(backend, human=DemoOperator(backend), config=config, subscribers=[raw])
@@ -54,10 +55,33 @@ def test_the_oracle_labels_the_experts_own_states_with_the_experts_own_actions(b
     loop.run_episode(spec)
     assert len(raw.records) == 480
     oracle, labels = _replay(backend, spec, raw.records)
-    executed = np.stack([r.frame.action for r in raw.records])
-    assert np.abs(np.stack(labels) - executed).max() < 1e-5
-    assert oracle.stats.frames == 480 and oracle.stats.differing == 0
+    labels, executed = np.stack(labels), np.stack([r.frame.action for r in raw.records])
+    gap_mm = 1000 * np.maximum(np.linalg.norm(labels[:, 0:3] - executed[:, 0:3], axis=1),
+                               np.linalg.norm(labels[:, 7:10] - executed[:, 7:10], axis=1))
+    # (the large gaps are the accelerations: from standstill the expert creeps, the label is at speed)
+    assert np.median(gap_mm) < 1.5 and (gap_mm < 5.0).mean() > 0.85, (np.median(gap_mm), (gap_mm < 5.0).mean())
+    assert np.abs(labels[:, [6, 13]] - executed[:, [6, 13]]).max() < 0.25  # a gripper flip differs by a tick at most
+    assert oracle.stats.frames == 480
     assert np.ptp(executed[:, :3], axis=0).max() > 0.05  # the arms moved: the check covers motion, not a hold
+
+
+def test_a_stalled_policys_states_are_labelled_with_the_motion_the_expert_makes_there(backend):
+    # the policy holds the arms at home for a second; the expert would be on its way to the
+    # handle and the block: each label leads the tools towards them at the expert's speed, not a
+    # creep that continues the policy's standstill (the error a label continuing it would carry)
+    obs = backend.reset(6)
+    oracle = DaggerOperator(backend)
+    oracle.begin_episode(EpisodeSpec(mode=ArbitrationMode.DAGGER, seed=6), backend)
+    hold = np.asarray(backend.current_action(), dtype=np.float64)
+    leads = []
+    for _ in range(60):
+        label = oracle.label(obs, backend.task_state().subtask, hold)
+        leads.append([np.linalg.norm(label[i : i + 3] - hold[i : i + 3]) for i in (0, 7)])
+        backend.act(hold)
+        obs = backend.observe()
+    leads_mm = 1000 * np.array(leads)
+    assert leads_mm.min() > 5.0, leads_mm.min(axis=0)  # both arms, every tick
+    assert oracle.stats.differing == 60
 
 
 def test_a_dagger_episode_runs_the_policy_and_records_the_oracles_labels_as_human_frames(backend):
