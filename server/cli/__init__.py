@@ -13,7 +13,8 @@ os.environ.setdefault("TQDM_DISABLE", "1")
 
 import typer  # noqa: E402
 
-from server.cli import collect, db, eval as eval_cmd, experiments, export, heatmap, policy, robot, sim, study, users, worker
+from server.cli import (collect, db, eval as eval_cmd, experiments, export, heatmap, policy, robot, sim, store, study,
+                        users, worker)
 
 app = typer.Typer(help="RaC console: collection service, simulator, training and evaluation.", no_args_is_help=True)
 app.add_typer(db.app, name="db", help="Database migrations, checks and crash recovery.")
@@ -26,6 +27,7 @@ app.add_typer(export.export_app, name="export", help="Write datasets in other to
 app.add_typer(export.import_app, name="import", help="Read datasets in other tools' formats (LeRobot v3.0).")
 app.add_typer(study.app, name="study", help="Run a simulation study: protocols side by side at equal human frames.")
 app.add_typer(robot.app, name="robot", help="Check the real xArm station against its robot config.")
+app.add_typer(store.app, name="store", help="The frame store: JPEG and video episodes, compaction to video.")
 experiments.register(app)
 collect.register(app)
 worker.register(app)

@@ -151,6 +151,7 @@ def recover(
     evaluations left `running` as `failed`."""
     from storage.db import Database
     from storage.framestore import FrameStore
+    from storage.compaction import recover_compactions
     from storage.recovery import recover as run_recovery
     from storage.repositories import evaluations
 
@@ -175,6 +176,7 @@ def recover(
             )
         with _reaching(url), db.session() as session:
             failed_evaluations = evaluations.fail_running(session, older_than=older_than)
+        leftovers = recover_compactions(store)
     finally:
         db.dispose()
     if not results:
@@ -186,6 +188,10 @@ def recover(
             status = "incomplete" if r.marked_incomplete else "[yellow]writer alive, left recording[/yellow]"
             table.add_row(str(r.episode_id), status, str(r.committed_frames), str(len(r.dropped_files)))
         print_table(console, table)
+    for leftover in leftovers:
+        what = ("a half-written video, compacted again later" if leftover.form == "jpeg"
+                else "JPEG chunks of a finished compaction")
+        console.print(f"episode {leftover.episode_id}: removed {what} ({', '.join(leftover.dropped_files)})")
     if failed_evaluations:
         n = len(failed_evaluations)
         console.print(f"marked {n} interrupted evaluation{'s' if n != 1 else ''} failed: "
