@@ -32,6 +32,14 @@ image recorded at or before it (before the first one, the first one). Videos are
 PyAV (h264 or AV1, yuv420p, a keyframe every 2 frames and CRF 30 as lerobot records), one frame at
 a time as the frames are read, a thread per camera: nothing holds an episode's images in memory.
 
+Copied instead of encoded: when every selected episode is compacted (``storage.compaction``: its
+cameras kept as H.264 video) and each exported row of a camera has an image of its own, one
+picture after the other (cameras at the dataset's rate, e.g. ``--fps 15`` with 15 Hz cameras),
+that camera's stored packets are copied into the dataset's file with new timestamps, no decode
+and no re-encode (``ExportSummary.copied_cameras``; h264 only, the stored codec). A range that
+starts between two keyframes takes the pictures from the keyframe before it along (its
+``from_timestamp`` skips them); LeRobot only reads a file at the timestamps of its rows.
+
 The dataset is written to ``<out>.partial`` and renamed to ``out`` when complete, so a failed or
 interrupted export leaves no half dataset under ``out``.
 """
@@ -57,6 +65,7 @@ from rac_core.errors import Conflict, InvalidInput
 from server.interop import lerobot_format as fmt
 from storage.db import Database
 from storage.framestore import FrameReader, FrameStore
+from storage.video import CODEC as STORED_CODEC, VideoStream
 from storage.repositories import exports
 
 VideoCodec = Literal["h264", "av1"]
@@ -116,6 +125,7 @@ class ExportSummary:
     seconds: float  # wall time of the export
     grid_timestamp_episodes: int  # episodes whose clock strayed off the 1/fps grid (grid times written)
     bytes: int  # size of the dataset on disk
+    copied_cameras: tuple[str, ...] = ()  # cameras whose stored video packets were copied, not re-encoded
 
     @property
     def frames_per_s(self) -> float:
@@ -197,6 +207,67 @@ class _VideoWriter:
         """Finish the current file."""
         if self._container is not None:
             self._close()
+
+
+class _PacketCopier:
+    """One camera's mp4 files made of stored video packets, copied as they are: the remux twin of
+    :class:`_VideoWriter` (same files, same rolling; pictures get the file's 1/fps timestamps)."""
+
+    def __init__(self, root: Path, key: str, fps: int, template: Path) -> None:
+        self.root, self.key, self.fps, self.template = root, key, fps, template
+        self.files = _Rolling(fmt.VIDEO_FILE_SIZE_MB * 1024 * 1024)
+        self._container: Any = None
+        self._stream: Any = None
+        self._frames_in_file = 0
+        self._lead_in = 0
+        self.total_bytes = 0
+
+    def begin_episode(self) -> tuple[int, int, float]:
+        """Open (or roll over to) the file this episode goes in: (chunk, file, -); the episode's
+        from_timestamp is known once its first packets are copied (``from_timestamp``)."""
+        if self._container is not None and self.files.bytes >= self.files.limit_bytes:
+            self.close()
+            self.files.number += 1
+            self.files.bytes = 0
+        if self._container is None:
+            chunk, file = self.files.where()
+            path = self.root / fmt.VIDEO_PATH.format(video_key=self.key, chunk_index=chunk, file_index=file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._container = av.open(str(path), "w")
+            with av.open(str(self.template)) as source:
+                self._stream = self._container.add_stream_from_template(source.streams.video[0])
+            self._stream.time_base = Fraction(1, self.fps)
+            self._frames_in_file = 0
+        chunk, file = self.files.where()
+        return chunk, file, self._frames_in_file / self.fps
+
+    def copy(self, video: VideoStream, first: int, last: int) -> float:
+        """Copy pictures ``first..last`` (and those from the keyframe before ``first``); returns
+        the from_timestamp of picture ``first`` in the file."""
+        key = video.keyframe_at_or_before(first)
+        start = (self._frames_in_file + first - key) / self.fps
+        for k in range(key, last + 1):
+            packet = av.Packet(video.packet_bytes(k))
+            packet.stream = self._stream
+            packet.pts = packet.dts = self._frames_in_file
+            packet.duration = 1
+            packet.time_base = Fraction(1, self.fps)
+            packet.is_keyframe = video.packets[k].keyframe
+            self.files.bytes += packet.size
+            self.total_bytes += packet.size
+            self._container.mux(packet)
+            self._frames_in_file += 1
+        return start
+
+    def end_episode(self) -> float:
+        """The to_timestamp of the episode just added."""
+        return self._frames_in_file / self.fps
+
+    def close(self) -> None:
+        """Finish the current file."""
+        if self._container is not None:
+            self._container.close()
+            self._container = self._stream = None
 
 
 class _DataWriter:
@@ -308,7 +379,11 @@ class LeRobotExporter:
         task = source.task_description or source.task_name
         data = _DataWriter(partial, pa.schema([(k, fmt.arrow_type(f)) for k, f in features.items()
                                                if f["dtype"] != "video"]))
-        videos = {cam: _VideoWriter(partial, image_key(cam), codec, fps, cameras[cam]) for cam in cameras}
+        copied = {cam: video for cam in cameras
+                  if (video := self._copyable(readers, selection, step, codec, cam)) is not None}
+        videos: dict[str, _VideoWriter | _PacketCopier] = {
+            cam: (_PacketCopier(partial, image_key(cam), fps, copied[cam]) if cam in copied
+                  else _VideoWriter(partial, image_key(cam), codec, fps, cameras[cam])) for cam in cameras}
         pools: dict[str, _StatsPool] = {k: _StatsPool() for k, f in features.items() if f["dtype"] != "string"}
         episode_rows: list[dict[str, Any]] = []
         done = grid_episodes = 0
@@ -339,12 +414,15 @@ class LeRobotExporter:
                     meta.update({"data/chunk_index": chunk, "data/file_index": file})
                     # one thread per camera: PyAV encodes (and OpenCV decodes the JPEGs) outside the GIL
                     starts = {cam: writer.begin_episode() for cam, writer in videos.items()}
-                    jobs = {cam: encoders.submit(self._encode, reader, cam, latest[cam], rows, writer, cameras[cam])
+                    jobs = {cam: (encoders.submit(self._copy, reader, cam, rows, writer)
+                                  if isinstance(writer, _PacketCopier) else
+                                  encoders.submit(self._encode, reader, cam, latest[cam], rows, writer, cameras[cam]))
                             for cam, writer in videos.items()}
                     for cam, writer in videos.items():
                         key = image_key(cam)
                         v_chunk, v_file, from_ts = starts[cam]
-                        samples = jobs[cam].result()
+                        samples, copied_from = jobs[cam].result()
+                        from_ts = from_ts if copied_from is None else copied_from
                         pools[key].add(samples)
                         ep_stats[key] = fmt.feature_stats(samples, image=True)
                         meta.update({f"videos/{key}/chunk_index": v_chunk, f"videos/{key}/file_index": v_file,
@@ -374,7 +452,7 @@ class LeRobotExporter:
         partial.rename(out)
         size = sum(p.stat().st_size for p in out.rglob("*") if p.is_file())
         return ExportSummary(out, len(episode_rows), len(selection), done, fps, tuple(cameras),
-                             time.perf_counter() - started, grid_episodes, size)
+                             time.perf_counter() - started, grid_episodes, size, tuple(copied))
 
     # -- pieces ------------------------------------------------------------------------------
     def _step(self, fps: int | None) -> tuple[int, int]:
@@ -459,8 +537,41 @@ class LeRobotExporter:
         return out, on_grid
 
     @staticmethod
+    def _copyable(readers: dict[int, FrameReader], selection: list[Any], step: int, codec: VideoCodec,
+                  cam: str) -> Path | None:
+        """A stored video of ``cam`` to take the file's codec parameters from when every exported row
+        of it is a stored picture of its own, in order, all of one codec setup; None: encode instead."""
+        if codec != STORED_CODEC:
+            return None
+        template: VideoStream | None = None
+        for item in selection:
+            reader = readers[item.episode_id]
+            video = reader.video(cam) if reader.form == "video" and cam in reader.cameras else None
+            if video is None or (template is not None and video.extradata != template.extradata):
+                return None
+            template = template or video
+            pictures = reader.picture_index(cam)
+            for first, last in item.ranges:
+                held = pictures[np.arange(first, last + 1, step)]
+                if held[0] < 0 or np.any(np.diff(held) != 1):
+                    return None
+        return None if template is None else template.path
+
+    @staticmethod
+    def _copy(reader: FrameReader, cam: str, rows: np.ndarray, writer: _PacketCopier) -> tuple[np.ndarray, float]:
+        """Copy the rows' stored pictures of one camera; returns image samples for the statistics
+        (decoded, every STATS_IMAGE_EVERY-th row) and the episode's from_timestamp."""
+        pictures = reader.picture_index(cam)[rows]
+        video = reader.video(cam)
+        assert video is not None  # checked by _copyable
+        start = writer.copy(video, int(pictures[0]), int(pictures[-1]))
+        samples = [video.image(int(k))[::STATS_IMAGE_STRIDE, ::STATS_IMAGE_STRIDE]
+                   for k in pictures[::STATS_IMAGE_EVERY]]
+        return np.stack(samples), start
+
+    @staticmethod
     def _encode(reader: FrameReader, cam: str, latest: np.ndarray, rows: np.ndarray, writer: _VideoWriter,
-                size: tuple[int, int]) -> np.ndarray:
+                size: tuple[int, int]) -> tuple[np.ndarray, None]:
         """Encode the rows' images of one camera; returns the image samples for the statistics."""
         cached_index, cached = -2, np.zeros((*size, 3), dtype=np.uint8)  # black where a camera never delivered
         samples = []
@@ -472,7 +583,7 @@ class LeRobotExporter:
             writer.add(cached)
             if j % STATS_IMAGE_EVERY == 0:
                 samples.append(cached[::STATS_IMAGE_STRIDE, ::STATS_IMAGE_STRIDE])
-        return np.stack(samples)
+        return np.stack(samples), None
 
     @staticmethod
     def _write_meta(root: Path, features: dict[str, dict[str, Any]], episode_rows: list[dict[str, Any]],

@@ -231,6 +231,60 @@ def test_lerobot_loads_the_export_with_its_own_dataset_class(recorded):
     assert int(item["rac.frame_index"]) == 25 and int(item["episode_index"]) == 2
 
 
+def _compact_all(recorded) -> None:
+    from storage.compaction import compact_episode
+
+    for episode_id in (*recorded["demos"], recorded["rollout"]):
+        assert compact_episode(recorded["store"], episode_id) is not None
+
+
+def test_compacted_episodes_export_by_copying_their_video_packets(recorded):
+    """15 Hz cameras exported at 15 fps: each row has a stored picture of its own, copied as it is."""
+    _compact_all(recorded)
+    store = recorded["store"]
+    out = recorded["tmp"] / "copied"
+    summary = LeRobotExporter(recorded["db"], store, control_hz=HZ).export(
+        recorded["experiment"], out, snapshot_id=recorded["snapshot"], fps=15)
+    assert summary.copied_cameras == CAMERAS and (summary.episodes, summary.frames) == (3, 10 + 8 + 10)
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["features"]["observation.images.overhead"]["info"]["video.codec"] == "h264"
+    rows = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").to_pydict()
+    episodes = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
+    for cam in CAMERAS:
+        path = out / "videos" / f"observation.images.{cam}" / "chunk-000" / "file-000.mp4"
+        with av.open(str(path)) as container:  # what LeRobot's decoders do: the picture at each row's time
+            stream = container.streams.video[0]
+            shown = {round(float(f.pts * stream.time_base), 4): f.to_ndarray(format="rgb24")
+                     for f in container.decode(stream)}
+        for episode_index, ts, source, frame in zip(rows["episode_index"], rows["timestamp"], rows["rac.episode_id"],
+                                                    rows["rac.frame_index"], strict=True):
+            at = round(episodes[episode_index][f"videos/observation.images.{cam}/from_timestamp"] + float(ts), 4)
+            # the same compressed bytes decode to exactly the picture the store serves
+            assert np.array_equal(shown[at], store.reader(source).camera(cam, frame)), (cam, source, frame)
+
+
+def test_lerobot_loads_a_copied_export_with_its_own_dataset_class(recorded):
+    lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    _compact_all(recorded)
+    out = recorded["tmp"] / "copied-for-lerobot"
+    summary = LeRobotExporter(recorded["db"], recorded["store"], control_hz=HZ).export(
+        recorded["experiment"], out, snapshot_id=recorded["snapshot"], fps=15)
+    assert summary.copied_cameras == CAMERAS  # no re-encode step
+    dataset = lerobot_dataset.LeRobotDataset("local/rac-export", root=out)
+    assert len(dataset) == 28 and dataset.num_episodes == 3 and dataset.fps == 15
+    item = dataset[20]
+    assert tuple(item["observation.images.overhead"].shape) == (3, 48, 64)
+
+
+def test_compacted_episodes_at_images_sparser_than_rows_are_encoded(recorded):
+    _compact_all(recorded)
+    out = recorded["tmp"] / "encoded"
+    summary = LeRobotExporter(recorded["db"], recorded["store"], control_hz=HZ).export(
+        recorded["experiment"], out, snapshot_id=recorded["snapshot"])  # 60 fps rows, 15 Hz images
+    assert summary.copied_cameras == () and summary.frames == 110
+    assert len(_decode_all(out / "videos" / "observation.images.overhead" / "chunk-000" / "file-000.mp4")) == 110
+
+
 def test_the_commands_export_and_import_with_a_progress_bar(recorded, rac_cli):
     out = recorded["tmp"] / "cli-export"
     result = rac_cli(["export", "lerobot", "--experiment", recorded["experiment"], "--rounds", "0..1",
