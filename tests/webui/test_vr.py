@@ -12,9 +12,9 @@ import pytest
 from rac_core.arbitration import Event
 from rac_core.sim import STATE_NAMES
 from rac_core.station import Subscriber
-from rac_core.teleop import parse_teleop_message
+from rac_core.teleop import Hand, parse_teleop_message
 from rac_core.vocabulary import Actor, EpisodeMode
-from tests.waiting import wait_for
+from tests.waiting import wait_for, wait_until
 
 HZ = 60.0  # the trace's message rate (a headset's frame rate is 72-120 Hz; 60 is the station's)
 START = {"left": (0.25, 1.10, -0.35), "right": (-0.25, 1.05, -0.30)}  # headset frame, far from any robot pose
@@ -148,17 +148,19 @@ def test_vr_page_builds_messages_in_the_teleop_schema(vr_page):
 
 
 class TickLog(Subscriber):
-    """Every tick's actor, commanded action, measured left tool centre point (base frame) and the
-    time it was logged (monotonic s, after the tick read its input)."""
+    """Every tick's actor, commanded action, measured left tool centre point (base frame), the
+    time it was logged (monotonic s, after the tick read its input) and the safety limits that
+    acted on its action."""
 
     def __init__(self) -> None:
-        self.ticks: list[tuple[Actor, np.ndarray, np.ndarray, float]] = []
+        self.ticks: list[tuple[Actor, np.ndarray, np.ndarray, float, tuple[str, ...]]] = []
         self._left = STATE_NAMES.index("left.ee_pos.x")
 
     def on_step(self, record) -> None:
         state = record.observation.state
         self.ticks.append((record.frame.actor, np.array(record.frame.action, dtype=float),
-                           np.array(state[self._left:self._left + 3], dtype=float), time.monotonic()))
+                           np.array(state[self._left:self._left + 3], dtype=float), time.monotonic(),
+                           tuple(record.frame.safety)))
 
     def followed(self, since: int, expected: np.ndarray, tolerance: float) -> bool:
         """Whether the newest tick's tool centre point is ``expected`` away from tick ``since``'s."""
@@ -247,3 +249,139 @@ def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, ar
     # and the arm followed: the measured tool centre point moved the same way
     moved_ee = ee[last] - ee[still]
     assert np.linalg.norm(moved_ee - expected) < 0.015, (moved_ee, expected)
+
+
+# A WebXR runtime for the /vr page in headless Chromium, which has no headset: ``navigator.xr``
+# gives an immersive-vr session whose two controllers the test poses through ``window.fakeXR``.
+# Everything else is the page's own code: its Enter VR button, its socket, its per-frame messages.
+FAKE_WEBXR = """
+(() => {
+  const now = () => performance.now() / 1000;
+  const hands = {};
+  const device = {
+    set(hand, position, grip) { hands[hand] = {from: position, to: position, t0: now(), seconds: 0, grip: grip}; },
+    grip(grip) { for (const h of Object.values(hands)) h.grip = grip; },
+    // a smooth (cosine) move of ``hand`` by ``offset`` over ``seconds``
+    move(hand, offset, seconds) {
+      const h = hands[hand], at = device.position(hand);
+      Object.assign(h, {from: at, to: at.map((v, i) => v + offset[i]), t0: now(), seconds: seconds});
+    },
+    position(hand) {
+      const h = hands[hand];
+      const s = h.seconds > 0 ? Math.min(1, (now() - h.t0) / h.seconds) : 1;
+      const w = 0.5 - 0.5 * Math.cos(Math.PI * s);
+      return h.from.map((v, i) => v + w * (h.to[i] - v));
+    },
+  };
+  const button = (pressed) => ({pressed: pressed, touched: pressed, value: pressed ? 1 : 0});
+  const source = (hand) => ({
+    handedness: hand, targetRayMode: "tracked-pointer", gripSpace: {hand: hand}, targetRaySpace: {hand: hand},
+    get gamepad() {  // xr-standard: 0 trigger, 1 squeeze (grip), 2 touchpad, 3 thumbstick, 4 A/X, 5 B/Y
+      const grip = !!(hands[hand] && hands[hand].grip);
+      return {mapping: "xr-standard", buttons: [button(false), button(grip), button(false), button(false),
+                                                button(false), button(false)]};
+    },
+  });
+  const session = {
+    inputSources: [source("left"), source("right")],
+    renderState: {baseLayer: null},
+    ended: false,
+    listeners: {},
+    updateRenderState(state) { this.renderState = Object.assign({}, this.renderState, state); },
+    async requestReferenceSpace(kind) { return {kind: kind, addEventListener() {}}; },
+    addEventListener(name, fn) { (this.listeners[name] = this.listeners[name] || []).push(fn); },
+    async end() { this.ended = true; for (const fn of this.listeners.end || []) fn(); },
+    requestAnimationFrame(callback) {  // the headset's display: 60 frames a second
+      setTimeout(() => { if (!session.ended) callback(performance.now(), frame); }, 1000 / 60);
+    },
+  };
+  const frame = {
+    session: session,
+    getPose(space, refSpace) {
+      if (!hands[space.hand]) return null;
+      const [x, y, z] = device.position(space.hand);
+      return {transform: {position: {x: x, y: y, z: z, w: 1}, orientation: {x: 0, y: 0, z: 0, w: 1}}};
+    },
+  };
+  window.XRWebGLLayer = class { constructor(s, gl) { this.framebuffer = null; } };
+  Object.defineProperty(navigator, "xr", {configurable: true, value: {
+    isSessionSupported: async (mode) => mode === "immersive-vr",
+    requestSession: async (mode, options) => session,
+  }});
+  window.fakeXR = device;
+})();
+"""
+
+
+BROWSER_MOVE_S = 4.0  # how long the page's controller takes for MOVE (s)
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+def test_the_vr_page_moves_the_arm_in_the_base_frame_rac_serve_uses(stack, browser, rac_serve_headset_frame):
+    """A controller moved in the /vr page (Chromium, a stand-in WebXR runtime) moves the arm by the
+    motion mapped through ``rac serve``'s WebXR-to-base frame: the frame the browser tests drive is
+    the one operators get (an identity frame, or any other, puts the arm elsewhere)."""
+    service = stack.service
+    expected = rac_serve_headset_frame @ MOVE  # the controller's motion in the base, as under `rac serve`
+    assert np.linalg.norm(expected - MOVE) > 0.05  # so an identity frame would put the arm elsewhere
+
+    service.start_episode(stack.world.round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
+    _wait_for_phase(service, "policy")
+    ticks = TickLog()
+    page = browser.new_page()
+    problems: list[str] = []
+    page.on("pageerror", lambda exc: problems.append(f"page error: {exc}"))
+    page.add_init_script(FAKE_WEBXR)
+    try:
+        page.goto(f"{stack.api_url}/vr?station={stack.world.station_id}")
+        page.evaluate("([left, right]) => { fakeXR.set('left', left, false); fakeXR.set('right', right, false); }",
+                      [list(START["left"]), list(START["right"])])
+        page.locator("#token").fill(stack.world.operator_token)
+        page.wait_for_function("!document.getElementById('enter').disabled", timeout=30_000)  # WebXR found
+        page.locator("#enter").click()
+        page.get_by_text("Streaming controllers to station").wait_for(timeout=30_000)
+        wait_until(lambda: service.teleop.accepted > 10, 30, "the page's messages reaching the station")
+
+        service.loop.subscribers.append(ticks)
+        page.evaluate("() => fakeXR.grip(true)")
+        page.get_by_text("CLUTCH ENGAGED").wait_for(timeout=30_000)  # the station's ack, shown by the page
+        engaged = _human_tick(ticks)
+        # slow enough that a loaded machine's slow ticks stay under the safety filter's rate limit
+        page.evaluate("([offset, seconds]) => fakeXR.move('left', offset, seconds)", [MOVE.tolist(), BROWSER_MOVE_S])
+        final = np.add(START["left"], MOVE)
+        wait_until(lambda: _left_position(service.teleop.latest()) is not None
+                   and np.allclose(_left_position(service.teleop.latest()), final, atol=1e-6),
+                   30, "the station receiving the move's last pose")
+        seen = len(ticks.ticks)
+        wait_until(lambda: len(ticks.ticks) >= seen + 3, 30, "ticks after the last pose arrived")
+        commanded = ticks.ticks[-1][1][0:3] - ticks.ticks[engaged][1][0:3]
+        limits = sorted({limit for t in ticks.ticks[engaged:] for limit in t[4]})
+        assert np.linalg.norm(commanded - expected) < 0.003, (
+            f"the target moved {commanded}, the controller's motion in rac serve's base frame is {expected} "
+            f"({len(ticks.ticks) - engaged} ticks; safety limits that acted: {limits or 'none'})")
+        # and the arm followed: its measured tool centre point moved the same way
+        wait_until(lambda: ticks.followed(engaged, expected, 0.015), 30,
+                   lambda: f"the left tool moving by {expected} (moved {ticks.ticks[-1][2] - ticks.ticks[engaged][2]})")
+        page.evaluate("() => fakeXR.grip(false)")
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)
+        assert problems == []
+    finally:
+        if ticks in service.loop.subscribers:
+            service.loop.subscribers.remove(ticks)
+        page.close()
+        if service.loop.snapshot().running:
+            service.request(Event.OPERATOR_ABORT)
+        wait_until(lambda: not service.loop.busy, 30, "the episode ending")
+
+
+def _left_position(sample) -> np.ndarray | None:
+    """The left controller's position in ``sample`` (headset frame, m), None when it is not tracked."""
+    left = sample.controllers.get(Hand.LEFT) if sample is not None else None
+    return None if left is None else left.pose.translation
+
+
+def _human_tick(ticks: TickLog, timeout: float = 30.0) -> int:
+    """The index of the first tick a human drove (waits for it)."""
+    return wait_for(lambda: next((i for i, t in enumerate(ticks.ticks) if t[0] == Actor.HUMAN), None),
+                    lambda i: i is not None, timeout, "a tick the human drove", 0.02)
