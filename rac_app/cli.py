@@ -41,8 +41,8 @@ def serve(
     if robot is not None:
         err.print(f"xArm station xarm-1{' on the stand-in' if stand_in or robot.stand_in else ''}: "
                   "the arms are held until an operator presses Resume in the console")
-    server = uvicorn.Server(uvicorn.Config(create_app(settings, robot=robot, stand_in=stand_in), host=settings.host,
-                                          port=settings.port, log_level="info"))
+    app = create_app(settings, robot=robot, stand_in=stand_in, transcoder=settings.compact_frames)
+    server = uvicorn.Server(uvicorn.Config(app, host=settings.host, port=settings.port, log_level="info"))
     threading.Thread(target=announce_when_serving, args=(server, settings, robot is not None or settings.sim_station),
                      name="startup-banner", daemon=True).start()
     try:

@@ -18,19 +18,26 @@ from storage.framestore import FrameStore
 log = logging.getLogger(__name__)
 
 
-def create_app(settings: Settings | None = None, robot: RobotConfig | None = None, stand_in: bool = False) -> FastAPI:
+def create_app(settings: Settings | None = None, robot: RobotConfig | None = None, stand_in: bool = False,
+               transcoder: bool = False) -> FastAPI:
     """The API app for ``settings``; with ``RAC_SIM_STATION`` on, the sim station and the console too.
 
     ``robot``: run the real xArm station of that robot config (``rac serve --backend xarm``) with
     the console instead of the simulated one; ``stand_in``: on the SDK's MuJoCo stand-in.
+    ``transcoder``: compact committed episodes' cameras into video in a background process
+    (``rac serve`` with ``RAC_COMPACT_FRAMES`` on).
     """
+    from server.transcoder_service import transcoder_service
+
     settings = settings or get_settings()
+    background = (transcoder_service,) if transcoder else ()
     if robot is not None:
         from server.station.robot import xarm_station_service
 
-        return create_api_app(settings, services=(xarm_station_service(robot, stand_in=stand_in), console_service))
+        return create_api_app(settings, services=(xarm_station_service(robot, stand_in=stand_in), console_service,
+                                                  *background))
     services = (console_service,) if settings.sim_station else ()
-    return create_api_app(settings, start_stations=settings.sim_station, services=services)
+    return create_api_app(settings, start_stations=settings.sim_station, services=(*services, *background))
 
 
 def startup_banner(settings: Settings, *, console: bool) -> list[str]:

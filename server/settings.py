@@ -52,6 +52,9 @@ class Settings(BaseSettings):
     max_episode_s: float = Field(LIVE_EPISODE_LIMIT_S, gt=0, le=3600,
                                  description="Episode time limit on a live station (s)")
     frame_chunk_size: int = Field(60, ge=1, le=10_000, description="Frames per fsync'd frame-store chunk")
+    compact_frames: bool = Field(
+        True, description="`rac serve` and `rac worker` turn committed episodes' camera JPEGs into video in the "
+                          "background (a process at nice 19; `rac store compact` does it by hand)")
     max_body_bytes: int = Field(
         1024 * 1024, ge=1024, le=MAX_INT32,
         description="Largest HTTP request body accepted (bytes); a larger one, chunked or not, gets 413")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -58,8 +59,13 @@ def register(app: typer.Typer) -> None:
         w = TrainingWorker(db, FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size),
                            settings.artifacts_dir, cfg, on_progress=show)
         console.print(f"worker {cfg.worker_id} polling {settings.resolved_database_url.split('@')[-1]}")
+        background = contextlib.nullcontext()
+        if settings.compact_frames and not once:  # camera JPEGs into video, at nice 19 beside the training
+            from storage.compaction import TranscoderProcess
+
+            background = TranscoderProcess(settings.frames_dir, settings.resolved_database_url)
         try:
-            with bar:
+            with background, bar:
                 outcomes = (w.run_forever(max_jobs=1 if once else max_jobs) if not once
                             else [o for o in [w.run_once()] if o])
         except KeyboardInterrupt:
