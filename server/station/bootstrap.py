@@ -7,6 +7,7 @@ interventions happen for real.
 ``live_station`` is the one place a live station is wired (its teleop devices, the clutch's
 WebXR-to-base frame, its 3D view): the sim station here, the xArm station (``robot.py``) and the
 browser tests' ``webui.live.LiveStack`` all call it, so they drive the same headset frame.
+``station_row`` finds (or creates) by its name the row ``rac serve``'s sim and xArm stations drive.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from rac_core.errors import NotFound
 from rac_core.runtime import Policy
 from server.settings import Settings
 from server.station.checkpoint_policy import CheckpointPolicy, artifact_path
@@ -76,6 +78,15 @@ def live_station(
     return service
 
 
+def station_row(db: Database, name: str, backend: str) -> int:
+    """The id of the station called ``name``, created (with ``backend``) on first use."""
+    with db.session() as session:
+        try:
+            return stations.get_station_by_name(session, name).id
+        except NotFound:
+            return stations.create_station(session, name=name, backend=backend).id
+
+
 class CheckpointPolicies:
     """Experiment id -> policy: the newest checkpoint (loaded once, cached), else a fallback."""
 
@@ -117,10 +128,7 @@ def start_sim_station(
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim_view import SimRobotView
 
-    with db.session() as session:
-        existing = [s for s in stations.list_stations(session, offset=0, limit=500).items if s.name == SIM_STATION_NAME]
-        station = existing[0] if existing else stations.create_station(session, name=SIM_STATION_NAME, backend="sim")
-        station_id = station.id
+    station_id = station_row(db, SIM_STATION_NAME, "sim")
     backend = SimBackend(SimConfig(
         control_hz=settings.control_hz,
         cameras=CAMERA_NAMES,

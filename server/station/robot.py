@@ -15,11 +15,10 @@ from rac_core.scripted_policies import HoldPose
 from rac_core.robot.config import RobotConfig
 from rac_core.robot.xarm import XArmBackend, xarm_backend
 from server.settings import Settings
-from server.station.bootstrap import CheckpointPolicies, live_station
+from server.station.bootstrap import CheckpointPolicies, live_station, station_row
 from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
-from storage.repositories import stations
 
 if TYPE_CHECKING:
     from server.app import AppService
@@ -27,14 +26,6 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 XARM_STATION_NAME = "xarm-1"  # the station row ``rac serve --backend xarm`` drives
-
-
-def station_row(db: Database, name: str, backend: str) -> int:
-    """The id of the station called ``name``, created on first use."""
-    with db.session() as session:
-        existing = [s for s in stations.list_stations(session, offset=0, limit=500).items if s.name == name]
-        station = existing[0] if existing else stations.create_station(session, name=name, backend=backend)
-        return station.id
 
 
 def start_xarm_station(
