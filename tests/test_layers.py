@@ -22,12 +22,12 @@ FORBIDDEN = {
     "server": {"webui", "rac_app"},
     "webui": {"rac_app"},
 }
-# third-party packages a layer must not import (DESIGN.md: rac_core is pure; storage is the only
-# package that talks SQL, so sqlalchemy stays in storage and migrations)
-FORBIDDEN_THIRD_PARTY = {"rac_core": {"fastapi", "sqlalchemy", "viser", "starlette", "alembic"},
-                         "server": {"sqlalchemy"}, "webui": {"sqlalchemy"}, "rac_app": {"sqlalchemy"},
-                         "bench": {"sqlalchemy"}}
 CODE = ("rac_core", "storage", "migrations", "server", "webui", "rac_app", "bench")  # non-test code
+SQL_HOMES = {"storage", "migrations"}  # the only packages that talk SQL (through sqlalchemy)
+# third-party packages a layer must not import (DESIGN.md: rac_core is pure; storage is the only
+# package that talks SQL, so sqlalchemy stays in storage and migrations, whatever package comes)
+FORBIDDEN_THIRD_PARTY = {package: {"sqlalchemy"} for package in CODE if package not in SQL_HOMES}
+FORBIDDEN_THIRD_PARTY["rac_core"] |= {"fastapi", "viser", "starlette", "alembic"}
 
 
 def imported_packages(path: Path) -> set[tuple[str, int]]:
