@@ -52,6 +52,9 @@ class OperatorConfig:
     milestone_patience_s: float = 6.0  # no new milestone for this long is failing (s; the expert's longest gap is about 3 s)
     empty_grasp_s: float = 0.25  # a gripper commanded closed with nothing between its pads this long has missed (s)
     fall_speed: float = 0.35  # an object falling faster than this is being dropped (m/s)
+    # the block, once seated, rising this far off the socket's floor is being pulled out (m): the
+    # policy lifting before it lets go, or the cap jammed on it; a moment later it tips and falls
+    pull_out: float = 0.006
     stall_s: float = 0.5  # the policy holding the robot this long counts as stalled (s)
     recover_timeout_s: float = 8.0  # give up reaching the start region after this long (s)
     correct_timeout_s: float = 25.0  # give up correcting after this long (s)
@@ -106,6 +109,7 @@ class _ExpertOperator(HumanInput):
         self._milestones.reset()
         self._milestone_since = 0
         self._empty_since = {arm: None for arm in self._grip_index}
+        self._block_seated = False
 
     @property
     def current(self) -> Intervention | None:
@@ -122,6 +126,8 @@ class _ExpertOperator(HumanInput):
         reason = self._milestone_stalled(task) or self._empty_grasp(obs)
         if reason is not None:
             return reason
+        if self._pulled_out():
+            return "the seated block is pulled out"
         speeds = self._object_fall_speeds(obs)
         if speeds.size and float(speeds.max()) > self.config.fall_speed:
             return "an object is falling"
@@ -154,6 +160,26 @@ class _ExpertOperator(HumanInput):
             else:
                 self._empty_since[arm] = None
         return None
+
+    def _pulled_out(self) -> bool:
+        """The block stood on the socket's floor earlier in the episode and is rising out of it now."""
+        from rac_core.sim import scene
+        from rac_core.sim.task import block_inserted
+
+        phys = self.backend.physics
+        if block_inserted(phys):
+            self._block_seated = True
+            return False
+        if not self._block_seated:
+            return False
+        ps, rs = phys.object_pose("blue_socket")
+        rel = rs.T @ (phys.object_pose("white_block")[0] - ps)
+        inside = abs(rel[0]) < scene.SOCKET_INNER and abs(rel[1]) < scene.SOCKET_INNER
+        risen = rel[2] - (scene.SOCKET_FLOOR + scene.BLOCK_HALF[2])
+        if not inside or risen > scene.SOCKET_DEPTH:
+            self._block_seated = False  # out of the socket: watched again only once it is seated again
+            return False
+        return bool(risen > self.config.pull_out)
 
     def _object_fall_speeds(self, obs: Observation) -> np.ndarray:
         names = self.backend.observation_spec.privileged_names

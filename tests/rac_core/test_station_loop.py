@@ -285,6 +285,44 @@ def test_rac_operator_steps_in_when_no_milestone_comes_for_its_patience(backend)
     assert 6 * 60 <= iv.start < 7 * 60
 
 
+class _LiftsBeforeLettingGo(Policy):
+    """The expert until it holds the block seated; then it lifts the block straight out, still closed."""
+
+    def __init__(self, backend):
+        self.inner, self.lifting_from = WeakExpertPolicy(backend, failure_rate=0.0, chunk_size=8), None
+        self.ticks = 0
+
+    @property
+    def metadata(self):
+        return self.inner.metadata
+
+    def reset(self):
+        self.inner.reset()
+        self.lifting_from, self.ticks = None, 0
+
+    def infer(self, observation):
+        if self.lifting_from is None and self.inner.expert.steps["right"] == "seated_block":
+            self.lifting_from = self.ticks
+        self.ticks += self.inner.advance
+        if self.lifting_from is None:
+            return self.inner.infer(observation)
+        s = np.asarray(observation["state"], dtype=np.float64)
+        hold = np.r_[s[0:3], s[3:6], 1.0, s[16:19] + [0.0, 0.0, 0.015], s[19:22], 1.0]
+        return np.tile(hold, (8, 1))
+
+
+def test_rac_operator_steps_in_when_the_seated_block_is_pulled_out_and_finishes_the_insert(backend):
+    # The policy seats the block, then lifts before it lets go (the learned policy's commonest
+    # mistake): the operator takes over while the block is still in the socket, before it tips
+    # out and falls, and its correction seats and releases it.
+    policy = _LiftsBeforeLettingGo(backend)
+    iv = _engage_reason(backend, policy, seed=3)
+    assert policy.lifting_from is not None, "the expert never held the block seated"
+    assert iv.reason == "the seated block is pulled out"
+    assert iv.start - policy.lifting_from < 60  # within a second of the lift
+    assert iv.completed, iv
+
+
 def test_the_loop_keeps_a_bounded_window_of_tick_lateness():
     from rac_core.station import LATE_WINDOW_TICKS, LoopStats
 
