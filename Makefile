@@ -18,8 +18,9 @@ $(BIN)/python:
 	$(PIP) install -qq --upgrade pip
 
 # the robot extra too: tests/rac_core/robot/test_xarm_contract.py checks the xArm backend and its
-# stand-in against the real SDK (pure Python, about 200 kB)
-$(STAMP): pyproject.toml | $(BIN)/python
+# stand-in against the real SDK (pure Python, about 200 kB). The Makefile is a prerequisite so that
+# a venv made before a change of this line (the robot extra came so) installs again.
+$(STAMP): pyproject.toml Makefile | $(BIN)/python
 	@echo "installing the project and its dependencies into $(VENV) (a few minutes the first time)"
 	$(PIP) install -qq -e '.[test,robot]'
 	touch $(STAMP)
