@@ -1,5 +1,7 @@
 """README is the manual: it opens with the two commands, lists every command and setting, and its
-collection round runs as written against a live ``rac serve``."""
+collection round runs as written against a live ``rac serve``: the worker trains pi_0 with the
+recipe the README states, and ana, the operator it creates and assigns, drives sim-1 in the
+console (Chromium)."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ import typer.main
 
 from rac_app.cli import app
 from server.settings import Settings
+from tests.webui.conftest import artifacts, browser, gui_input, press, sign_in  # noqa: F401 (fixtures)
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 
@@ -149,15 +152,20 @@ def _start_server(env: dict[str, str], cwd: Path):  # type: ignore[no-untyped-de
     proc = subprocess.Popen([sys.executable, "-c", "from rac_app.cli import app; app()", "serve"],
                             env=env, cwd=cwd, stdout=log, stderr=subprocess.STDOUT)
     deadline = time.monotonic() + SERVER_START_S
-    while True:
-        assert proc.poll() is None, f"rac serve exited:\n{(cwd / 'serve.log').read_text()}"
-        try:
-            if httpx.get(f"http://127.0.0.1:{env['RAC_PORT']}/api/v1/health", timeout=2).status_code == 200:
-                return proc
-        except httpx.TransportError:
-            pass
-        assert time.monotonic() < deadline, f"rac serve did not answer in {SERVER_START_S:.0f} s"
-        time.sleep(0.3)
+    try:
+        while True:
+            assert proc.poll() is None, f"rac serve exited:\n{(cwd / 'serve.log').read_text()}"
+            try:
+                if httpx.get(f"http://127.0.0.1:{env['RAC_PORT']}/api/v1/health", timeout=2).status_code == 200:
+                    return proc
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, f"rac serve did not answer in {SERVER_START_S:.0f} s"
+            time.sleep(0.3)
+    except BaseException:
+        proc.kill()  # a server that never answered is not left running
+        proc.wait()
+        raise
 
 
 def _stop_server(proc) -> None:  # type: ignore[no-untyped-def]
@@ -188,37 +196,195 @@ def test_the_collection_round_block_has_a_check_for_each_command():
         "the README's collection round changed: update CHECKS in this test\n" + "\n".join(commands))
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(1800)
-def test_the_readme_collection_round_runs_against_a_live_server(tmp_path):
-    import os
-    import sys
+class ReadmeRound:
+    """The README's collection round, run once against a live ``rac serve`` for this module's tests."""
 
-    import httpx
+    def __init__(self, tmp_path: Path) -> None:
+        import os
+        import sys
 
+        self.port, self.viser_port, bin_dir = _free_port(), _free_port(), Path(sys.executable).parent
+        activate = bin_dir / "activate"
+        env = {k: v for k, v in os.environ.items() if k not in ("RAC_DATABASE_URL", "RAC_ADMIN_TOKEN")}
+        self.data_dir = tmp_path / "rac-data"
+        env.update(RAC_DATA_DIR=str(self.data_dir), RAC_PORT=str(self.port), RAC_VISER_PORT=str(self.viser_port),
+                   RAC_CAMERA_WIDTH="64", RAC_CAMERA_HEIGHT="64", MUJOCO_GL=env.get("MUJOCO_GL", "egl"))
+        self.substitutions = {text: r.format(activate=f". {activate}" if activate.exists()
+                                             else f'export PATH="{bin_dir}:$PATH"') for text, r in FAST.items()}
+        self.commands = collection_round_commands()
+        self.results: list[tuple[str, int, str]] = []  # (README command, exit status, output), in order
+        self.server = _start_server(env, tmp_path)
+        try:
+            self.shell = Shell(env, tmp_path)
+        except BaseException:
+            _stop_server(self.server)
+            raise
+
+    @property
+    def api(self) -> str:
+        return f"http://127.0.0.1:{self.port}/api/v1"
+
+    @property
+    def console_url(self) -> str:
+        return f"http://127.0.0.1:{self.viser_port}"
+
+    def run(self) -> None:
+        """Run the block's commands in order, up to the first that fails."""
+        for command in self.commands:
+            rc, output = self.shell.run(_fast(command, self.substitutions), STEP_TIMEOUT_S)
+            self.results.append((command, rc, output))
+            if rc != 0:
+                return
+
+    def ran_through(self) -> None:
+        """Fail, naming the command, unless every command of the block exited 0."""
+        for command, rc, output in self.results:
+            assert rc == 0, f"`{command}` exited {rc}:\n{output}"
+        assert len(self.results) == len(self.commands)
+
+    def output_of(self, start: str) -> str:
+        """The output of the first command of the block that starts with ``start``."""
+        return next(output for command, _, output in self.results if command.startswith(start))
+
+    def close(self) -> None:
+        self.shell.close()
+        _stop_server(self.server)
+
+
+@pytest.fixture(scope="module")
+def readme_round(tmp_path_factory):
+    """The README's collection round, run as written (at test sizes) against a live ``rac serve``."""
     commands = collection_round_commands()
     assert len(commands) == len(CHECKS), "see test_the_collection_round_block_has_a_check_for_each_command"
-    port, bin_dir = _free_port(), Path(sys.executable).parent
-    activate = bin_dir / "activate"
-    env = {k: v for k, v in os.environ.items() if k not in ("RAC_DATABASE_URL", "RAC_ADMIN_TOKEN")}
-    env.update(RAC_DATA_DIR=str(tmp_path / "rac-data"), RAC_PORT=str(port), RAC_VISER_PORT=str(_free_port()),
-               RAC_CAMERA_WIDTH="64", RAC_CAMERA_HEIGHT="64", MUJOCO_GL=env.get("MUJOCO_GL", "egl"))
-    substitutions = {text: r.format(port=port, activate=f". {activate}" if activate.exists()
-                                    else f'export PATH="{bin_dir}:$PATH"') for text, r in FAST.items()}
-    server = _start_server(env, tmp_path)
-    shell = Shell(env, tmp_path)
+    done = ReadmeRound(tmp_path_factory.mktemp("readme"))
     try:
-        for command, (_, expected) in zip(commands, CHECKS, strict=True):
-            rc, output = shell.run(_fast(command, substitutions), STEP_TIMEOUT_S)
-            assert rc == 0, f"`{command}` exited {rc}:\n{output}"
-            for pattern in expected:
-                assert re.search(pattern, output), f"`{command}` did not print /{pattern}/:\n{output}"
-        # the live server sees what the commands did
-        headers = {"Authorization": "Bearer rac-dev-admin-token"}
-        api = f"http://127.0.0.1:{port}/api/v1"
-        rounds = httpx.get(f"{api}/experiments/1/rounds", headers=headers, timeout=10).json()["items"]
-        assert [(r["index"], r["status"]) for r in rounds] == [(0, "trained"), (1, "collecting")]
-        assert httpx.get(f"{api}/checkpoints", headers=headers, timeout=10).json()["total"] == 1
+        done.run()
+        yield done
     finally:
-        shell.close()
-        _stop_server(server)
+        done.close()
+
+
+ADMIN = {"Authorization": "Bearer rac-dev-admin-token"}  # the bootstrap admin token the README signs in with
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_the_readme_collection_round_runs_against_a_live_server(readme_round):
+    import httpx
+
+    readme_round.ran_through()
+    for (command, _, output), (_, expected) in zip(readme_round.results, CHECKS, strict=True):
+        for pattern in expected:
+            assert re.search(pattern, output), f"`{command}` did not print /{pattern}/:\n{output}"
+    # the live server sees what the commands did
+    api = readme_round.api
+    rounds = httpx.get(f"{api}/experiments/1/rounds", headers=ADMIN, timeout=10).json()["items"]
+    assert [(r["index"], r["status"]) for r in rounds] == [(0, "trained"), (1, "collecting")]
+    assert httpx.get(f"{api}/checkpoints", headers=ADMIN, timeout=10).json()["total"] == 1
+
+
+README_RECIPE = re.compile(r"`sim-cpu`\s+trains\s+with\s+its\s+recipe\s+\(`rac_core\.policy\.recipes`:\s+batch\s+(\d+),"
+                           r"\s+lr\s+([\d.e-]+)\s+with\s+a\s+(\w+)\s+decay,\s+(\d+)\s+epochs")
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+def test_the_readme_recipe_is_what_the_worker_trained_pi_0_with(readme_round):
+    """``--policy sim-cpu`` trains with the recipe the README states: batch, lr, its schedule and
+    warm-up, read from the checkpoint the README's `rac worker --once` wrote (its optimiser
+    included); ``--steps`` sets the length instead of the recipe's epochs."""
+    import httpx
+
+    from rac_core.policy.checkpoint import load_checkpoint
+    from rac_core.policy.recipes import training_recipe
+    from rac_core.policy.train_config import TrainConfig
+
+    readme_round.ran_through()
+    stated = README_RECIPE.search(README)
+    assert stated, "the README no longer states sim-cpu's recipe as this test reads it"
+    recipe = training_recipe("sim-cpu")
+    batch, lr, schedule, epochs = stated.groups()
+    assert (int(batch), float(lr), schedule, float(epochs)) == (
+        recipe["batch_size"], recipe["lr"], recipe["lr_schedule"], recipe["epochs"]), "README and recipe disagree"
+
+    steps = int(re.search(r"--steps (\d+)", FAST["--steps 2000"]).group(1))  # what the test ran for 2000
+    ckpt = httpx.get(f"{readme_round.api}/checkpoints/1", headers=ADMIN, timeout=10).json()
+    assert ckpt["config"]["policy"]["name"] == "sim-cpu"
+    train = ckpt["config"]["train"]
+    assert {k: train[k] for k in recipe} == {**recipe, "epochs": 0.0}, "the worker did not train with the recipe"
+    assert train["steps"] == ckpt["metrics"]["steps"] == steps
+
+    state = load_checkpoint(readme_round.data_dir / "artifacts" / ckpt["path"])
+    assert TrainConfig.from_dict(state["train_config"]) == TrainConfig.from_dict(train)
+    assert state["step"] == steps
+    # the optimiser's learning rate at the last step: the recipe's warm-up (the whole of 20 steps)
+    used = [group["lr"] for group in state["optimizer"]["param_groups"]]
+    assert used and used == pytest.approx([recipe["lr"] * steps / recipe["warmup_steps"]] * len(used))
+    assert used == pytest.approx([TrainConfig.from_dict(train).lr_at(steps - 1)] * len(used))
+
+
+def _phase(readme_round: ReadmeRound, token: str, phase: str, timeout: float = 30.0) -> dict:
+    """The station's state (``GET /stations/1/state``, as ``token``) once its phase is ``phase``."""
+    import httpx
+
+    from tests.waiting import wait_for
+
+    def state() -> dict:
+        response = httpx.get(f"{readme_round.api}/stations/1/state", headers={"Authorization": f"Bearer {token}"},
+                             timeout=30)
+        assert response.status_code == 200, response.text
+        return response.json()
+
+    return wait_for(state, lambda s: s["snapshot"]["phase"] == phase, timeout, f"phase {phase!r}", 0.2)
+
+
+@pytest.mark.slow
+@pytest.mark.browser
+@pytest.mark.timeout(1800)
+def test_after_the_readme_round_ana_drives_sim_1_in_the_console(readme_round, browser, artifacts):
+    """The README's operator, with the token `rac token create ana` printed and the station `rac
+    station assign` gave her, signs in to the console, runs pi_0 on sim-1, takes over with the
+    gizmo clutch, recovers, corrects and hands back: her episode is recorded in round 1 as hers,
+    on checkpoint 1."""
+    import httpx
+
+    readme_round.ran_through()
+    token = re.search(r"(?m)^(rac_[\w-]{20,})$", readme_round.output_of("rac user create ana")).group(1)
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    errors: list[str] = []
+    page.on("pageerror", lambda exc: errors.append(str(exc)))
+    try:
+        sign_in(page, readme_round.console_url, token)
+        page.get_by_text("Signed in as ana (operator)").wait_for(timeout=30_000)
+        page.get_by_text("CLUTCH RELEASED").wait_for(timeout=30_000)  # sim-1 is hers to drive
+        assert gui_input(page, "Round").input_value() == "first · round 1 · intervention"
+
+        press(page, "Start episode")
+        state = _phase(readme_round, token, "policy")
+        assert state["snapshot"]["running"] and state["snapshot"]["mode"] == "rac"
+        press(page, "Engage gizmo clutch")
+        state = _phase(readme_round, token, "recovery")
+        assert state["snapshot"]["clutch"] is True
+        page.get_by_text("CLUTCH ENGAGED: HUMAN DRIVES").wait_for(timeout=10_000)
+        page.screenshot(path=str(artifacts / "readme_ana_recovery.png"))
+        press(page, "Recovered, now correcting")
+        _phase(readme_round, token, "correction")
+        press(page, "End intervention")
+        _phase(readme_round, token, "ended")
+        page.get_by_text("PHASE: ENDED").first.wait_for(timeout=10_000)
+        assert errors == []
+    finally:
+        page.close()
+
+    from tests.waiting import wait_for
+
+    def hers() -> list[dict]:
+        listed = httpx.get(f"{readme_round.api}/episodes", params={"round_id": 2, "station_id": 1}, headers=ADMIN,
+                           timeout=10).json()["items"]
+        return [e for e in listed if e["status"] == "complete"]
+
+    (episode,) = wait_for(hers, lambda items: len(items) == 1, 30, "ana's episode was not committed", 0.3)
+    ana = httpx.get(f"{readme_round.api}/users/me", headers={"Authorization": f"Bearer {token}"}, timeout=10).json()
+    assert (episode["operator_id"], ana["name"]) == (ana["user_id"], "ana")
+    assert episode["intervened"] and episode["human_frames"] > 0
+    assert episode["policy_checkpoint_id"] == 1  # pi_0, which `rac worker --once` registered

@@ -131,6 +131,13 @@ def gui_input(page, label: str):
     return page.locator(f"xpath=//label[normalize-space()='{label}']/ancestor::*[.//input][1]//input").first
 
 
+def press(page, name: str) -> None:
+    """Click a console button; force: the panel re-renders at 10 Hz, so it is never "stable"."""
+    button = page.get_by_role("button", name=name)
+    button.wait_for(timeout=30_000)
+    button.click(force=True)
+
+
 REFUSED = "Unknown or revoked token."  # the console's answer to a token it does not know (or an empty one)
 
 # Resolves once the page has run every timer it had set before: the one of the viser client's

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tests.waiting import wait_for, wait_until
-from tests.webui.conftest import SwayPolicy, gui_input, sign_in
+from tests.webui.conftest import SwayPolicy, gui_input, press, sign_in
 
 pytestmark = [pytest.mark.slow, pytest.mark.browser]
 
@@ -42,13 +42,6 @@ def _abort(stack) -> None:
 def stack_policy():
     # a policy that keeps the arms moving and never ends the episode: the browser may be slow here
     return lambda backend: SwayPolicy()
-
-
-def press(page, name: str) -> None:
-    """Click a console button; force: the panel re-renders at 10 Hz, so it is never "stable"."""
-    button = page.get_by_role("button", name=name)
-    button.wait_for(timeout=30_000)
-    button.click(force=True)
 
 
 def station_state(stack, token: str) -> dict:
