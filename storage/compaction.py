@@ -258,6 +258,16 @@ def recover_compactions(store: FrameStore) -> list[CompactionLeftover]:
     return found
 
 
+def _jpeg_images(directory: Path, manifest: dict[str, Any]) -> int:
+    """Camera images in an episode's JPEG chunks (from the Arrow validity counts: nothing decoded)."""
+    total = 0
+    for chunk in manifest["chunks"]:
+        with pa.memory_map(str(directory / chunk["file"]), "r") as source:
+            table = pa.ipc.open_file(source).read_all()
+        total += sum(table.num_rows - table.column(f"camera.{cam}.jpeg").null_count for cam in CAMERA_NAMES)
+    return total
+
+
 def store_status(store: FrameStore) -> StoreStatus:
     """Count the committed episodes, images and bytes in each form."""
     episodes = {"jpeg": 0, "video": 0}
@@ -276,8 +286,7 @@ def store_status(store: FrameStore) -> StoreStatus:
                 before += int(manifest.get("compacted", {}).get("bytes_before", 0))
             else:
                 form = "jpeg"
-                reader = FrameReader(directory, episode_id, manifest)
-                images["jpeg"] += sum(int(np.count_nonzero(~np.isnan(reader.camera_times(c)))) for c in reader.cameras)
+                images["jpeg"] += _jpeg_images(directory, manifest)
             names = {c["file"] for c in manifest["chunks"]} | {v["file"] for v in (manifest.get("videos") or {}).values()}
             size[form] += _files_bytes(directory, names)
         except FileNotFoundError:

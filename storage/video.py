@@ -5,29 +5,35 @@ A compacted episode keeps each camera as one MP4 file holding one H.264 picture 
 columns ``camera.<name>.t`` still say which frames had one). Pictures are numbered 0, 1, 2, ... in
 the order they were captured; :class:`VideoStream` returns picture ``k`` as uint8 RGB.
 
-Why these settings (measured on 600 ticks of the sim task's three 224x224 cameras with
-``bench/bench_framestore.py``'s codec table, on a loaded 2-core machine; sizes and PSNR do not
-depend on the load):
+Why these settings (measured on the sim task's three 224x224 cameras, an image on every 60 Hz
+tick, with ``bench/bench_framestore.py`` and a sweep like its codec table, on a loaded 2-core
+machine; sizes and PSNR do not depend on the load). The source is what the store holds, the JPEG
+(quality 90, itself 36.7 dB from the rendered image); "raw" is the rendered image:
 
-| setting | KB per image, 60 Hz | KB per image, 15 Hz | PSNR against the JPEG (mean / min) |
+| setting | KB per image, 60 Hz | PSNR against the JPEG | against the raw render |
 |---|---|---|---|
-| AV1 (libsvtav1 preset 12), CRF 30, keyframe every 2 (LeRobot's) | 1.93 | 2.00 | 38.2 / 33.0 dB |
-| H.264 (libx264 veryfast), CRF 23, keyframe every 2 | 1.15 | - | 36.0 / 31.9 dB |
-| **H.264 (libx264 veryfast), CRF 21, keyframe every 16** | **0.44** | **0.58** | **37.1 / 32.7 dB** |
-| H.264 (libx264 veryfast), CRF 21, keyframe every 30 | 0.35 | 0.49 | 37.0 / 32.5 dB |
+| AV1 (libsvtav1 preset 12), CRF 30, keyframe every 2 (LeRobot's) | 1.93 | 38.2 dB | - |
+| H.264 (libx264 veryfast), CRF 23, keyframe every 2 | 1.15 | 36.0 dB | - |
+| H.264 (libx264 veryfast), CRF 21, keyframe every 16 | 0.45 | 37.4 dB | 34.3 dB |
+| **H.264 (libx264 faster), CRF 17, keyframe every 16** | **0.68** | **39.1 dB** | **35.1 dB** |
+| H.264 (libx264 medium), CRF 17, keyframe every 16 | 0.68 | 39.4 dB | 35.2 dB |
+| H.264 (libx264 veryfast), CRF 21, keyframe every 30 | 0.35 | 37.0 dB | - |
 
 - **H.264**: at the same quality its files are smaller here than SVT-AV1's at LeRobot's settings
-  (the sim's flat renders suit it), libx264 encodes 2-4x faster on one core (about 1,800 images/s
-  CPU time against 400-800), the decoder is fast, and it is the codec ``rac export lerobot``
-  writes by default, so an export copies the packets instead of re-encoding.
-- **CRF 21** keeps the mean PSNR above 35 dB with margin on every camera.
+  (the sim's flat renders suit it), libx264 encodes 2-4x faster on one core (1,300 images/s CPU
+  time for "faster" against 400-800 for SVT-AV1), the decoder is fast, and it is the codec
+  ``rac export lerobot`` writes by default, so an export copies the packets instead of re-encoding.
+- **CRF 17, preset "faster"**: the JPEG already costs 36.7 dB against the render, so the video
+  must stay near 39 dB against the JPEG for the reader's image to stay about 35 dB from what the
+  camera saw; "faster" gets 0.6 dB more than "veryfast" at the same size for a third more encode
+  time, "medium" 0.2 dB more for twice the time.
 - **A keyframe every 16 pictures, no B-frames**: a random read decodes from the keyframe at or
-  before the picture, 8.5 pictures on average (about 1 ms for a 224x224 image), which keeps random
-  training reads well above LeRobot's; reading in order decodes one picture per image. Longer GOPs
-  save little more (0.35 against 0.44 KB at 30) and double the random-read cost; LeRobot's 2 costs
-  2.6x the bytes. Keyframes come exactly every 16 pictures (no scene-cut keyframes) and there are
-  no B-frames, so decode order is picture order and any range starting at a keyframe can be
-  copied into another file as it is (the LeRobot export's remux).
+  before the picture, 8.5 pictures on average (about 1 ms CPU for a 224x224 image), which keeps
+  random training reads above LeRobot's; reading in order decodes one picture per image. Longer
+  GOPs save little more (0.35 against 0.45 KB at 30) and cost half as much again per random read;
+  LeRobot's 2 costs 2.6x the bytes. Keyframes come exactly every 16 pictures (no scene-cut
+  keyframes) and there are no B-frames, so decode order is picture order and any range can be
+  copied into another file from the keyframe before it (the LeRobot export's remux).
 """
 
 from __future__ import annotations
@@ -48,9 +54,9 @@ from rac_core.errors import RacError
 
 CODEC = "h264"  # codec of the stored camera videos (ffmpeg's and LeRobot's name for it)
 ENCODER = "libx264"  # the PyAV encoder writing it
-CRF = 21  # libx264 constant rate factor (0-51, lower: better quality, larger files)
+CRF = 17  # libx264 constant rate factor (0-51, lower: better quality, larger files)
 GOP = 16  # pictures from one keyframe to the next (random reads decode up to GOP - 1 extra pictures)
-PRESET = "veryfast"  # libx264 speed preset: encoding speed against file size
+PRESET = "faster"  # libx264 speed preset: encoding speed against file size
 PIX_FMT = "yuv420p"  # what every player and LeRobot's decoders read
 ENCODER_OPTIONS = {
     "crf": str(CRF),

@@ -65,14 +65,19 @@ def recover_crashed_episodes(settings: Settings) -> None:
     """
     from storage.db import Database, is_sqlite
     from storage.framestore import FrameStore
+    from storage.compaction import recover_compactions
     from storage.recovery import recover
 
     if not is_sqlite(settings.resolved_database_url):
         return
     db = Database(settings.resolved_database_url)
+    store = FrameStore(settings.frames_dir)
     try:
-        recovered = [r for r in recover(db, FrameStore(settings.frames_dir)) if r.marked_incomplete]
+        recovered = [r for r in recover(db, store) if r.marked_incomplete]
     finally:
         db.dispose()
     for r in recovered:
         err.print(f"recovered episode {r.episode_id}: incomplete, {r.committed_frames} committed frames kept")
+    for leftover in recover_compactions(store):
+        if leftover.form == "jpeg":
+            err.print(f"episode {leftover.episode_id}: removed a half-written video; it is compacted again")
