@@ -5,33 +5,32 @@ A compacted episode keeps each camera as one MP4 file holding one H.264 picture 
 columns ``camera.<name>.t`` still say which frames had one). Pictures are numbered 0, 1, 2, ... in
 the order they were captured; :class:`VideoStream` returns picture ``k`` as uint8 RGB.
 
-Why these settings (measured on the sim task's three 224x224 cameras, an image on every 60 Hz
-tick, with ``bench/bench_framestore.py`` and a sweep like its codec table, on a loaded 2-core
-machine; sizes and PSNR do not depend on the load). The source is what the store holds, the JPEG
-(quality 90, itself 36.7 dB from the rendered image); "raw" is the rendered image:
+Why these settings (``bench/bench_framestore.py``: 600 ticks of the sim task's three 224x224
+cameras, an image on every 60 Hz tick; sizes and PSNR do not depend on the machine's load). The
+source is what the store holds, the JPEG (quality 90, itself 36.7 dB from the rendered image);
+"render" is the image the camera rendered:
 
-| setting | KB per image, 60 Hz | PSNR against the JPEG | against the raw render |
-|---|---|---|---|
-| AV1 (libsvtav1 preset 12), CRF 30, keyframe every 2 (LeRobot's) | 1.93 | 38.2 dB | - |
-| H.264 (libx264 veryfast), CRF 23, keyframe every 2 | 1.15 | 36.0 dB | - |
-| H.264 (libx264 veryfast), CRF 21, keyframe every 16 | 0.45 | 37.4 dB | 34.3 dB |
-| **H.264 (libx264 faster), CRF 17, keyframe every 16** | **0.68** | **39.1 dB** | **35.1 dB** |
-| H.264 (libx264 medium), CRF 17, keyframe every 16 | 0.68 | 39.4 dB | 35.2 dB |
-| H.264 (libx264 veryfast), CRF 21, keyframe every 30 | 0.35 | 37.0 dB | - |
+| setting | KB per image, 60 Hz | PSNR against the JPEG (mean, min) | against the render | random read (CPU) |
+|---|---|---|---|---|
+| AV1 (libsvtav1 preset 12), CRF 30, keyframe every 2 (LeRobot's) | 1.93 | 38.2, 33.3 dB | 34.1 dB | 0.68 ms |
+| H.264 (libx264 veryfast), CRF 21, keyframe every 16 | 0.44 | 37.1, 32.7 dB | 33.7 dB | 0.99 ms |
+| **H.264 (libx264 faster), CRF 17, keyframe every 16** | **0.66** | **38.8, 35.1 dB** | **34.4 dB** | **1.25 ms** |
+| H.264 (libx264 faster), CRF 17, keyframe every 30 | 0.55 | 38.9, 35.0 dB | 34.5 dB | 1.86 ms |
 
 - **H.264**: at the same quality its files are smaller here than SVT-AV1's at LeRobot's settings
   (the sim's flat renders suit it), libx264 encodes 2-4x faster on one core (1,300 images/s CPU
   time for "faster" against 400-800 for SVT-AV1), the decoder is fast, and it is the codec
   ``rac export lerobot`` writes by default, so an export copies the packets instead of re-encoding.
-- **CRF 17, preset "faster"**: the JPEG already costs 36.7 dB against the render, so the video
-  must stay near 39 dB against the JPEG for the reader's image to stay about 35 dB from what the
-  camera saw; "faster" gets 0.6 dB more than "veryfast" at the same size for a third more encode
-  time, "medium" 0.2 dB more for twice the time.
+- **CRF 17, preset "faster"**: every picture stays at least 35 dB from its source JPEG (CRF 21
+  dips to 32.7), and as close to the render as the JPEG allows: the JPEG already costs 36.7 dB
+  against it, so no video made from it gets much past 35 (LeRobot's AV1 from the same JPEGs:
+  34.1). "faster" gets 0.6 dB more than "veryfast" at the same size for a third more encode time,
+  "medium" 0.2 dB more for twice the time.
 - **A keyframe every 16 pictures, no B-frames**: a random read decodes from the keyframe at or
   before the picture, 8.5 pictures on average (about 1 ms CPU for a 224x224 image), which keeps
   random training reads above LeRobot's; reading in order decodes one picture per image. Longer
-  GOPs save little more (0.35 against 0.45 KB at 30) and cost half as much again per random read;
-  LeRobot's 2 costs 2.6x the bytes. Keyframes come exactly every 16 pictures (no scene-cut
+  GOPs save little more (0.55 against 0.66 KB at 30) and cost half as much again per random read;
+  a keyframe every 2 (LeRobot's) costs about 3x the bytes. Keyframes come every 16 pictures (no scene-cut
   keyframes) and there are no B-frames, so decode order is picture order and any range can be
   copied into another file from the keyframe before it (the LeRobot export's remux).
 """
