@@ -30,9 +30,9 @@ source is what the store holds, the JPEG (quality 90, itself 36.7 dB from the re
   before the picture, 8.5 pictures on average (about 1 ms CPU for a 224x224 image), which keeps
   random training reads above LeRobot's; reading in order decodes one picture per image. Longer
   GOPs save little more (0.55 against 0.66 KB at 30) and cost half as much again per random read;
-  a keyframe every 2 (LeRobot's) costs about 3x the bytes. Keyframes come every 16 pictures (no scene-cut
-  keyframes) and there are no B-frames, so decode order is picture order and any range can be
-  copied into another file from the keyframe before it (the LeRobot export's remux).
+  a keyframe every 2 (LeRobot's) costs about 3x the bytes. Keyframes come every 16 pictures (no
+  scene-cut keyframes) and there are no B-frames, so decode order is picture order and any range
+  can be copied into another file from the keyframe before it (the LeRobot export's remux).
 """
 
 from __future__ import annotations
