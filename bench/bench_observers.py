@@ -10,7 +10,12 @@ loop's ticks over the window give the dropped and late ticks and the p99 latenes
 the caps (``RAC_OBSERVERS_PER_USER``, ``RAC_OBSERVERS_PER_STATION``) are refused with 4429, and
 the table says how many and with which message.
 
-Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100]
+One user's sockets stop at the per-user cap, so the windows above hold at most that many open.
+The last window is the worst case the caps allow: enough unassigned operators, each opening its
+per-user cap, to fill the station's cap and go one user past it (``cap``: 16 open of 20 with the
+defaults; no user is past its own cap, so the 4 refused are the station's).
+
+Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100] [--no-cap-window]
 """
 
 from __future__ import annotations
@@ -54,6 +59,7 @@ async def _observe(url: str, token: str, seconds: float, result: dict, opened: a
             first = json.loads(await ws.recv())
             if first.get("type") == "error":
                 result["message"] = first.get("message")
+                result["messages"].add(first.get("message"))
                 _resolved(result, opened, "refused")
                 try:
                     await ws.recv()
@@ -88,24 +94,29 @@ async def _state_latency(api: str, station: int, token: str, seconds: float, res
             await asyncio.sleep(1.0)
 
 
-async def _clients(api: str, station: int, token: str, n: int, seconds: float) -> dict:
+async def _clients(api: str, station: int, tokens: list[str], n: int, seconds: float) -> dict:
+    """``n`` sockets, the i-th one of user ``tokens[i // per]`` where each user opens ``n / len(tokens)``."""
     ws_url = api.replace("http://", "ws://") + f"/ws/station/{station}"
-    result = {"n": n, "accepted": 0, "refused": 0, "failed": 0, "frames": 0, "message": None, "codes": set(),
-              "state_ms": []}
+    result = {"n": n, "accepted": 0, "refused": 0, "failed": 0, "frames": 0, "message": None, "messages": set(),
+              "codes": set(), "state_ms": []}
     opened = asyncio.Event()
     if n == 0:
         opened.set()
-    tasks = [asyncio.create_task(_observe(ws_url, token, seconds, result, opened)) for _ in range(n)]
+    per = max(1, -(-n // len(tokens)))
+    tasks = []
+    for i in range(n):
+        tasks.append(asyncio.create_task(_observe(ws_url, tokens[i // per], seconds, result, opened)))
     await asyncio.wait_for(opened.wait(), timeout=60)
     print(json.dumps({"ready": True}), flush=True)  # the server's window starts now
-    await _state_latency(api, station, token, seconds, result)
+    await _state_latency(api, station, tokens[0], seconds, result)
     await asyncio.gather(*tasks)
     result["codes"] = sorted(c for c in result["codes"] if c is not None)
+    result["messages"] = sorted(result["messages"])
     return result
 
 
-def client_main(api: str, station: int, token: str, n: int, seconds: float) -> None:
-    print(json.dumps(asyncio.run(_clients(api, station, token, n, seconds))), flush=True)
+def client_main(api: str, station: int, tokens: str, n: int, seconds: float) -> None:
+    print(json.dumps(asyncio.run(_clients(api, station, tokens.split(","), n, seconds))), flush=True)
 
 
 # -- the server (this process) --------------------------------------------------------------------------
@@ -155,6 +166,20 @@ class Server:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
+    def unassigned_operators(self, count: int) -> list[str]:
+        """Tokens of ``count`` new operators assigned to no station (made as ``rac user create`` makes them)."""
+        from rac_core.vocabulary import Role
+        from server.auth import hash_token, new_token
+        from storage.repositories import users
+
+        tokens = []
+        with self.app.state.db.session() as s:
+            for _ in range(count):
+                user = users.create_user(s, name=f"watcher-{len(tokens) + 1}", role=Role.OPERATOR)
+                tokens.append(new_token())
+                users.create_token(s, user.id, token_hash=hash_token(tokens[-1]), name="bench")
+        return tokens
+
     def stop(self) -> None:
         self.server.should_exit = True
         self.thread.join(10)
@@ -162,11 +187,12 @@ class Server:
         self.app.state.db.dispose()
 
 
-def window(server: Server, token: str, n: int, seconds: float, pin: bool) -> dict:
-    """Run the clients for one window; the loop's figures over it and what the clients saw."""
+def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool) -> dict:
+    """Run the clients (``n`` sockets shared out among ``tokens``' users) for one window; the loop's
+    figures over it and what the clients saw."""
     stats = server.service.loop.stats
-    command = [sys.executable, __file__, "--client", server.url, str(server.world.station_id), token, str(n),
-               str(seconds)]
+    command = [sys.executable, __file__, "--client", server.url, str(server.world.station_id), ",".join(tokens),
+               str(n), str(seconds)]
     if pin:
         command = ["taskset", "-c", str(CLIENT_CPU), *command]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, text=True)
@@ -191,6 +217,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0, help="length of each window (s)")
     parser.add_argument("--counts", default="0,20,100", help="observer sockets per window, comma-separated")
     parser.add_argument("--camera-size", type=int, default=224, help="camera image size (pixels)")
+    parser.add_argument("--cap-window", action=argparse.BooleanOptionalAction, default=True,
+                        help="end with the worst case the caps allow: the station's cap filled by several users")
     parser.add_argument("--client", nargs=5, metavar=("API", "STATION", "TOKEN", "N", "SECONDS"),
                         help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -217,14 +245,20 @@ def main() -> None:
                 raise TimeoutError("the episode did not start")
             time.sleep(0.1)
         time.sleep(2.0)  # past the episode's first ticks (reset, first chunk)
-        plan = [("-", 0)] if 0 in counts else []
-        plan += [(who, n) for who in ("unassigned", "assigned") for n in counts if n]
-        for who, n in plan:
-            token = world.operator_token if who == "assigned" else world.other_operator_token
-            row = window(server, token, n, args.seconds, pin)
+        plan = [("-", 0, [world.other_operator_token])] if 0 in counts else []
+        plan += [(who, n, [world.operator_token if who == "assigned" else world.other_operator_token])
+                 for who in ("unassigned", "assigned") for n in counts if n]
+        if args.cap_window:
+            per_user, per_station = server.settings.observers_per_user, server.settings.observers_per_station
+            users = -(-per_station // per_user) + 1  # enough to fill the station's cap, and one more
+            plan.append(("cap", users * per_user, server.unassigned_operators(users)))
+        for who, n, tokens in plan:
+            row = window(server, tokens, n, args.seconds, pin)
             row["who"] = who
+            row["users"] = len(tokens)
             rows.append(row)
-            print(f"  {who:>10} {n:>4} sockets: {row['dropped']} dropped, p99 {row['p99']:.2f} ms", flush=True)
+            print(f"  {who:>10} {n:>4} sockets of {len(tokens)} user(s): {row['accepted']} open, "
+                  f"{row['dropped']} dropped, p99 {row['p99']:.2f} ms", flush=True)
     finally:
         server.stop()
         shutil.rmtree(root, ignore_errors=True)
@@ -232,22 +266,21 @@ def main() -> None:
     print(f"\nObservers and the 60 Hz loop: {args.seconds:g} s per window, cameras {args.camera_size}px, "
           f"server on CPU {SERVER_CPU}, clients on CPU {CLIENT_CPU}" if pin else "\n(not pinned: fewer than 2 CPUs)")
     print(f"caps: {server.settings.observers_per_user} per user, {server.settings.observers_per_station} per station")
-    head = (f"{'observer':>10} {'sockets':>7} {'open':>5} {'refused':>7} {'loop Hz':>7} {'dropped':>7} {'late':>5} "
-            f"{'p50 ms':>6} {'p99 ms':>6} {'GET /state p50/max ms':>22}")
+    head = (f"{'observer':>10} {'users':>5} {'sockets':>7} {'open':>5} {'refused':>7} {'loop Hz':>7} {'dropped':>7} "
+            f"{'late':>5} {'p50 ms':>6} {'p99 ms':>6} {'GET /state p50/max ms':>22}")
     print(head)
     print("-" * len(head))
     for r in rows:
         state = f"{np.median(r['state_ms']):.1f} / {max(r['state_ms']):.1f}" if r["state_ms"] else "-"
-        print(f"{r['who']:>10} {r['n']:>7} {r['accepted']:>5} {r['refused']:>7} {r['hz']:>7.1f} {r['dropped']:>7} "
-              f"{r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {state:>22}")
+        print(f"{r['who']:>10} {r['users']:>5} {r['n']:>7} {r['accepted']:>5} {r['refused']:>7} {r['hz']:>7.1f} "
+              f"{r['dropped']:>7} {r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {state:>22}")
     base = rows[0] if rows and rows[0]["n"] == 0 else None
     if base is not None:
         for r in rows[1:]:
             print(f"{r['who']} x{r['n']}: p99 {r['p99'] - base['p99']:+.2f} ms against 0 sockets, "
                   f"{r['dropped']} dropped ticks")
-    refusals = {r["message"] for r in rows if r["refused"]}
-    for message in refusals:
-        codes = sorted({c for r in rows for c in r["codes"]})
+    codes = sorted({c for r in rows for c in r["codes"]})
+    for message in sorted({m for r in rows for m in r["messages"]}):
         print(f"refused with {codes}: {message}")
 
 
