@@ -14,9 +14,11 @@ from storage.models import MAX_INT32
 MAX_JSON_DEPTH = 32  # levels of nested objects/arrays a free-form JSON field may have
 MAX_JSON_CHARS = 64 * 1024  # characters a free-form JSON field may take as compact JSON
 
-# A name: 1-128 printable characters after trimming (no control characters), not all spaces
-# (the pattern says so too, so a client reading the schema knows that " " is no name).
-NAME_PATTERN = r"^[^\x00-\x1f\x7f]*[^\x00-\x1f\x7f\s][^\x00-\x1f\x7f]*$"
+# A name: 1-128 printable characters after trimming (no C0 or C1 control characters), not all
+# spaces (the pattern says so too, so a client reading the schema knows that " " is no name). C1
+# is excluded because U+0085 is whitespace to Python's strip but not to the schema's (ECMA) \s:
+# with it allowed, "\x85\xa0" matched the published pattern and was refused after trimming.
+NAME_PATTERN = r"^[^\x00-\x1f\x7f-\x9f]*[^\x00-\x1f\x7f-\x9f\s][^\x00-\x1f\x7f-\x9f]*$"
 Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128, pattern=NAME_PATTERN)]
 # Free text without NUL bytes (PostgreSQL refuses them), at most 10 000 characters.
 Text = Annotated[str, StringConstraints(max_length=10_000, pattern=r"^[^\x00]*$")]

@@ -28,6 +28,8 @@ def test_create_and_read_a_task(supervisor, operator):
         ({"name": "t", "subtasks": []}, "body.subtasks"),
         ({"name": "t", "subtasks": ["a", "a"]}, "body.subtasks"),
         ({"name": "t", "subtasks": ["a", " "]}, "body.subtasks.1"),
+        ({"name": "t", "subtasks": ["a", "\x85\xa0"]}, "body.subtasks.1"),  # C1 control + NBSP
+        ({"name": "a\x9bb", "subtasks": ["a"]}, "body.name"),
         ({"name": "t" * 129, "subtasks": ["a"]}, "body.name"),
         ({"name": "t", "subtasks": "abc"}, "body.subtasks"),
     ],
