@@ -37,7 +37,7 @@ from rac_core.scripted_policies import WeakExpertPolicy  # noqa: E402
 from rac_core.sim.env import SimBackend, SimConfig  # noqa: E402
 from rac_core.station import LATE_TOLERANCE_S  # noqa: E402
 from rac_core.vocabulary import EpisodeMode, Protocol  # noqa: E402
-from server.app import create_app  # noqa: E402
+from server.api.app import create_app  # noqa: E402
 from server.settings import Settings  # noqa: E402
 from server.station.service import StationService  # noqa: E402
 from storage import migrate  # noqa: E402

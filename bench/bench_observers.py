@@ -132,7 +132,7 @@ class Server:
         from rac_core.scripted_policies import HoldPose
         from rac_core.sim import SimBackend, SimConfig
         from rac_core.sim_view import SimRobotView
-        from server.app import create_app
+        from server.api.app import create_app
         from server.settings import Settings
         from server.station.bootstrap import live_station
         from server.station.service import StationManager
@@ -169,7 +169,7 @@ class Server:
     def unassigned_operators(self, count: int) -> list[str]:
         """Tokens of ``count`` new operators assigned to no station (made as ``rac user create`` makes them)."""
         from rac_core.vocabulary import Role
-        from server.auth import hash_token, new_token
+        from server.api.auth import hash_token, new_token
         from storage.repositories import users
 
         tokens = []

@@ -60,7 +60,7 @@ class Server:
         import uvicorn
 
         from rac_core.sim import SimBackend, SimConfig
-        from server.app import create_app
+        from server.api.app import create_app
         from server.settings import Settings
         from server.station.service import StationManager, StationService
         from storage import migrate
@@ -127,7 +127,7 @@ def overview_times(server: Server, n: int) -> tuple[list[float], list[float], in
     loaded machine it says what the call costs where the wall time says how long it waited too."""
     import httpx
 
-    from server.supervisor import OverviewCache
+    from server.api.supervisor import OverviewCache
 
     cache = getattr(server.app.state, "supervisor_cache", None)
     server.app.state.supervisor_cache = OverviewCache(ttl_s=0, track_changes=False)

@@ -9,7 +9,7 @@ from contextlib import contextmanager
 from fastapi import FastAPI
 
 from rac_core.robot.config import RobotConfig
-from server.app import create_app as create_api_app
+from server.api.app import create_app as create_api_app
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
 from storage.db import Database

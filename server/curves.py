@@ -6,7 +6,7 @@ of the round's evaluated policy against the cumulative human frames spent up to 
 which frames count); the demo / recovery / correction composition of each round;
 the self-recoveries per rollout against success (test-time scaling); per evaluation, its
 milestone rates; a training job's loss history. The viser dashboard (``webui.dashboard``) and the
-supervisor page (``server.supervisor``) both draw these: one home for each rule.
+supervisor page (``server.api.supervisor``) both draw these: one home for each rule.
 
 Every function takes a SQLAlchemy session from ``Database.session()``.
 """

@@ -7,7 +7,7 @@ would refuse hours later (an unknown preset or key, a bad value) and what it wou
 or blow up on (2**70 steps, lr 1e308), with a message naming the field.
 
 It reads only ``rac_core.policy.config`` and ``rac_core.policy.train_config``, which are plain
-Python: the API checks a config without loading torch (``tests/server/test_startup_imports.py``).
+Python: the API checks a config without loading torch (``tests/server/api/test_startup_imports.py``).
 The worker takes the names of how a job's config is read (``DEFAULT_POLICY``, ``WORKER_KEYS``,
 ``as_field_types``) from here, so the check and the run read it the same way.
 """

@@ -10,7 +10,7 @@ before it shows in sub-task success. Figures are rendered with matplotlib to PNG
 and downloadable as PNG.
 
 The data functions (``learning_curve``, ``segment_composition`` ...) live in ``server.curves``,
-shared with the full-width supervisor page (``server.routes.supervisor``).
+shared with the full-width supervisor page (``server.api.routes.supervisor``).
 """
 
 from __future__ import annotations

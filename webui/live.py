@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from rac_core.vocabulary import Protocol, Role
-from server.auth import hash_token, new_token
+from server.api.auth import hash_token, new_token
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import budget, experiments, stations, tasks, users
@@ -107,7 +107,7 @@ class LiveStack:
         from rac_core.scripted_policies import WeakExpertPolicy
         from rac_core.sim import SimBackend, SimConfig
         from rac_core.sim_view import SimRobotView
-        from server.app import create_app
+        from server.api.app import create_app
         from server.station.bootstrap import live_station
         from server.station.service import StationManager
         from storage import migrate

@@ -43,7 +43,7 @@ def create_token(
     name: Annotated[str, typer.Option("--name", "-n", help="What the token is for, e.g. 'laptop'.")] = "",
 ) -> None:
     """Create an API token for USER and print it once on stdout (only its hash is stored)."""
-    from server.auth import hash_token, new_token
+    from server.api.auth import hash_token, new_token
     from storage.repositories import users
 
     db = open_database()

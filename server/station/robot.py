@@ -21,7 +21,7 @@ from storage.db import Database
 from storage.framestore import FrameStore
 
 if TYPE_CHECKING:
-    from server.app import AppService
+    from server.api.app import AppService
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ def start_xarm_station(
 
 
 def xarm_station_service(config: RobotConfig, *, stand_in: bool = False) -> AppService:
-    """An app service (``server.app.create_app(services=...)``) that runs the xArm station.
+    """An app service (``server.api.app.create_app(services=...)``) that runs the xArm station.
 
     The station starts when the app starts, with the desktop gizmo beside the WebXR device, and
     stops with the app's other live stations.

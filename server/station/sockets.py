@@ -26,7 +26,7 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING, Any
 
 from rac_core.teleop import TeleopLimit
-from server.auth import Principal
+from server.api.auth import Principal
 
 if TYPE_CHECKING:
     from server.station.service import StationService

@@ -7,7 +7,7 @@ from contextlib import contextmanager
 from fastapi.testclient import TestClient
 
 from rac_app import serve
-from server.app import create_app
+from server.api.app import create_app
 from tests.server.conftest import make_settings
 
 

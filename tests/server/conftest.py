@@ -15,8 +15,8 @@ import pytest
 from fastapi import FastAPI
 
 from rac_core.vocabulary import Actor, EpisodeMode, Outcome, Protocol, Role, SegmentKind
-from server.app import create_app
-from server.auth import hash_token, new_token
+from server.api.app import create_app
+from server.api.auth import hash_token, new_token
 from server.settings import Settings
 from storage.db import Database
 from storage.framestore import Frame, FrameStore

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import re
 
-from server.auth import hash_token
+from server.api.auth import hash_token
 from storage.db import Database
 from storage.models import Experiment
 from storage.repositories import stations, tasks, users

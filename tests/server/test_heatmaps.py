@@ -26,7 +26,7 @@ from rac_core.sim.env import STATE_NAMES, SimBackend, SimConfig
 from rac_core.sim.scene import ARM_BASES
 from rac_core.tracking import CheckpointNotFound
 from rac_core.vocabulary import Actor, EpisodeMode, Outcome, Protocol, SegmentKind
-from server import routes as server_routes
+from server.api import routes as server_routes
 from server.cli import app as rac
 from server.heatmap_service import (
     BuildRequest,
@@ -36,7 +36,7 @@ from server.heatmap_service import (
     read_episode,
     sim_overhead_camera,
 )
-from server.routes import heatmaps as heatmap_routes
+from server.api.routes import heatmaps as heatmap_routes
 from storage.db import Database
 from storage.framestore import Frame, FrameStore
 from storage.models import HeatmapArtifact
@@ -362,7 +362,7 @@ def test_a_fresh_console_overlays_the_newest_heatmap_and_starts_without_a_broken
 
 @pytest.fixture
 def app(app):
-    """The test app, with the heatmap routes mounted if ``server.routes`` does not list them yet."""
+    """The test app, with the heatmap routes mounted if ``server.api.routes`` does not list them yet."""
     if heatmap_routes.router not in server_routes.ROUTERS:
         app.include_router(heatmap_routes.router, prefix=API)
     return app

@@ -12,8 +12,8 @@ from fastapi.testclient import TestClient
 from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.vocabulary import EpisodeStatus, LabeledBy, Protocol, Role
-from server.app import create_app
-from server.auth import hash_token, new_token
+from server.api.app import create_app
+from server.api.auth import hash_token, new_token
 from server.station.service import StationService
 from storage.db import Database
 from storage.models import Episode, Segment
@@ -210,7 +210,7 @@ def test_a_binary_frame_is_refused_even_when_it_holds_a_good_message(live):
 
 
 def test_a_token_revoked_mid_session_closes_the_teleop_socket(live, monkeypatch):
-    from server.routes import station_control
+    from server.api.routes import station_control
 
     monkeypatch.setattr(station_control, "TELEOP_RECHECK_S", 0.0)  # re-read at every message
     c, sid = live["client"], live["station"]

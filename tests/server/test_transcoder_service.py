@@ -7,7 +7,7 @@ import multiprocessing
 from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
-from server.app import create_app
+from server.api.app import create_app
 from server.settings import Settings
 from server.transcoder_service import transcoder_service
 from storage.framestore import FrameStore

@@ -18,8 +18,8 @@ from starlette.websockets import WebSocketDisconnect
 from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.vocabulary import Role
-from server.app import create_app
-from server.auth import hash_token, new_token
+from server.api.app import create_app
+from server.api.auth import hash_token, new_token
 from server.station.service import StationService
 from storage.repositories import stations, users
 from tests.server.conftest import make_settings

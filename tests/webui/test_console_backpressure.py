@@ -15,7 +15,7 @@ import numpy as np
 
 from rac_core.errors import NotFound
 from rac_core.vocabulary import Role
-from server.auth import Principal
+from server.api.auth import Principal
 from tests.waiting import wait_until
 from webui.console import CAMERAS, ConsoleConfig, OperatorConsole, _ClientView
 

@@ -375,7 +375,7 @@ def test_a_paused_3d_view_stands_still_until_the_gizmo_clutch_is_held(stack, bro
 
 def test_a_revoked_token_signs_the_browser_out_and_frees_the_gizmo(stack, browser, artifacts):
     from rac_core.vocabulary import Role
-    from server.auth import hash_token, new_token
+    from server.api.auth import hash_token, new_token
     from storage.repositories import users
 
     token = new_token()

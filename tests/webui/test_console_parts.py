@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rac_core.vocabulary import EpisodeMode, Protocol, Role
-from server.auth import hash_token, new_token, principal_for_token
+from server.api.auth import hash_token, new_token, principal_for_token
 from storage.repositories import stations, users
 from webui.console import clutch_html, drivable_stations, episode_mode_for, phase_html
 from webui.live import free_port
@@ -32,7 +32,7 @@ def test_operators_drive_only_their_station(sqlite_db):
         stations.assign_operator(s, mine, op)
     op_p = principal_for_token(make_user(sqlite_db, "op-token-holder", Role.OPERATOR)[1], ADMIN, sqlite_db.session)
     assert drivable_stations(sqlite_db, op_p, [mine, other]) == []
-    from server.auth import Principal
+    from server.api.auth import Principal
 
     assert drivable_stations(sqlite_db, Principal(op, "op", Role.OPERATOR), [mine, other]) == [mine]
     assert drivable_stations(sqlite_db, Principal(sup, "sup", Role.SUPERVISOR), [mine, other]) == [mine, other]
@@ -106,7 +106,7 @@ def test_an_unknown_3d_view_mode_is_refused():
 def test_the_3d_view_mode_sets_how_often_the_robot_is_redrawn():
     from types import SimpleNamespace
 
-    from server.auth import Principal
+    from server.api.auth import Principal
     from webui.console import ConsoleConfig, OperatorConsole, _ClientView
 
     console = OperatorConsole(None, None, None, SimpleNamespace(host="127.0.0.1", viser_port=0),
@@ -140,7 +140,7 @@ def test_before_the_first_episode_the_released_gizmos_sit_on_the_tools():
     from rac_core.sim_view import SimRobotView
     from rac_core.station import StationLoop
     from rac_core.teleop import Hand
-    from server.auth import Principal
+    from server.api.auth import Principal
     from webui.console import ConsoleConfig, OperatorConsole, _ClientView
 
     backend = SimBackend(SimConfig())
@@ -220,7 +220,7 @@ def _gizmo_view(client_id: int, station_id: int = 1):
     from types import SimpleNamespace
 
     from rac_core.teleop import Hand
-    from server.auth import Principal
+    from server.api.auth import Principal
     from webui.console import _ClientView
 
     view = _ClientView(client=_Browser(client_id), principal=Principal(None, f"u{client_id}", Role.OPERATOR),

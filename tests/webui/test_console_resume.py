@@ -9,7 +9,7 @@ import pytest
 from rac_core.robot.config import parse_robot_config
 from rac_core.robot.xarm import xarm_backend
 from rac_core.vocabulary import Role
-from server.auth import Principal
+from server.api.auth import Principal
 from server.station.service import StationManager, StationService
 from storage.framestore import FrameStore
 from storage.repositories import stations

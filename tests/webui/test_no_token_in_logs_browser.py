@@ -1,6 +1,6 @@
 """No bearer token in the server's log after a whole session, browsers included.
 
-``tests/server/test_no_token_in_logs.py``'s REST and socket session against `rac serve`, and then
+``tests/server/api/test_no_token_in_logs.py``'s REST and socket session against `rac serve`, and then
 what people do in a browser: ana signs in to the console (and someone with an unknown token is
 refused), a supervisor opens the supervisor page through the console's link (the token rides in
 the URL's fragment, which no server sees), and ana's /vr page streams her controllers to
@@ -13,7 +13,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from tests.server.test_no_token_in_logs import Serve, api_and_socket_session, assert_no_token_in
+from tests.server.api.test_no_token_in_logs import Serve, api_and_socket_session, assert_no_token_in
 from tests.webui.conftest import REFUSED, sign_in
 from tests.webui.test_vr import FAKE_WEBXR
 

@@ -7,7 +7,7 @@ import threading
 from typing import Any
 
 from rac_core.vocabulary import Role
-from server.auth import Principal, hash_token, is_bootstrap_token, may_drive, principal_for_token
+from server.api.auth import Principal, hash_token, is_bootstrap_token, may_drive, principal_for_token
 from storage.db import Database
 from storage.repositories import users as users_repo
 from webui.console.view import _ClientView
@@ -17,7 +17,7 @@ TOKEN_HINT = "rac_... (from `rac token create YOUR_NAME`)"  # the sign-in field'
 
 
 def drivable_stations(db: Database, principal: Principal, live: list[int]) -> list[int]:
-    """The live stations ``principal`` may drive (``server.auth.may_drive``: supervisors all,
+    """The live stations ``principal`` may drive (``server.api.auth.may_drive``: supervisors all,
     operators their own)."""
     with db.session() as session:
         return [sid for sid in live if may_drive(session, principal, sid)]
@@ -40,7 +40,7 @@ class SessionsMixin:
         def _(_event: Any) -> None:
             if not signing_in.acquire(blocking=False):
                 return
-            # the API's own check (server.auth): the same tokens, roles and deactivations
+            # the API's own check (server.api.auth): the same tokens, roles and deactivations
             principal = principal_for_token(token.value.strip(), self.settings.admin_token, self.db.session)
             if principal is None:
                 signing_in.release()
@@ -84,7 +84,7 @@ class SessionsMixin:
             from webui.dashboard import DashboardView, supervisor_link_html
 
             with tabs.add_tab("Dashboard"):
-                # the full-width page (server.routes.supervisor), signed in with this same token
+                # the full-width page (server.api.routes.supervisor), signed in with this same token
                 client.gui.add_html(supervisor_link_html(self.settings, token))
                 view.dashboard = DashboardView(client, self.db, self.store, refresh_s=self.config.dashboard_refresh_s)
                 view.dashboard.refresh()

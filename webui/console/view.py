@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from rac_core.teleop import Hand
-from server.auth import Principal
+from server.api.auth import Principal
 from webui.scene3d import RobotScene
 
 

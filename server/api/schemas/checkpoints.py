@@ -1,0 +1,49 @@
+"""Checkpoint schemas."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Annotated, Any
+
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints
+
+from server.api.schemas.common import Id, JsonObject, PublicModel
+
+ArtifactPath = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=4096, pattern=r"^[^\x00]+$")]
+
+
+class CheckpointCreate(BaseModel):
+    """Register a trained policy artifact."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "experiment_id": 1,
+                    "round_id": 2,
+                    "path": "artifacts/exp1/round2/policy.pt",
+                    "config": {"hidden": 768, "depth": 12},
+                    "metrics": {"loss": 0.031},
+                }
+            ]
+        }
+    )
+    experiment_id: Id
+    round_id: Id | None = None
+    snapshot_id: Id | None = None
+    path: ArtifactPath
+    config: JsonObject = Field(default_factory=dict)
+    metrics: JsonObject = Field(default_factory=dict)
+
+
+class CheckpointPublic(PublicModel):
+    """A checkpoint as the API returns it."""
+
+    id: int
+    experiment_id: int
+    round_id: int | None
+    snapshot_id: int | None
+    path: str
+    config: dict[str, Any]
+    metrics: dict[str, Any]
+    created_at: dt.datetime
