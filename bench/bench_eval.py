@@ -1,7 +1,7 @@
 """Evaluation speed: lock-step batched trials over the cores vs the one-at-a-time station loop.
 
 Rolls a checkpoint out on the same seeds twice in one run: once trial by trial through
-``server.evaluate.run_trials`` (one simulator, the station loop on its virtual clock, one policy
+``server.training.evaluate.run_trials`` (one simulator, the station loop on its virtual clock, one policy
 call per re-plan of one trial), once with ``rac_core.sim.batch_eval.run_parallel`` (N simulators
 in lock-step per worker process, ONE batched policy call per re-plan, one process per core).
 Prints simulated seconds of all trials per wall second for both, the speed-up, and whether every
@@ -34,7 +34,7 @@ from rac_core.policy.model import build_model
 from rac_core.policy.normalize import compute_stats
 from rac_core.policy.trainer import save_checkpoint
 from rac_core.sim.batch_eval import CheckpointSource, RolloutSettings, default_workers, run_parallel
-from server.evaluate import run_trials
+from server.training.evaluate import run_trials
 
 
 def untrained_checkpoint(folder: Path) -> str:

@@ -1,6 +1,6 @@
 """The learning loop end to end: round-0 demos, then rounds per arm, every checkpoint evaluated.
 
-Runs ``server.learning_loop.LearningLoop`` in a fresh work folder (SQLite, frame store,
+Runs ``server.training.learning_loop.LearningLoop`` in a fresh work folder (SQLite, frame store,
 checkpoints): ``--demos`` scripted demonstrations with the expert's per-episode variation, the
 worker trains the ``--policy`` preset on them with its recipe (pi_0), then, for each of
 ``--arms`` (protocols of ``rac study``: ``rac``, ``batched``, ``hg_dagger``, ``rac_rule2_only``,
@@ -43,7 +43,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
 from rac_core.vocabulary import Protocol
-from server.learning_loop import LearningLoop, LoopPlan
+from server.training.learning_loop import LearningLoop, LoopPlan
 from server.study.config import ARMS
 from storage import migrate
 from storage.db import Database

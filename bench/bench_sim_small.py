@@ -52,9 +52,9 @@ from rac_core.policy.trainer import load_checkpoint
 from rac_core.sim.env import STATE_NAMES
 from rac_core.policy.normalize import Normalizer
 from rac_core.vocabulary import Protocol
-from server.evaluate import TrialResult, run_trials
+from server.training.evaluate import TrialResult, run_trials
 from server.station.collect import CollectPlan, run_collection
-from server.worker import TrainingWorker, WorkerConfig
+from server.training.worker import TrainingWorker, WorkerConfig
 from storage import migrate
 from storage.db import Database
 from storage.framestore import FrameStore

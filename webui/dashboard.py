@@ -9,7 +9,7 @@ as each milestone of ``rac_core.sim.milestones`` (95% Wilson interval), where le
 before it shows in sub-task success. Figures are rendered with matplotlib to PNG, shown as images
 and downloadable as PNG.
 
-The data functions (``learning_curve``, ``segment_composition`` ...) live in ``server.curves``,
+The data functions (``learning_curve``, ``segment_composition`` ...) live in ``server.training.curves``,
 shared with the full-width supervisor page (``server.api.routes.supervisor``).
 """
 
@@ -27,7 +27,7 @@ import numpy as np
 from rac_core.budget import round_label
 from rac_core.errors import RacError
 from rac_core.vocabulary import EvaluationStatus, JobStatus
-from server.curves import (  # noqa: F401  (re-exported: the dashboard's data functions live in server.curves)
+from server.training.curves import (  # noqa: F401  (re-exported: the dashboard's data functions live there)
     CurvePoint,
     EvaluationMilestones,
     _finite,
@@ -106,7 +106,7 @@ def png_to_rgb(png: bytes) -> np.ndarray:
 
 def learning_curve_figure(points: list[CurvePoint], title: str, subtasks: int | None = None):
     """The figure of :func:`plot_learning_curve` (its axes: success [0, 1], progress [0, sub-tasks],
-    cumulative human frames on ``server.curves.curve_axis``)."""
+    cumulative human frames on ``server.training.curves.curve_axis``)."""
     fig = _figure()
     ax = fig.add_subplot(1, 1, 1)
     if points:

@@ -1,6 +1,6 @@
 """Batched evaluation in the simulator: many seeded trials stepped in lock-step, one policy call per re-plan.
 
-``run_trials`` of ``server.evaluate`` rolls trials out one at a time through the station loop.
+``run_trials`` of ``server.training.evaluate`` rolls trials out one at a time through the station loop.
 This module runs ``N`` simulators side by side in one process: every tick each live trial takes
 one action; when the trials' chunks are due (all at the same ticks, since they start together)
 the policy is asked ONCE for all of them (``FlowPolicy.infer_batch``), and ``run_parallel``

@@ -1,6 +1,6 @@
 """What the supervisor page shows: the overview of every station, experiment and study.
 
-``build_overview`` reads the database through the repositories (and ``server.curves`` for the
+``build_overview`` reads the database through the repositories (and ``server.training.curves`` for the
 figures' data, shared with the viser dashboard) and the live stations through their snapshots and
 loop windows; it never touches a backend. The page (``server/api/static/supervisor.html``) polls it
 through ``GET /api/v1/supervisor/overview``.
@@ -24,7 +24,7 @@ from rac_core.errors import RacError
 from rac_core.evaluation import Interval, mean_interval, milestone_rates, wilson_interval
 from rac_core.vocabulary import EpisodeStatus, JobStatus, Protocol, Role, RoundStatus
 from server.api.auth import Principal
-from server.curves import (
+from server.training.curves import (
     MAX_ROWS,
     _page,
     curve_axis,

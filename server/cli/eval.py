@@ -33,7 +33,7 @@ def register(app: typer.Typer) -> None:
     ) -> None:
         """Evaluate a checkpoint (no human): success rate (95% Wilson), mean progress (95% CI), recoveries, length."""
         from server.cli.progress import progress_bar
-        from server.evaluate import evaluate_checkpoint
+        from server.training.evaluate import evaluate_checkpoint
         from server.settings import get_settings
         from storage.db import Database
 

@@ -105,7 +105,7 @@ def create_experiment(
     """Create an experiment on a task; then open its round 0 with `rac round open`."""
     from storage.repositories import experiments
 
-    from server.training_config import check_experiment_config
+    from server.training.config import check_experiment_config
 
     cfg = training_config(_json_object(config, "--config"), policy, steps)
     try:

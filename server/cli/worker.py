@@ -32,7 +32,7 @@ def register(app: typer.Typer) -> None:
 
         from server.cli.progress import progress_bar
         from server.settings import get_settings
-        from server.worker import TrainingWorker, WorkerConfig
+        from server.training.worker import TrainingWorker, WorkerConfig
         from storage.db import Database
         from storage.framestore import FrameStore
 

@@ -22,7 +22,7 @@ from rac_core.strict_config import refuse_unknown_keys
 from rac_core.vocabulary import Protocol
 
 if TYPE_CHECKING:  # the learning loop imports torch: a config (read by the API's study routes) must not
-    from server.learning_loop import LoopPlan
+    from server.training.learning_loop import LoopPlan
 
 ARMS: dict[str, tuple[Protocol, bool]] = {  # arm -> (the experiment's protocol, rule 1: recover first)
     "batched": (Protocol.BATCHED_DEMOS, True),
@@ -137,7 +137,7 @@ class StudyConfig:
 
     def plan(self, arm: str | None = None, *, workers: int | None = None) -> LoopPlan:
         """The learning loop's plan of round 0 (``arm=None``) or of one arm."""
-        from server.learning_loop import LoopPlan
+        from server.training.learning_loop import LoopPlan
 
         return LoopPlan(demos=self.demos, rounds=self.rounds, round_budget=self.round_budget,
                         max_round_episodes=self.max_round_episodes, trials=self.trials, eval_seed=self.eval_seed,

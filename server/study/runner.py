@@ -5,7 +5,7 @@
 (``<name>/<arm>``) whose config names that experiment as its round 0 (``ROUND0_FROM``): its
 snapshots take D_0 from there and its round-0 checkpoint row names pi_0's artifact. So the demos are
 charged to one ledger once, and each arm's round 1 rolls out the very same pi_0. Then every arm runs
-its rounds through ``server.learning_loop.LearningLoop`` (the product's collection, ledger, job
+its rounds through ``server.training.learning_loop.LearningLoop`` (the product's collection, ledger, job
 queue, worker, checkpoints and evaluations), each checkpoint evaluated on the same seeds.
 
 **Processes.** Round 0 runs first; then the arms run in up to ``jobs`` processes at once. Every
@@ -38,7 +38,7 @@ from typing import Any
 
 from rac_core.errors import Conflict
 from rac_core.vocabulary import Protocol
-from server.learning_loop import CheckpointReport, LearningLoop
+from server.training.learning_loop import CheckpointReport, LearningLoop
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories.snapshots import ROUND0_FROM

@@ -91,7 +91,7 @@ def cumulative_human_frames(session: Session, experiment_id: int) -> dict[int, i
     """Round index -> the human frames an operator drove in rounds 0..index of the experiment.
 
     The one answer to "how many human frames did this cost": the x-axis of the learning curve
-    (``server.curves``), the learning loop's ``CheckpointReport.human_frames`` and, through it,
+    (``server.training.curves``), the learning loop's ``CheckpointReport.human_frames`` and, through it,
     the study report's rows. It counts the frames a human spent, not the frames in the dataset
     (that is the snapshot's ``num_frames``; the budget ledger's charge is a third number):
 

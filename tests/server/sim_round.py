@@ -12,7 +12,7 @@ from pathlib import Path
 
 from rac_core.vocabulary import Protocol
 from server.station.collect import CollectPlan, run_collection
-from server.worker import TrainingWorker, WorkerConfig
+from server.training.worker import TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories import budget, experiments, tasks

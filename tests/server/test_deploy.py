@@ -140,7 +140,7 @@ def test_station_swaps_in_the_new_checkpoint_between_episodes(tmp_path, sqlite_u
 
 
 def test_evaluation_writes_trials_and_a_wilson_summary(tmp_path, sqlite_url):
-    from server.evaluate import evaluate_checkpoint
+    from server.training.evaluate import evaluate_checkpoint
 
     db = Database(sqlite_url)
     artifacts = tmp_path / "artifacts"
@@ -166,7 +166,7 @@ def test_evaluation_writes_trials_and_a_wilson_summary(tmp_path, sqlite_url):
 
 def test_evaluation_replans_after_request_at_actions_of_each_chunk():
     from rac_core.runtime import Policy, PolicyMetadata
-    from server.evaluate import run_trials
+    from server.training.evaluate import run_trials
 
     class HoldStill(Policy):
         """Keeps both tools where they are; counts its inferences."""

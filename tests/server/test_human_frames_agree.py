@@ -13,8 +13,8 @@ import json
 
 import pytest
 
-from server.curves import learning_curve
-from server.learning_loop import LearningLoop
+from server.training.curves import learning_curve
+from server.training.learning_loop import LearningLoop
 from server.study import StudyConfig, StudyPaths
 from server.study.report import build_rows
 from server.study.runner import ARMS_DIR, ROUND0, STATE_FILE, StepRunner

@@ -94,7 +94,7 @@ def test_the_live_station_records_the_checkpoint_it_serves(tmp_path, sqlite_url)
 
 def test_the_learning_loop_collects_round_1_on_pi0_and_its_episodes_say_so(tmp_path, sqlite_url):
     """What a study runs for round k >= 1: ``LearningLoop`` collects on the previous round's checkpoint."""
-    from server.learning_loop import LearningLoop, LoopPlan
+    from server.training.learning_loop import LearningLoop, LoopPlan
 
     db = Database(sqlite_url)
     store = FrameStore(tmp_path / "frames")

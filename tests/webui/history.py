@@ -50,7 +50,7 @@ def _demo_frames(store: FrameStore, episode_id: int, seed: int) -> None:
 def build_history(db: Database, name: str = "dash-exp") -> History:
     """Round 0: two demos, trained by the worker; round 1: three interventions (+ one excluded), its job
     queued; an evaluation per round."""
-    from server.worker import TrainingWorker, WorkerConfig
+    from server.training.worker import TrainingWorker, WorkerConfig
 
     work = tempfile.TemporaryDirectory(prefix="rac-history-")
     store = FrameStore(Path(work.name) / "frames")

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 from rac_core.errors import InvalidInput
 from rac_core.vocabulary import ExperimentStatus, Protocol
 from server.api.schemas.common import Id, JsonObject, Name, PublicModel, StrictInt
-from server.training_config import check_experiment_config
+from server.training.config import check_experiment_config
 from storage.models import MAX_INT32
 
 
@@ -46,7 +46,7 @@ class ExperimentCreate(BaseModel):
 
 
 def _checked(config: dict[str, Any] | None) -> dict[str, Any] | None:
-    """``config`` if its training section would train (server.training_config), else a 422's ValueError."""
+    """``config`` if its training section would train (server.training.config), else a 422's ValueError."""
     if config is not None:
         try:
             check_experiment_config(config)

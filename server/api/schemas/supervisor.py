@@ -109,7 +109,7 @@ class CurvePointPublic(BaseModel):
 
 
 class AxisPublic(BaseModel):
-    """A figure's axis as the page draws it: range and labelled ticks (``server.curves.nice_axis``)."""
+    """A figure's axis as the page draws it: range and labelled ticks (``server.training.curves.nice_axis``)."""
 
     lo: float
     hi: float

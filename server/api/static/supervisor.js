@@ -319,7 +319,7 @@ function setup(canvas) {
 
 // A line chart: series [{label, colour, points: [{x, y, lo, hi, tag}], line, dots, dash}]; bands where
 // lo/hi are given; line: false draws the points only (a scatter), dots: false the line only.
-// xAxis {lo, hi, ticks: [[value, label]]}: the server's axis (server.curves.nice_axis) instead of one
+// xAxis {lo, hi, ticks: [[value, label]]}: the server's axis (server.training.curves.nice_axis) instead of one
 // from the points.
 function lineChart(canvas, { series, title, xLabel, yLabel, yMin, yMax, logY, xAxis }) {
   const { ctx, w, h } = setup(canvas);

@@ -24,7 +24,7 @@ from rac_core.sim.batch_eval import (
 )
 from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES, SimBackend
 from rac_core.sim.expert import ScriptedExpert
-from server.evaluate import run_trials
+from server.training.evaluate import run_trials
 
 pytestmark = pytest.mark.slow
 

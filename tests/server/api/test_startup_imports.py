@@ -28,7 +28,7 @@ def test_the_study_runner_still_loads_on_first_use():
 # what `POST /experiments` checks: the README's sim-cpu experiment passes, a wrong preset is refused
 TRAINING_CHECK = (
     "import sys; from rac_core.errors import InvalidInput; from server.api.schemas.experiments import ExperimentCreate; "
-    "from server.training_config import check_experiment_config; "
+    "from server.training.config import check_experiment_config; "
     "check_experiment_config({'training': {'policy': 'sim-cpu', 'steps': 2000, 'lr': 1e-3}}); "
     "refused = False\n"
     "try: check_experiment_config({'training': {'policy': 'nope'}})\n"

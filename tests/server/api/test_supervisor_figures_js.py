@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from server.curves import curve_axis
+from server.training.curves import curve_axis
 
 SCRIPT = Path(__file__).resolve().parents[3] / "server" / "api" / "static" / "supervisor.js"
 

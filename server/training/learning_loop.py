@@ -50,11 +50,11 @@ from rac_core.policy.trainer import TrainProgress
 from rac_core.sim.task import SUBTASKS, TASK_NAME
 from rac_core.station import EPISODE_LIMIT_S
 from rac_core.vocabulary import JobStatus, Protocol, RoundStatus
-from server.evaluate import TrialResult, evaluate_checkpoint
+from server.training.evaluate import TrialResult, evaluate_checkpoint
 from server.station.checkpoint_policy import CheckpointPolicy
 from server.station.collect import CollectPlan, run_collection
 from server.station.recorder import FinishedEpisode
-from server.worker import JobOutcome, TrainingWorker, WorkerConfig
+from server.training.worker import JobOutcome, TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import TrainingJob, utcnow

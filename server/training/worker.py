@@ -34,7 +34,7 @@ from rac_core.errors import Conflict, InvalidInput, RacError
 from rac_core.policy.config import PolicyConfig, named_config
 from rac_core.policy.recipes import training_recipe
 from rac_core.policy.trainer import TrainConfig, Trainer, TrainProgress
-from server.training_config import DEFAULT_POLICY, WORKER_KEYS, as_field_types
+from server.training.config import DEFAULT_POLICY, WORKER_KEYS, as_field_types
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import TrainingJob

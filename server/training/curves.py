@@ -204,7 +204,7 @@ def curve_axis(human_frames: list[float]) -> Axis:
     return nice_axis(human_frames, floor=0.0)
 
 
-LOSS_CURVE_KEY = "loss_curve"  # the job progress entry the worker (server.worker) logs [step, loss] pairs in
+LOSS_CURVE_KEY = "loss_curve"  # the job progress entry the worker (server.training.worker) logs [step, loss] pairs in
 
 
 def loss_points(progress: dict[str, Any]) -> list[tuple[float, float]]:

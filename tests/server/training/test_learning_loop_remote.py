@@ -18,8 +18,8 @@ import pytest
 
 from rac_core.errors import Conflict
 from rac_core.vocabulary import JobStatus
-from server.learning_loop import LearningLoop, LoopPlan
-from server.worker import JobOutcome, TrainingWorker, WorkerConfig
+from server.training.learning_loop import LearningLoop, LoopPlan
+from server.training.worker import JobOutcome, TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Checkpoint, Evaluation, TrainingJob

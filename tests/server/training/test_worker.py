@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from rac_core.vocabulary import Actor, EpisodeMode, JobStatus, Outcome, Protocol, RoundStatus, SegmentKind
-from server.worker import TrainingWorker, WorkerConfig
+from server.training.worker import TrainingWorker, WorkerConfig
 from storage.db import Database
 from storage.framestore import Frame, FrameStore
 from storage.models import Checkpoint, DatasetSnapshot, Experiment, Round, TrainingJob, utcnow
@@ -279,7 +279,7 @@ def test_a_size_the_job_names_that_the_frames_do_not_have_fails_the_job_naming_b
 def test_fit_sizes_to_data_replaces_preset_sizes_and_refuses_named_ones():
     from rac_core.errors import InvalidInput
     from rac_core.policy.config import named_config
-    from server.worker import fit_sizes_to_data
+    from server.training.worker import fit_sizes_to_data
 
     sample = {"state": np.zeros(39, np.float32), "privileged": np.zeros(60, np.float32)}
     tiny = named_config("tiny")

@@ -8,7 +8,7 @@ import pytest
 
 from rac_core.sim.milestones import MILESTONES
 from rac_core.vocabulary import RoundStatus
-from server.learning_loop import LearningLoop, LoopPlan
+from server.training.learning_loop import LearningLoop, LoopPlan
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.models import Checkpoint, DatasetSnapshot, Round

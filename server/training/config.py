@@ -1,6 +1,6 @@
 """An experiment's ``config.training`` checked when it is written, not when the worker runs it.
 
-The worker (``server.worker``) reads ``policy`` (a preset of ``rac_core.policy.config``),
+The worker (``server.training.worker``) reads ``policy`` (a preset of ``rac_core.policy.config``),
 ``policy_overrides`` (fields of its ``PolicyConfig``) and the rest as ``TrainConfig`` fields. The
 same reading here refuses, at ``POST /experiments`` and ``rac experiment create``, what the worker
 would refuse hours later (an unknown preset or key, a bad value) and what it would run on forever

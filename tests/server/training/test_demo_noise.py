@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rac_core.operators import DEMO_NOISE, OperatorConfig
-from server.learning_loop import LearningLoop, LoopPlan
+from server.training.learning_loop import LearningLoop, LoopPlan
 from server.station.collect import CollectPlan, run_collection
 from storage.db import Database
 from storage.framestore import FrameStore
