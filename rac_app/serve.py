@@ -27,7 +27,7 @@ def create_app(settings: Settings | None = None, robot: RobotConfig | None = Non
     ``transcoder``: compact committed episodes' cameras into video in a background process
     (``rac serve`` with ``RAC_COMPACT_FRAMES`` on).
     """
-    from server.transcoder_service import transcoder_service
+    from server.services.transcoder import transcoder_service
 
     settings = settings or get_settings()
     background = (transcoder_service,) if transcoder else ()
@@ -83,7 +83,7 @@ def start_console(settings: Settings, db: Database, store: FrameStore, manager: 
 
     The overhead overlay shows the newest heatmap built for any experiment (``rac heatmap build``).
     """
-    from server.heatmap_service import HeatmapService
+    from server.services.heatmaps import HeatmapService
     from webui.console import ConsoleConfig, OperatorConsole
 
     heatmap = HeatmapService(db, store, settings.artifacts_dir).newest_of_any_experiment()

@@ -5,7 +5,7 @@
 - :mod:`rac_core.heatmap.episodes`: from recorded episodes to gripper tracks, the glue between the
   frame record and the maths.
 
-The service that builds, stores and serves them is ``server.heatmap_service``.
+The service that builds, stores and serves them is ``server.services.heatmaps``.
 """
 
 from rac_core.heatmap.maps import (

@@ -21,7 +21,7 @@ err = Console(stderr=True, highlight=False, soft_wrap=True)
 
 def _service():  # type: ignore[no-untyped-def]
     from server.cli.serve import load_settings, prepare_database
-    from server.heatmap_service import HeatmapService
+    from server.services.heatmaps import HeatmapService
 
     settings = load_settings()
     prepare_database(settings)
@@ -44,7 +44,7 @@ def build(
 ) -> None:
     """Build a guidance heatmap from a round's demos, store it as an artifact and print what went in."""
     from server.cli.progress import progress_bar
-    from server.heatmap_service import BuildRequest, BuildStep
+    from server.services.heatmaps import BuildRequest, BuildStep
 
     service = _service()
     try:

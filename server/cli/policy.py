@@ -19,10 +19,10 @@ def serve(
     device: Annotated[str, typer.Option("--device", help="Torch device: cpu, cuda, cuda:N.")] = "cpu",
     seed: Annotated[int, typer.Option("--seed", help="Seed of the sampling noise.")] = 0,
 ) -> None:
-    """Serve a policy checkpoint so a station elsewhere can use it (client: server.remote_policy.RemotePolicy)."""
+    """Serve a policy checkpoint so a station elsewhere can use it (client: server.station.remote_policy.RemotePolicy)."""
     from rac_core.errors import RacError
     from rac_core.policy.inference import FlowPolicy
-    from server.remote_policy import PolicyServer
+    from server.station.remote_policy import PolicyServer
 
     console = Console(highlight=False)
     try:

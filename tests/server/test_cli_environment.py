@@ -23,7 +23,7 @@ def test_the_rac_command_turns_off_sam2s_per_video_progress_bars():
 
 
 def test_importing_the_heatmap_service_does_not_change_the_environment():
-    assert _tqdm_disable_after("import server.heatmap_service") == "<unset>"
+    assert _tqdm_disable_after("import server.services.heatmaps") == "<unset>"
 
 
 def test_an_operator_who_wants_the_bars_keeps_them():

@@ -64,7 +64,7 @@ def stack_policy():
 # senders are threads of the test process itself (the console's heartbeat, a test's replayed
 # trace), which a loaded machine can starve for longer than that; a trip then hands the arms back
 # to the swaying policy, and a test about something else fails. The guard's own tests are in
-# tests/rac_core/test_teleop.py and tests/server/test_station_live.py.
+# tests/rac_core/test_teleop.py and tests/server/station/test_station_live.py.
 LOADED_MACHINE_STALE_S = 5.0
 
 

@@ -15,7 +15,7 @@ from rac_core.heatmap import HeatmapParams, encode_png
 from rac_core.vocabulary import HeatmapTracker
 from server.api.deps import AnyUser, FilterId, PageDep, PathId, SessionDep, Supervisor
 from server.api.errors import ERROR_RESPONSES
-from server.heatmap_service import BuildRequest, HeatmapService
+from server.services.heatmaps import BuildRequest, HeatmapService
 from server.api.routes._pages import to_page
 from server.api.schemas.common import Id, Page, PublicModel, StrictFloat, StrictInt
 from storage.models import MAX_INT32

@@ -51,8 +51,8 @@ def _excluded_episode(w: World, app: Any) -> dict[str, Any]:
 
 
 def _heatmap_experiment(w: World, app: Any, *, built: bool = True) -> dict[str, Any]:
-    from server.heatmap_service import HeatmapService
-    from tests.server.test_heatmaps import record_demo
+    from server.services.heatmaps import HeatmapService
+    from tests.server.services.test_heatmaps import record_demo
 
     exp_id = w.experiment(round_budget=1_000_000)
     record_demo(w.db, app.state.frames, w.collecting_round(exp_id, index=0), seed=0)
@@ -75,7 +75,7 @@ def _study(w: World, app: Any) -> dict[str, Any]:
 
 # Routers whose role rules depend on live state, with the test that covers them instead.
 COVERED_ELSEWHERE = {
-    id(station_control.router): "tests/server/test_station_live.py (operators drive only their own station)",
+    id(station_control.router): "tests/server/station/test_station_live.py (operators drive only their own station)",
 }
 
 ROUTES: list[Route] = [

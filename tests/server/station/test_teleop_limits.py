@@ -48,7 +48,7 @@ def live(tmp_path, sqlite_url):
     # The operator below streams from a thread of this process, beside the station, the API and the
     # test client: a loaded machine can starve it past the 100 ms stale-input guard, which then
     # drops the clutch this test watches. Its limit here is one no scheduler stall reaches; the
-    # guard's own tests are in tests/rac_core/test_teleop.py and tests/server/test_station_live.py.
+    # guard's own tests are in tests/rac_core/test_teleop.py and tests/server/station/test_station_live.py.
     service.human.guard.timeout_s = STARVED_STREAM_S
     app.state.stations.add(service)
     with TestClient(app) as client:

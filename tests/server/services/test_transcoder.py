@@ -9,7 +9,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from server.api.app import create_app
 from server.settings import Settings
-from server.transcoder_service import transcoder_service
+from server.services.transcoder import transcoder_service
 from storage.framestore import FrameStore
 from tests.server.conftest import ADMIN_TOKEN
 from tests.storage.test_framestore import make_frame

@@ -22,7 +22,7 @@ from rac_core.sim.env import PRIVILEGED_NAMES, STATE_NAMES, SimBackend, SimConfi
 from rac_core.sim.milestones import MILESTONES
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import EpisodeMode, EvaluationStatus, Protocol
-from server.remote_policy import PolicyServer, RemotePolicy, RemotePolicyError
+from server.station.remote_policy import PolicyServer, RemotePolicy, RemotePolicyError
 from server.station.bootstrap import CheckpointPolicies
 from server.station.service import StationService
 from storage.db import Database

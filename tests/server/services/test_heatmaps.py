@@ -28,7 +28,7 @@ from rac_core.tracking import CheckpointNotFound
 from rac_core.vocabulary import Actor, EpisodeMode, Outcome, Protocol, SegmentKind
 from server.api import routes as server_routes
 from server.cli import app as rac
-from server.heatmap_service import (
+from server.services.heatmaps import (
     BuildRequest,
     HeatmapService,
     NoEpisodesForHeatmap,
