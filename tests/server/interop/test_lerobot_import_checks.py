@@ -17,7 +17,7 @@ from server.interop.lerobot_import import DatasetMismatch, LeRobotImporter
 from server.station.collect import CollectPlan, run_collection
 from storage.models import Episode
 from storage.repositories import budget
-from tests.server.test_lerobot import HZ, _experiment, recorded  # noqa: F401  (the fixture)
+from tests.server.interop.test_lerobot import HZ, _experiment, recorded  # noqa: F401  (the fixture)
 
 INFO = "meta/info.json"
 DATA = "data/chunk-000/file-000.parquet"
