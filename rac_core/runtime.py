@@ -42,6 +42,9 @@ class PolicyMetadata:
     action_dim: int = ACTION_DIM  # entries per action
     control_hz: float = 60.0  # rate the actions are meant for (Hz)
     extra: Mapping[str, Any] = field(default_factory=dict)  # free-form details (checkpoint, config)
+    # actions run from each chunk before the next is inferred, as the policy was tuned for; None: H // 2
+    # (a runner's own ``request_at`` overrides it; see ``request_point``)
+    request_at: int | None = None
 
 
 class Policy(ABC):
@@ -79,6 +82,17 @@ class ChunkRunnerConfig:
     def __post_init__(self) -> None:
         if self.request_at is not None and self.request_at < 1:
             raise InvalidInput(f"request_at must be at least 1, got {self.request_at}", field="request_at")
+
+
+def request_point(override: int | None, metadata: PolicyMetadata, horizon: int) -> int:
+    """Actions into a chunk of ``horizon`` actions at which the next chunk is due.
+
+    The one rule every runner follows (the threaded ``ChunkRunner``, the lock-step evaluator and
+    the virtual-time runner): a runner's ``override`` if set, else the policy's own
+    ``metadata.request_at``, else half the chunk; never past the chunk's end.
+    """
+    at = override if override is not None else metadata.request_at
+    return horizon // 2 if at is None else min(at, horizon)
 
 
 @dataclass(frozen=True)
@@ -130,6 +144,7 @@ class ChunkRunner:
         self._policy = policy
         self._pending_policy: Policy | None = None
         self._check_config(policy)
+        self._metadata = policy.metadata
         # every inference's wall time over the runner's life, all episodes (s); read by /metrics
         self.inference_latency = Tally(INFERENCE_BOUNDS_S)
         self._worker = threading.Thread(target=self._work, name="chunk-runner", daemon=True)
@@ -154,6 +169,7 @@ class ChunkRunner:
             if self._pending_policy is not None:
                 self._policy, self._pending_policy = self._pending_policy, None
         self._policy.reset()
+        self._metadata = self._policy.metadata  # read once per episode, not per tick
         self._start_episode(hold_action)
 
     def flush(self, hold_action: np.ndarray | None = None) -> None:
@@ -234,8 +250,9 @@ class ChunkRunner:
         self._hold = self._as_action(hold_action) if hold_action is not None else None
 
     def _request_at(self, horizon: int) -> int:
-        at = self.config.request_at
-        return horizon // 2 if at is None else min(at, horizon)
+        # a policy that runs its whole chunk is asked while the chunk's last action is served, so that
+        # the next chunk can land before this one runs out (asked after it, every chunk would stall)
+        return min(request_point(self.config.request_at, self._metadata, horizon), max(horizon - 1, 1))
 
     def _ensure_request(self, observation: Mapping[str, Any], tick: int) -> None:
         if self._request_tick is not None:

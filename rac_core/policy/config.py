@@ -64,6 +64,10 @@ class PolicyConfig:
     mlp: str = "geglu"  # MLP kind: gated GELU (as in pi0's action expert) or plain GELU
     time_frequencies: int = 256  # sinusoidal features of the flow time tau before its MLP
     flow_steps: int = 10  # Euler integration steps from noise (tau = 0) to actions (tau = 1)
+    # actions run from each chunk before the next is inferred (None: chunk // 2); a runner's own
+    # request_at (``rac eval --request-at``) overrides it. Checkpoints written before the field
+    # existed take their preset's value (``from_dict``)
+    request_at: int | None = None
     normalization: str = "mean_std"  # per-feature normalisation of state, privileged and actions
     action_frame: str = "absolute"  # "absolute": the network predicts the robot's targets; "relative": per arm, position and rotation vector as offsets from the tool pose in the chunk's state (rotation offsets wrapped to (-pi, pi]), gripper absolute; "relative_topdown": position offsets, the tool-down target yaw as (cos 2yaw, sin 2yaw) (a parallel gripper is symmetric under a half turn; tilt is not modelled), gripper absolute
     state_dropped: tuple[int, ...] = ()  # state features the network never sees (zero after normalisation), e.g. the last gripper command, which invites copying the policy's own past actions
@@ -120,6 +124,9 @@ class PolicyConfig:
             raise InvalidInput(
                 f"hidden ({self.hidden}) must be divisible by heads ({self.heads})", field="heads"
             )
+        if self.request_at is not None and not 1 <= self.request_at <= self.chunk:
+            raise InvalidInput(f"request_at must be between 1 and chunk ({self.chunk}), got {self.request_at}",
+                               field="request_at")
         for name in ("state_dim", "action_dim", "chunk", "hidden", "depth", "heads", "flow_steps"):
             if getattr(self, name) < 1:
                 raise InvalidInput(f"{name} must be at least 1, got {getattr(self, name)}", field=name)
@@ -149,6 +156,9 @@ class PolicyConfig:
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
         """Inverse of ``to_dict``; unknown keys are refused so a bad checkpoint fails loudly."""
         refuse_unknown_keys(cls, data, "policy config")
+        preset = _PRESETS.get(data.get("name"))
+        if "request_at" not in data and preset is not None and data.get("chunk") == preset.chunk:
+            data = {**data, "request_at": preset.request_at}  # a checkpoint older than the field
         return cls(**data)  # lists become tuples in __post_init__
 
     def replace(self, **changes: Any) -> PolicyConfig:
@@ -209,6 +219,12 @@ _PRESETS: dict[str, PolicyConfig] = {
         state_dropped=(6, 7, 8, 9, 10, 11, 13, 15, 22, 23, 24, 25, 26, 27, 29, 31),
         privileged_dropped=(7, 8, 9, 17, 18, 19, 27, 28, 29),
         pose_index=(0, 16),  # for a "relative" variant (policy_overrides); unused by absolute targets
+        # The whole chunk runs before the next is inferred. On pi_0 (100 demos, 100 unseen seeds) the
+        # request point alone moved the whole task from 0.01 (every 4 actions) to 0.38 (8, half the
+        # chunk) to 0.55 (12) to 0.69 (16), mean progress 0.40 -> 1.63 -> 2.07 -> 2.34; the sampler's
+        # noise made no difference (0.65 at 16 with none). Re-planning mid-chunk joins two samples of
+        # the flow at a step where they disagree; at a release the gripper then opens and closes again.
+        request_at=16,
     ),
     "tiny": PolicyConfig(
         name="tiny",

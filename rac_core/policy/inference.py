@@ -147,6 +147,7 @@ class FlowPolicy(Policy):
             action_dim=self.config.action_dim,
             control_hz=self.config.control_hz,
             extra={**self._extra, "seed": self.seed},
+            request_at=self.config.request_at,
         )
 
     def reset(self, seed: int | None = None) -> None:

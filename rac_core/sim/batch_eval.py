@@ -8,8 +8,8 @@ splits the seeds over worker processes, one per core.
 
 Each trial follows exactly the station loop's ``eval`` semantics (``StationLoop.run_episode`` on
 the virtual clock with ``VirtualTimeRunner``): the success / failure / time-limit check at the
-start of a tick, the chunk schedule (a new chunk every ``request_at`` actions, ``H // 2`` by
-default), the safety filter of the backend's bounds, the recovery count of
+start of a tick, the chunk schedule (a new chunk at ``rac_core.runtime.request_point``: the
+policy's own request point unless ``request_at`` says otherwise, ``H // 2`` by default), the safety filter of the backend's bounds, the recovery count of
 ``rac_core.evaluation.RecoveryCounter``, and the task's furthest milestone. Its noise comes from
 its own generator, and ``FlowPolicy`` computes in float64 here (rounded to float32 chunks), so a
 seed gives the same trial whatever ``N`` is and whichever process runs it.
@@ -31,7 +31,7 @@ import numpy as np
 from rac_core.backend import ARMS, Observation
 from rac_core.errors import InvalidInput
 from rac_core.evaluation import RecoveryCounter
-from rac_core.runtime import ChunkRunnerConfig, InvalidChunk, Policy
+from rac_core.runtime import ChunkRunnerConfig, InvalidChunk, Policy, PolicyMetadata, request_point
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.sim.env import SimBackend, SimConfig
 from rac_core.se3 import vector_norm
@@ -60,7 +60,7 @@ class RolloutSettings:
     """How every trial of an evaluation is rolled out."""
 
     max_episode_s: float = EPISODE_LIMIT_S  # a trial that runs this long ends as a failure ("time limit")
-    request_at: int | None = None  # actions run from each chunk before the next is inferred; None: H // 2
+    request_at: int | None = None  # actions run from each chunk before the next is inferred; None: the policy's
 
     def __post_init__(self) -> None:
         ChunkRunnerConfig(request_at=self.request_at)  # refuses request_at < 1
@@ -106,6 +106,7 @@ class _Trial:
     recoveries: RecoveryCounter
     milestones: MilestoneTracker
     policy: Policy
+    metadata: PolicyMetadata | None = None  # the policy's, read once at the start
     stream: Any = None  # the rollout's noise generator when the policy batches
     obs: Any = None
     chunk: np.ndarray | None = None
@@ -180,6 +181,7 @@ class LockstepEvaluator:
         trial.obs = backend.reset(seed)
         trial.safety.reset(np.asarray(backend.current_action(), dtype=np.float64))
         trial.policy.reset()
+        trial.metadata = trial.policy.metadata
         trial.stream = trial.policy.new_noise_stream() if _batches(trial.policy) else None
         trial.recoveries.reset()
         trial.milestones.reset()
@@ -197,8 +199,7 @@ class LockstepEvaluator:
     def _due(self, trial: _Trial) -> bool:
         if trial.chunk is None:
             return True
-        at = self.settings.request_at
-        due = len(trial.chunk) // 2 if at is None else min(at, len(trial.chunk))
+        due = request_point(self.settings.request_at, trial.metadata, len(trial.chunk))
         return trial.index >= max(1, due)
 
     def _infer(self, trials: list[_Trial]) -> None:

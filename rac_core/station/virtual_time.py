@@ -7,22 +7,24 @@ from typing import Any
 
 import numpy as np
 
-from rac_core.runtime import ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep
+from rac_core.runtime import ChunkRunnerConfig, InvalidChunk, Policy, RunnerStep, request_point
 from rac_core.tally import INFERENCE_BOUNDS_S, Tally
 
 
 class VirtualTimeRunner:
     """The chunk schedule of :class:`ChunkRunner` on a virtual clock, for headless runs.
 
-    Inference takes no virtual time: at the request point (``H // 2`` by default) the next chunk
-    is inferred synchronously from the current observation and replaces the current one, so the
-    first half of every chunk is executed, exactly as in real time when inference is on time.
+    Inference takes no virtual time: at the request point (``rac_core.runtime.request_point``:
+    the policy's own, ``H // 2`` by default) the next chunk is inferred synchronously from the
+    current observation and replaces the current one, so the actions before that point of every
+    chunk are executed, exactly as in real time when inference is on time.
     Runs are deterministic for a seeded policy. Nothing is ever late, so nothing stalls.
     """
 
     def __init__(self, policy: Policy, config: ChunkRunnerConfig | None = None) -> None:
         self.config = config or ChunkRunnerConfig()
         self._policy = policy
+        self._metadata = policy.metadata
         self._pending: Policy | None = None
         self._chunk: np.ndarray | None = None
         self._index = 0
@@ -43,6 +45,7 @@ class VirtualTimeRunner:
         if self._pending is not None:
             self._policy, self._pending = self._pending, None
         self._policy.reset()
+        self._metadata = self._policy.metadata  # read once per episode, not per tick
         self._chunk = None
         self.chunks = 0
 
@@ -56,8 +59,7 @@ class VirtualTimeRunner:
     def step(self, observation: dict[str, Any]) -> RunnerStep:
         """The action for this tick, inferring a new chunk when due."""
         if self._chunk is not None:
-            at = self.config.request_at
-            due = len(self._chunk) // 2 if at is None else min(at, len(self._chunk))
+            due = request_point(self.config.request_at, self._metadata, len(self._chunk))
             if self._index >= max(1, due):
                 self._chunk = None
         if self._chunk is None:

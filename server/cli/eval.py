@@ -24,7 +24,7 @@ def register(app: typer.Typer) -> None:
         max_seconds: Annotated[float, typer.Option("--max-seconds", min=1.0, help="Rollout time limit (s).")] = EPISODE_LIMIT_S,
         device: Annotated[str, typer.Option("--device", help="Torch device for inference.")] = "cpu",
         request_at: Annotated[int | None, typer.Option(
-            "--request-at", min=1, help="Actions run from each chunk before the next is inferred (default H/2).")] = None,
+            "--request-at", min=1, help="Actions run from each chunk before the next is inferred (default: the policy's own; sim-cpu runs the whole chunk).")] = None,
         noise_scale: Annotated[float, typer.Option(
             "--noise-scale", min=0.0, help="Scale of the sampler's initial noise (1: as trained).")] = 1.0,
         workers: Annotated[int | None, typer.Option(

@@ -3,7 +3,8 @@
 Protocol, one websocket per client, every frame msgpack (``rac_core.wire``, no pickle):
 
 1. on connect the server sends the policy's metadata first:
-   ``{"type": "metadata", "name", "chunk_size", "action_dim", "control_hz", "extra"}``;
+   ``{"type": "metadata", "name", "chunk_size", "action_dim", "control_hz", "request_at", "extra"}``
+   (``request_at``: the policy's own request point, null for half the chunk);
 2. the client sends an observation ``{"type": "infer", "state", "privileged", "images": {...}}``;
 3. the server answers ``{"type": "actions", "actions": float32 (H, action_dim), "infer_ms"}``
    or ``{"type": "error", "message"}`` for a bad request (the connection stays usable);
@@ -37,6 +38,15 @@ class RemotePolicyError(RacError):
     """The policy server answered an error frame, or the connection failed."""
 
 
+def _request_at(value: Any) -> int | None:
+    """A server's ``request_at`` as sent (absent or null: none); anything but a positive integer is refused."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise RemotePolicyError(f"the policy server sent request_at {value!r}, not a positive integer")
+    return value
+
+
 class PolicyServer:
     """Serves one in-process :class:`Policy` over websockets on ``host:port``."""
 
@@ -57,7 +67,7 @@ class PolicyServer:
     def _metadata(self) -> dict[str, Any]:
         m = self.policy.metadata
         return {"type": "metadata", "name": m.name, "chunk_size": m.chunk_size, "action_dim": m.action_dim,
-                "control_hz": m.control_hz, "extra": {k: v for k, v in dict(m.extra).items()
+                "control_hz": m.control_hz, "request_at": m.request_at, "extra": {k: v for k, v in dict(m.extra).items()
                                                        if isinstance(v, str | int | float | bool | None)}}
 
     def _handle(self, connection: ServerConnection) -> None:
@@ -130,7 +140,8 @@ class RemotePolicy(Policy):
             raise RemotePolicyError(f"the server at {uri} did not send its metadata first")
         self._metadata = PolicyMetadata(name=f"remote:{first['name']}", chunk_size=int(first["chunk_size"]),
                                         action_dim=int(first["action_dim"]), control_hz=float(first["control_hz"]),
-                                        extra={"uri": uri, **first.get("extra", {})})
+                                        extra={"uri": uri, **first.get("extra", {})},
+                                        request_at=_request_at(first.get("request_at")))
 
     @property
     def metadata(self) -> PolicyMetadata:

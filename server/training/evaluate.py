@@ -46,8 +46,8 @@ def run_trials(policy: Policy, *, trials: int, seed: int = 0, max_episode_s: flo
                request_at: int | None = None) -> list[TrialResult]:
     """Roll ``policy`` out ``trials`` times in the sim from seeds ``seed .. seed + trials - 1``.
 
-    ``request_at``: actions executed from each chunk before the next is inferred (the
-    ``ChunkRunnerConfig`` default, ``H // 2``, when None).
+    ``request_at``: actions executed from each chunk before the next is inferred (None: the
+    policy's own, ``rac_core.runtime.request_point``).
     """
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim.expert import ScriptedExpert

@@ -10,6 +10,7 @@ import pytest
 
 from rac_core.errors import InvalidInput
 from rac_core.runtime import ChunkRunner, ChunkRunnerConfig, Policy, PolicyMetadata
+from rac_core.station.virtual_time import VirtualTimeRunner
 
 HOLD = np.full(14, -1.0)
 
@@ -20,15 +21,16 @@ class TickPolicy(Policy):
     With ``gated`` set, each inference waits until the test releases it, so lateness is exact.
     """
 
-    def __init__(self, horizon: int = 10, tag: float = 1.0, gated: bool = False, fail: bool = False) -> None:
-        self.horizon, self.tag, self.fail = horizon, tag, fail
+    def __init__(self, horizon: int = 10, tag: float = 1.0, gated: bool = False, fail: bool = False,
+                 request_at: int | None = None) -> None:
+        self.horizon, self.tag, self.fail, self.request_at = horizon, tag, fail, request_at
         self.gate = threading.Semaphore(0) if gated else None
         self.seen_ticks: list[int] = []
         self.resets = 0
 
     @property
     def metadata(self) -> PolicyMetadata:
-        return PolicyMetadata(name=f"tick-{self.tag}", chunk_size=self.horizon)
+        return PolicyMetadata(name=f"tick-{self.tag}", chunk_size=self.horizon, request_at=self.request_at)
 
     def infer(self, observation):
         self.seen_ticks.append(int(observation["tick"]))
@@ -78,6 +80,43 @@ def test_requests_at_half_way_and_serves_the_action_of_each_tick(make_runner) ->
     assert served == list(range(40))  # every tick gets the action meant for it
     assert max(indices) == 5  # only the first half (+ the tick of the request) of a chunk runs
     assert runner.stats.stall_ticks == 0 and runner.stats.chunks == 8
+
+
+def _requests(runner, ticks: int) -> list[int]:
+    for tick in range(ticks):
+        runner.step(obs(tick))
+        if hasattr(runner, "wait_for_chunk"):
+            assert runner.wait_for_chunk(5)
+    return runner.policy.seen_ticks
+
+
+@pytest.mark.parametrize("runner_kind", ["threaded", "virtual time"])
+def test_a_policy_that_runs_more_of_each_chunk_is_asked_for_the_next_later(make_runner, runner_kind) -> None:
+    def make(policy, **config):
+        if runner_kind == "threaded":
+            runner = make_runner(policy, **config)
+            assert runner.prime(obs(0), timeout_s=5)
+            return runner
+        runner = VirtualTimeRunner(policy, ChunkRunnerConfig(**config))
+        runner.reset(HOLD)
+        return runner
+
+    # the policy says "run 8 of my 10 actions": requests every 8 ticks, not every 5
+    assert _requests(make(TickPolicy(horizon=10, request_at=8)), 24) == [0, 8, 16]
+    # a runner told its own request point (rac eval --request-at) overrides the policy's
+    assert _requests(make(TickPolicy(horizon=10, request_at=8), request_at=3), 9) == [0, 3, 6]
+    assert _requests(make(TickPolicy(horizon=10)), 15) == [0, 5, 10]  # neither: half the chunk
+
+
+def test_a_policy_that_runs_its_whole_chunk_never_stalls_the_threaded_runner(make_runner) -> None:
+    runner = make_runner(TickPolicy(horizon=10, request_at=10))
+    assert runner.prime(obs(0), timeout_s=5)
+    served = []
+    for tick in range(30):
+        served.append(runner.step(obs(tick)).action[0])
+        assert runner.wait_for_chunk(5)
+    assert runner.policy.seen_ticks == [0, 9, 18, 27]  # asked while the last action is served
+    assert served == list(range(30)) and runner.stats.stall_ticks == 0
 
 
 def test_a_late_chunk_holds_the_robot_and_counts_one_stall(make_runner) -> None:
