@@ -22,7 +22,7 @@ from server.api.routes import api_router, station_control, supervisor, vr
 from server.api.routes.health import VERSION
 from server.settings import Settings, get_settings
 from server.station.service import StationManager
-from server.station.sockets import ObserverSlots
+from server.api.sockets import ObserverSlots
 from storage.db import Database
 from storage.framestore import FrameStore
 

@@ -40,7 +40,7 @@ from server.api.deps import AnyUser, PathId, current_principal
 from server.api.errors import ERROR_RESPONSES, close_reason
 from server.api.schemas.common import Id, NonNegativeInt32
 from server.station.service import StationManager, StationService, StationState, validate_event_name
-from server.station.sockets import (
+from server.api.sockets import (
     OBSERVER_CLOSE_CODE,
     MessageRate,
     ObserverSlots,
@@ -266,7 +266,7 @@ async def _ws_guard(
 async def station_stream(websocket: WebSocket, station_id: PathId) -> None:
     """Stream ``{"type": "state", ...}`` frames at 10 Hz (phase, clutch, sub-task, budget, tick stats).
 
-    Every socket of a station reads one shared feed (``server.station.sockets``), each at its own
+    Every socket of a station reads one shared feed (``server.api.sockets``), each at its own
     pace: the frame is built once per period, whoever reads it, and a slow reader only skips
     frames. Past the caps on open streams (per user, per station) the socket closes with 4429.
     """

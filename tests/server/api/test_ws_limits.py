@@ -150,7 +150,7 @@ def test_teleop_messages_past_the_rate_get_a_rate_error_and_change_nothing(live)
 
 def test_a_headset_stream_passes_the_default_rate_and_a_flood_is_held_to_it():
     from server.settings import Settings
-    from server.station.sockets import MessageRate
+    from server.api.sockets import MessageRate
 
     hz = Settings(admin_token="x" * 16).teleop_max_hz
     assert hz == 120.0
