@@ -18,7 +18,7 @@ from pathlib import Path
 
 from rac_core.arbitration import ArbitrationMode
 from rac_core.evaluation import EvaluationSummary, RecoveryCounter, milestone_rates, summarize
-from rac_core.runtime import ChunkRunnerConfig, Policy
+from rac_core.runtime import ChunkRunnerConfig, Policy, PolicyMetadata, request_point
 from rac_core.sim.batch_eval import CheckpointSource, RolloutSettings, TrialResult, run_parallel
 from rac_core.sim.milestones import MILESTONES, MilestoneSubscriber
 from rac_core.station import EPISODE_LIMIT_S, EpisodeSpec, StationConfig, StationLoop, Subscriber
@@ -91,6 +91,16 @@ def summary_dict(results: list[TrialResult]) -> tuple[EvaluationSummary, dict]:
     return summary, flat
 
 
+def _own_request_at(path: Path) -> int:
+    """The request point a checkpoint's policy runs with when not told one (what its trials used)."""
+    from rac_core.policy.checkpoint import load_checkpoint
+    from rac_core.policy.config import PolicyConfig
+
+    config = PolicyConfig.from_dict(load_checkpoint(path)["policy_config"])
+    own = PolicyMetadata(name=config.name, chunk_size=config.chunk, request_at=config.request_at)
+    return request_point(None, own, config.chunk)
+
+
 def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *, trials: int, seed: int = 0,
                         max_episode_s: float = EPISODE_LIMIT_S, device: str = "cpu",
                         on_trial: Callable[[TrialResult], None] | None = None,
@@ -125,6 +135,7 @@ def evaluate_checkpoint(db: Database, artifacts_dir: Path, checkpoint_id: int, *
         raise
     summary, flat = summary_dict(results)
     with db.session() as session:
-        settings_row = {"max_episode_s": max_episode_s, "request_at": request_at, "noise_scale": noise_scale}
+        settings_row = {"max_episode_s": max_episode_s, "noise_scale": noise_scale,
+                        "request_at": request_at if request_at is not None else _own_request_at(path)}
         evaluations.finish_evaluation(session, evaluation_id, summary={**flat, "settings": settings_row})
     return evaluation_id, summary, flat

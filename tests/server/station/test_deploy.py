@@ -160,8 +160,9 @@ def test_evaluation_writes_trials_and_a_wilson_summary(tmp_path, sqlite_url):
         assert ev.summary["milestones"] == flat["milestones"]
         expected = wilson_interval(sum(t.success for t in ev.trials), 3)
         assert ev.summary["success_high"] == pytest.approx(expected.high)
-        # the rollout settings are kept with the figures, so two evaluations can be compared
-        assert ev.summary["settings"] == {"max_episode_s": 1.0, "request_at": None, "noise_scale": 0.5}
+        # the rollout settings are kept with the figures, so two evaluations can be compared; the
+        # request point is the one the trials ran with (the policy's own: half its 8-action chunk)
+        assert ev.summary["settings"] == {"max_episode_s": 1.0, "request_at": 4, "noise_scale": 0.5}
 
 
 def test_evaluation_replans_after_request_at_actions_of_each_chunk():
