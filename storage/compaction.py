@@ -4,7 +4,7 @@ The live path stays as recorded (``storage.framestore``: JPEG chunks, fsync'd, a
 append at most); afterwards :func:`compact_episode` rewrites one episode under its lock:
 
 1. per camera with images, every image is decoded from its JPEG and encoded into
-   ``.tmp-camera_<name>.mp4`` (``storage.video``: H.264, a keyframe every 16 pictures), which
+   ``.tmp-camera_<name>.mp4`` (``storage.video``: H.264 4:4:4, a keyframe every 12 pictures), which
    is fsync'd, then decoded again from the file and checked against the source images
    (picture count, size, PSNR of each picture at least :data:`storage.video.VERIFY_MIN_PSNR_DB`);
    only then renamed to ``camera_<name>.mp4``;
@@ -57,7 +57,17 @@ from storage.framestore import (
     decode_jpeg,
     video_name,
 )
-from storage.video import CODEC, CRF, GOP, VERIFY_MIN_PSNR_DB, VideoCheckFailed, VideoEncoder, VideoStream, psnr_db
+from storage.video import (
+    CODEC,
+    CRF,
+    GOP,
+    PIX_FMT,
+    VERIFY_MIN_PSNR_DB,
+    VideoCheckFailed,
+    VideoEncoder,
+    VideoStream,
+    psnr_db,
+)
 
 log = logging.getLogger(__name__)
 
@@ -173,7 +183,7 @@ def _encode_camera(reader: FrameReader, camera: str, directory: Path, gate: Call
             episode_id=reader.episode_id, camera=camera)
     os.replace(tmp, directory / final)
     _fsync_dir(directory)
-    return {"file": final, "pictures": len(frames), "codec": CODEC, "crf": CRF, "gop": GOP,
+    return {"file": final, "pictures": len(frames), "codec": CODEC, "pix_fmt": PIX_FMT, "crf": CRF, "gop": GOP,
             "bytes": size, "psnr_db": round(float(scores.mean()), 3), "psnr_min_db": round(worst, 3)}
 
 

@@ -5,34 +5,47 @@ A compacted episode keeps each camera as one MP4 file holding one H.264 picture 
 columns ``camera.<name>.t`` still say which frames had one). Pictures are numbered 0, 1, 2, ... in
 the order they were captured; :class:`VideoStream` returns picture ``k`` as uint8 RGB.
 
-Why these settings (``bench/bench_framestore.py``: 600 ticks of the sim task's three 224x224
-cameras, an image on every 60 Hz tick; sizes and PSNR do not depend on the machine's load). The
-source is what the store holds, the JPEG (quality 90, itself 36.7 dB from the rendered image);
-"render" is the image the camera rendered:
+Why these settings (600 ticks of the sim task's three 224x224 cameras rendered by the scripted
+expert, an image on every 60 Hz tick, each video made from the store's JPEGs as compaction makes it;
+sizes and PSNR do not depend on the machine's load; a random read is the CPU time to decode one
+frame's three pictures through :class:`VideoStream`, all rows measured in one run on the loaded
+2-core machine). "Render" is the image the camera rendered: the JPEG (quality 90, 4:2:0) is itself
+36.7 dB from it on average (31.7 at worst), and no video made from the JPEG gets closer than that:
 
-| setting | KB per image, 60 Hz | PSNR against the JPEG (mean, min) | against the render | random read (CPU) |
+| libx264 "faster", no B-frames | KB per frame of 3 | against the render (mean, min) | against the JPEG (mean, min) | random read |
 |---|---|---|---|---|
-| AV1 (libsvtav1 preset 12), CRF 30, keyframe every 2 (LeRobot's) | 1.93 | 38.2, 33.3 dB | 34.1 dB | 0.68 ms |
-| H.264 (libx264 veryfast), CRF 21, keyframe every 16 | 0.44 | 37.1, 32.7 dB | 33.7 dB | 0.99 ms |
-| **H.264 (libx264 faster), CRF 17, keyframe every 16** | **0.66** | **38.8, 35.1 dB** | **34.4 dB** | **1.25 ms** |
-| H.264 (libx264 faster), CRF 17, keyframe every 30 | 0.55 | 38.9, 35.0 dB | 34.5 dB | 1.86 ms |
+| yuv420p, CRF 17, keyframe every 16 (the previous choice) | 1.98 | 34.4, 29.9 dB | 38.8, 35.1 dB | 2.39 ms |
+| yuv420p (chroma averaged), CRF 17, every 16, fastdecode | 2.12 | 34.9, 30.1 dB | 39.4, 35.0 dB | 1.17 ms |
+| yuv444p, CRF 17, every 16, fastdecode | 2.18 | 36.1, 31.4 dB | 41.0, 35.6 dB | 1.43 ms |
+| **yuv444p, CRF 17, every 12, fastdecode** | **2.36** | **36.1, 31.5 dB** | **41.0, 35.8 dB** | **1.23 ms** |
+| yuv444p, CRF 18, every 8, fastdecode | 2.50 | 35.9, 31.4 dB | 40.2, 35.2 dB | 0.99 ms |
 
-- **H.264**: at the same quality its files are smaller here than SVT-AV1's at LeRobot's settings
-  (the sim's flat renders suit it), libx264 encodes 2-4x faster on one core (1,300 images/s CPU
-  time for "faster" against 400-800 for SVT-AV1), the decoder is fast, and it is the codec
-  ``rac export lerobot`` writes by default, so an export copies the packets instead of re-encoding.
-- **CRF 17, preset "faster"**: every picture stays at least 35 dB from its source JPEG (CRF 21
-  dips to 32.7), and as close to the render as the JPEG allows: the JPEG already costs 36.7 dB
-  against it, so no video made from it gets much past 35 (LeRobot's AV1 from the same JPEGs:
-  34.1). "faster" gets 0.6 dB more than "veryfast" at the same size for a third more encode time,
-  "medium" 0.2 dB more for twice the time.
-- **A keyframe every 16 pictures, no B-frames**: a random read decodes from the keyframe at or
-  before the picture, 8.5 pictures on average (about 1 ms CPU for a 224x224 image), which keeps
-  random training reads above LeRobot's; reading in order decodes one picture per image. Longer
-  GOPs save little more (0.55 against 0.66 KB at 30) and cost half as much again per random read;
-  a keyframe every 2 (LeRobot's) costs about 3x the bytes. Keyframes come every 16 pictures (no
-  scene-cut keyframes) and there are no B-frames, so decode order is picture order and any range
-  can be copied into another file from the keyframe before it (the LeRobot export's remux).
+On the same machine LeRobot's own ``LeRobotDataset`` (lerobot 0.4.4, SVT-AV1 CRF 30 with a keyframe
+every 2, read with torchcodec) read a random frame of these cameras at about 380 frames per CPU
+second, the video form of this store at 756 with these settings.
+
+- **H.264**: libx264 encodes several times faster than SVT-AV1 on one core, decodes fast, and is a
+  codec ``rac export lerobot`` writes, so an export copies the packets instead of re-encoding.
+- **yuv444p**: the JPEG already halves the chroma; a 4:2:0 video halves it again on another grid,
+  which keeps it near 35 dB from the render whatever the CRF (CRF 12: 35.2 dB at 3.5 KB per frame).
+  Full chroma stays within 0.6 dB of the JPEG for a few percent more bytes. LeRobot's encoder
+  config takes any pixel format the encoder has and its decoders (torchcodec, PyAV) read 4:4:4;
+  web browsers do not play H.264 4:4:4 (why LeRobot records 4:2:0), which only matters for an
+  exported dataset shown in a web viewer.
+- **CRF 17, preset "faster"**: every picture stays at least 35 dB from its source JPEG (CRF 19 dips
+  to 34.7); "faster" gets 0.6 dB more than "veryfast" at the same size for a third more encode time.
+- **tune fastdecode** (CAVLC instead of CABAC, no deblocking): decoding takes half the CPU for
+  about 7% more bytes at the same PSNR; random training reads are mostly decoding.
+- **A keyframe every 12 pictures, no B-frames**: a random read decodes from the keyframe at or
+  before the picture, 6.5 pictures on average; reading in order decodes one picture per image.
+  Every 16 saves 8% of the bytes for 16% more time per random read; every 8 reads faster still
+  but needs CRF 18 to stay near the size budget (2.6 KB per frame), and its worst picture is then
+  only 35.2 dB from its JPEG. Keyframes come every GOP pictures (no scene-cut keyframes) and there
+  are no B-frames, so decode order is picture order and any range can be copied into another file
+  from the keyframe before it (the LeRobot export's remux).
+- Decoded 4:4:4 pictures become RGB through OpenCV with the BT.601 limited-range matrix that
+  libswscale applies to such untagged video (within 1 of it per channel), about 8x faster than
+  libswscale's 4:4:4 path, which cost more than decoding the picture.
 """
 
 from __future__ import annotations
@@ -47,6 +60,8 @@ from fractions import Fraction
 from pathlib import Path
 
 import av
+import av.video.reformatter
+import cv2
 import numpy as np
 
 from rac_core.errors import RacError
@@ -54,17 +69,24 @@ from rac_core.errors import RacError
 CODEC = "h264"  # codec of the stored camera videos (ffmpeg's and LeRobot's name for it)
 ENCODER = "libx264"  # the PyAV encoder writing it
 CRF = 17  # libx264 constant rate factor (0-51, lower: better quality, larger files)
-GOP = 16  # pictures from one keyframe to the next (random reads decode up to GOP - 1 extra pictures)
+GOP = 12  # pictures from one keyframe to the next (random reads decode up to GOP - 1 extra pictures)
 PRESET = "faster"  # libx264 speed preset: encoding speed against file size
-PIX_FMT = "yuv420p"  # what every player and LeRobot's decoders read
+TUNE = "fastdecode"  # libx264 tuning: CAVLC, no deblocking (half the decode time, 7-12% more bytes)
+PIX_FMT = "yuv444p"  # full chroma: the JPEG's 4:2:0 is not subsampled a second time (LeRobot's decoders read it)
 ENCODER_OPTIONS = {
     "crf": str(CRF),
     "preset": PRESET,
+    "tune": TUNE,
     "g": str(GOP),
     "keyint_min": str(GOP),  # keyframes exactly every GOP pictures ...
     "sc_threshold": "0",  # ... and none at scene cuts
     "bf": "0",  # no B-frames: decode order is picture order (copyable ranges, no decoder delay)
 }
+# BT.601 limited-range Y'CbCr to RGB, the matrix libswscale applies to untagged video: rgb = M @ yuv + offset
+_YUV_TO_RGB = np.array([[1.164383, 0.0, 1.596027], [1.164383, -0.391762, -0.812968], [1.164383, 2.017232, 0.0]],
+                       np.float32)
+_YUV_TO_RGB_AFFINE = np.hstack([_YUV_TO_RGB, -_YUV_TO_RGB @ np.array([[16.0], [128.0], [128.0]], np.float32)])
+_BT601_OR_UNTAGGED = {2, 5, 6}  # AVCOL_SPC_UNSPECIFIED, BT470BG, SMPTE170M: where that matrix applies
 VERIFY_MIN_PSNR_DB = 28.0  # a decoded picture this far from its source image (dB) fails the check
 
 
@@ -79,6 +101,17 @@ def psnr_db(a: np.ndarray, b: np.ndarray) -> float:
     return 99.0 if mse == 0 else float(10.0 * np.log10(255.0**2 / mse))
 
 
+def to_rgb(frame: av.VideoFrame) -> np.ndarray:
+    """A decoded picture as uint8 HxWx3 RGB: OpenCV for the 4:4:4 pictures :class:`VideoEncoder` writes
+    (libswscale's 4:4:4 conversion costs more than decoding the picture), libswscale otherwise."""
+    if (frame.format.name != "yuv444p" or frame.color_range == av.video.reformatter.ColorRange.JPEG
+            or frame.colorspace not in _BT601_OR_UNTAGGED):
+        return frame.to_ndarray(format="rgb24")
+    h, w = frame.height, frame.width
+    planes = [np.frombuffer(p, np.uint8, count=h * p.line_size).reshape(h, p.line_size)[:, :w] for p in frame.planes]
+    return cv2.transform(cv2.merge(planes), _YUV_TO_RGB_AFFINE)
+
+
 def _fsync_file(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
@@ -88,7 +121,7 @@ def _fsync_file(path: Path) -> None:
 
 
 class VideoEncoder:
-    """Writes uint8 RGB images of one size to an MP4 file, one H.264 picture each.
+    """Writes uint8 RGB images of one size to an MP4 file, one H.264 picture each (:data:`PIX_FMT`).
 
     ``fps`` only sets the file's nominal rate (what a player shows); pictures are numbered in
     order. ``close()`` flushes the encoder and fsyncs the file; it returns the file's size.
@@ -159,6 +192,7 @@ class VideoStream:
         with av.open(str(self.path)) as container:
             stream = container.streams.video[0]
             self.codec = stream.codec_context.name
+            self.pix_fmt = stream.codec_context.pix_fmt  # what the pictures decode to, e.g. "yuv444p"
             self.height, self.width = stream.codec_context.height, stream.codec_context.width
             self.extradata = stream.codec_context.extradata
             self.packets = [Packet(int(p.pos), int(p.size), bool(p.is_keyframe))
@@ -217,7 +251,7 @@ class VideoStream:
                 self._last = k
             if not frames:
                 raise VideoCheckFailed(f"{self.path.name}: picture {k} did not decode", path=str(self.path))
-            return frames[-1].to_ndarray(format="rgb24")
+            return to_rgb(frames[-1])
 
     def __iter__(self) -> Iterator[np.ndarray]:
         for k in range(len(self.packets)):

@@ -259,8 +259,10 @@ def test_compacted_episodes_export_by_copying_their_video_packets(recorded):
         for episode_index, ts, source, frame in zip(rows["episode_index"], rows["timestamp"], rows["rac.episode_id"],
                                                     rows["rac.frame_index"], strict=True):
             at = round(episodes[episode_index][f"videos/observation.images.{cam}/from_timestamp"] + float(ts), 4)
-            # the same compressed bytes decode to exactly the picture the store serves
-            assert np.array_equal(shown[at], store.reader(source).camera(cam, frame)), (cam, source, frame)
+            # the same compressed bytes decode to the picture the store serves (the store turns 4:4:4
+            # into RGB with OpenCV, within 1 of libswscale per channel)
+            served = store.reader(source).camera(cam, frame).astype(np.int16)
+            assert np.abs(shown[at].astype(np.int16) - served).max() <= 1, (cam, source, frame)
 
 
 def test_lerobot_loads_a_copied_export_with_its_own_dataset_class(recorded):
