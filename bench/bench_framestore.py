@@ -13,17 +13,22 @@ Prints, in one run:
    against the JPEGs they were made from);
 5. reads: a random frame with its three images decoded, and frames read in order, JPEG form
    against video form, and LeRobot's PyAV read path (a container opened per query, seek to the
-   keyframe, decode to the frame) on the LeRobot-encoded files of the same images;
+   keyframe, decode to the frame) on the LeRobot-encoded files of the same images; where lerobot
+   is importable, also the real ``LeRobotDataset`` (its own recording of the same images, read
+   with its default decoder, torchcodec where installed, one cached decoder per file): the ratio
+   against it is the one that counts, the PyAV path is a proxy for where lerobot is not installed;
 6. append p50/p99 and late 60 Hz ticks while a transcoder process (nice 19) compacts a backlog;
 7. the codec table behind ``storage.video``'s choice: bytes per image, encode and random-read
-   cost (CPU time), PSNR against the JPEGs and the renders, for a few settings.
+   cost (CPU time, decoded through ``storage.video.VideoStream``), PSNR against the JPEGs and the
+   renders, for a few settings.
 
-Usage: python bench/bench_framestore.py [--frames 600] [--synthetic] [--reads 300]
+Usage: MUJOCO_GL=egl python bench/bench_framestore.py [--frames 600] [--synthetic] [--reads 300]
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import os
 import shutil
 import tempfile
@@ -37,19 +42,26 @@ import numpy as np
 from rac_core.vocabulary import Actor, SegmentKind
 from storage.compaction import TranscoderProcess, compact_episode, store_status
 from storage.framestore import CAMERA_NAMES, Frame, FrameStore, decode_jpeg, encode_jpeg
-from storage.video import CRF, ENCODER_OPTIONS, GOP, PRESET, VideoStream, psnr_db
+from storage.video import CRF, ENCODER_OPTIONS, GOP, PIX_FMT, PRESET, VideoStream, psnr_db
 
 SIZE = 224  # camera width and height (pixels)
 STATE_DIM = 40  # proprioception entries
 PRIVILEGED_DIM = 21  # object pose entries (sim)
 LOOP_HZ = 60.0  # control rate (Hz)
 LATE_MS = 2.0  # a tick this late (ms) counts as late, as the station's loop counts it
-LEROBOT = ("libsvtav1", {"crf": "30", "g": "2", "preset": "12", "svtav1-params": "lp=1"})  # its recording defaults
-CODEC_TABLE = {  # label -> (encoder, options)
-    "AV1 CRF 30, keyframe every 2 (LeRobot)": LEROBOT,
-    f"H.264 {PRESET} CRF {CRF}, keyframe every {GOP} (ours)": ("libx264", dict(ENCODER_OPTIONS)),
-    f"H.264 {PRESET} CRF {CRF}, keyframe every 30": ("libx264", {**ENCODER_OPTIONS, "g": "30", "keyint_min": "30"}),
-    f"H.264 veryfast CRF 21, keyframe every {GOP}": ("libx264", {**ENCODER_OPTIONS, "preset": "veryfast", "crf": "21"}),
+LEROBOT = ("libsvtav1", {"crf": "30", "g": "2", "preset": "12", "svtav1-params": "lp=1"}, "yuv420p")  # its defaults
+_PLAIN = {k: v for k, v in ENCODER_OPTIONS.items() if k != "tune"}  # without fastdecode
+CODEC_TABLE = {  # label -> (encoder, options, pixel format)
+    "AV1 CRF 30 4:2:0, keyframe every 2 (LeRobot)": LEROBOT,
+    f"H.264 CRF {CRF} {PIX_FMT}, keyframe every {GOP} (ours)": ("libx264", dict(ENCODER_OPTIONS), PIX_FMT),
+    "H.264 CRF 17 4:2:0, every 16, no fastdecode (before)": (
+        "libx264", {**_PLAIN, "crf": "17", "g": "16", "keyint_min": "16"}, "yuv420p"),
+    "H.264 CRF 17 4:2:0, every 16, fastdecode": (
+        "libx264", {**ENCODER_OPTIONS, "crf": "17", "g": "16", "keyint_min": "16"}, "yuv420p"),
+    f"H.264 CRF 17 {PIX_FMT}, every 16, fastdecode": (
+        "libx264", {**ENCODER_OPTIONS, "crf": "17", "g": "16", "keyint_min": "16"}, PIX_FMT),
+    f"H.264 CRF 18 {PIX_FMT}, every 8, fastdecode": (
+        "libx264", {**ENCODER_OPTIONS, "crf": "18", "g": "8", "keyint_min": "8"}, PIX_FMT),
 }
 
 
@@ -121,12 +133,12 @@ def episode_bytes(store: FrameStore, episode_id: int) -> int:
     return sum(p.stat().st_size for p in store.episode_dir(episode_id).iterdir() if p.name != ".lock")
 
 
-def encode_file(path: Path, images: np.ndarray, encoder: str, options: dict[str, str]) -> float:
+def encode_file(path: Path, images: np.ndarray, encoder: str, options: dict[str, str], pix_fmt: str) -> float:
     """Encode ``images`` (n, H, W, 3) with ``encoder``; returns the CPU seconds it took."""
     start = time.process_time()
     with av.open(str(path), "w") as container:
         stream = container.add_stream(encoder, rate=60, options=dict(options))
-        stream.width, stream.height, stream.pix_fmt = SIZE, SIZE, "yuv420p"
+        stream.width, stream.height, stream.pix_fmt = SIZE, SIZE, pix_fmt
         stream.codec_context.thread_count = 1
         for k, rgb in enumerate(images):
             f = av.VideoFrame.from_ndarray(np.ascontiguousarray(rgb), format="rgb24")
@@ -149,6 +161,27 @@ def lerobot_style_read(path: Path, k: int) -> np.ndarray:
     raise RuntimeError(f"picture {k} not found")
 
 
+def lerobot_dataset(root: Path, images: np.ndarray):  # noqa: ANN201 - lerobot is optional here
+    """The same images recorded by LeRobot itself (``LeRobotDataset.create``, its default encoder) and
+    opened again for reading as a training run would."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {f"observation.images.{cam}": {"dtype": "video", "shape": (SIZE, SIZE, 3),
+                                              "names": ["height", "width", "channels"]} for cam in CAMERA_NAMES}
+    features["observation.state"] = {"dtype": "float32", "shape": (STATE_DIM,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (14,), "names": None}
+    recording = LeRobotDataset.create("local/bench-framestore", fps=int(LOOP_HZ), features=features, root=root)
+    rng = np.random.default_rng(0)
+    for tick in images:
+        row = {f"observation.images.{cam}": tick[k] for k, cam in enumerate(CAMERA_NAMES)}
+        row["observation.state"] = rng.standard_normal(STATE_DIM).astype(np.float32)
+        row["action"] = rng.standard_normal(14).astype(np.float32)
+        recording.add_frame({**row, "task": "bench"})
+    recording.save_episode()
+    recording.finalize()
+    return LeRobotDataset("local/bench-framestore", root=root)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=600, help="ticks of three cameras")
@@ -156,6 +189,7 @@ def main() -> None:
     parser.add_argument("--reads", type=int, default=300, help="random frame reads per form")
     parser.add_argument("--chunk-size", type=int, default=60, help="frames per fsync'd chunk")
     args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")  # off-screen rendering, as the Makefile sets it
     n = args.frames
     started = time.perf_counter()
     images = synthetic(n) if args.synthetic else rendered(n)
@@ -236,6 +270,18 @@ def main() -> None:
         few = order[: max(1, args.reads // 3)]
         le_rand = rates(len(few), lambda: [lerobot_style_read(lerobot_files[c], int(i)) for i in few for c in CAMERA_NAMES])
         print(f"read      LeRobot's PyAV path on its AV1 files: random frame, 3 images {le_rand}")
+        if importlib.util.find_spec("lerobot") is not None:
+            dataset = lerobot_dataset(tmp / "lerobot", images)
+            dataset[0]
+            ours = store.reader(1)
+            ours.frame(0)
+            le_real = rates(args.reads, lambda: [dataset[int(i)] for i in order])
+            again = rates(args.reads, lambda: [ours.frame(int(i)) for i in order])  # right after, same load
+            print(f"read      LeRobotDataset ({dataset.video_backend}): random frame, 3 images {le_real}; "
+                  f"video form right after it {again}")
+        else:
+            print("read      LeRobotDataset: lerobot is not installed here; the PyAV path above is only a proxy "
+                  "(LeRobotDataset keeps one torchcodec decoder per file)")
 
         # 6. appends at 60 Hz while the transcoder works through a backlog on the other core
         with TranscoderProcess(store.root, poll_s=0.5) as transcoder:
@@ -262,12 +308,12 @@ def main() -> None:
 
         # 7. the codec table
         print(f"codecs    on the same {n} ticks (CPU time, one thread):")
-        for label, (encoder, options) in CODEC_TABLE.items():
+        for label, (encoder, options, pix_fmt) in CODEC_TABLE.items():
             size = cpu_s = 0.0
             rand_s, scores, raw = [], [], []
             for k, cam in enumerate(CAMERA_NAMES):
                 path = tmp / f"table-{k}.mp4"
-                cpu_s += encode_file(path, np.stack([s[k] for s in jpeg_sources]), encoder, options)
+                cpu_s += encode_file(path, np.stack([s[k] for s in jpeg_sources]), encoder, options, pix_fmt)
                 size += path.stat().st_size
                 stream = VideoStream(path)
                 scores += [psnr_db(stream.image(i), jpeg_sources[i][k]) for i in range(0, n, 5)]
@@ -277,7 +323,7 @@ def main() -> None:
                 for i in order[:100]:
                     probe.image(int(i))
                 rand_s.append((time.process_time() - t) / 100)
-            print(f"  {label:42s} {size / n / 3 / 1024:6.3f} KB/image  encode {3 * n / cpu_s:6.0f} images/s  "
+            print(f"  {label:52s} {size / n / 3 / 1024:6.3f} KB/image  encode {3 * n / cpu_s:6.0f} images/s  "
                   f"random read {1000 * np.mean(rand_s):5.2f} ms/image  PSNR {np.mean(scores):5.2f} dB against the JPEG "
                   f"(min {np.min(scores):5.2f}), {np.mean(raw):5.2f} against the render")
     finally:
