@@ -39,6 +39,18 @@ that camera's stored packets are copied into the dataset's file with new timesta
 and no re-encode (``ExportSummary.copied_cameras``; h264 only, the stored codec). A range that
 starts between two keyframes takes the pictures from the keyframe before it along (its
 ``from_timestamp`` skips them); LeRobot only reads a file at the timestamps of its rows.
+A copied camera's ``video.pix_fmt`` in info.json is the stored streams' (yuv444p since the store
+keeps full chroma, yuv420p for episodes compacted before), an encoded one's yuv420p: the info
+says what the files hold.
+
+One camera, one setup: a camera is copied only when all its selected streams share one codec
+setup (pixel format and H.264 parameter sets), since a LeRobot feature has one pixel format and
+the packets of one file must decode with one set of parameters. A selection mixing episodes
+compacted in 4:2:0 with 4:4:4 ones (or any two setups) has that camera encoded, all of it,
+as JPEG episodes are: the mix only exists for stores compacted before the switch to 4:4:4,
+and copying the majority while encoding the rest into files of their own would keep a second
+kind of video file per camera for that transition alone. ``copied_cameras`` says which
+cameras were copied.
 
 The dataset is written to ``<out>.partial`` and renamed to ``out`` when complete, so a failed or
 interrupted export leaves no half dataset under ``out``.
@@ -77,6 +89,7 @@ ENCODER_OPTIONS = {
     "h264": {"crf": "30", "g": "2", "preset": "ultrafast"},
     "av1": {"crf": "30", "g": "2", "preset": "10"},
 }
+ENCODE_PIX_FMT = "yuv420p"  # pixel format of encoded (not copied) videos: lerobot's, what web browsers play
 STATS_IMAGE_EVERY = 10  # per-episode image stats from every 10th video frame ...
 STATS_IMAGE_STRIDE = 4  # ... and every 4th pixel in each direction (lerobot samples and downsamples too)
 ROBOT_TYPE = "rac_bimanual"  # info.json's robot_type
@@ -175,7 +188,7 @@ class _VideoWriter:
         self._container = av.open(str(path), "w")
         stream = self._container.add_stream(ENCODERS[self.codec], rate=self.fps,
                                             options=dict(ENCODER_OPTIONS[self.codec]))
-        stream.width, stream.height, stream.pix_fmt = self.width, self.height, "yuv420p"
+        stream.width, stream.height, stream.pix_fmt = self.width, self.height, ENCODE_PIX_FMT
         stream.codec_context.time_base = Fraction(1, self.fps)
         self._stream = stream
         self._frames_in_file = 0
@@ -369,7 +382,10 @@ class LeRobotExporter:
                                experiment_id=experiment_id)
         readers = {e.episode_id: self.store.reader(e.episode_id) for e in selection}
         state_dim, privileged_dim, cameras = self._shapes(readers)
-        features = self._features(state_dim, privileged_dim, cameras, fps, codec)
+        copied = {cam: video for cam in cameras
+                  if (video := self._copyable(readers, selection, step, codec, cam)) is not None}
+        pix_fmts = {cam: copied[cam].pix_fmt if cam in copied else ENCODE_PIX_FMT for cam in cameras}
+        features = self._features(state_dim, privileged_dim, cameras, fps, codec, pix_fmts)
         total = sum(len(range(a, b + 1, step)) for e in selection for a, b in e.ranges)
 
         partial = out.with_name(out.name + ".partial")
@@ -379,10 +395,8 @@ class LeRobotExporter:
         task = source.task_description or source.task_name
         data = _DataWriter(partial, pa.schema([(k, fmt.arrow_type(f)) for k, f in features.items()
                                                if f["dtype"] != "video"]))
-        copied = {cam: video for cam in cameras
-                  if (video := self._copyable(readers, selection, step, codec, cam)) is not None}
         videos: dict[str, _VideoWriter | _PacketCopier] = {
-            cam: (_PacketCopier(partial, image_key(cam), fps, copied[cam]) if cam in copied
+            cam: (_PacketCopier(partial, image_key(cam), fps, copied[cam].path) if cam in copied
                   else _VideoWriter(partial, image_key(cam), codec, fps, cameras[cam])) for cam in cameras}
         pools: dict[str, _StatsPool] = {k: _StatsPool() for k, f in features.items() if f["dtype"] != "string"}
         episode_rows: list[dict[str, Any]] = []
@@ -484,7 +498,8 @@ class LeRobotExporter:
 
     @staticmethod
     def _features(state_dim: int, privileged_dim: int, cameras: dict[str, tuple[int, int]], fps: int,
-                  codec: VideoCodec) -> dict[str, dict[str, Any]]:
+                  codec: VideoCodec, pix_fmts: dict[str, str]) -> dict[str, dict[str, Any]]:
+        """The dataset's features; ``pix_fmts``: per camera, the pixel format its video files hold."""
         features: dict[str, dict[str, Any]] = {
             "observation.state": {"dtype": "float32", "shape": [state_dim], "names": None},
             "action": {"dtype": "float32", "shape": [ACTION_DIM], "names": None},
@@ -494,7 +509,7 @@ class LeRobotExporter:
         for cam, (h, w) in cameras.items():
             features[image_key(cam)] = {
                 "dtype": "video", "shape": [h, w, 3], "names": ["height", "width", "channels"],
-                "info": {"video.height": h, "video.width": w, "video.codec": codec, "video.pix_fmt": "yuv420p",
+                "info": {"video.height": h, "video.width": w, "video.codec": codec, "video.pix_fmt": pix_fmts[cam],
                          "video.is_depth_map": False, "video.fps": fps, "video.channels": 3, "has_audio": False},
             }
         features.update({k: dict(v) for k, v in fmt.DEFAULT_FEATURES.items()})
@@ -538,16 +553,18 @@ class LeRobotExporter:
 
     @staticmethod
     def _copyable(readers: dict[int, FrameReader], selection: list[Any], step: int, codec: VideoCodec,
-                  cam: str) -> Path | None:
-        """A stored video of ``cam`` to take the file's codec parameters from when every exported row
-        of it is a stored picture of its own, in order, all of one codec setup; None: encode instead."""
+                  cam: str) -> VideoStream | None:
+        """A stored video of ``cam`` to take the file's codec parameters and pixel format from when
+        every exported row of it is a stored picture of its own, in order, all of one codec setup
+        (one pixel format, one set of H.264 parameters); None: encode instead."""
         if codec != STORED_CODEC:
             return None
         template: VideoStream | None = None
         for item in selection:
             reader = readers[item.episode_id]
             video = reader.video(cam) if reader.form == "video" and cam in reader.cameras else None
-            if video is None or (template is not None and video.extradata != template.extradata):
+            if video is None or (template is not None and (video.pix_fmt != template.pix_fmt
+                                                           or video.extradata != template.extradata)):
                 return None
             template = template or video
             pictures = reader.picture_index(cam)
@@ -555,7 +572,7 @@ class LeRobotExporter:
                 held = pictures[np.arange(first, last + 1, step)]
                 if held[0] < 0 or np.any(np.diff(held) != 1):
                     return None
-        return None if template is None else template.path
+        return template
 
     @staticmethod
     def _copy(reader: FrameReader, cam: str, rows: np.ndarray, writer: _PacketCopier) -> tuple[np.ndarray, float]:

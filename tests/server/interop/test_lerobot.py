@@ -98,6 +98,20 @@ def _decode_all(path: Path) -> list[np.ndarray]:
         return [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
 
 
+def _pix_fmts(out: Path) -> dict[str, tuple[str, set[str]]]:
+    """Per camera: the pixel format info.json states and the ones its video files hold (probed)."""
+    info = json.loads((out / "meta" / "info.json").read_text())
+    found = {}
+    for cam in CAMERAS:
+        key = f"observation.images.{cam}"
+        held = set()
+        for path in sorted((out / "videos" / key).rglob("*.mp4")):
+            with av.open(str(path)) as container:
+                held.add(container.streams.video[0].codec_context.pix_fmt)
+        found[cam] = (info["features"][key]["info"]["video.pix_fmt"], held)
+    return found
+
+
 def test_a_snapshot_exports_exactly_its_frames_in_the_v3_layout(recorded):
     out = recorded["tmp"] / "dataset"
     exporter = LeRobotExporter(recorded["db"], recorded["store"], control_hz=HZ)
@@ -248,6 +262,7 @@ def test_compacted_episodes_export_by_copying_their_video_packets(recorded):
     assert summary.copied_cameras == CAMERAS and (summary.episodes, summary.frames) == (3, 10 + 8 + 10)
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["features"]["observation.images.overhead"]["info"]["video.codec"] == "h264"
+    assert _pix_fmts(out) == {cam: ("yuv444p", {"yuv444p"}) for cam in CAMERAS}  # the store's full chroma
     rows = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet").to_pydict()
     episodes = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pylist()
     for cam in CAMERAS:
@@ -285,6 +300,34 @@ def test_compacted_episodes_at_images_sparser_than_rows_are_encoded(recorded):
         recorded["experiment"], out, snapshot_id=recorded["snapshot"])  # 60 fps rows, 15 Hz images
     assert summary.copied_cameras == () and summary.frames == 110
     assert len(_decode_all(out / "videos" / "observation.images.overhead" / "chunk-000" / "file-000.mp4")) == 110
+    assert _pix_fmts(out) == {cam: ("yuv420p", {"yuv420p"}) for cam in CAMERAS}
+
+
+@pytest.mark.parametrize("old_episodes", ["all", "demos"])
+def test_episodes_compacted_in_4_2_0_export_with_the_pixel_format_their_files_hold(recorded, monkeypatch,
+                                                                                   old_episodes):
+    """Episodes compacted before the store kept full chroma hold 4:2:0 video. All of them: copied, and the
+    info says yuv420p. Mixed with 4:4:4 ones: a LeRobot feature has one pixel format, so encoded."""
+    import storage.compaction
+    import storage.video
+    from storage.compaction import compact_episode
+
+    store = recorded["store"]
+    old = (*recorded["demos"], recorded["rollout"]) if old_episodes == "all" else recorded["demos"]
+    with monkeypatch.context() as patch:  # the store's encoder as it was before the switch to 4:4:4
+        patch.setattr(storage.video, "PIX_FMT", "yuv420p")
+        patch.setattr(storage.compaction, "PIX_FMT", "yuv420p")
+        for episode_id in old:
+            assert compact_episode(store, episode_id) is not None
+    for episode_id in {*recorded["demos"], recorded["rollout"]} - set(old):
+        assert compact_episode(store, episode_id) is not None
+    stored = {store.reader(e).video("overhead").pix_fmt for e in (*recorded["demos"], recorded["rollout"])}
+    assert stored == ({"yuv420p"} if old_episodes == "all" else {"yuv420p", "yuv444p"})
+    out = recorded["tmp"] / f"old-{old_episodes}"
+    summary = LeRobotExporter(recorded["db"], store, control_hz=HZ).export(
+        recorded["experiment"], out, snapshot_id=recorded["snapshot"], fps=15)
+    assert summary.copied_cameras == (CAMERAS if old_episodes == "all" else ())
+    assert _pix_fmts(out) == {cam: ("yuv420p", {"yuv420p"}) for cam in CAMERAS}
 
 
 def test_the_commands_export_and_import_with_a_progress_bar(recorded, rac_cli):
