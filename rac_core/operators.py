@@ -6,9 +6,10 @@ the VR clutch uses, and follow the protocols' rules the way a trained operator w
 - :class:`RacOperator` watches the privileged state; when failure looks imminent (the current
   sub-task stagnates, no milestone of it has been reached for a while, a gripper closed on
   nothing, an object falls, the policy stalls) it engages the clutch, *recovers* to the
-  start region of the current sub-task with the expert's ``recover_action``, marks "recovered,
-  now correcting", *corrects* with the expert's "correct from here" until the sub-task is done,
-  then ends the intervention (rule 2 ends the episode). With ``OperatorConfig(recover=False)``
+  start region of the current sub-task with the expert's ``recover_action`` (letting go of what
+  the arms hold first), marks "recovered, now correcting", *corrects* with the expert's "correct
+  from here" until the sub-task is done (standing up parts that fell over, grasping again parts
+  held tilted), then ends the intervention (rule 2 ends the episode). With ``OperatorConfig(recover=False)``
   it skips the recovery and corrects from the current state, still ending the episode after the
   intervention: the paper's "RaC without rule 1" ablation (``rac_rule2_only`` in ``rac study``).
 - :class:`HgDaggerOperator` engages on the same signals, corrects from the current state and
@@ -71,7 +72,9 @@ class Intervention:
     mark: int | None = None  # first correction frame (the operator's true recovery/correction split)
     end: int | None = None  # one past the last human frame
     reason: str = ""  # why the operator stepped in
-    completed: bool | None = None  # the correction finished the sub-task (False: it timed out); None while running
+    # the intervention finished the sub-task (False: its correction timed out); None while running, or
+    # when the episode ended otherwise (a failure) before it did
+    completed: bool | None = None
 
 
 class _ExpertOperator(HumanInput):
@@ -205,6 +208,8 @@ class _ExpertOperator(HumanInput):
         cur = self.current
         if cur is not None:
             cur.end = self._tick - 1 if self._tick else 0
+            if cur.completed is None and self.backend.task_state().progress > self._engaged_progress:
+                cur.completed = True  # the episode ended on the sub-task it was finishing (the task's success)
 
 
 class RacOperator(_ExpertOperator):
@@ -226,7 +231,10 @@ class RacOperator(_ExpertOperator):
                     out.append(Event.MARK_CORRECTING)
         elif phase == Phase.RECOVERY:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.recover_timeout_s
-            if self.expert.in_start_region(task.subtask, observation) or timed_out:
+            # letting go of a part can finish the sub-task (a block released into the socket drops
+            # in): then there is nothing to recover to, and the correction ends on its first tick
+            done = task.progress > self._engaged_progress
+            if done or self.expert.in_start_region(task.subtask, observation) or timed_out:
                 self.current.mark = self._tick
                 self._phase_since = self._tick
                 self.expert.correct_from_here()

@@ -12,6 +12,13 @@ to the start poses of the current sub-task (the in-distribution region demos sta
 speeds and hover points once per episode, drawn from ``seed``. There is no per-tick jitter: it
 would only be label noise for a policy that imitates the expert.
 
+What goes wrong in a policy's hands is undone the way an operator would undo it: a part lying on
+its side or upside down is picked up and stood up on a free spot of the table (``_stand_up``); a
+part held tilted in the pads is put down there and grasped again; a later sub-task whose earlier
+work came undone (the block out of the socket, the cap off) redoes it, taking the cap off a block
+that has to be set right; the left arm waits while the right one works where it is going
+(``_yield``). ``recover_action`` lets go of what an arm holds before it retreats (``_let_go``).
+
 A part that goes into a cavity (the block into the socket, the cap over the block) is pushed
 down until it is seated, held there closed for ``SEAT_DWELL_S`` and only then released, so
 demonstrations show the state "seated, gripper still closed" and the decision to open in it
@@ -29,7 +36,7 @@ from rac_core.backend import ARMS, Observation, TaskState
 from rac_core.sim import scene
 from rac_core.sim.env import STATE_NAMES, SimBackend, mat_to_rotvec, rotvec_to_mat
 from rac_core.sim.physics import OBJECTS, quat_to_mat, yaw_of
-from rac_core.sim.task import PLATFORM_TOP
+from rac_core.sim.task import INSERT_TOL_XY, PLATFORM_TOP, SEAT_TOL_Z, UPRIGHT_COS
 
 S = {n: i for i, n in enumerate(STATE_NAMES)}
 HOME_TCP = scene.tcp_forward_kinematics(scene.HOME_Q)[0]  # home tool position in each base frame (m)
@@ -48,10 +55,55 @@ LOWER_TOL_YAW = 0.08 if scene.LEAD_IN > 0 else 0.02  # (rad)
 # A tool moving at speed v trails the target this expert commands by about v times this lag (the
 # IK and joint servos; measured on demonstrations: 0.042 s right arm, 0.046 s left, median).
 SERVO_LAG_S = 0.045
+OPEN_WIDTH = 0.075  # a gripper opened at least this wide holds nothing (m; fully open is 0.087)
+# A part held tilted further than this from the tool's axis is put down and grasped again: it
+# would not go into a cavity, and it tilts further as it is carried (rad)
+HELD_TILT = np.radians(12.0)
+LYING_TILT = np.radians(45.0)  # a part whose axis is further than this from vertical lies on its side (rad)
+# Where the right arm puts down a part it takes out of the way or stands up (m, world), in order of
+# preference: the first with no other object near is used. All lie on the right arm's side of the
+# table, clear of the assembly point, where its wrist turns a part without nearing a joint limit.
+SET_DOWN_SPOTS = np.array([[0.40, -0.15], [0.34, -0.22], [0.46, -0.21], [0.40, -0.28]])
+SPOT_CLEARANCE = 0.10  # another object's centre this close to a spot makes it taken (m)
+STAND_UP_Z = 0.13  # tool height at which the expert turns a part it stands up (m)
+STAND_LOWER_S = 2.0  # lowering a stood-up part longer than this, it is let go once its bottom is near the table (s)
+STAND_TURN_SPEED = 0.8  # rad/s of the tool while it turns a part to stand it up (slower than its usual turns)
+REST_GAP = 0.004  # a held part whose lowest point is this close above the table rests on it (m)
+YIELD_XY = 0.12  # the right arm working this close to the left arm's tool or goal makes the left one wait (m)
+BLOCKED_Z = 0.006  # a tool this far above the target it is lowered to is blocked: what it holds rests (m)
+# a part lowered onto a free spot of the table rests there once blocked only this low: higher, the
+# arm is what stops it, and opening would drop it (m)
+ON_TABLE_Z = 0.015
+_SOCKET_HEIGHT = scene.SOCKET_FLOOR + scene.SOCKET_DEPTH
+# across the pads, tool down (m)
+GRASP_WIDTH = {"white_block": 2 * scene.BLOCK_HALF[0], "pink_cap": 2 * scene.OUTER_HALF}
+STAND_WIDTH = GRASP_WIDTH  # across the pads when grasped lying, across its axis (m): square sections
+SHORT_NAME = {"white_block": "block", "pink_cap": "cap", "blue_socket": "socket"}  # in the expert's step names
+HOLD_WIDTH = {**GRASP_WIDTH, "blue_socket": 2 * scene.HANDLE_HALF[0]}  # what the pads close to on each part (m)
+# Each task object as boxes in its own frame, (centre, half sizes) (m); the first is its body, the
+# socket's second its handle
+PART_BOXES = {
+    "white_block": ((np.zeros(3), np.array(scene.BLOCK_HALF)),),
+    "pink_cap": ((np.array([0.0, 0.0, scene.CAP_HEIGHT / 2]),
+                  np.array([scene.OUTER_HALF, scene.OUTER_HALF, scene.CAP_HEIGHT / 2])),),
+    "blue_socket": ((np.array([0.0, 0.0, _SOCKET_HEIGHT / 2]),
+                     np.array([scene.OUTER_HALF, scene.OUTER_HALF, _SOCKET_HEIGHT / 2])),
+                    (np.array([0.0, scene.OUTER_HALF + scene.HANDLE_HALF[1], HANDLE_OFFSET[2]]),
+                     np.array(scene.HANDLE_HALF))),
+}
 
 
 def _wrap(a: float) -> float:
     return float((a + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _down_yaw(rot: np.ndarray) -> float:
+    """Yaw of the tool-down rotation nearest to tool rotation ``rot`` (its axis turned straight down)."""
+    z = rot[:, 2]
+    cross = np.cross(z, np.array([0.0, 0.0, -1.0]))
+    n = float(np.linalg.norm(cross))
+    down = rot if n < 1e-9 else pin.exp3(cross / n * float(np.arctan2(n, -z[2]))) @ rot
+    return float(mat_to_rotvec(down)[2])
 
 
 def _nearest_equiv(a: float, ref: float, period: float) -> float:
@@ -80,6 +132,8 @@ class Goal:
     grip: float
     speed: float = 0.25  # m/s
     step: str = ""
+    rot: np.ndarray | None = None  # world tool rotation, when the tool is not to point down (overrides yaw)
+    rot_speed: float | None = None  # rad/s of the commanded rotation (None: the expert's max_rot_speed)
 
 
 @dataclass(frozen=True)
@@ -100,11 +154,13 @@ class WorldView:
 
     def __init__(self, obs: Observation) -> None:
         st, pv = np.asarray(obs.state, dtype=float), np.asarray(obs.privileged, dtype=float)
-        self.tcp_pos, self.tcp_rot, self.opening = {}, {}, {}
+        self.tcp_pos, self.tcp_rot, self.tcp_vel, self.opening = {}, {}, {}, {}
         for arm in ARMS:
             i = S[f"{arm}.ee_pos.x"]
             self.tcp_pos[arm] = st[i : i + 3] + scene.ARM_BASES[arm]
             self.tcp_rot[arm] = rotvec_to_mat(st[i + 3 : i + 6])
+            v = S[f"{arm}.ee_linvel.x"]
+            self.tcp_vel[arm] = st[v : v + 3]
             self.opening[arm] = float(st[S[f"{arm}.gripper_opening"]])
         self.obj_pos, self.obj_rot = {}, {}
         for k, name in enumerate(OBJECTS):
@@ -123,6 +179,41 @@ class WorldView:
     def handle(self) -> np.ndarray:
         """World position of the middle of the blue socket's handle."""
         return self.obj_pos["blue_socket"] + self.obj_rot["blue_socket"] @ HANDLE_OFFSET
+
+    def centre(self, name: str) -> np.ndarray:
+        """World position of the middle of an object's body (``PART_BOXES``)."""
+        return self.obj_pos[name] + self.obj_rot[name] @ PART_BOXES[name][0][0]
+
+    def tilt(self, name: str) -> float:
+        """Angle between an object's z axis and world up (rad): 0 upright, pi/2 on its side, pi upside down."""
+        return float(np.arccos(np.clip(self.obj_rot[name][2, 2], -1.0, 1.0)))
+
+    def top(self, name: str) -> float:
+        """Height of the highest point of an object's body (m)."""
+        c, half = PART_BOXES[name][0]
+        r = self.obj_rot[name]
+        return float((self.obj_pos[name] + r @ c)[2] + np.abs(r[2]) @ half)
+
+    def bottom(self, name: str) -> float:
+        """Height of the lowest point of an object's body (m)."""
+        c, half = PART_BOXES[name][0]
+        r = self.obj_rot[name]
+        return float((self.obj_pos[name] + r @ c)[2] - np.abs(r[2]) @ half)
+
+    def gap(self, name: str, point: np.ndarray) -> float:
+        """Distance from ``point`` to the nearest of an object's boxes (0 inside one) (m)."""
+        r, p = self.obj_rot[name], self.obj_pos[name]
+        local = r.T @ (point - p)
+        return min(float(np.linalg.norm(np.maximum(np.abs(local - c) - half, 0.0))) for c, half in PART_BOXES[name])
+
+    def held_part(self, arm: str) -> str | None:
+        """The object between the pads of ``arm`` when they are closed on something, or ``None``."""
+        if not 0.008 < self.opening[arm] < OPEN_WIDTH:
+            return None
+        here = self.tcp_pos[arm]
+        near = [name for name in OBJECTS if self.gap(name, here) < 0.012]
+        # the cap over the block surrounds the block's top: the opening tells which of them is held
+        return min(near, key=lambda name: abs(self.opening[arm] - HOLD_WIDTH[name]), default=None)
 
     def in_gripper(self, arm: str, point: np.ndarray, width: float, tol_xy: float = 0.015, tol_z: float = 0.02) -> bool:
         """``point`` lies between the pads of ``arm`` and the pads are closed on something ``width`` wide."""
@@ -208,19 +299,81 @@ class ScriptedExpert:
         return self._track(w, goals)
 
     def recover_action(self, obs: Observation | None = None, subtask: int | None = None) -> np.ndarray:
-        """Action (14-D) driving the arms back towards the start region of the current sub-task."""
+        """Action (14-D) driving the arms back towards the start region of the current sub-task.
+
+        An arm whose start pose holds nothing first lets go of what it holds, as an operator
+        would: it lowers the part until it rests (on the table, or in or on what is below it) and
+        opens, and only then rises and moves away. Carrying a part to the start pose would lift
+        the socket off the table, pull the block out of the socket and drop parts from a height,
+        where they land on their side.
+        """
         obs = obs if obs is not None else self.backend.observe()
         k = self._subtask(subtask)
         w = WorldView(obs)
         goals = {}
         for arm, (pos, yaw) in self.start_poses(w, k).items():
-            here = w.tcp_pos[arm]
-            grip = self.arms[arm].grip if self.arms[arm].pos is not None else float(w.opening[arm] < 0.06)
-            if np.linalg.norm(here[:2] - pos[:2]) > 0.03 and here[2] < SAFE_Z - 0.01 and pos[2] >= SAFE_Z - 0.05:
-                goals[arm] = Goal(np.array([here[0], here[1], SAFE_Z]), yaw, grip, 0.2, "recover_rise")
-            else:
-                goals[arm] = Goal(pos, yaw, grip, 0.25, "recover_move")
+            keep = arm == "left" and k >= 1 and self._holds_socket(w)
+            g = None if keep else self._let_go(w, arm, "recover")
+            apart = float(np.linalg.norm(w.tcp_pos["left"][:2] - w.tcp_pos["right"][:2]))
+            if arm == "left" and g is None and apart < YIELD_XY:
+                # the arms are close: the right one leaves first (both rising side by side lock them together)
+                g = Goal(w.tcp_pos["left"].copy(), w.tcp_yaw("left"), float(keep), 0.05, "recover_yield")
+            if g is None:
+                here, grip = w.tcp_pos[arm], float(keep)
+                if np.linalg.norm(here[:2] - pos[:2]) > 0.03 and here[2] < SAFE_Z - 0.01 and pos[2] >= SAFE_Z - 0.05:
+                    g = Goal(np.array([here[0], here[1], SAFE_Z]), yaw, grip, 0.2, "recover_rise")
+                else:
+                    g = Goal(pos, yaw, grip, 0.25, "recover_move")
+            goals[arm] = g
         return self._track(w, goals)
+
+    def _over_other(self, w: WorldView, part: str) -> bool:
+        """Another object lies under ``part`` (its top below the part's bottom, its centre within a
+        part's width), and ``part`` is not lined up with it to go into or onto it."""
+        bottom, c = w.bottom(part), w.centre(part)
+        for other in OBJECTS:
+            if other == part or w.top(other) > bottom + 0.01:
+                continue
+            if np.linalg.norm(w.centre(other)[:2] - c[:2]) < 2 * scene.OUTER_HALF:
+                target = {"white_block": "blue_socket", "pink_cap": "white_block"}.get(part)
+                if other != target or np.linalg.norm(w.obj_pos[other][:2] - w.obj_pos[part][:2]) > LOWER_TOL_XY + 0.003:
+                    return True
+        return False
+
+    def _holds_socket(self, w: WorldView) -> bool:
+        """The left gripper holds the socket by its handle, the socket upright."""
+        upright = w.obj_rot["blue_socket"][2, 2] > UPRIGHT_COS
+        return upright and w.in_gripper("left", w.handle(), 2 * scene.HANDLE_HALF[0])
+
+    def _blocked(self, w: WorldView, arm: str) -> bool:
+        """The arm has been lowering for a while, its commanded target is well below the tool and the
+        tool no longer goes down: what it lowers rests on something."""
+        c = self.arms[arm]
+        return (c.pos is not None and c.dwell * self.dt > 0.15 and c.pos[2] < w.tcp_pos[arm][2] - BLOCKED_Z
+                and w.tcp_vel[arm][2] > -0.01)
+
+    def _let_go(self, w: WorldView, arm: str, name: str) -> Goal | None:
+        """Lower what ``arm`` holds until it rests and open; ``None`` once the gripper is open."""
+        if w.opening[arm] >= OPEN_WIDTH:
+            return None
+        here, yaw = w.tcp_pos[arm], w.tcp_yaw(arm)
+        c = self.arms[arm]
+        part = w.held_part(arm)
+        if part is None or c.step == f"{name}_release":
+            return Goal(here.copy(), yaw, 0.0, 0.02, f"{name}_release")
+        if part in GRASP_WIDTH and (c.step.startswith("aside_")
+                                    or (w.bottom(part) >= REST_GAP and self._over_other(w, part))):
+            return self._put_aside(w, arm, part, SHORT_NAME[part])  # not onto another part's edge: onto a free spot
+        lowering = c.step == f"{name}_set_down"
+        # a part let go tilted falls over: lowered with the tool turning down it straightens first
+        # (unless it is tilted in the grip, or lies on its side already)
+        square = (w.tilt(part) < np.arccos(UPRIGHT_COS) or w.tilt(part) > LYING_TILT
+                  or (lowering and c.dwell * self.dt > 1.0))
+        if w.bottom(part) < REST_GAP or (lowering and self._blocked(w, arm)):
+            if square:
+                return Goal(here.copy(), yaw, 0.0, 0.02, f"{name}_release")
+            return Goal(here.copy(), yaw, 1.0, 0.02, f"{name}_set_down")  # resting: hold it while the tool turns down
+        return Goal(here - np.array([0.0, 0.0, 0.05]), yaw, 1.0, 0.06, f"{name}_set_down")
 
     def in_start_region(self, subtask: int | None = None, obs: Observation | None = None,
                         pos_tol: float = 0.05, yaw_tol: float = np.radians(15)) -> bool:
@@ -240,16 +393,17 @@ class ScriptedExpert:
         """Tool (world position, yaw) of each arm at the start of sub-task ``k``.
 
         Sub-task 0 starts with both arms at home. Later sub-tasks start with the left arm holding
-        the socket's handle where it is (or above the handle if it is not holding it) and the
-        right arm at home.
+        the socket's handle where it is, the socket standing on the table (or above the handle if
+        it is not holding the socket upright) and the right arm at home.
         """
         home = {arm: HOME_TCP + scene.ARM_BASES[arm] for arm in ARMS}
         out = {"left": (home["left"], 0.0), "right": (home["right"], 0.0)}
         if k >= 1:
             handle = w.handle()
             yaw = self._handle_yaw(w, w.tcp_yaw("left"))
-            if w.in_gripper("left", handle, 2 * scene.HANDLE_HALF[0]):
-                out["left"] = (w.tcp_pos["left"].copy(), w.tcp_yaw("left"))
+            if self._holds_socket(w):  # where it is, the socket standing on the table
+                lowered = w.tcp_pos["left"] - np.array([0.0, 0.0, max(w.bottom("blue_socket"), 0.0)])
+                out["left"] = (lowered, w.tcp_yaw("left"))
             else:
                 out["left"] = (handle + np.array([0, 0, 0.006 + 0.08]), yaw)
         return out
@@ -262,18 +416,69 @@ class ScriptedExpert:
         return min(st.subtask, st.n_subtasks - 1)
 
     def plan(self, w: WorldView, k: int) -> dict[str, Goal]:
-        """Goals of both arms for sub-task ``k`` in world ``w``."""
+        """Goals of both arms for sub-task ``k`` in world ``w``.
+
+        What the right arm does is read from the parts, not only from ``k``: a later sub-task
+        whose earlier work came undone (the block pulled out of the socket, the cap fallen off)
+        redoes it first, since its success needs the whole assembly.
+        """
         if k == 0:
             left = self._left_hold_socket(w)
             right = self._right_insert(w, socket_ready=left.step == "hold")
-        elif k == 1:
+            left = self._yield(w, left, right)
+        elif k == 1 or not (self._block_in_socket(w) and self._cap_on_block(w, seated=True)):
             left = self._left_hold_socket(w)
-            right = self._right_seat(w, socket_ready=left.step == "hold")
+            ready = left.step == "hold"
+            if self._block_in_socket(w):
+                right = self._right_seat(w, socket_ready=ready)
+            elif self._cap_on_block(w) or (self.arms["right"].step.endswith("_cap")
+                                           and w.held_part("right") == "pink_cap"):
+                right = self._put_aside(w, "right", "pink_cap", "cap")  # off the block, to set the block right
+            else:
+                right = self._right_insert(w, socket_ready=ready)
+            left = self._yield(w, left, right)
         else:
             right = self._go_home(w, "right")
             right_clear = np.linalg.norm(w.tcp_pos["right"] - (HOME_TCP + scene.ARM_BASES["right"])) < 0.08
             left = self._left_place(w, right_clear)
         return {"left": left, "right": right}
+
+    def _yield(self, w: WorldView, left: Goal, right: Goal) -> Goal:
+        """The left arm's goal, or, while the right arm works close to where the left arm is or is
+        going (a part lying at the assembly point or on the socket), a pause: one arm at a time
+        there, as an operator with two hands does, instead of both reaching into the same place.
+        The left arm holding the socket in place for the right arm (``hold``) never pauses."""
+        if left.step == "hold" or right.step.startswith(("wait_", "release_", "retract_")):
+            return left
+        here = w.tcp_pos["left"]
+        rt = (w.tcp_pos["right"][:2], right.pos[:2])
+        close = min(float(np.linalg.norm(a - b)) for a in rt for b in (here[:2], left.pos[:2]))
+        if close > YIELD_XY:
+            return left
+        if w.held_part("left") is not None:  # holding the socket: stop where it is
+            return Goal(here.copy(), w.tcp_yaw("left"), self.arms["left"].grip, 0.05, "yield")
+        if here[2] < SAFE_Z - 0.01:  # out of the way: up, then back towards home
+            return Goal(np.array([here[0], here[1], SAFE_Z]), w.tcp_yaw("left"), 0.0, 0.15, "yield")
+        return Goal(HOME_TCP + scene.ARM_BASES["left"], 0.0, 0.0, 0.2, "yield")
+
+    def _block_in_socket(self, w: WorldView) -> bool:
+        """The block stands on the socket's floor, square to it (the task's tolerances)."""
+        rs = w.obj_rot["blue_socket"]
+        rel = rs.T @ (w.obj_pos["white_block"] - w.obj_pos["blue_socket"])
+        return bool(abs(rel[0]) < INSERT_TOL_XY and abs(rel[1]) < INSERT_TOL_XY
+                    and abs(rel[2] - (scene.SOCKET_FLOOR + scene.BLOCK_HALF[2])) < SEAT_TOL_Z
+                    and (rs.T @ w.obj_rot["white_block"])[2, 2] > UPRIGHT_COS)
+
+    def _cap_on_block(self, w: WorldView, seated: bool = False) -> bool:
+        """The cap's cavity is over the block's top (``seated``: resting on it, the task's tolerances)."""
+        rb = w.obj_rot["white_block"]
+        rel = rb.T @ (w.obj_pos["pink_cap"] - w.obj_pos["white_block"])
+        seat_z = scene.BLOCK_HALF[2] - scene.CAP_DEPTH
+        if seated:
+            return bool(abs(rel[0]) < INSERT_TOL_XY and abs(rel[1]) < INSERT_TOL_XY
+                        and abs(rel[2] - seat_z) < SEAT_TOL_Z and (rb.T @ w.obj_rot["pink_cap"])[2, 2] > UPRIGHT_COS)
+        return bool(abs(rel[0]) < scene.SOCKET_INNER and abs(rel[1]) < scene.SOCKET_INNER
+                    and seat_z - 0.005 < rel[2] < scene.BLOCK_HALF[2])
 
     def _handle_yaw(self, w: WorldView, ref: float) -> float:
         # Pads close across the handle, i.e. along the socket's x axis.
@@ -361,10 +566,7 @@ class ScriptedExpert:
             return self._release_and_retract(w, "right", "release_block")
         if inside and rel[2] < seat_z + SEATED_TOL_Z:
             return self._hold_seated(w, "right", "block")
-        top = bp + w.obj_rot["white_block"] @ np.array([0.0, 0.0, scene.BLOCK_HALF[2] - 0.014])
-        off = w.obj_rot["white_block"] @ np.array([self.grasp_offset["block"][0], 0.0, 0.0])
-        yaw = self._part_grasp_yaw(w, "white_block")
-        g = self._grasp_goals(w, "right", top + off, yaw, 2 * scene.BLOCK_HALF[0], "block")
+        g = self._regrasp(w, "right", "white_block", "block") or self._grasp_part(w, "right", "white_block", "block")
         if g is not None:
             return g
         return self._carry_and_lower(
@@ -386,10 +588,7 @@ class ScriptedExpert:
             return self._release_and_retract(w, "right", "release_cap")
         if inside and rel[2] < seat_z + SEATED_TOL_Z:
             return self._hold_seated(w, "right", "cap")
-        grip_pt = cp + w.obj_rot["pink_cap"] @ np.array([0.0, 0.0, 0.026])
-        off = w.obj_rot["pink_cap"] @ np.array([self.grasp_offset["cap"][0], 0.0, 0.0])
-        yaw = self._part_grasp_yaw(w, "pink_cap")
-        g = self._grasp_goals(w, "right", grip_pt + off, yaw, 2 * (scene.SOCKET_INNER + scene.WALL), "cap")
+        g = self._regrasp(w, "right", "pink_cap", "cap") or self._grasp_part(w, "right", "pink_cap", "cap")
         if g is not None:
             return g
         block_top = bp[2] + scene.BLOCK_HALF[2]
@@ -398,6 +597,155 @@ class ScriptedExpert:
             bottom_offset=0.0, ready=socket_ready,
             final_bottom_z=block_top - scene.CAP_DEPTH, entry_z=block_top, name="cap",
         )
+
+    def _grasp_part(self, w: WorldView, arm: str, part: str, name: str) -> Goal | None:
+        """Grasp the block below its top or the cap around its top plate, tool down; ``None`` once held."""
+        r = w.obj_rot[part]
+        height = scene.BLOCK_HALF[2] - 0.014 if part == "white_block" else 0.026  # grasp point above the origin (m)
+        point = w.obj_pos[part] + r @ np.array([self.grasp_offset[name][0], 0.0, height])
+        return self._grasp_goals(w, arm, point, self._part_grasp_yaw(w, part), GRASP_WIDTH[part], name)
+
+    def _regrasp(self, w: WorldView, arm: str, part: str, name: str) -> Goal | None:
+        """Stand up ``part`` if it lies on its side, or put it down and grasp it again if ``arm``
+        holds it tilted; ``None`` when neither is needed (or the part is being put down no more)."""
+        g = self._stand_up(w, arm, part, name)
+        if g is not None:
+            return g
+        c = self.arms[arm]
+        if c.step.startswith("aside_") and c.step.endswith(f"_{name}") and w.opening[arm] < OPEN_WIDTH:
+            return self._put_aside(w, arm, part, name)  # finish putting it down
+        if w.held_part(arm) == part and self._tilt_in_grip(w, arm, part) > HELD_TILT:
+            return self._put_aside(w, arm, part, name)
+        return None
+
+    def _tilt_in_grip(self, w: WorldView, arm: str, part: str) -> float:
+        """Angle between a part's z axis and the tool's axis (pointing up from the pads) (rad)."""
+        up = -w.tcp_rot[arm][:, 2]
+        return float(np.arccos(np.clip(w.obj_rot[part][:, 2] @ up, -1.0, 1.0)))
+
+    def _free_spot(self, w: WorldView, part: str) -> np.ndarray:
+        """The first of ``SET_DOWN_SPOTS`` with no object but ``part`` near it (the farthest if none is free)."""
+        others = [w.centre(n)[:2] for n in OBJECTS if n != part]
+        clear = [min(float(np.linalg.norm(spot - o)) for o in others) for spot in SET_DOWN_SPOTS]
+        free = [i for i, d in enumerate(clear) if d > SPOT_CLEARANCE]
+        return SET_DOWN_SPOTS[free[0] if free else int(np.argmax(clear))]
+
+    def _put_aside(self, w: WorldView, arm: str, part: str, name: str) -> Goal:
+        """Grasp ``part`` (if not held), carry it to a free spot (``SET_DOWN_SPOTS``), lower it until
+        it rests and open."""
+        c, tcp, yaw = self.arms[arm], w.tcp_pos[arm], w.tcp_yaw(arm)
+        held = w.held_part(arm) == part
+        release = Goal(tcp.copy(), yaw, 0.0, 0.02, f"aside_release_{name}")
+        opening = w.opening[arm] < OPEN_WIDTH
+        if opening and (c.step == release.step or (not held and c.step.startswith("aside_"))):
+            return release
+        if not held:
+            g = self._grasp_part(w, arm, part, name)
+            if g is not None:
+                return g
+        off = self._free_spot(w, part) - w.centre(part)[:2]
+        goal_xy = tcp[:2] + off
+        lowering = c.step == f"aside_lower_{name}"
+        if np.linalg.norm(off) > (0.04 if lowering else 0.015):
+            if tcp[2] < CARRY_Z - 0.03 and c.step != f"aside_carry_{name}":
+                return Goal(np.array([tcp[0], tcp[1], CARRY_Z]), yaw, 1.0, 0.15, f"aside_lift_{name}")
+            return Goal(np.array([goal_xy[0], goal_xy[1], CARRY_Z]), yaw, 1.0, 0.25, f"aside_carry_{name}")
+        if w.bottom(part) < REST_GAP or (lowering and self._blocked(w, arm) and w.bottom(part) < ON_TABLE_Z):
+            return release
+        return Goal(np.array([goal_xy[0], goal_xy[1], tcp[2] - 0.05]), yaw, 1.0, 0.08, f"aside_lower_{name}")
+
+    def _pitch_dir(self, arm: str, point: np.ndarray) -> np.ndarray:
+        """Horizontal direction (unit) in which ``arm``'s tool points while it holds a part turned on
+        its side over ``point``: across the arm's reach, a quarter turn from the direction away from
+        its base, towards the arm's own side of the table (anticlockwise for the right arm, mirrored
+        for the left), so that its hand and forearm stay out of the middle where the other arm
+        works. Pointing straight away from the base runs joint 6 into its limit near the table;
+        across, every joint keeps about a radian from its limits over the part's side of the table."""
+        d = (point - scene.ARM_BASES[arm])[:2]
+        d = d / max(float(np.linalg.norm(d)), 1e-9)
+        turn = 1.0 if arm == "right" else -1.0
+        return np.array([-turn * d[1], turn * d[0], 0.0])
+
+    def _stand_up(self, w: WorldView, arm: str, part: str, name: str) -> Goal | None:
+        """Stand a part that lies on its side (or upside down) upright on the table, as a person
+        would with one hand: grasp it tool down across its axis, lift it, carry it to a free spot
+        (``SET_DOWN_SPOTS``), turn it about the vertical until its axis points along
+        ``_pitch_dir``, pitch the tool until the part's axis is vertical, lower it until it rests,
+        open, rise straight up (the open pads clear its sides) and turn the tool down again. A part
+        upside down is first laid on its side the same way (turned a quarter towards
+        ``_pitch_dir`` and let go) and then stood up. ``None`` when the part is upright and nothing
+        is under way.
+        """
+        c, tcp, rot = self.arms[arm], w.tcp_pos[arm], w.tcp_rot[arm]
+        step = c.step[: -len(name) - 1] if c.step.endswith(f"_{name}") else ""
+        step = step if step.startswith("stand_") else ""  # (the grasp's own steps are "approach_stand" etc.)
+        width = STAND_WIDTH[part]
+        centre = w.centre(part)
+        axis = w.obj_rot[part][:, 2]
+        lying = w.tilt(part) > LYING_TILT and w.bottom(part) < 0.01
+        if step == "stand_release":
+            if w.opening[arm] < min(width + 0.012, 0.085):
+                return Goal(tcp.copy(), 0.0, 0.0, 0.02, f"stand_release_{name}", rot=rot.copy())
+            step = "stand_back"
+        if step == "stand_back":  # the open pads clear the part's sides: rise straight up, still turned
+            above = w.top(part) + 0.05
+            if tcp[2] < above - 0.01:
+                return Goal(np.array([tcp[0], tcp[1], above]), 0.0, 0.0, 0.1, f"stand_back_{name}", rot=rot.copy())
+            step = "stand_rise"
+        if step == "stand_rise":
+            if tcp[2] < STAND_UP_Z - 0.02 or rot[2, 2] > -0.97:
+                return Goal(np.array([tcp[0], tcp[1], max(tcp[2], STAND_UP_Z)]), _down_yaw(rot), 0.0, 0.12,
+                            f"stand_rise_{name}")
+            step = ""
+        turning = step in ("stand_lift", "stand_carry", "stand_yaw", "stand_turn", "stand_side", "stand_lower")
+        if not (lying or turning):
+            return None
+        point = centre + np.array([0.0, 0.0, 0.004])
+        if not w.in_gripper(arm, point, width):
+            if turning and w.opening[arm] < OPEN_WIDTH:  # it slipped out on the way: let go, back off, start again
+                return Goal(tcp.copy(), 0.0, 0.0, 0.02, f"stand_release_{name}", rot=rot.copy())
+            along = axis.copy()
+            along[2] = 0.0
+            along = along / np.linalg.norm(along) if np.linalg.norm(along) > 0.3 else self._pitch_dir(arm, centre)
+            # tool x along the part's axis, towards its bottom: turned, the tool's x then points down,
+            # which keeps the last joint near its home angle (the other sign turns it half a revolution)
+            yaw = _nearest_equiv(float(np.arctan2(-along[1], -along[0])), w.tcp_yaw(arm), 2 * np.pi)
+            g = self._grasp_goals(w, arm, point, yaw, width, f"stand_{name}")
+            if g is not None:
+                return g
+        out = self._pitch_dir(arm, centre)
+        side = step == "stand_side" or (step not in ("stand_turn", "stand_lower") and axis[2] < -0.7)
+        target = out if side else np.array([0.0, 0.0, 1.0])
+        high = np.array([tcp[0], tcp[1], STAND_UP_Z])
+        if tcp[2] < STAND_UP_Z - 0.015 and step in ("", "stand_lift"):
+            return Goal(high, 0.0, 1.0, 0.1, f"stand_lift_{name}", rot=rot.copy())
+        if step in ("", "stand_lift", "stand_carry"):  # to a free spot, clear of the socket and the other arm
+            off = self._free_spot(w, part) - centre[:2]
+            if np.linalg.norm(off) > (0.01 if step == "stand_carry" else 0.03):
+                return Goal(np.array([tcp[0] + off[0], tcp[1] + off[1], STAND_UP_Z]), 0.0, 1.0, 0.15,
+                            f"stand_carry_{name}", rot=rot.copy())
+        if not side and step in ("", "stand_lift", "stand_carry", "stand_yaw"):
+            flat = np.array([axis[0], axis[1], 0.0])
+            delta = _wrap(float(np.arctan2(out[1], out[0]) - np.arctan2(flat[1], flat[0])))
+            # (further off, its axis would point the tool back at the arm when it is pitched)
+            if abs(delta) > (0.15 if step == "stand_yaw" else np.pi / 4):
+                return Goal(high, 0.0, 1.0, 0.1, f"stand_yaw_{name}", rot=pin.exp3(np.array([0.0, 0.0, delta])) @ rot,
+                            rot_speed=STAND_TURN_SPEED)
+        cross = np.cross(axis, target)
+        angle = float(np.arctan2(np.linalg.norm(cross), axis @ target))
+        turn = pin.exp3(cross / max(float(np.linalg.norm(cross)), 1e-9) * angle) @ rot
+        if angle > 0.08 and step != "stand_lower":
+            return Goal(high, 0.0, 1.0, 0.05, f"{'stand_side' if side else 'stand_turn'}_{name}", rot=turn,
+                        rot_speed=STAND_TURN_SPEED)
+        # laid on its side, the part lies along the tool's axis, and the hand would reach the table
+        # before the part does (lowering it there only strains the wrist): it is let go where it was
+        # turned, and a part lying level falls flat, on its side
+        # (with the wrist turned the arm may stall short of the table)
+        lowered = step == "stand_lower" and w.bottom(part) < ON_TABLE_Z and (
+            self._blocked(w, arm) or c.dwell * self.dt > STAND_LOWER_S)
+        if side or w.bottom(part) < REST_GAP or lowered:
+            return Goal(tcp.copy(), 0.0, 0.0, 0.02, f"stand_release_{name}", rot=rot.copy())
+        return Goal(tcp - np.array([0.0, 0.0, 0.05]), 0.0, 1.0, 0.06, f"stand_lower_{name}", rot=turn)
 
     def _carry_and_lower(self, w: WorldView, arm: str, part: str, target_xy: np.ndarray, target_yaw: float,
                          bottom_offset: float, ready: bool, final_bottom_z: float, entry_z: float,
@@ -520,10 +868,10 @@ class ScriptedExpert:
             if np.linalg.norm(step) > np.linalg.norm(err):
                 step = err
             c.pos = c.pos + step
-            r_goal = rotvec_to_mat(np.array([0.0, 0.0, g.yaw]))
+            r_goal = g.rot if g.rot is not None else rotvec_to_mat(np.array([0.0, 0.0, g.yaw]))
             e = pin.log3(r_goal @ c.rot.T)
             en = np.linalg.norm(e)
-            max_r = self.max_rot_speed * self.dt
+            max_r = (g.rot_speed or self.max_rot_speed) * self.dt
             if en > max_r:
                 e *= max_r / en
             c.rot = pin.exp3(e) @ c.rot

@@ -43,8 +43,8 @@ from rac_core.station import EpisodeSpec, EpisodeSummary, Subscriber, TickRecord
 ASSEMBLY_TOL_XY = 0.02  # socket centre within this of the expert's assembly point (m)
 OVER_TOL_XY = 0.01  # a held part's centre within this of the axis of what it goes into (m)
 LIFT_Z = 0.01  # the socket's base this far above the table counts as lifted (m)
-CAP_HEIGHT = scene.CAP_DEPTH + scene.CAP_TOP  # pink cap, rim to top (m)
-CAP_WIDTH = 2 * (scene.SOCKET_INNER + scene.WALL)  # pink cap's outer width (m)
+CAP_HEIGHT = scene.CAP_HEIGHT  # pink cap, rim to top (m)
+CAP_WIDTH = 2 * scene.OUTER_HALF  # pink cap's outer width (m)
 
 
 class _Lazy(dict):

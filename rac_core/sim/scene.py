@@ -66,6 +66,8 @@ SOCKET_DEPTH = 0.040  # depth of the blue socket's cavity (m)
 HANDLE_HALF = (0.012, 0.035, 0.020)  # blue socket handle half sizes (m), along +y of the socket
 CAP_TOP = 0.008  # thickness of the pink cap's top plate (m)
 CAP_DEPTH = 0.035  # depth of the pink cap's cavity (m)
+CAP_HEIGHT = CAP_DEPTH + CAP_TOP  # pink cap, rim to top (m)
+OUTER_HALF = SOCKET_INNER + WALL  # half width of the outside of the socket and of the cap (m)
 # Lead-in (chamfer) on the inner edge of the socket's rim and of the cap's rim, as machined parts
 # have: each wall's inner edge is cut back by a thin plate on a 45-degree slope, so that a part
 # arriving a few mm or degrees off slides into the cavity. Below the chamfer the cavity keeps its

@@ -329,3 +329,40 @@ def test_the_loop_keeps_a_bounded_window_of_tick_lateness():
     stats = LoopStats()  # a station runs for days: its per-tick lateness must not grow without bound
     stats.late_ms.extend(float(i) for i in range(LATE_WINDOW_TICKS + 10))
     assert len(stats.late_ms) == LATE_WINDOW_TICKS and stats.late_ms[0] == 10.0
+
+
+class _BlockKnockedOver(Subscriber):
+    """Lays the white block on its side as the episode starts: the scene a policy that knocked it over leaves."""
+
+    def __init__(self, backend):
+        self.backend = backend
+
+    def on_episode_start(self, spec, first):
+        from rac_core.sim.physics import mat_to_quat
+
+        phys = self.backend.physics
+        pos, _ = phys.object_pose("white_block")
+        lying = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # its axis along world -y
+        phys.set_object_pose("white_block", np.array([pos[0], pos[1], 0.02]), mat_to_quat(lying))
+        phys.forward()
+
+    def on_step(self, record):
+        pass
+
+    def on_episode_end(self, summary):
+        pass
+
+
+def test_rac_operator_finishes_an_intervention_that_finds_the_block_on_its_side(backend):
+    # The policy stalls with the block lying on its side: the operator steps in, recovers, stands
+    # the block up, inserts it and ends the intervention completed, inside its correction limit.
+    policy = _Scripted(lambda s, t: _hold_pose(s))
+    op = RacOperator(backend, OperatorConfig())
+    loop, sub = _loop(backend, op, policy, max_episode_s=60)
+    loop.subscribers.insert(0, _BlockKnockedOver(backend))
+    summary = loop.run_episode(EpisodeSpec(mode=ArbitrationMode.RAC, seed=5))
+    iv = op.interventions[0]
+    assert iv.reason == "the policy stalls"
+    assert iv.completed, (iv, summary.progress, backend.task_state().failure_reason)
+    assert summary.progress == 1 and not backend.task_state().failed
+    assert (iv.end - iv.mark) / backend.control_hz < OperatorConfig().correct_timeout_s

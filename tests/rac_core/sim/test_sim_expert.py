@@ -1,13 +1,16 @@
-"""Scripted expert: full episodes, "correct from here" after a disturbance, and "recover" to the start region."""
+"""Scripted expert: full episodes, "correct from here" after a disturbance (parts fallen over or held
+tilted included), and "recover" to the start region."""
 
 from __future__ import annotations
 
 import numpy as np
+import pinocchio as pin
 import pytest
 
 from rac_core.sim import scene
 from rac_core.sim.env import SimBackend
 from rac_core.sim.expert import ScriptedExpert, run_episode
+from rac_core.sim.physics import mat_to_quat
 
 
 @pytest.fixture(scope="module")
@@ -130,3 +133,92 @@ def test_recover_in_sub_task_2_keeps_the_socket_held(backend: SimBackend) -> Non
     assert backend.task_state().progress == 1 and not backend.task_state().failed
     sock, _ = backend.physics.object_pose("blue_socket")
     assert sock[2] < 0.005  # still standing where the left arm holds it
+
+
+def _turn_over(backend: SimBackend, name: str, rotvec, height: float) -> None:
+    """Put ``name`` back down where it stands, turned by ``rotvec`` (world frame), resting ``height`` up."""
+    pos, rot = backend.physics.object_pose(name)
+    backend.physics.set_object_pose(name, np.array([pos[0], pos[1], height]),
+                                    mat_to_quat(pin.exp3(np.asarray(rotvec, dtype=float)) @ rot))
+    backend.physics.forward()
+
+
+def _tilt_deg(backend: SimBackend, name: str) -> float:
+    return float(np.degrees(np.arccos(np.clip(backend.physics.object_pose(name)[1][2, 2], -1.0, 1.0))))
+
+
+@pytest.mark.parametrize("rotvec", [(np.pi / 2, 0.0, 0.0), (0.0, -np.pi / 2, 0.0), (np.pi, 0.0, 0.0)],
+                         ids=["on-its-side", "on-its-other-side", "upside-down"])
+def test_correct_from_here_stands_a_fallen_block_up_and_inserts_it(backend: SimBackend, rotvec) -> None:
+    # A block the policy knocked over cannot be grasped from above and lowered in: the expert picks
+    # it up across its axis, turns it upright on the table (twice when upside down) and inserts it.
+    backend.reset(0)
+    _turn_over(backend, "white_block", rotvec, scene.BLOCK_HALF[0] if rotvec[0] != np.pi else scene.BLOCK_HALF[2])
+    assert _tilt_deg(backend, "white_block") > 80
+    expert = ScriptedExpert(backend, seed=1)
+    t = _run_until(backend, expert, lambda: backend.task_state().progress >= 1, 1800)  # 30 s
+    assert backend.task_state().progress >= 1, expert.steps
+    assert not backend.task_state().failed
+    assert t < 25 * 60  # within the scripted operator's correction limit (OperatorConfig.correct_timeout_s)
+
+
+@pytest.mark.parametrize("rotvec", [(np.pi, 0.0, 0.0), (np.pi / 2, 0.0, 0.0)], ids=["upside-down", "on-its-side"])
+def test_correct_from_here_turns_a_fallen_cap_over_and_seats_it(backend: SimBackend, rotvec) -> None:
+    backend.reset(0)
+    expert = ScriptedExpert(backend, seed=1)
+    _run_until(backend, expert, lambda: backend.task_state().progress >= 1, 1500)
+    assert backend.task_state().progress == 1
+    _run_until(backend, expert, lambda: expert.steps["right"].startswith("approach_cap"), 300)
+    _turn_over(backend, "pink_cap", rotvec, scene.CAP_HEIGHT if rotvec[0] == np.pi else scene.OUTER_HALF)
+    assert _tilt_deg(backend, "pink_cap") > 80
+    expert.correct_from_here()
+    t = _run_until(backend, expert, lambda: backend.task_state().progress >= 2, 1800)
+    assert backend.task_state().progress >= 2, expert.steps
+    assert not backend.task_state().failed
+    assert t < 25 * 60
+
+
+def test_correct_from_here_puts_down_a_block_held_tilted_and_grasps_it_again(backend: SimBackend) -> None:
+    # The policy's grasp left the block hanging at 30 degrees in the pads: lowered like that it
+    # would jam on the socket's rim. The expert sets it down on a free spot and grasps it square.
+    backend.reset(0)
+    expert = ScriptedExpert(backend, seed=1)
+    _run_until(backend, expert, lambda: expert.steps["right"].startswith(("wait_block", "align_block")), 900)
+    tool_pos, tool_rot = backend.physics.tcp_pose("right")
+    pos, rot = backend.physics.object_pose("white_block")
+    turn = pin.exp3(tool_rot[:, 0] * np.radians(30))  # about the axis across the pads: it stays between them
+    backend.physics.set_object_pose("white_block", tool_pos + turn @ (pos - tool_pos), mat_to_quat(turn @ rot))
+    backend.physics.forward()
+    for _ in range(5):
+        backend.act(backend.current_action())
+    assert _tilt_deg(backend, "white_block") > 20
+    expert.correct_from_here()
+    steps = set()
+    t = _run_until(backend, expert,
+                   lambda: steps.add(expert.steps["right"]) or backend.task_state().progress >= 1, 1800)
+    assert backend.task_state().progress >= 1, expert.steps
+    assert "aside_release_block" in steps  # it let go of the tilted block before inserting it
+    assert t < 25 * 60
+
+
+def test_recover_sets_a_held_block_down_instead_of_carrying_it_off(backend: SimBackend) -> None:
+    # Recovering to sub-task 1's start region (both arms home) while the right arm lowers the block
+    # into the socket: the right arm lets go of it there (it drops in and the sub-task is done) and
+    # leaves; no part is carried along (the socket lifted off the table, the block dropped on its side).
+    backend.reset(3)
+    expert = ScriptedExpert(backend, seed=3)
+    _run_until(backend, expert, lambda: expert.steps["right"] == "lower_block", 1200)
+    assert expert.steps["right"] == "lower_block"
+    expert.correct_from_here()
+    highest = [0.0]
+
+    def home() -> bool:
+        highest[0] = max(highest[0], float(backend.physics.object_pose("blue_socket")[0][2]))
+        return expert.in_start_region(None, backend.observe())
+
+    t = _run_until(backend, expert, home, 8 * 60, recover=True)  # OperatorConfig.recover_timeout_s
+    assert expert.in_start_region(None, backend.observe()), expert.steps
+    assert t < 8 * 60
+    assert highest[0] < 0.005  # the socket never left the table
+    assert backend.task_state().progress == 1 and not backend.task_state().failed  # the block stands in the socket
+    assert backend.physics.gripper_opening("right") > 0.075
