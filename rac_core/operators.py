@@ -5,7 +5,7 @@ the VR clutch uses, and follow the protocols' rules the way a trained operator w
 
 - :class:`RacOperator` watches the privileged state; when failure looks imminent (the current
   sub-task stagnates, no milestone of it has been reached for a while, a gripper closed on
-  nothing, an object falls, the policy stalls) it engages the clutch, *recovers* to the
+  nothing, an object falls, the socket tips in the policy's hand, the policy stalls) it engages the clutch, *recovers* to the
   start region of the current sub-task with the expert's ``recover_action`` (letting go of what
   the arms hold first), marks "recovered, now correcting", *corrects* with the expert's "correct
   from here" until the sub-task is done (standing up parts that fell over, grasping again parts
@@ -57,6 +57,8 @@ class OperatorConfig:
     # policy lifting before it lets go, or the cap jammed on it; a moment later it tips and falls
     pull_out: float = 0.006
     stall_s: float = 0.5  # the policy holding the robot this long counts as stalled (s)
+    socket_tilt_deg: float = 15.0  # the socket lifted and tilted further than this is tipping (degrees)
+    socket_off_table: float = 0.005  # the socket's origin this high is off the table (m)
     recover_timeout_s: float = 8.0  # give up reaching the start region after this long (s)
     correct_timeout_s: float = 25.0  # give up correcting after this long (s)
     noise: float = 0.0  # expert noise of the operator's own motions
@@ -131,6 +133,8 @@ class _ExpertOperator(HumanInput):
             return reason
         if self._pulled_out():
             return "the seated block is pulled out"
+        if self._socket_tipping():
+            return "the socket tips"
         speeds = self._object_fall_speeds(obs)
         if speeds.size and float(speeds.max()) > self.config.fall_speed:
             return "an object is falling"
@@ -183,6 +187,13 @@ class _ExpertOperator(HumanInput):
             self._block_seated = False  # out of the socket: watched again only once it is seated again
             return False
         return bool(risen > self.config.pull_out)
+
+    def _socket_tipping(self) -> bool:
+        """The socket is off the table and tilted past ``socket_tilt_deg``: carried like that, it tips
+        over a moment later (with what is in it), and a socket on its side is beyond the operator's
+        skills, so it steps in before."""
+        p, r = self.backend.physics.object_pose("blue_socket")
+        return bool(p[2] > self.config.socket_off_table and r[2, 2] < np.cos(np.radians(self.config.socket_tilt_deg)))
 
     def _object_fall_speeds(self, obs: Observation) -> np.ndarray:
         names = self.backend.observation_spec.privileged_names

@@ -366,3 +366,35 @@ def test_rac_operator_finishes_an_intervention_that_finds_the_block_on_its_side(
     assert iv.completed, (iv, summary.progress, backend.task_state().failure_reason)
     assert summary.progress == 1 and not backend.task_state().failed
     assert (iv.end - iv.mark) / backend.control_hz < OperatorConfig().correct_timeout_s
+
+
+class _TiltsTheSocket(Policy):
+    """The expert until the left arm holds the socket at the assembly point; then it lifts the socket
+    and rolls the left tool, the socket swinging out of upright in its hand."""
+
+    def __init__(self, backend):
+        self.inner, self.tilting = WeakExpertPolicy(backend, failure_rate=0.0, chunk_size=8), False
+
+    @property
+    def metadata(self):
+        return self.inner.metadata
+
+    def reset(self):
+        self.inner.reset()
+        self.tilting = False
+
+    def infer(self, observation):
+        self.tilting = self.tilting or self.inner.expert.steps["left"] == "hold"
+        if not self.tilting:
+            return self.inner.infer(observation)
+        s = np.asarray(observation["state"], dtype=np.float64)
+        left = np.r_[s[0:3] + [0.0, 0.0, 0.003], s[3:6] + [0.0, 0.012, 0.0], 1.0]
+        return np.tile(np.r_[left, s[16:19], s[19:22], 1.0], (8, 1))  # the right arm keeps what it holds
+
+
+def test_rac_operator_steps_in_when_the_socket_it_carries_starts_to_tip(backend):
+    # A socket lifted and tilting in the policy's hand falls on its side a moment later, beyond
+    # what the operator can set right: it steps in at the tilt's onset and finishes the sub-task.
+    iv = _engage_reason(backend, _TiltsTheSocket(backend), seed=2)
+    assert iv.reason == "the socket tips"
+    assert iv.completed, iv
