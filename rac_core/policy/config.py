@@ -124,12 +124,12 @@ class PolicyConfig:
             raise InvalidInput(
                 f"hidden ({self.hidden}) must be divisible by heads ({self.heads})", field="heads"
             )
-        if self.request_at is not None and not 1 <= self.request_at <= self.chunk:
-            raise InvalidInput(f"request_at must be between 1 and chunk ({self.chunk}), got {self.request_at}",
-                               field="request_at")
         for name in ("state_dim", "action_dim", "chunk", "hidden", "depth", "heads", "flow_steps"):
             if getattr(self, name) < 1:
                 raise InvalidInput(f"{name} must be at least 1, got {getattr(self, name)}", field=name)
+        if self.request_at is not None and not 1 <= self.request_at <= self.chunk:
+            raise InvalidInput(f"request_at must be between 1 and chunk ({self.chunk}), got {self.request_at}",
+                               field="request_at")
         if self.privileged_dim < 0:
             raise InvalidInput("privileged_dim must be >= 0", field="privileged_dim")
         if len(set(self.cameras)) != len(self.cameras):
@@ -247,13 +247,19 @@ PRESET_NAMES = tuple(_PRESETS)
 
 
 def named_config(name: str, **overrides: Any) -> PolicyConfig:
-    """The preset ``name`` (``paper``, ``sim-small``, ``tiny``) with optional field overrides."""
+    """The preset ``name`` (``paper``, ``sim-small``, ``tiny``) with optional field overrides.
+
+    A ``chunk`` shorter than the preset's ``request_at`` (and no ``request_at`` given) runs the
+    whole shorter chunk.
+    """
     try:
         base = _PRESETS[name]
     except KeyError:
         raise UnknownPolicyConfig(
             f"unknown policy config {name!r}; expected one of {PRESET_NAMES}", name=name
         ) from None
+    if "chunk" in overrides and "request_at" not in overrides and base.request_at is not None:
+        overrides = {**overrides, "request_at": min(base.request_at, int(overrides["chunk"]))}
     return base.replace(**overrides) if overrides else base
 
 

@@ -27,6 +27,12 @@ def test_a_checkpoint_older_than_the_field_takes_its_presets_request_point() -> 
     assert PolicyConfig.from_dict(custom).request_at is None
 
 
+def test_a_shorter_chunk_than_the_presets_request_point_runs_whole() -> None:
+    assert named_config("sim-cpu", chunk=8).request_at == 8
+    assert named_config("sim-cpu", chunk=32).request_at == 16
+    assert named_config("sim-cpu", chunk=8, request_at=2).request_at == 2
+
+
 @pytest.mark.parametrize("bad", [0, 17])
 def test_a_request_point_outside_the_chunk_is_refused(bad: int) -> None:
     with pytest.raises(InvalidInput, match="request_at"):
