@@ -6,6 +6,8 @@ Outside the prefix: ``station_control.ws_router`` (the websockets), ``vr.router`
 
 from __future__ import annotations
 
+from functools import cache
+
 from fastapi import APIRouter
 
 from server.api.routes import (
@@ -49,8 +51,14 @@ ROUTERS: tuple[APIRouter, ...] = (
 )
 
 
+@cache
 def api_router() -> APIRouter:
-    """All resource routers under ``/api/v1``."""
+    """All resource routers under ``/api/v1``: one router, built once and shared by every app.
+
+    Including a router makes FastAPI build each of its routes' handlers (about 0.1 s of CPU for
+    these); the resource routers are module-level already, so one parent for them lets every app
+    of a process (the suite makes one per test) reuse that work. Nothing adds routes to it.
+    """
     api = APIRouter(prefix=API_PREFIX)
     for router in ROUTERS:
         api.include_router(router)
