@@ -4,10 +4,23 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Iterator
-from typing import Annotated, Any, Generic, TypeVar
+from typing import Annotated, Any, Generic, TypeVar, Union
 
-from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, StringConstraints
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    GetJsonSchemaHandler,
+    StringConstraints,
+    TypeAdapter,
+)
+from pydantic.json_schema import JsonSchemaValue
+from pydantic_core import CoreSchema
+from typing_extensions import TypeAliasType
 
 from storage.models import MAX_INT32
 
@@ -20,8 +33,12 @@ MAX_JSON_CHARS = 64 * 1024  # characters a free-form JSON field may take as comp
 # with it allowed, "\x85\xa0" matched the published pattern and was refused after trimming.
 NAME_PATTERN = r"^[^\x00-\x1f\x7f-\x9f]*[^\x00-\x1f\x7f-\x9f\s][^\x00-\x1f\x7f-\x9f]*$"
 Name = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=128, pattern=NAME_PATTERN)]
-# Free text without NUL bytes (PostgreSQL refuses them), at most 10 000 characters.
-Text = Annotated[str, StringConstraints(max_length=10_000, pattern=r"^[^\x00]*$")]
+# Text without NUL characters, which PostgreSQL refuses in text and JSON alike: free texts, and
+# every key and string of a free-form JSON object (the schemas' pattern and the check below).
+NO_NUL_PATTERN = r"^[^\x00]*$"
+_NO_NUL = re.compile(NO_NUL_PATTERN)
+# Free text without NUL characters, at most 10 000 characters.
+Text = Annotated[str, StringConstraints(max_length=10_000, pattern=NO_NUL_PATTERN)]
 # A non-empty free text.
 NonEmptyText = Annotated[str, StringConstraints(strip_whitespace=True, min_length=1, max_length=10_000,
                                                 pattern=r"^[^\x00]*[^\x00\s][^\x00]*$")]
@@ -53,16 +70,17 @@ StrictBool = Annotated[bool, Field(strict=True)]
 JsonPath = tuple[str | int, ...]
 
 
-def _walk(value: Any) -> Iterator[tuple[JsonPath, Any, int]]:
-    """Every key and value of a parsed JSON value with its path and nesting depth (iterative: a
-    deeply nested body must not exhaust the interpreter's stack)."""
+def _walk(value: Any) -> Iterator[tuple[JsonPath, Any, int, bool]]:
+    """Every key and value of a parsed JSON value as ``(path, item, depth, is_key)`` (iterative: a
+    deeply nested body must not exhaust the interpreter's stack). A key has the path of its value
+    and comes before everything under it."""
     stack: list[tuple[JsonPath, Any, int]] = [((), value, 0)]
     while stack:
         path, item, depth = stack.pop()
-        yield path, item, depth
+        yield path, item, depth, False
         if isinstance(item, dict):
             for k, v in item.items():
-                yield (*path, k), k, depth + 1  # the key itself, as text
+                yield (*path, k), k, depth + 1, True  # the key itself, as text
                 stack.append(((*path, k), v, depth + 1))
         elif isinstance(item, list | tuple):
             stack.extend(((*path, i), v, depth + 1) for i, v in enumerate(item))
@@ -81,7 +99,7 @@ def encodable(text: str) -> bool:
 def first_unencodable(value: Any) -> tuple[JsonPath, str] | None:
     """``(path, text)`` of the first key or string in a parsed JSON value that :func:`encodable`
     refuses (a key has the path of its value)."""
-    for path, item, _ in _walk(value):
+    for path, item, _, _ in _walk(value):
         if isinstance(item, str) and not encodable(item):
             return path, item
     return None
@@ -95,32 +113,79 @@ def format_path(path: JsonPath) -> str:
     return out or "value"
 
 
+def _printable(text: str) -> str:
+    """``text`` with what cannot be shown or echoed escaped (a NUL as ``\\x00``, a lone surrogate)."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+def _where(path: JsonPath, is_key: bool) -> str:
+    """A bad item's place, for a message: ``training.lr``, or ``the key 'a\\x00' of training``."""
+    if not is_key:
+        return _printable(format_path(path))
+    key = f"the key '{_printable(str(path[-1]))}'"
+    return f"{key} of {_printable(format_path(path[:-1]))}" if len(path) > 1 else key
+
+
 def _check_json(value: dict[str, Any]) -> dict[str, Any]:
-    """Refuse a free-form JSON field that would not store or read back well."""
-    for path, item, depth in _walk(value):
-        where = format_path(path).encode("utf-8", "backslashreplace").decode()
+    """Refuse a free-form JSON field that would not store or read back well: the rule holds for
+    every key and string at every depth, as the schema of :data:`JsonObject` says."""
+    for path, item, depth, is_key in _walk(value):
         if depth > MAX_JSON_DEPTH:
-            raise ValueError(f"nests deeper than {MAX_JSON_DEPTH} levels (at {where})")
+            raise ValueError(f"nests deeper than {MAX_JSON_DEPTH} levels (at {_where(path, False)})")
         if isinstance(item, float) and not math.isfinite(item):
-            raise ValueError(f"{where} must be a finite number, got {item}")
-        if isinstance(item, str):
-            if not encodable(item):
-                raise ValueError(f"{where} holds text that is not valid Unicode (a lone UTF-16 surrogate)")
-            if "\x00" in item:
-                raise ValueError(f"{where} holds a NUL character")
+            raise ValueError(f"{_where(path, False)} must be a finite number, got {item}")
+        if not isinstance(item, str):
+            continue
+        what = _where(path, is_key)
+        if not encodable(item):
+            raise ValueError(f"{what} holds text that is not valid Unicode (a lone UTF-16 surrogate)")
+        if not _NO_NUL.fullmatch(item):
+            raise ValueError(f"{what} holds a NUL character")
     chars = len(json.dumps(value, separators=(",", ":"), ensure_ascii=False))
     if chars > MAX_JSON_CHARS:
         raise ValueError(f"takes {chars} characters as JSON; at most {MAX_JSON_CHARS}")
     return value
 
 
-# A free-form JSON object (configs, metrics): finite numbers, storable text, at most
-# MAX_JSON_DEPTH levels deep and MAX_JSON_CHARS characters long.
+class _KeysWithoutNul:
+    """JSON Schema of an object whose keys hold no NUL: ``propertyNames`` refuses any other key,
+    where pydantic's own ``patternProperties`` would let one through, unchecked."""
+
+    def __get_pydantic_json_schema__(self, core: CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        schema = handler(core)
+        values = schema.pop("patternProperties")[NO_NUL_PATTERN]
+        return {**schema, "propertyNames": {"pattern": NO_NUL_PATTERN}, "additionalProperties": values}
+
+
+_JsonText = Annotated[str, StringConstraints(pattern=NO_NUL_PATTERN)]
+# What a value of a free-form JSON object may be, at any depth. Only the published schema is
+# built from it (a component of its own, referring to itself); _check_json enforces the same
+# rule without recursion, so that a deeply nested body is refused rather than a stack overflow.
+JsonValue = TypeAliasType(
+    "JsonValue",
+    Union[  # noqa: UP007 (the forward references cannot take the | form)
+        None, bool, int, float, _JsonText, list["JsonValue"], Annotated[dict[_JsonText, "JsonValue"], _KeysWithoutNul()]
+    ],
+)
+_JSON_OBJECT_SCHEMA = TypeAdapter(Annotated[dict[_JsonText, JsonValue], _KeysWithoutNul()]).core_schema
+
+
+class _PublishedAsJsonObject:
+    """Publish a ``dict[str, Any]`` field with the schema of an object of :data:`JsonValue`."""
+
+    def __get_pydantic_json_schema__(self, _core: CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        return handler(_JSON_OBJECT_SCHEMA)
+
+
+# A free-form JSON object (configs, metrics): finite numbers, no NUL and no lone surrogate in any
+# key or string at any depth, at most MAX_JSON_DEPTH levels deep and MAX_JSON_CHARS characters long.
 JsonObject = Annotated[
     dict[str, Any],
     AfterValidator(_check_json),
-    Field(description=f"Free-form JSON object: at most {MAX_JSON_DEPTH} levels deep and "
-                      f"{MAX_JSON_CHARS} characters as compact JSON; finite numbers only"),
+    _PublishedAsJsonObject(),
+    Field(description=f"Free-form JSON object: keys and strings at every depth hold no NUL; at most "
+                      f"{MAX_JSON_DEPTH} levels deep and {MAX_JSON_CHARS} characters as compact JSON; "
+                      "finite numbers only"),
 ]
 
 T = TypeVar("T")
