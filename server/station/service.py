@@ -332,6 +332,11 @@ class _AnyDevice(TeleopDevice):
         return replace(newest, a_x_presses=a_x, b_y_presses=b_y)
 
 
+class StationNotLive(Conflict):
+    """The station is registered but not running in this server process (HTTP 409: the station
+    exists, its state refuses the request; an unknown station id is a NotFound, 404)."""
+
+
 class StationManager:
     """The live stations of this process, by station id."""
 
@@ -346,10 +351,11 @@ class StationManager:
         self._stations[service.station_id] = service
 
     def get(self, station_id: int) -> StationService:
-        """The live station, or NotFound when it is not running in this process."""
+        """The live station, or StationNotLive when it is not running in this process (whether the
+        station is registered at all is the database's question: ask it first)."""
         service = self._stations.get(station_id)
         if service is None:
-            raise NotFound(f"station {station_id} is not live in this server", station_id=station_id)
+            raise StationNotLive(f"station {station_id} is not live in this server", station_id=station_id)
         return service
 
     def ids(self) -> list[int]:

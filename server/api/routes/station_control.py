@@ -1,7 +1,8 @@
 """Driving a live station: start episodes, mark, end interventions, set outcomes, abort, read state.
 
 Operators may drive only the station they are assigned to; supervisors and admins any station.
-The station must be live in this server process (``rac serve`` starts the sim station).
+The station must be live in this server process (``rac serve`` starts the sim station): an unknown
+station id is a 404, a registered station that is not live here a 409 (it exists; its state refuses).
 Also the two websockets: ``/ws/station/{id}`` streams the station state, ``/ws/teleop/{id}``
 takes VR controller messages (schema in ``rac_core.teleop.TeleopMessage``; see README).
 A socket authenticates in its handshake, never in a logged URL: the subprotocols
@@ -37,7 +38,7 @@ from server.api.auth import (
     websocket_credentials,
 )
 from server.api.deps import AnyUser, PathId, current_principal
-from server.api.errors import ERROR_RESPONSES, close_reason
+from server.api.errors import ERROR_RESPONSES, ErrorBody, close_reason, status_for
 from server.api.schemas.common import Id, NonNegativeInt32
 from server.station.service import StationManager, StationService, StationState, validate_event_name
 from server.api.sockets import (
@@ -50,7 +51,16 @@ from server.api.sockets import (
 )
 from storage.repositories import stations as stations_repo
 
-router = APIRouter(prefix="/stations", tags=["station control"], responses=ERROR_RESPONSES)
+# What 404 and 409 mean on these routes (server.station.service.StationNotLive is the 409 of a
+# registered station that is not live: schemathesis ST302 had created one and got a 404 for it)
+STATION_CONTROL_RESPONSES: dict[int | str, dict[str, Any]] = {
+    **ERROR_RESPONSES,
+    404: {"model": ErrorBody, "description": "No station with this id (or an id in the body does not exist)"},
+    409: {"model": ErrorBody, "description": "The station is registered but not live in this server, or its "
+                                             "state refuses this (an episode running or none, the robot held)"},
+}
+
+router = APIRouter(prefix="/stations", tags=["station control"], responses=STATION_CONTROL_RESPONSES)
 ws_router = APIRouter(tags=["station control"])
 
 STATE_STREAM_HZ = 10.0  # rate of the /ws/station state stream (Hz)
@@ -139,7 +149,7 @@ def _drivable(session, principal: Principal, station_id: int) -> None:
 
 
 def _driven(station_id: PathId, request: Request, principal: Caller) -> StationService:
-    """The live station the caller may drive: 404 if unknown or not live here, 403 if not theirs."""
+    """The live station the caller may drive: 404 if unknown, 403 if not theirs, 409 if not live here."""
     with request.app.state.db.session() as session:
         _drivable(session, principal, station_id)
     return _manager(request).get(station_id)
@@ -206,7 +216,7 @@ def resume(station_id: PathId, service: Driven) -> StationState:
 
 @router.get("/{station_id}/state", response_model=StationState)
 def get_state(station_id: PathId, request: Request, _: Caller) -> StationState:
-    """Phase, clutch, sub-task, progress, budget and tick statistics of a live station."""
+    """Phase, clutch, sub-task, progress, budget and tick statistics of a live station (409 if not live)."""
     with request.app.state.db.session() as session:
         stations_repo.get_station(session, station_id)
     return _manager(request).get(station_id).state()
@@ -256,7 +266,7 @@ async def _ws_guard(
         manager = getattr(websocket.app.state, "stations", None) or StationManager()
         return manager.get(station_id), principal
     except RacError as exc:
-        code = 403 if isinstance(exc, PermissionDenied) else 404
+        code = status_for(exc)  # 404 unknown, 403 not theirs, 409 registered but not live
         await websocket.send_json({"type": "error", "status": code, "message": str(exc)})
         await websocket.close(code=4000 + code)
         return None

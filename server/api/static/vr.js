@@ -80,8 +80,9 @@
           ui.phase.textContent = msg.phase || "-";
         } else if (msg.type === "error") {
           setStatus("Station refused: " + msg.message, "unavailable");
-          // not signed in, not this operator's station, no such station: nothing to stream to
-          if ((msg.status === 401 || msg.status === 403 || msg.status === 404) && state.session) state.session.end();
+          // not signed in, not this operator's station, no such station, the station not live (or
+          // another headset took it over): nothing to stream to
+          if ([401, 403, 404, 409].includes(msg.status) && state.session) state.session.end();
         }
       };
     });

@@ -29,6 +29,6 @@ def test_any_other_event_is_refused_with_the_allowed_names(supervisor: Api, worl
 def test_every_event_of_the_schema_gets_past_the_check(supervisor: Api, world, event: str):
     station_id = world.station()
     answer = supervisor.post(f"/stations/{station_id}/events", json={"event": event})
-    # no station process runs in this app: the event is taken and only the station is missing
-    assert answer.status_code == 404
+    # no station process runs in this app: the event is taken, and the registered station is not live
+    assert answer.status_code == 409
     assert answer.json()["message"] == f"station {station_id} is not live in this server"

@@ -48,4 +48,4 @@ def test_the_api_answers_while_a_websocket_waits_for_the_database(tmp_path, sqli
         socket.join(timeout=30)
     assert slowest < ANSWER_WITHIN_S, f"/openapi.json took {slowest:.1f} s while the socket waited for the lock"
     # the socket got its answer once the lock was free: this station row has no live station
-    assert frames and frames[0]["type"] == "error" and frames[0]["status"] == 404, frames
+    assert frames and frames[0]["type"] == "error" and frames[0]["status"] == 409, frames
