@@ -15,6 +15,12 @@ from storage.db import Database
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+# One OpenMP thread for torch (and numpy's BLAS) in the suite and in every process it starts: the
+# suite's models are tiny, and on a 2-core machine whose other core is busy a second intra-op
+# thread makes each step wait for it: the 6 training steps of tests/webui/history.py took 10 s
+# with two threads beside a busy core and 0.3 s with one. Set before anything imports torch (it
+# reads the variable once, at import); a value already in the environment is kept.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 POSTGRES_URL_ENV = "RAC_TEST_POSTGRES_URL"
 

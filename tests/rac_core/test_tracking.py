@@ -374,24 +374,14 @@ def test_sam2_refuses_bad_frames_and_prompts():
     assert tracker._predictor is None  # nothing was built for input that was refused
 
 
-@pytest.fixture
-def one_torch_thread():
-    """One intra-op thread: on a shared CPU, more threads than free cores slow SAM2 down many times over."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield torch
-    torch.set_num_threads(before)
-
-
-def test_sam2_runs_end_to_end_with_random_weights(one_torch_thread):
+def test_sam2_runs_end_to_end_with_random_weights():
     """Predictor construction, prompting (point and box), propagation, mask to centroid.
 
     Random weights cannot find the grippers, so this checks the structure of the output, not
     where the tracks are (that is :func:`test_sam2_tracks_grippers_with_a_real_checkpoint`).
     """
-    torch = one_torch_thread
+    import torch
+
     torch.manual_seed(0)
     frames, _ = synthetic_frames(5)
     tracker = Sam2Tracker(checkpoint=None, device="cpu", stride=2, image_size=256, max_area_fraction=1.0)

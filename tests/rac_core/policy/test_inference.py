@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 from _policy_data import SyntheticChunks
 
 from rac_core.policy.config import named_config
@@ -19,7 +18,6 @@ CFG = named_config("tiny")
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny policy fitted to 6 chunks whose actions live far from zero (raw units ~ 50 +- 2)."""
-    torch.set_num_threads(1)
     data = SyntheticChunks(CFG, 6, seed=4, offset=50.0, scale=2.0)
     tc = TrainConfig(steps=500, batch_size=12, lr=2e-3, log_every=500, checkpoint_every=500)
     result = Trainer(CFG, tc, data, tmp_path_factory.mktemp("ckpt")).fit()

@@ -558,19 +558,8 @@ def test_cli_sam2_needs_a_checkpoint_that_exists(cli_env, tmp_path):
         assert s.query(HeatmapArtifact).count() == 0
 
 
-@pytest.fixture
-def one_torch_thread():
-    """One intra-op thread: on a shared CPU, more threads than free cores slow SAM2 down many times over."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.mark.slow
-def test_cli_sam2_runs_end_to_end_with_random_weights(cli_env, tmp_path, one_torch_thread):
+def test_cli_sam2_runs_end_to_end_with_random_weights(cli_env, tmp_path):
     """Predictor construction, prompts projected from the recorded tool positions, propagation,
     mask centroids, heatmap artifact and row: the real-weights code path with an untrained model."""
     import torch
