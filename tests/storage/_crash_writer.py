@@ -5,13 +5,22 @@ into the frame store and writes segment rows as it goes. It prints ``episode <id
 once the episode exists and ``committed <n>`` each time the frame store reports frames
 durably committed, flushing stdout so the parent sees each line before any kill.
 
-Usage: python _crash_writer.py DB_URL FRAMES_DIR ROUND_ID CHUNK_SIZE
+Usage: python _crash_writer.py DB_URL FRAMES_DIR ROUND_ID CHUNK_SIZE (one writer), or
+``python _crash_writer.py --fork-server``: a process that imports all this once and then, for
+each line of stdin (a JSON list: DB_URL, FRAMES_DIR, ROUND_ID, CHUNK_SIZE, OUT_FILE), forks a
+writer whose stdout is ``OUT_FILE``, printing ``pid <pid>`` and, once that writer is gone,
+``exited <pid> <status>`` (``os.waitpid``'s). The crash test kills 20 writers: forking them
+from one process spares each the second of imports a fresh interpreter takes.
 """
 
 from __future__ import annotations
 
+import json
+import os
 import sys
+import threading
 import time
+import traceback
 from pathlib import Path
 
 import numpy as np
@@ -76,5 +85,45 @@ def main(db_url: str, frames_dir: str, round_id: int, chunk_size: int) -> None:
         time.sleep(0.001)
 
 
+def _forked_writer(db_url: str, frames_dir: str, round_id: int, chunk_size: int, out_file: str) -> None:
+    """In the forked child: stdout into ``out_file``, then ``main`` until killed; never returns."""
+    try:
+        fd = os.open(out_file, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.close(fd)
+        sys.stdout = open(1, "w", closefd=False)  # a new writer object: none of its locks held by a server thread
+        main(db_url, frames_dir, round_id, chunk_size)
+    except BaseException:
+        traceback.print_exc()  # to the server's stderr, which the test shows
+    finally:
+        sys.stderr.flush()
+        os._exit(1)  # a writer runs until killed: anything else is a failure, and never the server's loop
+
+
+def fork_server() -> None:
+    """Fork one writer per stdin line; report each one's pid and, once it is gone, its exit status."""
+    lock = threading.Lock()
+
+    def say(line: str) -> None:
+        with lock:
+            print(line, flush=True)
+
+    def reap(pid: int) -> None:
+        _, status = os.waitpid(pid, 0)
+        say(f"exited {pid} {status}")
+
+    for line in sys.stdin:
+        db_url, frames_dir, round_id, chunk_size, out_file = json.loads(line)
+        sys.stdout.flush()
+        pid = os.fork()
+        if pid == 0:
+            _forked_writer(db_url, frames_dir, int(round_id), int(chunk_size), out_file)
+        say(f"pid {pid}")
+        threading.Thread(target=reap, args=(pid,), daemon=True).start()
+
+
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    if sys.argv[1:] == ["--fork-server"]:
+        fork_server()
+    else:
+        main(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))

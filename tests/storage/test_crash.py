@@ -1,4 +1,7 @@
-"""Crash safety: a recorder subprocess SIGKILLed at random moments loses no committed frame.
+"""Crash safety: a recorder process SIGKILLed at random moments loses no committed frame.
+
+Each of the 20 writers is forked by one ``_crash_writer.py --fork-server`` process, which
+imported the recorder's code once, so a kill costs no interpreter start-up.
 
 After every kill: each frame the writer reported committed reads back exactly, without
 gaps; recovery turns the episode left ``recording`` into ``incomplete`` with its
@@ -7,7 +10,9 @@ committed length; the ledger is unchanged; SQLite's integrity check passes.
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import json
 import os
 import random
 import signal
@@ -27,6 +32,7 @@ from storage.framestore import CAMERA_NAMES, FrameStore
 from storage.models import Episode, Experiment, Task
 from storage.recovery import recover
 from storage.repositories import budget
+from tests.waiting import wait_until
 
 HELPER = Path(__file__).with_name("_crash_writer.py")
 _spec = importlib.util.spec_from_file_location("_crash_writer", HELPER)
@@ -35,36 +41,61 @@ crash_writer = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(crash_writer)
 
 KILLS = 20
-READY_TIMEOUT_S = 60.0  # how long the subprocess may take to import and start its episode (s)
+READY_TIMEOUT_S = 60.0  # how long the fork server may take to import, and a writer to start its episode (s)
 MAX_KILL_DELAY_S = 0.6  # kills land uniformly within this long after the episode started (s)
 
 
-class _Lines:
-    """Collects a subprocess's stdout lines on a thread, so nothing it printed before the kill is lost."""
+class _ForkServer:
+    """``_crash_writer.py --fork-server``: forks the writers, says their pids and how each ended."""
 
-    def __init__(self, proc: subprocess.Popen[str]) -> None:
+    def __init__(self, stderr_path: Path) -> None:
+        with open(stderr_path, "w") as stderr:
+            self.proc = subprocess.Popen([sys.executable, str(HELPER), "--fork-server"], stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=stderr, text=True)
+        self.stderr_path = stderr_path
         self.lines: list[str] = []
-        self.ready = threading.Event()
-        self._thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self._thread = threading.Thread(target=self._read, daemon=True)
         self._thread.start()
 
-    def _read(self, proc: subprocess.Popen[str]) -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
             self.lines.append(line.strip())
-            if line.startswith("episode "):
-                self.ready.set()
-        self.ready.set()
 
-    def join(self) -> None:
+    def start(self, sqlite_url: str, frames_dir: Path, round_id: int, chunk_size: int, out: Path) -> int:
+        """Fork a writer whose stdout is ``out``; its pid."""
+        assert self.proc.stdin is not None
+        seen = len(self.lines)
+        self.proc.stdin.write(json.dumps([sqlite_url, str(frames_dir), round_id, chunk_size, str(out)]) + "\n")
+        self.proc.stdin.flush()
+        wait_until(lambda: any(line.startswith("pid ") for line in self.lines[seen:]) or self.proc.poll() is not None,
+                   READY_TIMEOUT_S, "the fork server to fork a writer")
+        assert self.proc.poll() is None, f"the fork server died: {self.stderr_path.read_text()}"
+        return int(next(line for line in self.lines[seen:] if line.startswith("pid ")).split()[1])
+
+    def exit_status(self, pid: int) -> int | None:
+        """The writer's ``os.waitpid`` status once it is gone (None: still running)."""
+        ended = [line for line in self.lines if line.startswith(f"exited {pid} ")]
+        return int(ended[0].split()[2]) if ended else None
+
+    def close(self) -> None:
+        assert self.proc.stdin is not None
+        self.proc.stdin.close()
+        self.proc.wait(timeout=30)
         self._thread.join(timeout=30)
 
-    def episode_id(self) -> int | None:
-        ids = [int(line.split()[1]) for line in self.lines if line.startswith("episode ")]
-        return ids[0] if ids else None
 
-    def committed(self) -> list[int]:
-        return [int(line.split()[1]) for line in self.lines if line.startswith("committed ")]
+def _writer_lines(out: Path) -> list[str]:
+    return out.read_text().splitlines() if out.exists() else []
+
+
+def _episode_id(lines: list[str]) -> int | None:
+    ids = [int(line.split()[1]) for line in lines if line.startswith("episode ")]
+    return ids[0] if ids else None
+
+
+def _committed(lines: list[str]) -> list[int]:
+    return [int(line.split()[1]) for line in lines if line.startswith("committed ")]
 
 
 def _setup(db: Database) -> tuple[int, int]:
@@ -124,32 +155,29 @@ def test_sigkilled_writer_keeps_every_committed_frame(tmp_path, sqlite_url):
     seed = int.from_bytes(os.urandom(4), "little")
     rng = random.Random(seed)
     reports: list[tuple[int, int]] = []
+    server = _ForkServer(tmp_path / "fork-server.err")
     try:
         for kill in range(KILLS):
             chunk_size = rng.randint(2, 9)
-            stderr_path = tmp_path / f"writer-{kill}.err"
-            with open(stderr_path, "w") as stderr:
-                proc = subprocess.Popen(
-                    [sys.executable, str(HELPER), sqlite_url, str(frames_dir), str(round_id), str(chunk_size)],
-                    stdout=subprocess.PIPE,
-                    stderr=stderr,
-                    text=True,
-                )
-            lines = _Lines(proc)
+            out = tmp_path / f"writer-{kill}.out"
+            pid = server.start(sqlite_url, frames_dir, round_id, chunk_size, out)
             try:
-                assert lines.ready.wait(READY_TIMEOUT_S), f"the writer never started: {stderr_path.read_text()}"
+                wait_until(lambda: _episode_id(_writer_lines(out)) is not None or server.exit_status(pid) is not None,
+                           READY_TIMEOUT_S, "the writer to start its episode", every=0.005)
                 delay = rng.uniform(0.0, MAX_KILL_DELAY_S)
                 time.sleep(delay)
-                assert proc.poll() is None, f"writer died by itself: {stderr_path.read_text()}"
-                os.kill(proc.pid, signal.SIGKILL)
+                assert server.exit_status(pid) is None, f"writer died by itself: {server.stderr_path.read_text()}"
+                os.kill(pid, signal.SIGKILL)
             finally:
-                proc.kill()
-                proc.wait(timeout=30)
-                lines.join()
+                if server.exit_status(pid) is None:
+                    with contextlib.suppress(ProcessLookupError):
+                        os.kill(pid, signal.SIGKILL)
+                wait_until(lambda: server.exit_status(pid) is not None, 30, f"writer {pid} to be reaped")
+            lines = _writer_lines(out)
             context = f"kill {kill} (seed {seed}, chunk {chunk_size}, delay {delay:.3f}s)"
-            episode_id = lines.episode_id()
+            episode_id = _episode_id(lines)
             assert episode_id is not None, context
-            committed = lines.committed()
+            committed = _committed(lines)
             assert committed == sorted(committed), context
             reported = committed[-1] if committed else 0
             reports.append((episode_id, reported))
@@ -171,6 +199,7 @@ def test_sigkilled_writer_keeps_every_committed_frame(tmp_path, sqlite_url):
             _check_committed_frames(store, episode_id, result.committed_frames)
             assert _integrity(db_file) == "ok", context
     finally:
+        server.close()
         db.dispose()
 
     # The kills must have hit recordings in progress, not only start-ups.
