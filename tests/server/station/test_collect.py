@@ -46,9 +46,11 @@ def test_rac_collection_records_recovery_then_correction_and_charges_exactly(tmp
     db = Database(sqlite_url)
     store = FrameStore(tmp_path / "frames")
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
-    report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=1, episodes=10, failure_rate=0.7,
-                                                   seed=100, max_episode_s=40))
-    assert len(report.episodes) == 10
+    # seeds 105..109: every episode intervened, for each of the three reasons (an object falling, no
+    # milestone for 6 s, the socket tipping), two of them ending in success and three in failure
+    report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=1, episodes=5, failure_rate=0.7,
+                                                   seed=105, max_episode_s=40))
+    assert len(report.episodes) == 5
     charged = 0
     intervened = 0
     for result in report.episodes:
@@ -84,8 +86,9 @@ def test_hg_dagger_episodes_continue_after_hand_back(tmp_path, sqlite_url):
     db = Database(sqlite_url)
     store = FrameStore(tmp_path / "frames")
     exp_id = _experiment(db, Protocol.HG_DAGGER, round_budget=100_000)
+    # 20 s: each of the three episodes has handed back by then (its first correction ends by 16 s)
     report = run_collection(db, store, CollectPlan(experiment_id=exp_id, round_index=1, episodes=3, failure_rate=1.0,
-                                                   seed=200, max_episode_s=40))
+                                                   seed=200, max_episode_s=20))
     continued = 0
     for result in report.episodes:
         kinds = [k for k, _, _ in _segments(db, result.episode_id)]
@@ -160,11 +163,15 @@ def test_rac_collect_cli_prints_the_ledger(tmp_path):
     db = Database(f"sqlite:///{(tmp_path / 'data' / 'rac.db').resolve()}")
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     db.dispose()
+    # seeds 100, 101 and 6 s: the first episode's intervention starts at 3.3 s (it is charged), the
+    # second's not before 11 s (it is not)
     out = subprocess.run(rac + ["collect", "--experiment", str(exp_id), "--round", "1", "--episodes", "2",
-                                "--failure-rate", "1.0", "--max-seconds", "30", "--baseline", "--json"],
+                                "--seed", "100", "--failure-rate", "1.0", "--max-seconds", "6", "--baseline",
+                                "--json"],
                          env=env, check=True, capture_output=True, text=True)
     doc = json.loads(out.stdout)
     assert len(doc["episodes"]) == 2
+    assert any(e["charged"] > 0 for e in doc["episodes"])  # the ledger has something to add up
     assert doc["ledger"]["ledger_total"] == sum(e["charged"] for e in doc["episodes"])
 
 
@@ -197,7 +204,7 @@ def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     store = FrameStore(tmp_path / "data" / "frames")
     proc = subprocess.Popen(rac + ["collect", "--experiment", str(exp_id), "--round", "1", "--episodes", "20",
-                                   "--failure-rate", "1.0", "--max-seconds", "30", "--baseline", "--json"],
+                                   "--failure-rate", "1.0", "--max-seconds", "8", "--baseline", "--json"],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         # wait until one episode is filed and the next one has committed frames, then kill
