@@ -23,6 +23,12 @@ class Conflict(RacError):
     """The request conflicts with the current state, e.g. closing a closed round (HTTP 409)."""
 
 
+class AdminLockout(Conflict):
+    """A change would leave an admin locked out: an admin deactivating or demoting their own
+    account, or the last active admin deactivated or demoted, which leaves no user who can
+    manage users (HTTP 409)."""
+
+
 class InvalidInput(RacError):
     """The input is well-formed but not acceptable (HTTP 422)."""
 

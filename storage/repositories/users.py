@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import datetime as dt
 
-from sqlalchemy import select
+from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
-from rac_core.errors import Conflict, InvalidInput, NotFound
+from rac_core.errors import AdminLockout, Conflict, InvalidInput, NotFound
 from rac_core.text import is_blank
 from rac_core.vocabulary import Role
 from storage.models import ApiToken, User, utcnow
@@ -51,13 +51,43 @@ def list_users(session: Session, *, role: Role | None = None, offset: int = 0, l
     return paginate(session, stmt, offset=offset, limit=limit)
 
 
-def update_user(session: Session, user_id: int, *, role: Role | None = None, is_active: bool | None = None) -> User:
-    """Change a user's role or (de)activate them; a deactivated user's tokens stop working."""
-    user = get_user(session, user_id)
-    if role is not None:
-        user.role = Role(role)
-    if is_active is not None:
-        user.is_active = is_active
+def update_user(
+    session: Session,
+    user_id: int,
+    *,
+    role: Role | None = None,
+    is_active: bool | None = None,
+    actor_id: int | None = None,
+) -> User:
+    """Change a user's role or (de)activate them; a deactivated user's tokens stop working.
+
+    ``actor_id`` is the user asking (None for the bootstrap admin token). AdminLockout, and
+    nothing changed, when an active admin would stop being one (deactivated, or given another
+    role) and it is the asker's own account, or no other active admin is left: the first locks
+    the asker out in one request, the second leaves no user who can manage users.
+    """
+    # the user and every active admin, locked in id order (SELECT ... FOR UPDATE on PostgreSQL;
+    # on SQLite each transaction holds the write lock): two admins demoting each other at once
+    # cannot both count the other as the admin who remains
+    rows = session.scalars(
+        select(User)
+        .where(or_(User.id == user_id, and_(User.role == Role.ADMIN, User.is_active.is_(True))))
+        .order_by(User.id)
+        .with_for_update()
+        .execution_options(populate_existing=True)
+    ).all()
+    user = next((u for u in rows if u.id == user_id), None) or get_user(session, user_id)
+    new_role = user.role if role is None else Role(role)
+    new_active = user.is_active if is_active is None else is_active
+    if user.is_active and user.role == Role.ADMIN and not (new_active and new_role == Role.ADMIN):
+        verb = "demote" if new_active else "deactivate"
+        if actor_id == user_id:
+            raise AdminLockout(f"an admin cannot {verb} their own account (user {user_id}); another admin must",
+                               user_id=user_id)
+        if len(rows) == 1:  # the user is the only active admin
+            raise AdminLockout(f"user {user_id} is the last active admin and cannot be {verb}d; "
+                               "make another user admin first", user_id=user_id)
+    user.role, user.is_active = new_role, new_active
     flush(session, f"user {user_id}")
     return user
 

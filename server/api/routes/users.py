@@ -13,7 +13,7 @@ from fastapi import APIRouter, Query, status
 
 from rac_core.vocabulary import Role
 from server.api.deps import Admin, AnyUser, PageDep, PathId, SessionDep
-from server.api.errors import ERROR_RESPONSES
+from server.api.errors import ERROR_RESPONSES, ErrorBody
 from server.api.routes._pages import to_page
 from server.api.schemas.common import Page
 from server.api.schemas.users import Me, UserCreate, UserPublic, UserUpdate
@@ -48,7 +48,14 @@ def get_user(user_id: PathId, session: SessionDep, _: Admin) -> UserPublic:
     return UserPublic.model_validate(repo.get_user(session, user_id))
 
 
-@router.patch("/{user_id:int}", response_model=UserPublic)
-def update_user(user_id: PathId, body: UserUpdate, session: SessionDep, _: Admin) -> UserPublic:
-    """Change a user's role or deactivate them (their tokens stop working)."""
-    return UserPublic.model_validate(repo.update_user(session, user_id, **body.model_dump(exclude_none=True)))
+@router.patch(
+    "/{user_id:int}",
+    response_model=UserPublic,
+    responses={409: {"model": ErrorBody, "description": "An admin's own account cannot be deactivated or demoted "
+                     "by themselves, nor the last active admin's by anyone; nothing changed"}},
+)
+def update_user(user_id: PathId, body: UserUpdate, session: SessionDep, principal: Admin) -> UserPublic:
+    """Change a user's role or deactivate them (their tokens stop working). 409 for an admin
+    deactivating or demoting themselves, or the last active admin."""
+    changes = body.model_dump(exclude_none=True)
+    return UserPublic.model_validate(repo.update_user(session, user_id, actor_id=principal.user_id, **changes))

@@ -57,3 +57,35 @@ def test_tokens_of_unknown_users_are_404(admin):
     assert admin.post("/users/999/tokens", json={"name": "x"}).status_code == 404
     assert admin.get("/users/999/tokens").status_code == 404
     assert admin.post("/tokens/999/revoke").status_code == 404
+
+
+@pytest.mark.parametrize("change", [{"is_active": False}, {"role": "supervisor"},
+                                    {"role": "operator", "is_active": False}])
+def test_an_admin_cannot_deactivate_or_demote_themselves(admin, api, callers, change):
+    me = callers.user_ids["admin"]
+    assert api.as_(callers.tokens["bootstrap"]).post("/users", json={"name": "bea", "role": "admin"}).status_code == 201
+    r = admin.patch(f"/users/{me}", json=change)
+    assert r.status_code == 409, r.text
+    assert r.json()["error"] == "AdminLockout" and "their own account" in r.json()["message"]
+    assert r.json()["context"] == {"user_id": me}
+    assert admin.get(f"/users/{me}").json()["role"] == "admin"  # still active, still an admin: the token works
+
+
+def test_the_last_active_admin_is_kept_whoever_asks(admin, api, callers):
+    bootstrap = api.as_(callers.tokens["bootstrap"])
+    only = callers.user_ids["admin"]
+    for change in ({"is_active": False}, {"role": "operator"}):
+        r = bootstrap.patch(f"/users/{only}", json=change)
+        assert r.status_code == 409 and f"user {only} is the last active admin" in r.json()["message"], r.text
+    assert (admin.get(f"/users/{only}").json()["is_active"], admin.get("/users/me").json()["role"]) == (True, "admin")
+    bea = admin.post("/users", json={"name": "bea", "role": "admin"}).json()["id"]
+    assert bootstrap.patch(f"/users/{only}", json={"role": "supervisor"}).json()["role"] == "supervisor"
+    assert admin.get("/users").status_code == 403  # demoted by another, as intended
+    r = bootstrap.patch(f"/users/{bea}", json={"is_active": False})
+    assert r.status_code == 409 and "last active admin" in r.json()["message"]
+
+
+def test_the_openapi_document_says_when_a_user_change_is_refused(app):
+    refused = app.openapi()["paths"]["/api/v1/users/{user_id}"]["patch"]["responses"]["409"]
+    assert "last active admin" in refused["description"] and "themselves" in refused["description"]
+    assert refused["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorBody"}
