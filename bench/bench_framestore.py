@@ -67,24 +67,25 @@ CODEC_TABLE = {  # label -> (encoder, options, pixel format)
 
 
 def rendered(n: int) -> np.ndarray:
-    """``n`` ticks of the sim task driven by the scripted expert: (n, 3, SIZE, SIZE, 3) uint8."""
+    """``n`` ticks of the sim task driven by the scripted expert: (n, 3, SIZE, SIZE, 3) uint8.
+
+    The backend's render process draws them, as on a station: EGL in this process would load Mesa's
+    LLVM (llvmpipe), and lerobot's import of torch._dynamo then loads Triton's own LLVM, whose
+    initializers bind to Mesa's copy and crash the process (a segmentation fault).
+    """
     from rac_core.sim.env import SimBackend, SimConfig
     from rac_core.sim.expert import ScriptedExpert
-    from rac_core.sim.renderer import InlineRenderer
 
-    backend = SimBackend(SimConfig())
-    backend.connect()
-    backend.reset(seed=3)
-    expert = ScriptedExpert(backend, seed=3)
-    renderer = InlineRenderer(backend.physics.xml, CAMERA_NAMES, SIZE, SIZE)
+    backend = SimBackend(SimConfig(cameras=CAMERA_NAMES, image_size=(SIZE, SIZE), sync_images=True))
     out = np.empty((n, len(CAMERA_NAMES), SIZE, SIZE, 3), np.uint8)
-    for i in range(n):
-        images = renderer.render(backend.physics.data.qpos)
-        for k, cam in enumerate(CAMERA_NAMES):
-            out[i, k] = images[cam]
-        backend.act(expert.act(backend.observe(images=False)))
-    renderer.close()
-    backend.close()
+    with backend:
+        backend.reset(seed=3)
+        expert = ScriptedExpert(backend, seed=3)
+        for i in range(n):
+            obs = backend.observe()  # waits for the frames of this tick's state
+            for k, cam in enumerate(CAMERA_NAMES):
+                out[i, k] = obs.images[cam]
+            backend.act(expert.act(obs))
     return out
 
 
@@ -255,11 +256,14 @@ def main() -> None:
 
         # 5. reads
         order = np.random.default_rng(1).integers(0, n, args.reads)
-        def rates(count: int, run) -> str:  # noqa: ANN001 - frames/s of wall time, and per CPU second
+        def timed(count: int, run) -> tuple[float, str]:  # noqa: ANN001 - frames/s of wall time, and the row text
             wall, cpu = time.perf_counter(), time.process_time()
             run()
             wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
-            return f"{count / wall:7.1f} frames/s ({count / cpu:7.1f} per CPU s)"
+            return count / wall, f"{count / wall:7.1f} frames/s ({count / cpu:7.1f} per CPU s)"
+
+        def rates(count: int, run) -> str:  # noqa: ANN001
+            return timed(count, run)[1]
 
         for label, eid in (("JPEG ", 2), ("video", 1)):
             r = store.reader(eid)
@@ -276,10 +280,10 @@ def main() -> None:
             dataset[0]
             ours = store.reader(1)
             ours.frame(0)
-            le_real = rates(args.reads, lambda: [dataset[int(i)] for i in order])
-            again = rates(args.reads, lambda: [ours.frame(int(i)) for i in order])  # right after, same load
+            le_fps, le_real = timed(args.reads, lambda: [dataset[int(i)] for i in order])
+            our_fps, again = timed(args.reads, lambda: [ours.frame(int(i)) for i in order])  # right after, same load
             print(f"read      LeRobotDataset ({dataset.video_backend}): random frame, 3 images {le_real}; "
-                  f"video form right after it {again}")
+                  f"video form right after it {again}: x{our_fps / le_fps:.2f} LeRobotDataset's")
         else:
             print("read      LeRobotDataset: lerobot is not installed here; the PyAV path above is only a proxy "
                   "(LeRobotDataset keeps one torchcodec decoder per file)")
