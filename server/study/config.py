@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 from rac_core.errors import InvalidInput
 from rac_core.station import EPISODE_LIMIT_S
 from rac_core.strict_config import refuse_unknown_keys
-from rac_core.text import is_blank
+from rac_core.text import check_name
 from rac_core.vocabulary import Protocol
 
 if TYPE_CHECKING:  # the learning loop imports torch: a config (read by the API's study routes) must not
@@ -91,8 +91,9 @@ class StudyConfig:
         for name in ("name", "arms"):
             if name not in raw:
                 raise InvalidInput(f"study config needs {name!r}", field=name)
-        if not isinstance(raw["name"], str) or is_blank(raw["name"]) or "/" in raw["name"]:
-            raise InvalidInput("name must be a non-empty string without '/'", field="name")
+        if not isinstance(raw["name"], str) or "/" in raw["name"]:
+            raise InvalidInput("name must be a string without '/'", field="name")
+        check_name(raw["name"])  # as the API's /studies/{name} and the repository take it
         _check_arms(raw["arms"])
         ints = {"demos": 1, "rounds": 1, "round_budget": 1, "max_round_episodes": 1, "trials": 1, "eval_seed": 0}
         for name, least in ints.items():

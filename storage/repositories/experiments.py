@@ -8,6 +8,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import Conflict, InvalidInput, NotFound
+from rac_core.text import check_name
 from rac_core.vocabulary import ExperimentStatus, Protocol
 from storage.models import Experiment, Round
 from storage.repositories.common import Page, flush, paginate
@@ -15,6 +16,8 @@ from storage.repositories.tasks import get_task
 
 
 def _check_name_free(session: Session, name: str, *, except_id: int | None = None) -> None:
+    """InvalidInput when ``name`` is no name (rac_core.text), Conflict when another experiment has it."""
+    check_name(name)
     other = session.scalar(select(Experiment.id).where(Experiment.name == name))
     if other is not None and other != except_id:
         raise Conflict(f"an experiment named {name!r} already exists (id {other})", experiment_id=other)

@@ -6,6 +6,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import Conflict, InvalidInput, NotFound
+from rac_core.text import check_name
 from storage.models import Station
 from storage.repositories.common import Page, flush, paginate
 from storage.repositories.users import get_user
@@ -14,7 +15,8 @@ BACKENDS = ("sim", "robot")  # the kinds of backend a station can drive
 
 
 def create_station(session: Session, *, name: str, backend: str = "sim") -> Station:
-    """Create a station. Conflict if the name is taken."""
+    """Create a station. Conflict if the name is taken, InvalidInput if it is no name (rac_core.text)."""
+    check_name(name)
     if backend not in BACKENDS:
         raise InvalidInput(f"backend must be one of {list(BACKENDS)}, got {backend!r}", field="backend")
     other = session.scalar(select(Station.id).where(Station.name == name))

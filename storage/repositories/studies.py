@@ -9,7 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import InvalidInput, NotFound
-from rac_core.text import is_blank
+from rac_core.text import check_name
 from storage.models import StudyReport, utcnow
 from storage.repositories.common import flush
 
@@ -21,10 +21,11 @@ class NoStudyReport(NotFound):
 def upsert_report(session: Session, name: str, report: dict[str, Any], *, complete: bool) -> StudyReport:
     """Store ``report`` as the study's report, replacing the one it had; ``complete``: every step done.
 
-    InvalidInput for an empty name or a report that is not a JSON object.
+    InvalidInput for a name that is no name (rac_core.text) or a report that is not a JSON object.
     """
-    if not isinstance(name, str) or is_blank(name):
+    if not isinstance(name, str):
         raise InvalidInput("a study report needs the study's name", field="name")
+    check_name(name)
     if not isinstance(report, dict):
         raise InvalidInput("a study report is a JSON object", field="report")
     row = session.scalar(select(StudyReport).where(StudyReport.name == name))

@@ -8,30 +8,33 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import Conflict, InvalidInput, NotFound
-from rac_core.text import trim
+from rac_core.text import check_name, trim
 from storage.models import Experiment, Task
 from storage.repositories.common import Page, flush, paginate
 
 
 def _check_subtasks(subtasks: Sequence[str]) -> list[str]:
-    names = [trim(s) for s in subtasks]
-    if not names:
+    if not subtasks:
         raise InvalidInput("subtasks must name at least one sub-task", field="subtasks")
-    if any(not n for n in names):
-        raise InvalidInput("subtasks: every sub-task name must be non-empty", field="subtasks")
+    for i, s in enumerate(subtasks):
+        check_name(s, f"subtasks[{i}]")
+    names = [trim(s) for s in subtasks]
     if len(set(names)) != len(names):
         raise InvalidInput(f"subtasks: names must be unique, got {names}", field="subtasks")
     return names
 
 
 def _check_name_free(session: Session, name: str, *, except_id: int | None = None) -> None:
+    """InvalidInput when ``name`` is no name (rac_core.text), Conflict when another task has it."""
+    check_name(name)
     other = session.scalar(select(Task.id).where(Task.name == name))
     if other is not None and other != except_id:
         raise Conflict(f"a task named {name!r} already exists (id {other})", task_id=other)
 
 
 def create_task(session: Session, *, name: str, subtasks: Sequence[str], description: str = "") -> Task:
-    """Create a task. Conflict if the name is taken, InvalidInput for empty or repeated sub-tasks."""
+    """Create a task. Conflict if the name is taken, InvalidInput for a name or sub-task that is no
+    name (rac_core.text: blank, or holding a control or format character) or repeated sub-tasks."""
     names = _check_subtasks(subtasks)
     _check_name_free(session, name)
     task = Task(name=name, subtasks=names, description=description)

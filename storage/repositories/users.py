@@ -8,16 +8,15 @@ from sqlalchemy import and_, or_, select
 from sqlalchemy.orm import Session
 
 from rac_core.errors import AdminLockout, Conflict, InvalidInput, NotFound
-from rac_core.text import is_blank
+from rac_core.text import check_name
 from rac_core.vocabulary import Role
 from storage.models import ApiToken, User, utcnow
 from storage.repositories.common import Page, flush, paginate
 
 
 def create_user(session: Session, *, name: str, role: Role) -> User:
-    """Create an active user. Conflict if the name is taken."""
-    if is_blank(name):
-        raise InvalidInput("name must not be empty", field="name")
+    """Create an active user. Conflict if the name is taken, InvalidInput if it is no name (rac_core.text)."""
+    check_name(name)
     other = session.scalar(select(User.id).where(User.name == name))
     if other is not None:
         raise Conflict(f"a user named {name!r} already exists (id {other})", user_id=other)

@@ -1,5 +1,6 @@
 """rac_core.text: one set of whitespace, read alike by Python, by ECMA-262 (what a client checking
-the OpenAPI document runs) and by the trimming, so that a BOM is whitespace to all of them."""
+the OpenAPI document runs) and by the trimming, so that a BOM is whitespace to all of them; and the
+rule for names, which refuses every control and format character, the invisible ones."""
 
 from __future__ import annotations
 
@@ -8,10 +9,23 @@ import re
 import shutil
 import subprocess
 import sys
+import unicodedata
 
 import pytest
 
-from rac_core.text import WHITESPACE, WHITESPACE_CLASS, is_blank, trim
+from rac_core.errors import InvalidInput
+from rac_core.text import (
+    CONTROL,
+    FORMAT,
+    FORMAT_CLASS,
+    NAME_PATTERN,
+    WHITESPACE,
+    WHITESPACE_CLASS,
+    check_name,
+    is_blank,
+    name_problem,
+    trim,
+)
 
 PYTHON_SPACES = {chr(c) for c in range(sys.maxunicode + 1) if chr(c).isspace()}
 
@@ -43,9 +57,25 @@ def test_ecma_262_reads_the_class_as_exactly_the_set_and_its_own_whitespace_with
     assert {chr(c) for c in found["spaces"]} <= set(WHITESPACE)
 
 
-def test_python_reads_the_class_as_exactly_the_set():
-    one = re.compile(f"[{WHITESPACE_CLASS}]")
-    assert {chr(c) for c in range(sys.maxunicode + 1) if one.fullmatch(chr(c))} == set(WHITESPACE)
+@pytest.mark.skipif(shutil.which("node") is None, reason="node runs ECMA-262's regular expressions")
+def test_ecma_262_reads_the_format_class_as_exactly_the_format_characters():
+    out = subprocess.run(["node", "-e", ECMA, FORMAT_CLASS], capture_output=True, text=True, check=True,
+                         timeout=120).stdout
+    assert {chr(c) for c in json.loads(out)["inClass"]} == set(FORMAT)
+
+
+@pytest.mark.parametrize(("chars", "cls"), [(WHITESPACE, WHITESPACE_CLASS), (FORMAT, FORMAT_CLASS)])
+def test_python_reads_the_class_as_exactly_the_set(chars, cls):
+    one = re.compile(f"[{cls}]")
+    assert {chr(c) for c in range(sys.maxunicode + 1) if one.fullmatch(chr(c))} == set(chars)
+
+
+def test_format_is_every_format_character_of_the_basic_multilingual_plane():
+    cf = {chr(c) for c in range(sys.maxunicode + 1) if unicodedata.category(chr(c)) == "Cf"}
+    assert set(FORMAT) == {c for c in cf if ord(c) <= 0xFFFF}
+    assert {"\u200b", "\u200c", "\u200d", "\u2060", "\ufeff", "\xad", "\u202e", "\u2066", "\u2069"} <= set(FORMAT)
+    # beyond the plane, where no pattern spelling reads alike everywhere, names may hold them
+    assert name_problem("flag \U0001f3f4\U000e0067\U000e0062\U000e007f") is None
 
 
 def test_trim_takes_a_bom_and_other_odd_whitespace_off_the_ends_only():
@@ -54,7 +84,59 @@ def test_trim_takes_a_bom_and_other_odd_whitespace_off_the_ends_only():
     assert trim("\x1c\x85a") == "a"  # what str.strip takes off, trim does too
 
 
-def test_blank_is_nothing_but_whitespace():
+def test_blank_is_nothing_but_whitespace_and_format_characters():
     assert is_blank("") and is_blank("\ufeff") and is_blank(" \u00a0\u2000\t")
-    # a zero-width space is a format character, not whitespace, to Python and ECMA-262 alike
-    assert not is_blank("\u200b") and not is_blank("\ufeffa")
+    # a zero-width space is a format character, not whitespace, to Python and ECMA-262 alike: it
+    # shows nothing all the same
+    assert is_blank("\u200b") and is_blank(" \u200d\u2060\u00ad\u202e ")
+    assert not is_blank("\ufeffa") and not is_blank("\u200bnote")
+    assert trim("\u200ba ") == "\u200ba"  # format characters are no whitespace to trim
+
+
+def _is_name_by_the_rule(text: str) -> bool:
+    """The docstring's rule, written out without a regular expression: no control character, and
+    once the whitespace at the ends is trimmed, something left and no format character in it."""
+    core = trim(text)
+    return not any(c in CONTROL for c in text) and bool(core) and not any(c in FORMAT for c in core)
+
+
+# every control, format and whitespace character of the plane and one in 97 of the rest, alone,
+# at either end and inside a name
+_SWEEP = [c for c in map(chr, range(0x10000)) if not 0xD800 <= ord(c) < 0xE000
+          and (c in CONTROL or c in FORMAT or c in WHITESPACE or ord(c) % 97 == 0)]
+
+
+def test_the_name_pattern_is_the_rule_for_every_character():
+    pattern = re.compile(NAME_PATTERN)
+    disagree = [form for c in _SWEEP for form in (c, c + "a", "a" + c, "a" + c + "b", c + "a" + c)
+                if bool(pattern.fullmatch(form)) != _is_name_by_the_rule(form)
+                or (name_problem(form) is None) != _is_name_by_the_rule(form)]
+    assert not disagree, [ascii(t) for t in disagree[:10]]
+    assert all(not pattern.fullmatch(f"a{c}b") for c in FORMAT)  # none inside a name, a BOM included
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("\u200b", "holds U+200B ZERO WIDTH SPACE, a format character"),
+        ("al\u200bice", "holds U+200B ZERO WIDTH SPACE"),
+        ("\ufeffshirt\ufeffhanging", "holds U+FEFF ZERO WIDTH NO-BREAK SPACE"),
+        ("\u202eevil", "holds U+202E RIGHT-TO-LEFT OVERRIDE"),
+        ("co\u00adop", "holds U+00AD SOFT HYPHEN"),
+        ("\U0001f469\u200d\U0001f52c", "holds U+200D ZERO WIDTH JOINER"),
+        ("a\nb", "holds U+000A, a control character"),
+        (" \u3000\ufeff", "must hold a character other than whitespace"),
+    ],
+)
+def test_a_name_problem_names_the_character(text, words):
+    problem = name_problem(text)
+    assert problem is not None and words in problem, problem
+    with pytest.raises(InvalidInput, match=f"^station {re.escape(words)}") as refused:
+        check_name(text, "station")
+    assert refused.value.context == {"field": "station"}
+
+
+def test_names_with_whitespace_at_their_ends_a_bom_too_are_names():
+    for text in ("shirt hanging", "\ufeffshirt\u3000", " a ", "Zoë", "\u0645\u0631\u06cc\u0645", "\U0001f916 bot"):
+        assert name_problem(text) is None, ascii(text)
+        check_name(text)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from typing import Annotated, Any, Generic, TypeVar, Union
 
 from pydantic import (
@@ -23,7 +23,7 @@ from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import CoreSchema, PydanticCustomError, core_schema
 from typing_extensions import TypeAliasType
 
-from rac_core.text import WHITESPACE_CLASS, trim
+from rac_core.text import FORMAT_CLASS, NAME_PATTERN, WHITESPACE_CLASS, name_problem, trim
 from rac_core.vocabulary import MAX_INT32
 
 MAX_JSON_DEPTH = 32  # levels of nested objects/arrays a free-form JSON field may have
@@ -31,12 +31,13 @@ MAX_JSON_CHARS = 64 * 1024  # characters a free-form JSON field may take as comp
 
 
 class _Matches:
-    """Refuse text that ``pattern`` does not match, saying ``rule`` in words, and publish the
-    pattern in the schema, so that a client checks what the server checks. The pattern's classes
-    are spelled as escapes (rac_core.text), which every engine that reads it takes alike."""
+    """Refuse text that ``pattern`` does not match, saying ``rule`` in words (or what ``explain``
+    says of the text), and publish the pattern in the schema, so that a client checks what the
+    server checks. The pattern's classes are spelled as escapes (rac_core.text), which every engine
+    that reads it takes alike."""
 
-    def __init__(self, pattern: str, rule: str) -> None:
-        self.pattern, self.rule = pattern, rule
+    def __init__(self, pattern: str, rule: str, explain: Callable[[str], str | None] | None = None) -> None:
+        self.pattern, self.rule, self.explain = pattern, rule, explain
         self._regex = re.compile(pattern)
 
     def __get_pydantic_core_schema__(self, source: Any, handler: GetCoreSchemaHandler) -> CoreSchema:
@@ -47,21 +48,22 @@ class _Matches:
 
     def _check(self, text: str) -> str:
         if not self._regex.fullmatch(text):
-            raise PydanticCustomError("string_pattern_mismatch", self.rule, {"pattern": self.pattern})
+            words = (self.explain(text) if self.explain else None) or self.rule
+            # the words are data, not a format string: a "{" in them must stay as it is
+            raise PydanticCustomError("string_pattern_mismatch", "{rule}", {"rule": words, "pattern": self.pattern})
         return text
 
 
 # The names and texts below are trimmed of rac_core.text's WHITESPACE (a leading BOM too) after
 # their length and pattern are checked on the text as sent, which is what the published
 # maxLength and pattern describe; "not all whitespace" is in the pattern, with the same set.
-_CONTROL = r"\x00-\x1f\x7f-\x9f"  # C0 and C1 control characters and DEL
-# A name: 1-128 printable characters (no C0 or C1 control character), not all whitespace, so a
-# client reading the schema knows that " " or "\ufeff" is no name.
-NAME_PATTERN = rf"^[^{_CONTROL}]*[^{_CONTROL}{WHITESPACE_CLASS}][^{_CONTROL}]*$"
+# A name: 1-128 characters, no control and no format character (rac_core.text says why), not all
+# whitespace, so a client reading the schema knows that " ", "\ufeff" or "a\u200bb" is no name.
 Name = Annotated[
     str,
     StringConstraints(min_length=1, max_length=128),
-    _Matches(NAME_PATTERN, "must hold a character other than whitespace, and no control character"),
+    _Matches(NAME_PATTERN, "must hold a character other than whitespace, and no control or format character",
+             name_problem),
     AfterValidator(trim),
 ]
 # Text without NUL characters, which PostgreSQL refuses in text and JSON alike: free texts, and
@@ -70,14 +72,16 @@ NO_NUL_PATTERN = r"^[^\x00]*$"
 _NO_NUL = re.compile(NO_NUL_PATTERN)
 # Free text without NUL characters, at most 10 000 characters.
 Text = Annotated[str, StringConstraints(max_length=10_000, pattern=NO_NUL_PATTERN)]
-# Text without NUL that holds something other than whitespace.
-NOT_BLANK_PATTERN = rf"^[^\x00]*[^\x00{WHITESPACE_CLASS}][^\x00]*$"
-_NOT_BLANK = _Matches(NOT_BLANK_PATTERN, "must hold a character other than whitespace, and no NUL character")
+# Text without NUL that shows something: a character other than whitespace and format characters
+# (rac_core.text's is_blank, which the repositories ask).
+NOT_BLANK_PATTERN = rf"^[^\x00]*[^\x00{WHITESPACE_CLASS}{FORMAT_CLASS}][^\x00]*$"
+_NOT_BLANK = _Matches(NOT_BLANK_PATTERN, "must hold a character other than whitespace and format characters, "
+                                         "and no NUL character")
 
 
 def trimmed_text(max_length: int) -> Any:
     """The type of a text that must say something: at most ``max_length`` characters as sent, no
-    NUL, not all whitespace; trimmed."""
+    NUL, not only whitespace and format characters; trimmed."""
     return Annotated[str, StringConstraints(min_length=1, max_length=max_length), _NOT_BLANK, AfterValidator(trim)]
 
 

@@ -388,7 +388,7 @@ def test_a_reason_of_a_bom_is_refused_and_the_episode_stays_in(supervisor, world
 # each, in ECMA-262 (node) and Python, against the server
 _SWEEP = [c for c in map(chr, range(0x10000)) if not 0xD800 <= ord(c) < 0xE000
           and (unicodedata.category(c) in {"Cc", "Cf", "Zs", "Zl", "Zp"} or ord(c) % 97 == 0)]
-_FORMS = [form for c in _SWEEP for form in (c, c + "a", "a" + c + "b")]
+_FORMS = [form for c in _SWEEP for form in (c, c + "a", "a" + c, "a" + c + "b")]
 _ECMA_VERDICTS = r"""
 const [pattern, maxLength] = [new RegExp(process.argv[1]), Number(process.argv[2])];
 const texts = JSON.parse(require("fs").readFileSync(0, "utf8"));
@@ -418,6 +418,52 @@ def test_the_published_pattern_and_the_server_agree_on_every_character(app, mode
     disagree = [t for t, e in zip(_FORMS, ecma, strict=True)
                 if not (e == bool(python.fullmatch(t)) == _server_takes(model, field, t))]
     assert not disagree, [ascii(t) for t in disagree[:10]]
+    # and what they agree on is the rule (rac_core.text): no format character inside a name; a text
+    # may hold one, but not only those
+    inside = {t: e for t, e in zip(_FORMS, ecma, strict=True) if len(t) == 3 and unicodedata.category(t[1]) == "Cf"}
+    assert inside and (not any(inside.values()) if model is TaskCreate else all(inside.values()))
+    alone = {t: e for t, e in zip(_FORMS, ecma, strict=True) if len(t) == 1 and unicodedata.category(t) == "Cf"}
+    assert alone and not any(alone.values())
+
+
+@pytest.mark.parametrize(
+    ("route", "body", "field"),
+    [
+        ("/tasks", {"name": "shirt\u200bhanging", "subtasks": ["a"]}, "body.name"),
+        ("/tasks", {"name": "t", "subtasks": ["reach", "\u200b"]}, "body.subtasks.1"),
+        ("/stations", {"name": "\u200b"}, "body.name"),
+        ("/users", {"name": "al\u200bice", "role": "operator"}, "body.name"),
+        ("/users", {"name": "\u202eecila", "role": "admin"}, "body.name"),  # a bidi override
+        ("/users", {"name": "ali\ufeffce", "role": "operator"}, "body.name"),  # a BOM inside
+    ],
+)
+def test_a_name_with_a_format_character_is_refused_naming_the_field(app, admin, route, body, field):
+    assert not re.fullmatch(_property(app, "UserCreate", "name")["pattern"], "al\u200bice")
+    before = _counts(admin)
+    r = admin.post(route, json=body)
+    assert r.status_code == 422, r.text
+    assert f"{field}: holds U+" in r.json()["message"] and "a format character" in r.json()["message"], r.text
+    assert _counts(admin) == before
+
+
+def test_a_name_with_a_format_character_cannot_rename_either(supervisor, world):
+    task, exp = world.task(), world.experiment()
+    names = supervisor.get(f"/tasks/{task}").json()["name"], supervisor.get(f"/experiments/{exp}").json()["name"]
+    r = supervisor.patch(f"/tasks/{task}", json={"name": "t\u2060x"})
+    assert r.status_code == 422 and "body.name: holds U+2060 WORD JOINER" in r.json()["message"], r.text
+    r = supervisor.patch(f"/experiments/{exp}", json={"name": "\u200de"})
+    assert r.status_code == 422 and "body.name: holds U+200D" in r.json()["message"], r.text
+    after = supervisor.get(f"/tasks/{task}").json()["name"], supervisor.get(f"/experiments/{exp}").json()["name"]
+    assert after == names
+
+
+def test_a_reason_may_hold_a_format_character_but_not_only_those(supervisor, world):
+    episode = world.episode()
+    r = supervisor.post(f"/episodes/{episode}/exclude", json={"reason": "\u200b\u2060 "})
+    assert r.status_code == 422 and "body.reason" in r.json()["message"] and "format" in r.json()["message"]
+    assert supervisor.get(f"/episodes/{episode}").json()["excluded"] is False
+    r = supervisor.post(f"/episodes/{episode}/exclude", json={"reason": "\u0645\u06cc\u200c\u062e grasp slipped"})
+    assert r.status_code == 200, r.text
 
 
 # -- over a real socket --------------------------------------------------------------------------

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import json
 
+import pytest
+from sqlalchemy import func, select
+
 from storage.db import Database
+from storage.models import Station, Task, User
 from storage.repositories import stations, tasks
 
 
@@ -96,4 +100,26 @@ def test_names_lose_a_bom_and_odd_whitespace_as_the_api_trims_them(rac_cli):
     assert made.exit_code == 0, made.output
     assert "created task 'assembly' (id 1): insert -> seat" in made.output
     blank = rac_cli(["user", "create", "\ufeff", "--role", "operator"])
-    assert blank.exit_code == 1 and "name must not be empty" in blank.output
+    assert blank.exit_code == 1 and "name must hold a character other than whitespace" in blank.output
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["user", "create", "al\u200bice"], "name holds U+200B ZERO WIDTH SPACE, a format character"),
+        (["station", "create", "\u2060"], "name holds U+2060 WORD JOINER"),
+        (["task", "create", "assembly", "--subtasks", "insert,se\u00adat"], "subtasks[1] holds U+00AD SOFT HYPHEN"),
+        (["user", "create", "\u202eadmin"], "name holds U+202E RIGHT-TO-LEFT OVERRIDE"),
+    ],
+)
+def test_a_name_with_a_format_character_is_refused_in_one_line_as_the_api_refuses_it(rac_cli, sqlite_url, args,
+                                                                                      words):
+    refused = rac_cli(args)
+    assert refused.exit_code == 1, refused.output
+    assert words in refused.output and len(refused.output.strip().splitlines()) == 1, refused.output
+    db = Database(sqlite_url)
+    try:
+        with db.session() as session:
+            assert [session.scalar(select(func.count()).select_from(m)) for m in (User, Station, Task)] == [0, 0, 0]
+    finally:
+        db.dispose()
