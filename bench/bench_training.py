@@ -16,8 +16,11 @@ What the worker runs, and what it would cost without the policy's own machinery,
 
 Each is timed in float32 and with bfloat16 autocast (``TrainConfig.bf16``), on one torch thread
 by default, after a warm-up; the figures are the steady state (the Trainer's own report over its
-second half). Prints samples/s per row and policy / plain per precision. Check ``uptime`` first:
-another process on the same core makes every figure smaller.
+second half). Prints samples/s per row and policy / plain per precision, then one last line,
+``samples_per_s N (...)``: the policy's figure in the recipe's precision, the quantity the worker
+reports under that name (``TrainProgress.samples_per_s``, a job's ``progress.samples_per_s``) and the
+one the README quotes. Check ``uptime`` first: another process on the same core makes every figure
+smaller.
 
 Usage:
     python bench/bench_training.py
@@ -134,8 +137,8 @@ def main() -> None:
             bar.advance(task)
             rows.append((bf16, rate, params, plain, plain_params, batch, onednn))
     table = Table(title=f"training {PRESET}, {args.threads} thread(s), batch {rows[0][5]}")
-    for col in ("precision", "policy samples/s", "plain stack samples/s", "policy / plain", "plain, oneDNN samples/s",
-                "policy / plain oneDNN", "params (policy, plain)"):
+    for col in ("precision", "policy samples_per_s", "plain stack samples/s", "policy / plain",
+                "plain, oneDNN samples/s", "policy / plain oneDNN", "params (policy, plain)"):
         table.add_column(col)
     for bf16, rate, params, plain, plain_params, _, onednn in rows:
         table.add_row("bf16 autocast" if bf16 else "float32", f"{rate:,.0f}", f"{plain:,.0f}", f"{rate / plain:.2f}",
@@ -143,9 +146,10 @@ def main() -> None:
     console.print(table)
     recipe = training_recipe(PRESET)
     chosen = next(r for r in rows if r[0] == bool(recipe.get("bf16", False)))
-    console.print(f"the recipe trains in {'bf16 autocast' if chosen[0] else 'float32'}: {chosen[1]:,.0f} samples/s, "
-                  f"{chosen[1] / chosen[3]:.2f} of the plain stack in the same precision, "
-                  f"{chosen[1] / rows[0][3]:.2f} of the float32 plain stack")
+    # the worker's figure under the worker's name, on one line whatever the terminal's width
+    console.print(f"samples_per_s {chosen[1]:,.0f} ({'bf16 autocast' if chosen[0] else 'float32'}, the recipe's "
+                  f"precision; {chosen[1] / chosen[3]:.2f} of the plain stack in the same precision, "
+                  f"{chosen[1] / rows[0][3]:.2f} of the float32 plain stack)", soft_wrap=True)
 
 
 if __name__ == "__main__":

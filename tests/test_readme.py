@@ -44,6 +44,37 @@ def test_readme_lists_every_setting():
     assert not missing, f"README does not document: {missing}"
 
 
+# The README's training throughput: where it comes from, and the bench prints that quantity by name.
+README_THROUGHPUT = re.compile(
+    r"The worker reports training throughput as `samples_per_s` \(`TrainProgress\.samples_per_s`.*?"
+    r"The figure quoted here comes from `python (bench/bench_training\.py)`.*?the same quantity under the same"
+    r"\s+name \(its\s+last\s+line, `samples_per_s N`\):\s+([\d,]+) on one idle core in float32.*?"
+    r"measured\s+at\s+commit\s+([0-9a-f]{7,40})", re.S)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_the_readme_throughput_is_the_figure_bench_training_prints_by_that_name():
+    """A timing cannot be checked in a test: what is checked is that the README's figure says which
+    bench printed it and at which commit, and that the bench (run here at a few steps) prints the
+    worker's ``samples_per_s`` under that name on its last line, as the README says it does."""
+    import os
+    import subprocess
+    import sys
+
+    stated = README_THROUGHPUT.search(README)
+    assert stated, "the README no longer says where its samples/s figure comes from, as this test reads it"
+    bench, figure, _ = stated.groups()
+    assert int(figure.replace(",", "")) > 0
+    root = Path(__file__).resolve().parents[1]
+    run = subprocess.run([sys.executable, bench, "--steps", "4", "--samples", "512"], cwd=root, text=True,
+                         capture_output=True, timeout=540, env={**os.environ, "COLUMNS": "100"})
+    assert run.returncode == 0, run.stderr[-3000:]
+    lines = [line for line in run.stdout.splitlines() if line.strip()]
+    # the recipe trains in float32, as the README's figure is
+    assert re.fullmatch(r"samples_per_s [\d,]+ \(float32, the recipe's precision; .*\)", lines[-1]), lines[-1]
+
+
 # -- the collection round, run as written against a live `rac serve` ------------------------------
 
 ROUND_HEADING = "## A collection round, command by command"
