@@ -18,8 +18,9 @@ source's, since that id names a checkpoint of another database) and its wall-clo
 (``rac/t_wall_origin`` plus ``rac.t_wall``).
 
 All or nothing: the whole dataset is checked first (version, features and their shapes, every
-episode's rows, the round, its budget and the state size of the demos it holds), and a dataset
-that does not fit gets an error naming the feature and changes nothing. A file that cannot be read
+episode's rows, the round, its budget and the state size of the frames the experiment trains on:
+its rounds and a round 0 it shares), and a dataset that does not fit gets an error naming the
+feature and changes nothing. A file that cannot be read
 (truncated, not JSON or parquet, the wrong shape) gets a one-line error naming the file and what is
 wrong with it. A video feature the mapping does not use, and a frame rate other than the control
 rate, are refused unless asked for (``drop_unmapped_cameras``, ``resample``: each control tick
@@ -49,7 +50,7 @@ from server.interop.lerobot_export import EXTRA_FEATURES, image_key, image_time_
 from server.station.recorder import label_runs
 from storage.db import Database
 from storage.framestore import Frame, FrameStore
-from storage.repositories import budget, exports, segments
+from storage.repositories import budget, exports, segments, snapshots
 from storage.repositories import episodes as episodes_repo
 
 
@@ -274,17 +275,32 @@ class LeRobotImporter:
         return sorted(rows, key=lambda r: r["episode_index"])
 
     def _check_state_size(self, session: Any, rnd: Any, plan: _Plan) -> None:
-        """The dataset's state must be as wide as the demos the round holds: one policy trains on all."""
+        """The dataset's state must be as wide as the frames the experiment already holds: its rounds
+        and the round 0 it shares (``ROUND0_FROM``) are the snapshots D_0..k one policy trains on."""
         dim = int(plan.info["features"][plan.state]["shape"][0])
-        for episode in episodes_repo.list_episodes(session, round_id=rnd.id, offset=0, limit=50).items:
-            if not self.store.committed_frames(episode.id):
+        pools: list[dict[str, int]] = [{"experiment_id": rnd.experiment_id}]
+        source = snapshots.round0_source(session, rnd.experiment_id)
+        if source is not None:
+            pools.append({"round_id": budget.round_by_index(session, source, 0).id})
+        for where in pools:
+            held = self._held_state(session, where)
+            if held is None:
                 continue
-            held = self.store.reader(episode.id).state_dim
-            if held != dim:
+            episode, held_dim = held
+            if held_dim != dim:
+                what = "demos" if EpisodeMode(episode.mode) == EpisodeMode.DEMO else "frames"
                 raise DatasetMismatch(
-                    f"feature {plan.state!r} (state) is {dim}-D but round {rnd.index} (id {rnd.id}) already holds "
-                    f"{held}-D demos (episode {episode.id}): one policy cannot train on both", field=plan.state)
+                    f"feature {plan.state!r} (state) is {dim}-D but round {episode.round.index} (id "
+                    f"{episode.round_id}) of experiment {episode.round.experiment_id} already holds {held_dim}-D "
+                    f"{what} (episode {episode.id}): one policy cannot train on both", field=plan.state)
             return
+
+    def _held_state(self, session: Any, where: dict[str, int]) -> tuple[Any, int] | None:
+        """The first episode with frames among ``where``'s (an experiment, a round) and its state size."""
+        for episode in episodes_repo.list_episodes(session, offset=0, limit=50, **where).items:
+            if self.store.committed_frames(episode.id):
+                return episode, self.store.reader(episode.id).state_dim
+        return None
 
     @staticmethod
     def _vector(features: dict[str, Any], key: str, dim: int | None, what: str) -> None:

@@ -112,7 +112,7 @@ def _sim_demos(rec, name: str, *, episodes: int = 2, seconds: float = 1.0, seed:
 
 def test_the_round_trip_keeps_outcome_milestone_seed_and_wall_times(recorded):  # noqa: F811
     db, store = recorded["db"], recorded["store"]
-    source = _sim_demos(recorded, "timed-out")
+    source = _sim_demos(recorded, "timed-out", seconds=5.0)  # long enough to pass milestones, too short to finish
     out = recorded["tmp"] / "timed-out"
     LeRobotExporter(db, store, control_hz=HZ).export(source, out, all_frames=True)
     rows = pq.read_table(out / DATA).to_pydict()
@@ -130,6 +130,7 @@ def test_the_round_trip_keeps_outcome_milestone_seed_and_wall_times(recorded):  
     LeRobotImporter(db, store, control_hz=HZ).import_dataset(out, target)
     back = _round0(recorded, target)
     assert [e.outcome for e in originals] == [e.outcome for e in back] == ["failure", "failure"]  # timed out
+    assert all(e.milestone is not None and e.milestone >= 1 for e in originals)  # a milestone to lose
     assert [(e.seed, e.progress, e.milestone, e.failure_reason) for e in back] == [
         (e.seed, e.progress, e.milestone, e.failure_reason) for e in originals]
     assert [e.seed for e in back] == [5, 6]
@@ -154,6 +155,44 @@ def test_a_dataset_of_another_state_size_than_the_rounds_demos_is_refused(record
     assert [e.id for e in _round0(recorded, target)] == [e.id for e in before]
     with db.session() as s:
         assert budget.round_by_index(s, target, 0).charged == charged
+
+
+def test_a_later_round_is_refused_a_state_size_its_training_data_does_not_have(recorded):  # noqa: F811
+    """Round 1 of batched demos trains on D_0..1, and an arm's rounds on the round 0 it shares: 40-D
+    demos imported into round 1 over 39-D demos in round 0 are refused at import, not by the
+    worker's numpy error when it trains the round."""
+    from rac_core.vocabulary import Protocol
+    from storage.repositories import experiments
+    from storage.repositories.snapshots import ROUND0_FROM
+
+    db, store = recorded["db"], recorded["store"]
+    with db.session() as s:
+        task_id = experiments.get_experiment(s, recorded["experiment"]).task_id
+        made: dict[str, int] = {}
+        for name in ("batched", "arm"):
+            made[name] = experiments.create_experiment(
+                s, name=name, task_id=task_id, protocol=Protocol.BATCHED_DEMOS, round_budget=100_000, num_rounds=2,
+                config={ROUND0_FROM: made["batched"]} if name == "arm" else {}).id
+        source = made["batched"]
+        budget.open_round(s, source)
+    run_collection(db, store, CollectPlan(experiment_id=source, round_index=0, episodes=1, max_episode_s=1.0))
+    with db.session() as s:
+        budget.open_round(s, made["arm"])  # the arm's round 0 holds nothing: its D_0 is the source's
+        for exp in made.values():  # round 0 closed, round 1 collecting
+            budget.close_round(s, budget.round_by_index(s, exp, 0).id)
+            budget.open_round(s, exp)
+        round0 = budget.round_by_index(s, source, 0).id
+    root = _export(recorded, "forty-d")  # the recorded demos' 40-D state
+    importer = LeRobotImporter(db, store, control_hz=HZ)
+    for name, exp in made.items():
+        with pytest.raises(DatasetMismatch) as refused:
+            importer.import_dataset(root, exp, round_index=1)
+        message = refused.value.message
+        assert f"is 40-D but round 0 (id {round0}) of experiment {source} already holds 39-D demos" in message, (
+            name, message)
+        with db.session() as s:
+            rnd = budget.round_by_index(s, exp, 1)
+            assert rnd.charged == 0 and s.query(Episode).filter_by(round_id=rnd.id).count() == 0
 
 
 def test_an_unmapped_camera_is_refused_unless_dropped(recorded, rac_cli, tmp_path):  # noqa: F811
