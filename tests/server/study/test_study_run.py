@@ -159,6 +159,31 @@ def test_the_report_table_json_and_figures_show_what_the_db_holds(reference):
     assert all(f["verdict"] for f in report["findings"])
 
 
+def test_every_study_episode_names_the_checkpoint_that_drove_it(reference):
+    """An episode of round k >= 1 records the checkpoint of its arm's round k-1 (the one that round
+    rolled out); a demo (round 0, the batched arm's round) records none."""
+    report = reference.report()
+    trained = {(r["arm"], r["round"]): r["checkpoint_id"] for r in report["rows"]}
+    arm_of = {exp_id: arm for arm, exp_id in report["experiments"].items()}
+    db = Database(reference.url)
+    try:
+        with db.session() as s:
+            rows = s.execute(select(Round.experiment_id, Round.index, Episode.id, Episode.policy_checkpoint_id)
+                             .join(Round, Episode.round_id == Round.id)).all()
+    finally:
+        db.dispose()
+    driven: dict[tuple[str, int], set[int | None]] = {}
+    for experiment_id, index, episode_id, checkpoint_id in rows:
+        assert experiment_id in arm_of, f"episode {episode_id} is in experiment {experiment_id}, of no arm"
+        driven.setdefault((arm_of[experiment_id], index), set()).add(checkpoint_id)
+    assert driven.pop(("round-0", 0)) == {None}  # the shared demos
+    rolled_out = [(arm, k) for arm in QUICK.arms if arm != "batched" for k in range(1, QUICK.last_round(arm) + 1)]
+    assert sorted(k for k in driven if k[0] != "batched") == sorted(rolled_out)  # every such round collected
+    for (arm, k), ids in driven.items():
+        expected = {None} if arm == "batched" else {trained[arm, k - 1]}
+        assert ids == expected, (arm, k, ids, expected)
+
+
 def _episodes(url: str) -> list[dict]:
     db = Database(url)
     try:

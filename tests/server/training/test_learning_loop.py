@@ -11,7 +11,7 @@ from rac_core.vocabulary import RoundStatus
 from server.training.learning_loop import LearningLoop, LoopPlan
 from storage.db import Database
 from storage.framestore import FrameStore
-from storage.models import Checkpoint, DatasetSnapshot, Round
+from storage.models import Checkpoint, DatasetSnapshot, Episode, Round
 
 pytestmark = pytest.mark.slow
 
@@ -45,6 +45,9 @@ def test_a_rac_round_adds_human_frames_and_retrains_on_the_aggregate(sqlite_url,
         assert [r.status for r in rounds] == [RoundStatus.TRAINED, RoundStatus.TRAINED]
         snap = s.get(DatasetSnapshot, s.get(Checkpoint, second.checkpoint_id).snapshot_id)
         assert snap.num_frames == second.dataset_frames
+        # each episode names the checkpoint that drove it: none for the demos, pi_0 for round 1's roll-outs
+        driven = {r.index: {e.policy_checkpoint_id for e in s.query(Episode).filter_by(round_id=r.id)} for r in rounds}
+        assert driven == {0: {None}, 1: {first.checkpoint_id}}
     assert any("round 1:" in line and "human frames" in line for line in said)
     db.dispose()
 
