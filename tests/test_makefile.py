@@ -1,0 +1,28 @@
+"""`make run` on a fresh clone: pip installs without its build chatter (a fresh install once printed
+about 190 lines of warnings), and the last command is `rac serve`, whose start-up ends by saying
+where the console, /supervisor and /vr are and which token signs in (tests/rac_app/test_serve.py)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_make_run_installs_quietly_and_ends_with_rac_serve():
+    if shutil.which("make") is None:
+        pytest.skip("make is not installed")
+    # -n: print the commands a fresh clone runs (-B: as if nothing were built yet), run none of them
+    shown = subprocess.run(["make", "-n", "-B", "run"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert shown.returncode == 0, shown.stderr
+    commands = [line.strip() for line in shown.stdout.splitlines() if line.strip()]
+    installs = [c for c in commands if " install " in f" {c} " and "pip" in c]
+    assert len(installs) >= 2, commands  # pip itself, then the project
+    assert all("-qq" in c.split() for c in installs), installs
+    printed = [c for c in commands if c.startswith("echo ")]
+    assert len(printed) <= 1, printed  # one line saying what the wait is for
+    assert commands[-1] == ".venv/bin/rac serve", commands
