@@ -30,6 +30,7 @@ import mujoco
 import numpy as np
 
 from rac_core.heatmap import HeatmapBuilder, HeatmapOverlay, HeatmapParams, encode_png
+from rac_core.sim.renderer import gl_renderer
 from rac_core.tracking import (
     ProjectionTracker,
     Sam2Tracker,
@@ -88,7 +89,7 @@ class Scene:
         self.model = mujoco.MjModel.from_xml_string(SCENE)
         self.data = mujoco.MjData(self.model)
         mujoco.mj_forward(self.model, self.data)
-        self.renderer = mujoco.Renderer(self.model, height, width)
+        self.renderer = gl_renderer(self.model, height, width)  # Triton first: SAM2 imports it later
         self.camera = camera_from_mujoco(self.model, self.data, "overhead", width, height)
 
     def render(self, world: dict[str, np.ndarray], frames: range | list[int]) -> list[np.ndarray]:

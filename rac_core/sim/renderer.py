@@ -8,6 +8,16 @@ sequence locks (writer marks "in progress", reader retries a torn copy), so the 
 never waits on rendering: at most it repeats a memcpy.
 
 Rendering uses EGL (``MUJOCO_GL=egl``), with shadows, reflections and multisampling off.
+
+Every GL context of the project is made here, by ``gl_renderer`` (``InlineRenderer`` and so the
+render process use it), because of one ordering hazard: on Mesa's software EGL (llvmpipe) the
+first context loads the system libLLVM into the process, and a later ``import triton`` (which
+``torchvision``, ``torch._dynamo`` and lerobot pull in) then dies with a segmentation fault while
+libtriton.so's static initializers run against Mesa's LLVM symbols. Loaded the other way round,
+both work, so ``gl_renderer`` imports Triton first when it is installed. The product renders only
+in the render process, which makes all its imports before its context and none after, so it alone
+skips that import (0.3-0.4 s and about 75 MB per render process); code that renders in its own
+process (tests, benches, tools) keeps it.
 """
 
 from __future__ import annotations
@@ -31,6 +41,32 @@ class RenderError(RacError):
     """The render process failed to start or died."""
 
 
+def _load_triton_first() -> None:
+    """Import Triton, when installed, before this process makes a GL context (see the module docstring).
+
+    Costs 0.3-0.4 s and about 75 MB once per process; a no-op without Triton or once it is imported.
+    """
+    if "triton" in sys.modules:
+        return
+    try:
+        import triton  # noqa: F401 - loading libtriton.so before Mesa's LLVM is the point
+    except Exception:  # noqa: BLE001 - a Triton that cannot import cannot crash a later import either
+        pass
+
+
+def gl_renderer(model, height: int, width: int, *, triton_first: bool = True):  # noqa: ANN001, ANN201 - mujoco types
+    """A ``mujoco.Renderer`` for ``model`` at ``height`` x ``width``: the one place a GL context is made.
+
+    Use it instead of ``mujoco.Renderer``. It imports Triton first (see the module docstring);
+    ``triton_first=False`` is for the render process only, which imports nothing after its context.
+    """
+    import mujoco
+
+    if triton_first:
+        _load_triton_first()
+    return mujoco.Renderer(model, height, width)
+
+
 def _configure_scene(renderer) -> None:
     import mujoco
 
@@ -39,16 +75,19 @@ def _configure_scene(renderer) -> None:
 
 
 class InlineRenderer:
-    """Renders the given model's cameras in the calling process (the render process uses this too)."""
+    """Renders the given model's cameras in the calling process (the render process uses this too).
 
-    def __init__(self, xml: str, cameras: tuple[str, ...], height: int, width: int) -> None:
+    ``triton_first``: see ``gl_renderer``; leave it on anywhere but in the render process.
+    """
+
+    def __init__(self, xml: str, cameras: tuple[str, ...], height: int, width: int, *, triton_first: bool = True) -> None:
         import mujoco
 
         self._mujoco = mujoco
         self.model = mujoco.MjModel.from_xml_string(xml)
         self.data = mujoco.MjData(self.model)
         self.cameras = cameras
-        self.renderer = mujoco.Renderer(self.model, height, width)
+        self.renderer = gl_renderer(self.model, height, width, triton_first=triton_first)
         _configure_scene(self.renderer)
 
     def render(self, qpos: np.ndarray) -> dict[str, np.ndarray]:
@@ -101,7 +140,8 @@ def _child_main(argv: list[str]) -> int:
     req_arr = np.ndarray((_HEADER + nq,), dtype=np.float64, buffer=req.buf)
     hdr = np.ndarray((_OUT_HEADER,), dtype=np.float64, buffer=out.buf)
     frames = np.ndarray((len(cameras), height, width, 3), dtype=np.uint8, buffer=out.buf, offset=8 * _OUT_HEADER)
-    inline = InlineRenderer(xml, cameras, height, width)
+    # All of this process's imports are above and it imports nothing later: no Triton to load first.
+    inline = InlineRenderer(xml, cameras, height, width, triton_first=False)
     print("ready", flush=True)
     os.dup2(os.open(os.devnull, os.O_WRONLY), 1)  # nobody reads stdout any more: never block on it
     stdin = sys.stdin.fileno()

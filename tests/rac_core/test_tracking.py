@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from rac_core.errors import InvalidInput, NotFound
+from rac_core.sim.renderer import gl_renderer
 from rac_core.tracking import (
     CheckpointNotFound,
     InvalidCheckpoint,
@@ -214,7 +215,7 @@ def mujoco_scene():
     mujoco = pytest.importorskip("mujoco")
     model = mujoco.MjModel.from_xml_string(MJCF)
     data = mujoco.MjData(model)
-    renderer = mujoco.Renderer(model, 240, 320)
+    renderer = gl_renderer(model, 240, 320)
     yield mujoco, model, data, renderer
     renderer.close()
 
@@ -266,7 +267,7 @@ def test_projected_tcp_lands_between_the_fingers_in_the_simulators_overhead_view
 
     backend = SimBackend(SimConfig(image_size=(224, 224)))
     backend.connect()
-    renderer = mujoco.Renderer(backend.physics.model, 224, 224)
+    renderer = gl_renderer(backend.physics.model, 224, 224)
     renderer.enable_segmentation_rendering()
     hide_sites = mujoco.MjvOption()
     hide_sites.sitegroup[:] = 0  # the TCP marker sites would otherwise be what the pixel shows

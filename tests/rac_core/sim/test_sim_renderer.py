@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -89,3 +94,41 @@ def test_close_stops_the_render_process() -> None:
     assert proc.poll() is not None
     assert not b.is_connected
     b.close()  # twice is fine
+
+
+def test_torch_imports_after_rendering_in_the_same_process() -> None:
+    """EGL first, then torchvision (-> torch._dynamo -> triton): the order that crashed on llvmpipe.
+
+    Mesa's first EGL context loads the system libLLVM; a Triton imported afterwards used to die in
+    its static initializers (a segmentation fault). It runs in a child so a crash fails this test
+    instead of the suite.
+    """
+    if importlib.util.find_spec("triton") is None:
+        pytest.skip("triton is not installed: nothing to crash")
+    later = [m for m in ("torchvision", "triton") if importlib.util.find_spec(m) is not None]
+    code = textwrap.dedent(f"""
+        import numpy as np
+        from rac_core.sim.env import SimBackend, SimConfig
+        from rac_core.sim.renderer import InlineRenderer
+        from rac_core.sim.scene import CAMERAS
+
+        backend = SimBackend(SimConfig())
+        backend.connect()
+        backend.reset(0)
+        qpos = backend.physics.data.qpos.copy()
+        inline = InlineRenderer(backend.physics.xml, CAMERAS, 48, 64)
+        before = inline.render(qpos)
+        for name in {later!r}:
+            __import__(name)
+        after = inline.render(qpos)
+        inline.close()
+        for cam in CAMERAS:
+            assert before[cam].std() > 5 and np.array_equal(before[cam], after[cam]), cam
+        print("ok")
+    """)
+    root = str(Path(__file__).resolve().parents[3])
+    env = {**os.environ, "MUJOCO_GL": "egl", "PYOPENGL_PLATFORM": "egl"}
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, f"exit {proc.returncode}: {proc.stderr[-2000:]}"
+    assert proc.stdout.strip().endswith("ok")
