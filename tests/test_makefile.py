@@ -4,6 +4,7 @@ where the console, /supervisor and /vr are and which token signs in (tests/rac_a
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -16,8 +17,12 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_make_run_installs_quietly_and_ends_with_rac_serve():
     if shutil.which("make") is None:
         pytest.skip("make is not installed")
-    # -n: print the commands a fresh clone runs (-B: as if nothing were built yet), run none of them
-    shown = subprocess.run(["make", "-n", "-B", "run"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    # -n: print the commands a fresh clone runs (-B: as if nothing were built yet), run none of them;
+    # as a user's shell would run it: under `make test` the inherited MAKELEVEL/MAKEFLAGS make it a
+    # sub-make, which adds "make[1]: Entering directory" lines around the commands
+    env = {k: v for k, v in os.environ.items() if k not in ("MAKELEVEL", "MAKEFLAGS", "MFLAGS")}
+    shown = subprocess.run(["make", "--no-print-directory", "-n", "-B", "run"], cwd=ROOT, env=env,
+                           capture_output=True, text=True, timeout=60)
     assert shown.returncode == 0, shown.stderr
     commands = [line.strip() for line in shown.stdout.splitlines() if line.strip()]
     installs = [c for c in commands if " install " in f" {c} " and "pip" in c]
