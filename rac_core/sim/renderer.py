@@ -22,6 +22,7 @@ process (tests, benches, tools) keeps it.
 
 from __future__ import annotations
 
+import logging
 import os
 import subprocess
 import sys
@@ -33,6 +34,8 @@ from pathlib import Path
 import numpy as np
 
 from rac_core.errors import RacError
+
+log = logging.getLogger(__name__)
 
 _HEADER = 2  # float64 slots before the payload: sequence number, sim time
 
@@ -183,8 +186,18 @@ class RenderProcess:
 
     It is started as ``python -m rac_core.sim.renderer`` (so it never re-imports the caller's
     script). Requests and frames live in two shared-memory segments guarded by sequence locks;
-    a pipe to the child's stdin only wakes it up.
+    a pipe to the child's stdin only wakes it up, and closing it asks the child to exit.
+
+    Ending the child never depends on it cooperating: ``close()`` (and a ``start()`` that fails)
+    escalates to SIGTERM and then SIGKILL after the grace periods below, reaps the child, and
+    always unlinks both segments and the scene file.
     """
+
+    EXIT_GRACE_S = 5.0  # s the child gets to exit by itself once its stdin is closed
+    TERM_GRACE_S = 2.0  # s it gets after SIGTERM before SIGKILL
+    # s to wait for it to end after SIGKILL before giving up on reaping it: tearing down a killed
+    # render process took over 5 s on a loaded machine, so this only bounds a child stuck in the kernel
+    KILL_WAIT_S = 30.0
 
     def __init__(self, xml: str, cameras: tuple[str, ...], height: int, width: int, nq: int) -> None:
         self.xml = xml
@@ -202,10 +215,34 @@ class RenderProcess:
         """True while the render process is alive."""
         return self._proc is not None and self._proc.poll() is None
 
-    def start(self, timeout: float = 60.0) -> None:
-        """Start the process and wait until its GL context is ready."""
-        import select
+    def _child_command(self, args: list[str]) -> list[str]:
+        """The command line of the render process for its arguments ``args``."""
+        return [sys.executable, "-m", "rac_core.sim.renderer", *args]
 
+    def start(self, timeout: float = 60.0) -> None:
+        """Start the process and wait until its GL context is ready.
+
+        Raises ``RenderError`` when it exits or is not ready within ``timeout`` seconds; the child
+        is then ended and the shared memory freed, as by ``close()``.
+        """
+        if self._proc is not None or self._req is not None:
+            raise RenderError("render process already started: close() it first")
+        try:
+            self._spawn()
+            why = self._await_ready(timeout)
+        except OSError as e:  # no shared memory, no temp file or no interpreter to run
+            self._release(graceful=False)
+            raise RenderError(f"render process failed to start: {e}") from e
+        except BaseException:
+            self._release(graceful=False)
+            raise
+        if why is not None:
+            self._stderr.seek(0)
+            tail = self._stderr.read().decode(errors="replace").strip().splitlines()[-3:]
+            self._release(graceful=False)
+            raise RenderError(f"render process failed to start: {' | '.join([why, *tail])}", timeout_s=timeout)
+
+    def _spawn(self) -> None:
         n_img = len(self.cameras) * self.height * self.width * 3
         self._req = shared_memory.SharedMemory(create=True, size=8 * (_HEADER + self.nq))
         self._out = shared_memory.SharedMemory(create=True, size=8 * _OUT_HEADER + n_img)
@@ -230,17 +267,32 @@ class RenderProcess:
                 str(self.height), str(self.width), str(self.nq)]
         self._stderr = tempfile.TemporaryFile()
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "rac_core.sim.renderer", *args],
+            self._child_command(args),
             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, env=env,
         )
         os.set_blocking(self._proc.stdin.fileno(), False)
-        r, _, _ = select.select([self._proc.stdout], [], [], timeout)
-        line = self._proc.stdout.readline() if r else b""
-        if line.strip() != b"ready":
-            self._stderr.seek(0)
-            msg = self._stderr.read().decode(errors="replace").strip().splitlines()[-3:] or [f"not ready after {timeout} s"]
-            self.close()
-            raise RenderError(f"render process failed to start: {' | '.join(msg)}")
+
+    def _await_ready(self, timeout: float) -> str | None:
+        """Wait for the child's ``ready`` line; None once it came, else why it did not."""
+        import select
+
+        fd = self._proc.stdout.fileno()
+        deadline = time.monotonic() + timeout
+        said = b""
+        while b"\n" not in said:  # os.read, not readline: a partial line must not block past the deadline
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return f"not ready after {timeout:g} s"
+            r, _, _ = select.select([fd], [], [], left)
+            if not r:
+                continue
+            chunk = os.read(fd, 256)
+            if not chunk:
+                code = self._proc.poll()
+                return "closed its output before it was ready" + (f" (exit code {code})" if code is not None else "")
+            said += chunk
+        line = said.split(b"\n", 1)[0].strip()
+        return None if line == b"ready" else f"said {line[:80]!r} instead of b'ready'"
 
     def submit(self, qpos: np.ndarray, t_sim: float) -> int:
         """Ask for frames of joint positions ``qpos`` at sim time ``t_sim``; returns the request number."""
@@ -285,32 +337,76 @@ class RenderProcess:
             time.sleep(0.0005)
 
     def close(self) -> None:
-        """Stop the process and free the shared memory; safe to call twice."""
-        if self._proc is not None:
-            try:
-                self._proc.stdin.close()
-            except OSError:
-                pass
-            try:
-                self._proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                self._proc.terminate()
-                self._proc.wait(2.0)
-            self._proc.stdout.close()
-            self._stderr.close()
-            self._proc = None
-        path = getattr(self, "_xml_path", None)
-        if path and os.path.exists(path):
-            os.unlink(path)
-        for attr in ("_req_arr", "_hdr", "_frames"):
-            if hasattr(self, attr):
-                delattr(self, attr)
-        for attr in ("_req", "_out"):
-            shm = getattr(self, attr, None)
-            if shm is not None:
-                shm.close()
-                shm.unlink()
+        """Stop the process and free the shared memory; safe to call twice, never raises for the child.
+
+        The child gets ``EXIT_GRACE_S`` to exit once its stdin is closed, then SIGTERM, then SIGKILL
+        after ``TERM_GRACE_S``; one that had to be signalled is logged in one line.
+        """
+        self._release(graceful=True)
+
+    def _release(self, graceful: bool) -> None:
+        """End the child (asking first when ``graceful``), then free the scene file and shared memory."""
+        try:
+            if self._proc is not None:
+                proc, self._proc = self._proc, None
+                try:
+                    _end_child(proc, self.EXIT_GRACE_S if graceful else 0.0, self.TERM_GRACE_S, self.KILL_WAIT_S)
+                finally:
+                    proc.stdout.close()
+        finally:
+            stderr, self._stderr = getattr(self, "_stderr", None), None
+            if stderr is not None:
+                stderr.close()
+            path, self._xml_path = getattr(self, "_xml_path", None), None
+            if path:
+                try:
+                    os.unlink(path)
+                except FileNotFoundError:
+                    pass
+            for attr in ("_req_arr", "_hdr", "_frames"):
+                if hasattr(self, attr):
+                    delattr(self, attr)
+            for attr in ("_req", "_out"):
+                shm = getattr(self, attr, None)
                 setattr(self, attr, None)
+                if shm is not None:
+                    try:
+                        shm.unlink()  # first: the name goes even if unmapping fails
+                    except FileNotFoundError:
+                        pass
+                    shm.close()
+
+
+def _end_child(proc: subprocess.Popen, exit_s: float, term_s: float, kill_s: float) -> None:
+    """Close ``proc``'s stdin, give it ``exit_s`` to exit, then SIGTERM, SIGKILL after ``term_s``, and reap it.
+
+    Never raises for a child that will not stop: one that outlives SIGKILL by ``kill_s`` (stuck in
+    the kernel) is logged and left to the interpreter to reap later.
+    """
+    try:
+        proc.stdin.close()
+    except OSError:  # the child is gone and the pipe broken: nothing to ask
+        pass
+    try:
+        proc.wait(exit_s)
+        return
+    except subprocess.TimeoutExpired:
+        pass
+    proc.terminate()
+    try:
+        proc.wait(term_s)
+        log.warning("render process %d did not exit within %g s of closing its input; SIGTERM ended it",
+                    proc.pid, exit_s)
+        return
+    except subprocess.TimeoutExpired:
+        pass
+    proc.kill()
+    try:
+        proc.wait(kill_s)
+        log.warning("render process %d outlived its input closing (%g s) and SIGTERM (%g s); SIGKILL ended it",
+                    proc.pid, exit_s, term_s)
+    except subprocess.TimeoutExpired:
+        log.warning("render process %d still runs %g s after SIGKILL; left unreaped", proc.pid, kill_s)
 
 
 if __name__ == "__main__":
