@@ -6,7 +6,10 @@
   ``hz`` times a second *per station*, however many sockets read it, and every socket takes the
   newest frame at its own pace: a slow reader skips frames for itself only. Before it, each
   socket built its own state, with its own database query, ten times a second: 100 sockets of an
-  operator not even assigned to the station took the loop from 60 to 38 Hz.
+  operator not even assigned to the station took the loop from 60 to 38 Hz. The round's budget
+  in the frame is read from the database at most once per ``FEED_BUDGET_MAX_AGE_S`` (and at once
+  after the station starts or files an episode): read on every rebuild, that query was nearly all
+  of the CPU time the sockets took from the control loop's core.
 - :class:`ObserverSlots`: caps on the open ``/ws/station`` sockets per user and per station
   (``Settings.observers_per_user``, ``observers_per_station``); past a cap a socket is refused
   (``TooManyObservers``, closed with 4429 and the reason).
@@ -33,6 +36,9 @@ if TYPE_CHECKING:
 
 OBSERVER_CLOSE_CODE = 4429  # 4000 + HTTP 429 Too Many Requests
 TELEOP_BURST_S = 0.25  # a teleop socket may send this many seconds' worth of messages at once (s)
+# how old the round's budget in a /ws/station frame may be (s): changes made elsewhere than the
+# station (another station or process, a supervisor) show within it; the station's own at once
+FEED_BUDGET_MAX_AGE_S = 1.0
 
 
 class StateFeed:
@@ -65,7 +71,7 @@ class StateFeed:
             if self._lock.acquire(blocking=not self._version):
                 try:
                     if self.fresh() is None:
-                        state = self.service.state()
+                        state = self.service.state(budget_max_age_s=FEED_BUDGET_MAX_AGE_S)
                         self._text = json.dumps({"type": "state", **state.__dict__}, default=str)
                         self._built_at = self._clock()
                         self._version += 1

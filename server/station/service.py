@@ -7,6 +7,7 @@ of them ever runs on the control thread or makes it wait.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 import time
@@ -142,6 +143,12 @@ class StationService:
         self._policy_key: object = None
         self._checkpoint_id: int | None = None  # the registered checkpoint the loop's policy comes from
         self.last_finished: FinishedEpisode | None = None
+        # the round's budget as last read, keyed by (round, epoch): an episode this station starts or
+        # files takes a new epoch (its budget changed), so a reused read is never older than that
+        self._epochs = itertools.count()  # next() is atomic: the API's and the recorder's threads both bump
+        self._budget_epoch = next(self._epochs)
+        self._budget_read: tuple[tuple[int, int], float, dict[str, Any] | None] | None = None  # key, when, summary
+        self.budget_reads = 0  # budget summaries read from the database by state() so far
         self.recorder.on_finished.append(self._on_finished)
         self.swaps: list[tuple[float, str]] = []  # (time, policy name) of every hot swap
         self.loop.on_policy_swap.append(lambda name: self.swaps.append((time.time(), name)))
@@ -191,6 +198,9 @@ class StationService:
         return self._round_id
 
     def _on_finished(self, finished: FinishedEpisode) -> None:
+        # filed (and charged): a budget read before is stale; bumped first, so that whoever sees
+        # the filed episode also sees its budget
+        self._budget_epoch = next(self._epochs)
         self.last_finished = finished
 
     # -- commands ------------------------------------------------------------------------------------
@@ -232,12 +242,14 @@ class StationService:
                 )
                 episode_id = episode.id
             self._round_id = round_id
+            self._budget_epoch = next(self._epochs)  # one more episode recording in the round
             try:
                 self.loop.start_episode(EpisodeSpec(mode=arb, seed=seed, episode_id=episode_id))
             except Conflict:
                 with self.db.session() as session:  # the row must not stay "recording" forever
                     budget.finish_episode(session, episode_id, outcome=Outcome.FAILURE, progress=0, length=0,
                                           human_frames=0, intervened=False, status=EpisodeStatus.ABORTED)
+                self._budget_epoch = next(self._epochs)
                 raise
             return episode_id
 
@@ -265,16 +277,17 @@ class StationService:
         except TimeoutError:
             raise Conflict("the control loop did not take the event in time") from None
 
-    def state(self) -> StationState:
-        """Snapshot, budget of the current round, teleop counters and the last filed episode."""
+    def state(self, *, budget_max_age_s: float = 0.0) -> StationState:
+        """Snapshot, budget of the current round, teleop counters and the last filed episode.
+
+        ``budget_max_age_s``: the round's budget may be one read from the database at most this
+        long ago (s; 0: read it now). A read from before this station started or filed its latest
+        episode is never reused, so only changes made elsewhere (another station or process, a
+        supervisor) can show that much later. The ``/ws/station`` feed rebuilds its frame ten
+        times a second and the query was nearly all of a rebuild's CPU time.
+        """
         snap: StationSnapshot = self.loop.snapshot()
-        summary = None
-        if self._round_id is not None:
-            with self.db.session() as session:
-                try:
-                    summary = asdict(budget.budget_summary(session, self._round_id))
-                except NotFound:
-                    summary = None
+        summary = self._budget(budget_max_age_s)
         last = None
         if self.last_finished is not None:
             f = self.last_finished
@@ -298,6 +311,26 @@ class StationService:
                     "rejected": self.teleop.rejected, "stale_trips": self.human.guard.trips},
             last_episode=last,
         )
+
+    def _budget(self, max_age_s: float) -> dict[str, Any] | None:
+        """The current round's budget summary (a copy), read again unless a read of this round and
+        epoch is younger than ``max_age_s``; None without a round (or when it is gone)."""
+        round_id = self._round_id
+        if round_id is None:
+            return None
+        key = (round_id, self._budget_epoch)  # taken before the query: a bump meanwhile makes it stale
+        read = self._budget_read
+        now = time.monotonic()
+        if read is not None and read[0] == key and now - read[1] < max_age_s:
+            return None if read[2] is None else dict(read[2])
+        with self.db.session() as session:
+            try:
+                summary = asdict(budget.budget_summary(session, round_id))
+            except NotFound:
+                summary = None
+        self.budget_reads += 1
+        self._budget_read = (key, now, summary)
+        return None if summary is None else dict(summary)
 
 
 class _AnyDevice(TeleopDevice):

@@ -17,11 +17,13 @@ from starlette.websockets import WebSocketDisconnect
 
 from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
-from rac_core.vocabulary import Role
+from rac_core.vocabulary import EpisodeMode, Protocol, Role
+from server.api import sockets
 from server.api.app import create_app
 from server.api.auth import hash_token, new_token
+from server.api.sockets import StateFeed
 from server.station.service import StationService
-from storage.repositories import stations, users
+from storage.repositories import budget, experiments, stations, tasks, users
 from tests.server.conftest import make_settings
 from tests.waiting import wait_until
 
@@ -111,6 +113,39 @@ def test_all_sockets_of_a_station_read_one_feed_built_once_a_period(live):
     # 15 frames sent, about 5 built: one per period for the three sockets together
     assert built <= 5 + 2, built
     assert all(f["type"] == "state" and f["station_id"] == live["station"] for got in frames for f in got)
+
+
+def test_the_feed_rebuilds_every_period_but_reads_the_budget_once_per_its_age(live, monkeypatch):
+    """A rebuild used to query the round's budget each time, ten times a second: nearly all the CPU
+    that watching a station took from the control loop's core. It now reuses a read younger than
+    ``FEED_BUDGET_MAX_AGE_S``; the frames are the same."""
+    service = live["service"]
+    with live["app"].state.db.session() as s:
+        task = tasks.create_task(s, name="feed-task", subtasks=["insert"])
+        exp = experiments.create_experiment(s, name="feed-exp", task_id=task.id, protocol=Protocol.RAC,
+                                            round_budget=1_000, num_rounds=2)
+        budget.close_round(s, budget.open_round(s, exp.id).id)
+        round_id = budget.open_round(s, exp.id).id
+    service.start_episode(round_id, mode=EpisodeMode.INTERVENTION, operator_id=None)
+    now = [0.0]
+    feed = StateFeed(service, hz=10.0, clock=lambda: now[0])
+
+    def frames(n: int) -> list[dict]:
+        got = []
+        for _ in range(n):
+            got.append(json.loads(feed.latest()[1]))
+            now[0] += 2 * feed.period_s  # past a period (exactly one may round to under it): each call rebuilds
+        return got
+
+    monkeypatch.setattr(sockets, "FEED_BUDGET_MAX_AGE_S", 3600.0)  # no read ages here, however slow the machine
+    reads = service.budget_reads
+    cached = frames(20)
+    assert feed.builds == 20 and service.budget_reads - reads == 1
+    monkeypatch.setattr(sockets, "FEED_BUDGET_MAX_AGE_S", 0.0)  # as before: a query per rebuild
+    fresh = frames(5)
+    assert feed.builds == 25 and service.budget_reads - reads == 6
+    assert all(f["type"] == "state" and f["budget"] == fresh[0]["budget"] for f in cached + fresh)
+    assert fresh[0]["budget"]["budget"] == 1_000 and fresh[0]["budget"]["recording_episodes"] == 1
 
 
 def _message(seq: int) -> str:

@@ -11,7 +11,7 @@ from fastapi.testclient import TestClient
 
 from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
-from rac_core.vocabulary import EpisodeStatus, LabeledBy, Protocol, Role
+from rac_core.vocabulary import EpisodeMode, EpisodeStatus, LabeledBy, Protocol, Role
 from server.api.app import create_app
 from server.api.auth import hash_token, new_token
 from server.station.service import StationService
@@ -19,7 +19,7 @@ from storage.db import Database
 from storage.models import Episode, Segment
 from storage.repositories import budget, experiments, stations, tasks, users
 from tests.server.conftest import ADMIN_TOKEN, make_settings
-from tests.waiting import wait_for
+from tests.waiting import wait_for, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -260,6 +260,46 @@ def test_state_stream_reports_phase_and_budget(live):
     assert frames[-1]["budget"]["budget"] == 100_000
     aborted = c.post(f"/api/v1/stations/{sid}/abort", headers=_auth(live["op"]))
     assert aborted.status_code in (200, 409)
+
+
+def _start(live) -> int:
+    r = live["client"].post(f"/api/v1/stations/{live['station']}/episodes",
+                            json={"round_id": live["round"], "mode": "intervention"}, headers=_auth(live["op"]))
+    assert r.status_code == 201, r.text
+    return r.json()["episode_id"]
+
+
+def _filed(live, episode_id: int) -> None:
+    """Abort the episode (unless it ended already) and wait until the station has filed it."""
+    service = live["service"]
+    aborted = live["client"].post(f"/api/v1/stations/{live['station']}/abort", headers=_auth(live["op"]))
+    assert aborted.status_code in (200, 409), aborted.text  # 409: it had ended by itself
+    wait_until(lambda: service.last_finished is not None and service.last_finished.episode_id == episode_id, 30,
+               f"episode {episode_id} filed")
+
+
+def test_the_state_reuses_a_budget_read_within_its_age_but_never_across_its_own_episodes(live):
+    """The state stream's frames may carry a budget read up to a second ago (``budget_max_age_s``):
+    a change made elsewhere shows within that age, this station's own episode starts and filings
+    at once; ``GET /state`` (age 0) always reads it."""
+    service = live["service"]
+    first = _start(live)
+    assert service.state(budget_max_age_s=3600).budget["recording_episodes"] == 1
+    reads = service.budget_reads
+    with live["db"].session() as s:  # another station (or process) starts recording into the round
+        budget.start_episode(s, live["round"], mode=EpisodeMode.INTERVENTION)
+    assert service.state(budget_max_age_s=3600).budget["recording_episodes"] == 1  # within the age: the read before
+    assert service.budget_reads == reads
+    assert service.state().budget["recording_episodes"] == 2  # age 0: read now
+    assert _state(live)["budget"]["recording_episodes"] == 2  # and so does GET /state
+    assert service.budget_reads == reads + 2
+    # this station files its episode, then starts another: each time the next read is fresh, however young
+    _filed(live, first)
+    assert service.state(budget_max_age_s=3600).budget["recording_episodes"] == 1
+    second = _start(live)
+    assert service.state(budget_max_age_s=3600).budget["recording_episodes"] == 2
+    assert service.budget_reads == reads + 4
+    _filed(live, second)
 
 
 def test_the_cameras_show_the_scene_before_the_first_episode(tmp_path, sqlite_url):
