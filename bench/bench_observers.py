@@ -11,9 +11,18 @@ the caps (``RAC_OBSERVERS_PER_USER``, ``RAC_OBSERVERS_PER_STATION``) are refused
 the table says how many and with which message.
 
 One user's sockets stop at the per-user cap, so the windows above hold at most that many open.
-The last window is the worst case the caps allow: enough unassigned operators, each opening its
-per-user cap, to fill the station's cap and go one user past it (``cap``: 16 open of 20 with the
-defaults; no user is past its own cap, so the 4 refused are the station's).
+Then the worst case the caps allow: enough unassigned operators, each opening its per-user cap,
+to fill the station's cap and go one user past it (``cap``: 16 open of 20 with the defaults; no
+user is past its own cap, so the 4 refused are the station's). The unassigned and the assigned
+operator's windows of a count run back to back, and a last window with no socket (``- end``)
+closes the run: the server serves both operators alike, and a figure that grows with the
+episode's age (window after window, sockets or not) shows there rather than as a difference
+between the two.
+
+Besides the wall-clock figures, each window reports CPU time, which a busy machine does not
+skew much: the control thread's per tick (``loop ms/tick``: what a socket would add to the tick
+itself) and that of the server's other threads per second (``rest ms/s``: the event loop, the
+feed's worker threads, the frame writer; what the sockets cost the loop's core).
 
 Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100] [--no-cap-window]
 """
@@ -187,10 +196,27 @@ class Server:
         self.app.state.db.dispose()
 
 
+def _thread_cpu_s() -> dict[int, float]:
+    """CPU time of each thread of this process so far (s), by native thread id (Linux; else empty)."""
+    out = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/schedstat") as fh:
+                out[int(tid)] = int(fh.read().split()[0]) / 1e9  # ns on a CPU
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+    return out
+
+
 def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool) -> dict:
     """Run the clients (``n`` sockets shared out among ``tokens``' users) for one window; the loop's
-    figures over it and what the clients saw."""
+    figures over it, the server's CPU time and what the clients saw."""
     stats = server.service.loop.stats
+    loop_tid = next((t.native_id for t in threading.enumerate() if t.name == "station-loop"), None)
     command = [sys.executable, __file__, "--client", server.url, str(server.world.station_id), ",".join(tokens),
                str(n), str(seconds)]
     if pin:
@@ -201,13 +227,18 @@ def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool)
     if not ready.strip():
         raise RuntimeError("the clients did not start")
     t0, ticks0, dropped0, late0 = time.monotonic(), stats.ticks, stats.dropped_ticks, stats.late_ticks
+    cpu0 = _thread_cpu_s()
     out = proc.stdout.readline()
     elapsed = time.monotonic() - t0
     ticks, dropped, late = stats.ticks - ticks0, stats.dropped_ticks - dropped0, stats.late_ticks - late0
+    cpu = {tid: s - cpu0.get(tid, 0.0) for tid, s in _thread_cpu_s().items()}
+    loop_cpu = cpu.pop(loop_tid, float("nan"))
     lateness = list(stats.late_ms)[-ticks:] if ticks else []
     proc.wait(30)
     clients = json.loads(out)
     return {"n": n, "hz": ticks / elapsed, "ticks": ticks, "dropped": dropped, "late": late,
+            "loop_ms_per_tick": loop_cpu * 1000 / ticks if ticks else float("nan"),
+            "rest_ms_per_s": sum(cpu.values()) * 1000 / elapsed if cpu else float("nan"),
             "p50": float(np.percentile(lateness, 50)) if lateness else float("nan"),
             "p99": float(np.percentile(lateness, 99)) if lateness else float("nan"), **clients}
 
@@ -247,11 +278,13 @@ def main() -> None:
         time.sleep(2.0)  # past the episode's first ticks (reset, first chunk)
         plan = [("-", 0, [world.other_operator_token])] if 0 in counts else []
         plan += [(who, n, [world.operator_token if who == "assigned" else world.other_operator_token])
-                 for who in ("unassigned", "assigned") for n in counts if n]
+                 for n in counts if n for who in ("unassigned", "assigned")]
         if args.cap_window:
             per_user, per_station = server.settings.observers_per_user, server.settings.observers_per_station
             users = -(-per_station // per_user) + 1  # enough to fill the station's cap, and one more
             plan.append(("cap", users * per_user, server.unassigned_operators(users)))
+        if 0 in counts:
+            plan.append(("- end", 0, [world.other_operator_token]))
         for who, n, tokens in plan:
             row = window(server, tokens, n, args.seconds, pin)
             row["who"] = who
@@ -267,18 +300,21 @@ def main() -> None:
           f"server on CPU {SERVER_CPU}, clients on CPU {CLIENT_CPU}" if pin else "\n(not pinned: fewer than 2 CPUs)")
     print(f"caps: {server.settings.observers_per_user} per user, {server.settings.observers_per_station} per station")
     head = (f"{'observer':>10} {'users':>5} {'sockets':>7} {'open':>5} {'refused':>7} {'loop Hz':>7} {'dropped':>7} "
-            f"{'late':>5} {'p50 ms':>6} {'p99 ms':>6} {'GET /state p50/max ms':>22}")
+            f"{'late':>5} {'p50 ms':>6} {'p99 ms':>6} {'loop ms/tick':>12} {'rest ms/s':>9} "
+            f"{'GET /state p50/max ms':>22}")
     print(head)
     print("-" * len(head))
     for r in rows:
         state = f"{np.median(r['state_ms']):.1f} / {max(r['state_ms']):.1f}" if r["state_ms"] else "-"
         print(f"{r['who']:>10} {r['users']:>5} {r['n']:>7} {r['accepted']:>5} {r['refused']:>7} {r['hz']:>7.1f} "
-              f"{r['dropped']:>7} {r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {state:>22}")
+              f"{r['dropped']:>7} {r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {r['loop_ms_per_tick']:>12.3f} "
+              f"{r['rest_ms_per_s']:>9.1f} {state:>22}")
     base = rows[0] if rows and rows[0]["n"] == 0 else None
     if base is not None:
         for r in rows[1:]:
             print(f"{r['who']} x{r['n']}: p99 {r['p99'] - base['p99']:+.2f} ms against 0 sockets, "
-                  f"{r['dropped']} dropped ticks")
+                  f"{r['dropped']} dropped ticks, loop CPU {r['loop_ms_per_tick'] - base['loop_ms_per_tick']:+.3f} "
+                  f"ms/tick, rest {r['rest_ms_per_s'] - base['rest_ms_per_s']:+.1f} ms/s")
     codes = sorted({c for r in rows for c in r["codes"]})
     for message in sorted({m for r in rows for m in r["messages"]}):
         print(f"refused with {codes}: {message}")
