@@ -42,11 +42,12 @@ def create_app(settings: Settings | None = None, robot: RobotConfig | None = Non
     return create_api_app(settings, start_stations=settings.sim_station, services=(*services, *background))
 
 
-def startup_banner(settings: Settings, *, console: bool) -> list[str]:
+def startup_banner(settings: Settings, *, console: bool, starting: str | None = None) -> list[str]:
     """What ``rac serve`` prints once it serves: where each page is and which token signs in.
 
-    The development admin token is public (it is refused off loopback), so it is shown; any other
-    is a secret and only named.
+    ``starting``: start-up is not over, this step (``StartupProgress.running``) is still starting;
+    the first line says so and that the pages answer once it is done. The development admin token
+    is public (it is refused off loopback), so it is shown; any other is a secret and only named.
     """
     from server.settings import DEFAULT_ADMIN_TOKEN
 
@@ -54,7 +55,7 @@ def startup_banner(settings: Settings, *, console: bool) -> list[str]:
     base = f"http://{host}:{settings.port}"
     token = (f"{DEFAULT_ADMIN_TOKEN} (the development admin token)" if settings.admin_token == DEFAULT_ADMIN_TOKEN
              else "the RAC_ADMIN_TOKEN you set (admin)")
-    lines = ["RaC is serving:"]
+    lines = ["RaC is serving:" if starting is None else f"RaC is still starting {starting}; then it serves:"]
     if console:
         lines.append(f"  operator console  http://{host}:{settings.viser_port}")
     lines += [f"  supervisor page   {base}/supervisor",
@@ -73,7 +74,8 @@ def console_service(app: FastAPI) -> Iterator[object]:
     state = app.state
     # the API's own heatmap service: a heatmap built through POST /experiments/{id}/heatmaps shows
     # at once, one built by `rac heatmap build` within its refresh_s
-    console = start_console(state.settings, state.db, state.frames, state.stations, heatmaps=heatmap_service(app))
+    with state.startup.step("the operator console"):
+        console = start_console(state.settings, state.db, state.frames, state.stations, heatmaps=heatmap_service(app))
     collector = ConsoleCollector(console)  # per-client camera publishing in GET /metrics
     state.metrics.registry.register(collector)
     try:

@@ -20,6 +20,7 @@ from server.api.log_redaction import install_token_redaction
 from server.api.metrics import install_metrics
 from server.api.routes import api_router, station_control, supervisor, vr
 from server.api.routes.health import VERSION
+from server.api.startup import StartupProgress
 from server.settings import Settings, get_settings
 from server.station.service import StationManager, StationService
 from server.api.sockets import ObserverSlots
@@ -55,7 +56,8 @@ def create_app(
     extra teleop device) when the app starts, as ``rac serve`` does when ``RAC_SIM_STATION`` is
     on. ``services`` run for the app's lifetime, after the stations start and stopped before them
     (``rac_app`` passes the viser console; the server itself knows no UI). Live stations stop with
-    the app.
+    the app. ``app.state.startup`` (a ``StartupProgress``) names the slow start-up step running
+    now: the station here, a service's own (``startup.step(...)`` in the service).
     """
     settings = settings or get_settings()
     db = Database(settings.resolved_database_url)
@@ -66,9 +68,10 @@ def create_app(
         try:
             with ExitStack() as running:
                 if start_stations:
-                    from server.station.bootstrap import start_sim_station
+                    from server.station.bootstrap import SIM_STATION_NAME, start_sim_station
 
-                    start_sim_station(settings, db, app.state.frames, stations)  # with the desktop gizmo
+                    with app.state.startup.step(f"the simulated station {SIM_STATION_NAME}"):
+                        start_sim_station(settings, db, app.state.frames, stations)  # with the desktop gizmo
                 for service in services:
                     running.enter_context(service(app))
                 yield
@@ -90,6 +93,7 @@ def create_app(
     app.state.db = db
     app.state.frames = FrameStore(settings.frames_dir, chunk_size=settings.frame_chunk_size)
     app.state.stations = stations
+    app.state.startup = StartupProgress()
     # the open /ws/station sockets, capped, and each station's one state feed they all read
     app.state.observers = ObserverSlots(settings.observers_per_user, settings.observers_per_station,
                                         hz=station_control.STATE_STREAM_HZ)
@@ -114,10 +118,13 @@ def xarm_station_service(config: RobotConfig, *, stand_in: bool = False) -> AppS
 
     @contextmanager
     def run(app: FastAPI) -> Iterator[StationService]:
-        from server.station.robot import start_xarm_station  # the xArm backend (and pinocchio) loads only here
+        # the xArm backend (and pinocchio) loads only here
+        from server.station.robot import XARM_STATION_NAME, start_xarm_station
 
         state = app.state
-        yield start_xarm_station(state.settings, state.db, state.frames, state.stations, config,
-                                 stand_in=stand_in)
+        with state.startup.step(f"the xArm station {XARM_STATION_NAME}"):
+            service = start_xarm_station(state.settings, state.db, state.frames, state.stations, config,
+                                         stand_in=stand_in)
+        yield service
 
     return run
