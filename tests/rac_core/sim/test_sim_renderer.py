@@ -142,13 +142,13 @@ def test_torch_imports_after_rendering_in_the_same_process() -> None:
 # the same on purpose (and ignore SIGTERM too) so that only SIGKILL can end them.
 
 _STUBBORN = textwrap.dedent("""
-    import pathlib, signal, sys, time
+    import pathlib, signal, sys
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     pathlib.Path(sys.argv[1]).touch()  # SIGTERM is ignored from here on
     if sys.argv[2] == "ready":
         print("ready", flush=True)
-    while True:  # never reads stdin, so a closed pipe does not end it either
-        time.sleep(1)
+    while True:  # never reads stdin, so a closed pipe does not end it either; only SIGKILL does
+        signal.pause()
 """)
 
 _RENDERER_LOG = "rac_core.sim.renderer"
