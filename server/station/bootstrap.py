@@ -22,7 +22,7 @@ import numpy as np
 from rac_core.errors import NotFound
 from rac_core.runtime import Policy
 from server.settings import Settings
-from server.station.checkpoint_policy import CheckpointPolicy, artifact_path
+from server.station.checkpoint_policy import CheckpointPolicy, artifact_path, flow_policy
 from server.station.service import StationManager, StationService
 from storage.db import Database
 from storage.framestore import FrameStore
@@ -109,9 +109,7 @@ class CheckpointPolicies:
                     self._fallback = self.fallback()
                 return self._fallback
             if ckpt_id not in self._cache:
-                from rac_core.policy.inference import FlowPolicy
-
-                policy = FlowPolicy(artifact_path(self.artifacts_dir, ckpt_path), device=self.device)
+                policy = flow_policy(artifact_path(self.artifacts_dir, ckpt_path), ckpt_id, device=self.device)
                 self._cache = {ckpt_id: CheckpointPolicy(policy, ckpt_id)}
             return self._cache[ckpt_id]
 

@@ -35,6 +35,23 @@ def checkpoint_file(db: Any, artifacts_dir: Path, checkpoint_id: int) -> Path:
         return artifact_path(artifacts_dir, checkpoints.get_checkpoint(session, checkpoint_id).path)
 
 
+def flow_policy(file: Path, checkpoint_id: int, **options: Any) -> Any:
+    """``FlowPolicy(file, **options)`` for registered checkpoint ``checkpoint_id``.
+
+    A row's path is any text of up to 4096 characters, so the OS may refuse even to look it up
+    (a name longer than the file system's 255 bytes: ENAMETOOLONG): that is a CheckpointNotFound
+    naming the checkpoint and the reason, as a missing file is, not an OSError (an API's 500).
+    """
+    from rac_core.policy.checkpoint import CheckpointNotFound
+    from rac_core.policy.inference import FlowPolicy
+
+    try:
+        return FlowPolicy(file, **options)
+    except OSError as exc:
+        raise CheckpointNotFound(f"checkpoint {checkpoint_id}: its file cannot be opened ({exc.strerror or exc})",
+                                 path=str(file)) from exc
+
+
 def network_name(action_head: str) -> str:
     """What people call a policy network with this action head (``PolicyConfig.action_head``)."""
     return "flow-mlp" if action_head == "mlp" else "flow-mmdit"
@@ -59,10 +76,8 @@ class CheckpointPolicy(Policy):
     def load(cls, db: Any, artifacts_dir: Path, checkpoint_id: int, *, device: str = "cpu",
              seed: int = 0) -> CheckpointPolicy:
         """The policy of a registered checkpoint (NotFound for an unknown id)."""
-        from rac_core.policy.inference import FlowPolicy
-
-        return cls(FlowPolicy(checkpoint_file(db, artifacts_dir, checkpoint_id), device=device, seed=seed),
-                   checkpoint_id)
+        return cls(flow_policy(checkpoint_file(db, artifacts_dir, checkpoint_id), checkpoint_id,
+                               device=device, seed=seed), checkpoint_id)
 
     @property
     def metadata(self) -> PolicyMetadata:
