@@ -26,7 +26,8 @@ class SegmentCreate(BaseModel):
 class SegmentUpdate(BaseModel):
     """Changes to a segment label."""
 
-    model_config = ConfigDict(json_schema_extra={"examples": [{"kind": "correction", "first_frame": 181}]})
+    # an update of SegmentCreate's example segment (frames 120..180): its start stays before its end
+    model_config = ConfigDict(json_schema_extra={"examples": [{"kind": "correction", "first_frame": 150}]})
     kind: SegmentKind | None = None
     first_frame: FrameIndex | None = None
     last_frame: FrameIndex | None = None

@@ -25,6 +25,18 @@ def test_operator_labels_an_episode_of_their_station(operator, world):
     assert operator.get(f"/segments/{cor.json()['id']}").status_code == 404
 
 
+def test_the_documented_update_applies_to_the_documented_segment(app, supervisor, world):
+    # /docs offers these two bodies; the update used to move the start to 181, past the end (180),
+    # and got a 422 (schemathesis ST202 sent one example after the other)
+    schemas = app.openapi()["components"]["schemas"]
+    episode_id = world.episode(length=400)
+    created = supervisor.post(f"/episodes/{episode_id}/segments", json=schemas["SegmentCreate"]["examples"][0])
+    assert created.status_code == 201, created.text
+    updated = supervisor.patch(f"/segments/{created.json()['id']}", json=schemas["SegmentUpdate"]["examples"][0])
+    assert updated.status_code == 200, updated.text
+    assert updated.json()["first_frame"] <= updated.json()["last_frame"] == created.json()["last_frame"]
+
+
 def test_operator_of_another_station_may_read_but_not_label(api, operator, world, supervisor):
     other_user = world.user(Role.OPERATOR)
     episode_id = world.episode(station_id=world.station(operator_id=other_user))
