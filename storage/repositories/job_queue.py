@@ -22,14 +22,15 @@ from storage.models import TrainingJob, utcnow
 def enqueue(
     session: Session, experiment_id: int, *, round_id: int | None = None, config: dict[str, Any] | None = None
 ) -> TrainingJob:
-    """Add a queued job. Idempotent per round: a queued or running job of the round is returned."""
+    """Add a queued job. Idempotent per round: a queued or running job of the round is returned
+    (the newest, when ``POST /training-jobs`` queued several for it)."""
     if round_id is not None:
-        existing = session.execute(
-            select(TrainingJob).where(
-                TrainingJob.round_id == round_id,
-                TrainingJob.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]),
-            )
-        ).scalar_one_or_none()
+        existing = session.scalars(
+            select(TrainingJob)
+            .where(TrainingJob.round_id == round_id, TrainingJob.status.in_([JobStatus.QUEUED, JobStatus.RUNNING]))
+            .order_by(TrainingJob.id.desc())
+            .limit(1)
+        ).first()
         if existing is not None:
             return existing
     job = TrainingJob(experiment_id=experiment_id, round_id=round_id, config=config or {}, status=JobStatus.QUEUED)

@@ -66,3 +66,18 @@ def test_budget_summary_follows_charges_and_reports_overspend(operator, world, a
     late = operator.get(f"/rounds/{round_id}/budget").json()
     assert (late["charged"], late["overspend"], late["charged_episodes"], late["recording_episodes"]) == (370, 70, 2, 0)
     assert operator.get(f"/rounds/{round_id}").json()["charged"] == 370
+
+
+def test_closing_a_round_that_already_has_two_queued_jobs_reuses_them(supervisor, world):
+    # schemathesis: POST /training-jobs twice for a collecting round, then closing it, got a 500
+    # (the close's "a queued job of the round is returned" expected at most one)
+    exp_id = world.experiment(round_budget=500, num_rounds=1)
+    r0 = supervisor.post(f"/experiments/{exp_id}/rounds").json()
+    queued = [supervisor.post("/training-jobs", json={"experiment_id": exp_id, "round_id": r0["id"],
+                                                       "config": {"lr": lr}}) for lr in (1e-3, 1e-4)]
+    assert [r.status_code for r in queued] == [201, 201]
+    closed = supervisor.post(f"/rounds/{r0['id']}/close")
+    assert closed.status_code == 200 and closed.json()["status"] == "closed"
+    jobs = supervisor.get("/training-jobs", params={"experiment_id": exp_id}).json()["items"]
+    assert sorted(j["id"] for j in jobs) == sorted(r.json()["id"] for r in queued)  # no third job queued
+    assert {j["status"] for j in jobs} == {"queued"}
