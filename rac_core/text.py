@@ -22,12 +22,20 @@ makes a name read backwards. The rules:
 - A **text** (a reason, a path; :func:`is_blank`) must hold something visible, something other than
   whitespace and format characters, and may hold format characters within it (prose needs them).
 
-:data:`FORMAT` is the format characters of the Basic Multilingual Plane. The ones beyond it (tags,
-which spell the subdivision flags of emoji; Egyptian hieroglyph, Kaithi, shorthand and musical
-layout controls) are left out on purpose: no spelling of a character past U+FFFF in a pattern
-reads the same in ECMA-262 with and without its ``u`` flag and in Python (``\\u{E0001}``,
-``\\U000E0001`` and surrogate pairs each mean something else to another engine), and the published
-pattern and the server must agree.
+:data:`FORMAT` is the format characters of the Basic Multilingual Plane, which the patterns spell
+as ``\\uXXXX`` escapes in classes. The ones beyond it, :data:`FORMAT_ASTRAL` (the tags, which spell
+the subdivision flags of emoji; Egyptian hieroglyph, Kaithi, shorthand and musical layout
+controls), cannot go in a class: no escape of a character past U+FFFF reads the same in ECMA-262
+with and without its ``u`` flag and in Python (``\\u{E0001}``, ``\\U000E0001`` and surrogate pairs
+each mean something else to another engine, and the Rust regex behind JSON Schema validators such
+as jsonschema-rs refuses surrogate escapes outright), and in a class without ``u`` such a character
+is two separate UTF-16 units. The character itself, unescaped and outside a class, does read
+alike: one code point to Python and to ECMA-262 with ``u``, its two UTF-16 units in a row without.
+So :data:`NAME_PATTERN` opens with a lookahead that refuses a name holding any of them, spelled as
+the characters themselves (the published pattern holds them as they are, invisible), and
+:func:`name_problem`, which the API and the repositories ask, refuses every character that
+``unicodedata`` calls a format character, a newer Unicode's too. Texts (:func:`is_blank`) still
+count only :data:`FORMAT` as showing nothing: a text of nothing but tag characters is not blank.
 """
 
 from __future__ import annotations
@@ -57,6 +65,11 @@ def _chars(*runs: tuple[int, int]) -> str:
 FORMAT = _chars((0xAD, 0xAD), (0x600, 0x605), (0x61C, 0x61C), (0x6DD, 0x6DD), (0x70F, 0x70F), (0x890, 0x891),
                 (0x8E2, 0x8E2), (0x180E, 0x180E), (0x200B, 0x200F), (0x202A, 0x202E), (0x2060, 0x2064),
                 (0x2066, 0x206F), (0xFEFF, 0xFEFF), (0xFFF9, 0xFFFB))
+# ... and those beyond it (Unicode 14; the same test): Kaithi number signs, Egyptian hieroglyph
+# format controls, shorthand format controls, musical symbol beam and tie controls, the language
+# tag and the tag characters.
+FORMAT_ASTRAL = _chars((0x110BD, 0x110BD), (0x110CD, 0x110CD), (0x13430, 0x13438), (0x1BCA0, 0x1BCA3),
+                       (0x1D173, 0x1D17A), (0xE0001, 0xE0001), (0xE0020, 0xE007F))
 # C0 and C1 control characters and DEL
 CONTROL = _chars((0x00, 0x1F), (0x7F, 0x9F))
 
@@ -84,10 +97,12 @@ CONTROL_CLASS = _char_class(CONTROL)
 # A name, as sent: whitespace that is no control character (a BOM with it) at either end, which is
 # trimmed, around a core that starts and ends with a character other than whitespace and holds no
 # control and no format character. 1-128 characters is the API's to say (the schemas' maxLength).
+# The lookahead refuses the format characters past U+FFFF, spelled as themselves (the docstring).
 _INVISIBLE = CONTROL_CLASS + FORMAT_CLASS
 _EDGE = _char_class(set(WHITESPACE) - set(CONTROL))
 _VISIBLE = rf"[^{_INVISIBLE}{WHITESPACE_CLASS}]"  # one character that shows
-NAME_PATTERN = rf"^[{_EDGE}]*{_VISIBLE}(?:[^{_INVISIBLE}]*{_VISIBLE})?[{_EDGE}]*$"
+_NO_ASTRAL_FORMAT = r"(?![\s\S]*(?:" + "|".join(FORMAT_ASTRAL) + "))"
+NAME_PATTERN = rf"^{_NO_ASTRAL_FORMAT}[{_EDGE}]*{_VISIBLE}(?:[^{_INVISIBLE}]*{_VISIBLE})?[{_EDGE}]*$"
 _NAME = re.compile(NAME_PATTERN)
 # what a name that NAME_PATTERN refuses is told, after what it holds
 NAME_RULE = "a name holds a character other than whitespace, and no control or format character"
@@ -111,17 +126,18 @@ def _spelled(char: str) -> str:
 
 
 def name_problem(text: str) -> str | None:
-    """None when ``text``, as sent, is a name (:data:`NAME_PATTERN` matches it); otherwise what is
-    wrong with it, in words that name the offending character (``holds U+200B ZERO WIDTH SPACE, a
-    format character``)."""
-    if _NAME.fullmatch(text):
-        return None
+    """None when ``text``, as sent, is a name (:data:`NAME_PATTERN` matches it, and it holds no
+    character of ``unicodedata``'s category Cf once trimmed, past U+FFFF or not, whichever Unicode
+    the interpreter has); otherwise what is wrong with it, in words that name the offending
+    character (``holds U+200B ZERO WIDTH SPACE, a format character``)."""
     control = next((c for c in text if c in CONTROL), None)
     if control is not None:
         return f"holds {_spelled(control)}, a control character; {NAME_RULE}"
-    invisible = next((c for c in trim(text) if c in FORMAT), None)
+    invisible = next((c for c in trim(text) if unicodedata.category(c) == "Cf"), None)
     if invisible is not None:
         return f"holds {_spelled(invisible)}, a format character, which shows nothing; {NAME_RULE}"
+    if _NAME.fullmatch(text):
+        return None
     return f"must hold a character other than whitespace; {NAME_RULE}"
 
 

@@ -12,7 +12,7 @@ from fastapi import APIRouter, Path, Request
 
 from server.api.deps import AnyUser, SessionDep
 from server.api.errors import ERROR_RESPONSES
-from server.api.schemas.common import NAME_PATTERN
+from server.api.schemas.common import NAME_CHECK
 from server.api.schemas.studies import StudyArmRounds, StudyReportBody, StudySummary
 from server.study.config import StudyConfig
 from server.study.state import study_state
@@ -21,10 +21,10 @@ from storage.repositories import studies as repo
 
 router = APIRouter(prefix="/studies", tags=["studies"], responses=ERROR_RESPONSES)
 
-# the pattern of every name (no control characters: a NUL would not even reach PostgreSQL), so that
-# the OpenAPI document says what the route refuses
-StudyName = Annotated[str, Path(min_length=1, max_length=128, pattern=NAME_PATTERN,
-                                description="The study's name (its config's name)")]
+# the check and pattern of every name (no control characters: a NUL would not even reach PostgreSQL),
+# so that the OpenAPI document says what the route refuses
+StudyName = Annotated[str, Path(min_length=1, max_length=128, description="The study's name (its config's name)"),
+                      NAME_CHECK]
 
 
 def study_summary(row: repo.StudyReport) -> StudySummary:

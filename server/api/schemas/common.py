@@ -34,7 +34,9 @@ class _Matches:
     """Refuse text that ``pattern`` does not match, saying ``rule`` in words (or what ``explain``
     says of the text), and publish the pattern in the schema, so that a client checks what the
     server checks. The pattern's classes are spelled as escapes (rac_core.text), which every engine
-    that reads it takes alike."""
+    that reads it takes alike. ``explain(text)``, when given, is asked of every text and refuses
+    what it finds wrong even where the pattern matches: the server's rule where it goes past what
+    a pattern can say (a format character of a newer Unicode than the pattern's list)."""
 
     def __init__(self, pattern: str, rule: str, explain: Callable[[str], str | None] | None = None) -> None:
         self.pattern, self.rule, self.explain = pattern, rule, explain
@@ -47,8 +49,10 @@ class _Matches:
         return {**handler(core), "pattern": self.pattern}
 
     def _check(self, text: str) -> str:
-        if not self._regex.fullmatch(text):
-            words = (self.explain(text) if self.explain else None) or self.rule
+        words = self.explain(text) if self.explain else None
+        if words is None and not self._regex.fullmatch(text):
+            words = self.rule
+        if words is not None:
             # the words are data, not a format string: a "{" in them must stay as it is
             raise PydanticCustomError("string_pattern_mismatch", "{rule}", {"rule": words, "pattern": self.pattern})
         return text
@@ -59,13 +63,11 @@ class _Matches:
 # maxLength and pattern describe; "not all whitespace" is in the pattern, with the same set.
 # A name: 1-128 characters, no control and no format character (rac_core.text says why), not all
 # whitespace, so a client reading the schema knows that " ", "\ufeff" or "a\u200bb" is no name.
-Name = Annotated[
-    str,
-    StringConstraints(min_length=1, max_length=128),
-    _Matches(NAME_PATTERN, "must hold a character other than whitespace, and no control or format character",
-             name_problem),
-    AfterValidator(trim),
-]
+# NAME_CHECK: the check and the published pattern of a name, for a path parameter too (where
+# ``pattern=NAME_PATTERN`` would go to pydantic's Rust regex, which reads no lookahead).
+NAME_CHECK = _Matches(NAME_PATTERN, "must hold a character other than whitespace, and no control or format character",
+                      name_problem)
+Name = Annotated[str, StringConstraints(min_length=1, max_length=128), NAME_CHECK, AfterValidator(trim)]
 # Text without NUL characters, which PostgreSQL refuses in text and JSON alike: free texts, and
 # every key and string of a free-form JSON object (the schemas' pattern and the check below).
 NO_NUL_PATTERN = r"^[^\x00]*$"

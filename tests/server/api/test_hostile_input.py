@@ -309,7 +309,7 @@ def test_every_bound_the_server_checks_is_in_the_schema_as_json_schema_says_it(a
     assert (seed["minimum"], seed["maximum"]) == (0, 2**31 - 1)
 
 
-def test_a_path_name_with_a_control_character_is_refused_as_the_schema_says(app, supervisor):
+def test_a_path_name_with_a_control_or_tag_character_is_refused_as_the_schema_says(app, supervisor):
     import re
 
     spec = app.openapi()["paths"]["/api/v1/studies/{name}"]["get"]["parameters"]
@@ -317,6 +317,9 @@ def test_a_path_name_with_a_control_character_is_refused_as_the_schema_says(app,
     assert not re.fullmatch(pattern, "a\x00b") and re.fullmatch(pattern, "pilot study")
     r = supervisor.get("/studies/a%00b")
     assert r.status_code == 422 and "name" in r.json()["message"], r.text
+    assert not re.fullmatch(pattern, "a\U000e0041b")  # a tag character, past U+FFFF: no name either
+    r = supervisor.get("/studies/a%F3%A0%81%81b")
+    assert r.status_code == 422 and "holds U+E0041 TAG LATIN CAPITAL LETTER A" in r.json()["message"], r.text
 
 
 def test_the_openapi_document_lists_the_answers_a_body_can_get(app):
@@ -443,6 +446,28 @@ def test_a_name_with_a_format_character_is_refused_naming_the_field(app, admin, 
     r = admin.post(route, json=body)
     assert r.status_code == 422, r.text
     assert f"{field}: holds U+" in r.json()["message"] and "a format character" in r.json()["message"], r.text
+    assert _counts(admin) == before
+
+
+@pytest.mark.parametrize(
+    ("route", "body", "words"),
+    [
+        ("/users", {"name": "al\U000e0041ice", "role": "operator"},
+         "body.name: holds U+E0041 TAG LATIN CAPITAL LETTER A, a format character"),
+        ("/tasks", {"name": "t", "subtasks": ["reach", "seat\U000e0041"]},
+         "body.subtasks.1: holds U+E0041 TAG LATIN CAPITAL LETTER A, a format character"),
+        # a subdivision flag (England): a black flag and tags, which show as one flag or as nothing
+        ("/stations", {"name": "\U0001f3f4\U000e0067\U000e0062\U000e0065\U000e006e\U000e0067\U000e007f"},
+         "body.name: holds U+E0067 TAG LATIN SMALL LETTER G, a format character"),
+    ],
+)
+def test_a_name_with_a_format_character_past_the_plane_is_refused_naming_it(app, admin, route, body, words):
+    pattern = _property(app, "UserCreate", "name")["pattern"]
+    assert not re.fullmatch(pattern, "al\U000e0041ice") and re.fullmatch(pattern, "\U0001f916 bot")
+    before = _counts(admin)
+    r = admin.post(route, json=body)
+    assert r.status_code == 422, r.text
+    assert words in r.json()["message"], r.text
     assert _counts(admin) == before
 
 

@@ -110,6 +110,8 @@ def test_names_lose_a_bom_and_odd_whitespace_as_the_api_trims_them(rac_cli):
         (["station", "create", "\u2060"], "name holds U+2060 WORD JOINER"),
         (["task", "create", "assembly", "--subtasks", "insert,se\u00adat"], "subtasks[1] holds U+00AD SOFT HYPHEN"),
         (["user", "create", "\u202eadmin"], "name holds U+202E RIGHT-TO-LEFT OVERRIDE"),
+        (["user", "create", "al\U000e0041ice"], "name holds U+E0041 TAG LATIN CAPITAL LETTER A, a format character"),
+        (["station", "create", "sim\U000e0041"], "name holds U+E0041 TAG LATIN CAPITAL LETTER A"),
     ],
 )
 def test_a_name_with_a_format_character_is_refused_in_one_line_as_the_api_refuses_it(rac_cli, sqlite_url, args,
