@@ -11,7 +11,7 @@ append at most); afterwards :func:`compact_episode` rewrites one episode under i
 2. the per-frame columns without the JPEG ones are written durably to ``frames.arrow``;
 3. the format-2 manifest naming ``frames.arrow`` and the videos replaces the old manifest
    (fsync'd, atomic rename): the one commit point;
-4. the JPEG chunks, which the manifest no longer names, are removed.
+4. the JPEG chunks and their chunk journal, which the manifest no longer names, are removed.
 
 A crash (kill -9) at any point therefore leaves either the old manifest, whose chunks are all
 still there (plus videos or a table it does not name), or the new one, whose files are all there
@@ -44,7 +44,7 @@ import pyarrow as pa
 from rac_core.errors import RacError
 from storage.framestore import (
     CAMERA_NAMES,
-    FORMAT_VERSION,
+    JPEG_FORMATS,
     MANIFEST,
     TMP_PREFIX,
     VIDEO_FORMAT_VERSION,
@@ -55,6 +55,7 @@ from storage.framestore import (
     _fsync_dir,
     _write_durably,
     decode_jpeg,
+    manifest_files,
     video_name,
 )
 from storage.video import (
@@ -207,11 +208,11 @@ def compact_episode(
     started = time.perf_counter()
     with store.recovery_lock(episode_id) as (committed, _dropped):
         manifest = store.manifest(episode_id)
-        if not committed or manifest is None or manifest.get("format_version") != FORMAT_VERSION:
+        if not committed or manifest is None or manifest.get("format_version") not in JPEG_FORMATS:
             return None
         directory = store.episode_dir(episode_id)
         reader = FrameReader(directory, int(episode_id), manifest)
-        bytes_before = _files_bytes(directory, {c["file"] for c in manifest["chunks"]})
+        bytes_before = _files_bytes(directory, manifest_files(manifest))  # the chunks (and their journal)
         try:
             videos = {cam: _encode_camera(reader, cam, directory, gate, on_image)
                       for cam in CAMERA_NAMES if cam in reader.cameras}
@@ -297,8 +298,7 @@ def store_status(store: FrameStore) -> StoreStatus:
             else:
                 form = "jpeg"
                 images["jpeg"] += _jpeg_images(directory, manifest)
-            names = {c["file"] for c in manifest["chunks"]} | {v["file"] for v in (manifest.get("videos") or {}).values()}
-            size[form] += _files_bytes(directory, names)
+            size[form] += _files_bytes(directory, manifest_files(manifest))
         except FileNotFoundError:
             continue  # compacted (or removed) while counted: the next status counts it
         episodes[form] += 1

@@ -3,7 +3,8 @@
 Layout under the store's root (``Settings.frames_dir``)::
 
     episode_00000042/
-        manifest.json          # the commit record: committed frame count and chunk list
+        manifest.json          # the commit record: committed frame count, shapes (a few hundred bytes)
+        chunks.jsonl           # the chunk journal: one line per chunk, appended as chunks are written
         chunk_00000000.arrow   # frames 0..59
         chunk_00000060.arrow   # frames 60..119
         .lock                  # flock(2)-ed by the one live writer (and by recovery)
@@ -21,26 +22,41 @@ delivered nothing (cameras run slower than the control loop).
 
 Commit protocol (the manifest is the only commit point):
 
-1. the chunk is written to ``.tmp-chunk_<first frame>.arrow``, fsync'd, renamed to its
-   final name, and the directory fsync'd;
-2. the manifest is written to ``.tmp-manifest.json``, fsync'd and renamed over
-   ``manifest.json`` (atomic replace), and the directory fsync'd again;
-3. only then does the writer report the frames committed.
+1. the chunk is written to ``.tmp-chunk_<first frame>.arrow``, fsync'd and renamed to its
+   final name;
+2. a line naming it (``{"file", "first", "count", "bytes"}``, compact JSON) is appended to
+   ``chunks.jsonl`` and the journal fsync'd, then the directory fsync'd (the rename, and
+   the journal's creation on the first chunk);
+3. the manifest (format 3), which holds the committed frame count but no chunk list, is written to
+   ``.tmp-manifest.json``, fsync'd and renamed over ``manifest.json`` (atomic replace), and
+   the directory fsync'd again;
+4. only then does the writer report the frames committed.
 
-A crash therefore leaves at most a temp file or a chunk that no manifest names;
-:meth:`FrameStore.recover` removes both. Readers only ever open chunks the manifest
-names, so every committed frame stays readable whatever moment the crash hit.
+The committed chunks are the journal's first lines, up to ``committed_frames``: a line past
+that count (or a torn last line) belongs to a chunk whose commit never landed, and readers,
+which read the manifest first and the journal after it, never look at it. Each commit
+therefore writes one chunk, one journal line and a manifest of fixed size, whatever the
+episode's length (the manifest used to list every chunk, so a commit at an hour's episode
+rewrote and fsync'd some 360 kB, and encoding it held the writer thread and the GIL 17-23 ms);
+a reader reads the whole journal once, when it opens.
+
+A crash therefore leaves at most a temp file, a chunk that no committed line names, or a
+journal line past the committed count; :meth:`FrameStore.recover` removes the files (the
+journal's extra line stays, unread). Readers only ever open chunks the committed lines
+name, so every committed frame stays readable whatever moment the crash hit. Manifests of
+format 1 (written before the journal) list their chunks themselves and read as before.
 
 Compacted episodes (``storage.compaction``: committed episodes whose cameras were turned into
 video in the background) have a manifest of format 2 instead: one Arrow file ``frames.arrow``
 with every per-frame column but the JPEG ones, and per camera one MP4 file ``camera_<name>.mp4``
 (``storage.video``) holding one picture per image, listed under the manifest's ``videos``.
-Readers serve both forms the same way; the JPEG chunks are removed only after the format-2
-manifest has replaced the old one, and everything the current manifest does not name is a
-leftover that recovery removes.
+Readers serve both forms the same way; the JPEG chunks and their journal are removed only after
+the format-2 manifest has replaced the old one, and everything the current manifest does not
+name is a leftover that recovery removes.
 
-Encoding and disk writes run on a background writer thread: :meth:`FrameWriter.append`
-validates and enqueues, which is cheap enough for a 60 Hz control loop.
+Encoding and disk writes, the commits included, run on a background writer thread
+(``frame-writer-<episode>``): :meth:`FrameWriter.append` validates and enqueues, which is cheap
+enough for a 60 Hz control loop.
 """
 
 from __future__ import annotations
@@ -72,13 +88,17 @@ from rac_core.frame import Frame  # the record the station produces; stored here
 from rac_core.vocabulary import Actor, SegmentKind
 from storage.video import VideoStream
 
-FORMAT_VERSION = 1  # version of the manifest / chunk layout the live writer writes (JPEG chunks)
+FORMAT_VERSION = 3  # version of the manifest / chunk layout the live writer writes (JPEG chunks, journal)
+LISTED_FORMAT_VERSION = 1  # JPEG chunks listed in the manifest itself (episodes written before the journal)
 VIDEO_FORMAT_VERSION = 2  # version of a compacted episode's manifest (one Arrow file, cameras as video)
-READABLE_FORMATS = (FORMAT_VERSION, VIDEO_FORMAT_VERSION)
+JPEG_FORMATS = (LISTED_FORMAT_VERSION, FORMAT_VERSION)  # manifests of episodes in JPEG chunks
+READABLE_FORMATS = (LISTED_FORMAT_VERSION, VIDEO_FORMAT_VERSION, FORMAT_VERSION)
+EXPORT_FORMAT_VERSION = 1  # version of the zip export's layout (``FrameStore.write_export``)
 JPEG_QUALITY = 90  # OpenCV JPEG quality (0-100) of stored camera frames
 READER_CACHE_CHUNKS = 16  # chunks a reader keeps decoded per-frame columns of
 
 MANIFEST = "manifest.json"
+CHUNK_JOURNAL = "chunks.jsonl"  # a format-3 episode's chunk list, one line per chunk
 VIDEO_TABLE = "frames.arrow"  # a compacted episode's per-frame columns (no JPEG columns)
 LOCK = ".lock"
 TMP_PREFIX = ".tmp-"
@@ -127,6 +147,10 @@ class WriterFailed(RacError):
     """The background writer thread hit an error (e.g. disk full); frames after the last commit are lost."""
 
 
+class CorruptEpisode(RacError):
+    """An episode's files contradict its manifest (a chunk journal shorter than the committed frames)."""
+
+
 # ----------------------------------------------------------------------------- helpers
 
 
@@ -138,15 +162,17 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _write_durably(directory: Path, name: str, data: bytes | memoryview) -> None:
-    """Write ``data`` to ``directory/name`` through a fsync'd temp file and an atomic rename."""
+def _write_durably(directory: Path, name: str, data: bytes | memoryview, *, sync_dir: bool = True) -> None:
+    """Write ``data`` to ``directory/name`` through a fsync'd temp file and an atomic rename
+    (durable once the directory is fsync'd: here, or by the caller with ``sync_dir=False``)."""
     tmp = directory / f"{TMP_PREFIX}{name}"
     with open(tmp, "wb") as fh:
         fh.write(data)
         fh.flush()
         os.fsync(fh.fileno())
     os.replace(tmp, directory / name)
-    _fsync_dir(directory)
+    if sync_dir:
+        _fsync_dir(directory)
 
 
 def _chunk_name(first: int) -> str:
@@ -159,10 +185,72 @@ def video_name(camera: str) -> str:
 
 
 def manifest_files(manifest: dict[str, Any] | None) -> set[str]:
-    """Every file a manifest names (chunks, and a compacted episode's videos)."""
+    """Every file a manifest (as :func:`read_manifest` returns it) names: chunks, a format-3
+    episode's chunk journal, and a compacted episode's videos."""
     if manifest is None:
         return set()
-    return {c["file"] for c in manifest["chunks"]} | {v["file"] for v in (manifest.get("videos") or {}).values()}
+    journal = {CHUNK_JOURNAL} if manifest.get("format_version") == FORMAT_VERSION else set()
+    return ({c["file"] for c in manifest["chunks"]} | {v["file"] for v in (manifest.get("videos") or {}).values()}
+            | journal)
+
+
+def _journal_chunks(data: bytes, committed: int, episode_id: object) -> list[dict[str, Any]]:
+    """The committed chunks of a chunk journal: its lines up to ``committed`` frames (any line
+    after them, torn or whole, is a chunk whose commit never landed and is not read)."""
+    chunks: list[dict[str, Any]] = []
+    end = 0
+    lines = iter(data.split(b"\n"))
+    while end < committed:
+        line = next(lines, b"")
+        try:
+            entry = json.loads(line)
+            ok = entry["first"] == end and entry["count"] > 0
+        except (ValueError, KeyError, TypeError):
+            ok = False
+        if not ok:
+            raise CorruptEpisode(
+                f"episode {episode_id}: its chunk journal covers {end} of its {committed} committed frames",
+                episode_id=episode_id,
+            )
+        chunks.append(entry)
+        end += entry["count"]
+    if end != committed:
+        raise CorruptEpisode(
+            f"episode {episode_id}: its chunk journal's chunks end at frame {end}, not at its {committed} committed",
+            episode_id=episode_id,
+        )
+    return chunks
+
+
+def _stored_manifest(directory: Path) -> dict[str, Any] | None:
+    """``manifest.json`` as stored (a format-3 one without its chunks); None when there is none."""
+    try:
+        return json.loads((directory / MANIFEST).read_bytes())
+    except FileNotFoundError:
+        return None
+
+
+def read_manifest(directory: Path) -> dict[str, Any] | None:
+    """An episode folder's committed manifest, with its ``chunks`` list whatever the format
+    (a format-3 one's from the chunk journal); None when it has none yet.
+
+    The manifest is read before the journal, so a line a live writer appends meanwhile lies past
+    the committed count; a journal gone meanwhile means a compaction replaced the manifest, which
+    is then read again.
+    """
+    for _attempt in range(3):
+        manifest = _stored_manifest(directory)
+        if manifest is None:
+            return None
+        if manifest.get("format_version") != FORMAT_VERSION:
+            return manifest  # format 1 and 2 list their chunks (an unknown one is the reader's to refuse)
+        try:
+            data = (directory / CHUNK_JOURNAL).read_bytes()
+        except FileNotFoundError:
+            continue  # compacted since the manifest was read: read the new one
+        manifest["chunks"] = _journal_chunks(data, int(manifest["committed_frames"]), manifest.get("episode_id"))
+        return manifest
+    raise CorruptEpisode(f"{directory.name}: its manifest is of format {FORMAT_VERSION} but it has no chunk journal")
 
 
 def encode_jpeg(rgb: np.ndarray) -> bytes:
@@ -260,7 +348,8 @@ class FrameWriter:
         self._dims = _Dims()
         self._next_index = 0
         self._committed = 0
-        self._chunks: list[dict[str, Any]] = []
+        self._journal_fd: int | None = None  # chunks.jsonl, opened on the first commit (writer thread)
+        self.last_commit_bytes = 0  # what the last commit wrote besides its chunk: journal line and manifest (bytes)
         # Shapes as committed so far; touched by the writer thread only (``_dims`` is the caller's).
         self._committed_dims = _Dims()
         self._queue: queue.SimpleQueue[Any] = queue.SimpleQueue()
@@ -426,6 +515,14 @@ class FrameWriter:
     # -- writer thread
 
     def _run(self) -> None:
+        try:
+            self._serve()
+        finally:
+            if self._journal_fd is not None:
+                os.close(self._journal_fd)
+                self._journal_fd = None
+
+    def _serve(self) -> None:
         pending: list[dict[str, Any]] = []
         while True:
             item = self._queue.get()
@@ -473,8 +570,16 @@ class FrameWriter:
             ipc.write_table(table)
         data = sink.getvalue()
         name = _chunk_name(first)
-        _write_durably(self.directory, name, memoryview(data))
-        chunks = [*self._chunks, {"file": name, "first": first, "count": len(rows), "bytes": data.size}]
+        _write_durably(self.directory, name, memoryview(data), sync_dir=False)  # synced with the journal below
+        line = json.dumps({"file": name, "first": first, "count": len(rows), "bytes": data.size},
+                          separators=(",", ":")).encode() + b"\n"
+        if self._journal_fd is None:
+            self._journal_fd = os.open(self.directory / CHUNK_JOURNAL, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        if os.write(self._journal_fd, line) != len(line):  # one write of well under a page
+            raise WriterFailed(f"episode {self.episode_id}: the chunk journal took part of a line (disk full?)",
+                               episode_id=self.episode_id)
+        os.fsync(self._journal_fd)
+        _fsync_dir(self.directory)  # the chunk's rename, and the journal's creation
         committed = first + len(rows)
         manifest = {
             "format_version": FORMAT_VERSION,
@@ -485,10 +590,10 @@ class FrameWriter:
             "action_dim": ACTION_DIM,
             "privileged_dim": dims.privileged,
             "cameras": {n: list(hw) for n, hw in sorted(dims.cameras.items())},
-            "chunks": chunks,
         }
-        _write_durably(self.directory, MANIFEST, json.dumps(manifest, indent=1).encode())
-        self._chunks = chunks
+        encoded = json.dumps(manifest, indent=1).encode()
+        _write_durably(self.directory, MANIFEST, encoded)  # the commit point
+        self.last_commit_bytes = len(line) + len(encoded)
         self._committed = committed
         if self._on_commit is not None:
             self._on_commit(committed)
@@ -834,14 +939,11 @@ class FrameStore:
         return self.root / f"episode_{int(episode_id):08d}"
 
     def _manifest(self, episode_id: int) -> dict[str, Any] | None:
-        path = self.episode_dir(episode_id) / MANIFEST
-        try:
-            return json.loads(path.read_bytes())
-        except FileNotFoundError:
-            return None
+        return read_manifest(self.episode_dir(episode_id))
 
     def manifest(self, episode_id: int) -> dict[str, Any] | None:
-        """The episode's committed manifest as stored (None when it has none yet)."""
+        """The episode's committed manifest (None when it has none yet), with its ``chunks``
+        whatever the format (:func:`read_manifest`)."""
         return self._manifest(episode_id)
 
     def episode_ids(self) -> list[int]:
@@ -857,7 +959,7 @@ class FrameStore:
 
     def committed_frames(self, episode_id: int) -> int:
         """Frames durably committed for the episode (0 if it has none)."""
-        manifest = self._manifest(episode_id)
+        manifest = _stored_manifest(self.episode_dir(episode_id))  # the count alone: no journal read
         return 0 if manifest is None else int(manifest["committed_frames"])
 
     def _lock(self, episode_id: int) -> int:
@@ -978,7 +1080,7 @@ class FrameStore:
         parquet = io.BytesIO()
         pq.write_table(per_frame, parquet)
         manifest = {
-            "format_version": FORMAT_VERSION,
+            "format_version": EXPORT_FORMAT_VERSION,
             "episode_id": int(episode_id),
             "num_frames": len(reader),
             "state_dim": reader.state_dim,

@@ -22,7 +22,7 @@ from storage.compaction import (
 from storage.framestore import CAMERA_NAMES, FrameStore, WriterAlive, decode_jpeg
 from storage.training_data import SnapshotWindows
 from storage.video import GOP, VideoCheckFailed, psnr_db
-from tests.storage.test_framestore import make_frame
+from tests.storage.test_framestore import _as_format_1, make_frame
 from tests.waiting import wait_until
 
 FRAMES = 72  # 36 images per camera: more than two GOPs
@@ -92,6 +92,18 @@ def test_an_episode_reads_the_same_before_and_after_compaction(store):
     assert psnr_db(stale.camera("overhead", 40), expected["images"][("overhead", 40)]) >= QUALITY_DB
     assert stale.form == "video"
     assert compact_episode(store, 5) is None  # already video: nothing to do
+
+
+def test_an_episode_written_before_the_chunk_journal_compacts_alike(store):
+    _record(store, 6)
+    _as_format_1(store, 6)
+    expected = _snapshot(store, 6)
+    jpeg_bytes = store_status(store).bytes_jpeg
+    result = compact_episode(store, 6)
+    assert result is not None and result.images == 3 * FRAMES // 2 and result.bytes_before == jpeg_bytes
+    assert not any(p.name.startswith("chunk") for p in store.episode_dir(6).iterdir())
+    assert store.reader(6).form == "video"
+    _assert_reads_like(store, 6, expected)
 
 
 def test_random_reads_decode_the_pictures_reading_in_order_does(store):

@@ -170,8 +170,7 @@ def test_chunk_boundaries(tmp_path, n):
         reader.frame(n)
     with pytest.raises(FrameIndexOutOfRange):
         reader.frame(-1)
-    manifest = json.loads((store.episode_dir(5) / "manifest.json").read_text())
-    assert [c["count"] for c in manifest["chunks"]] == [12] * (n // 12) + ([n % 12] if n % 12 else [])
+    assert [c["count"] for c in store.manifest(5)["chunks"]] == [12] * (n // 12) + ([n % 12] if n % 12 else [])
 
 
 def test_commits_happen_per_chunk_and_on_flush(tmp_path):
@@ -288,14 +287,79 @@ def test_recover_drops_leftovers_but_keeps_committed_frames(tmp_path):
     store = FrameStore(tmp_path, chunk_size=4)
     _write(store, 11, 10)
     directory = store.episode_dir(11)
-    # What a crash can leave: a half-written temp chunk, and a renamed chunk whose manifest never landed.
+    # What a crash can leave: a half-written temp chunk, a renamed chunk and its journal line whose
+    # manifest never landed, then a torn journal line (the writer runs one commit at a time, so a
+    # real crash leaves one of the two; readers skip both alike).
     (directory / ".tmp-chunk_00000010.arrow").write_bytes(b"partial")
     (directory / "chunk_00000010.arrow").write_bytes((directory / "chunk_00000000.arrow").read_bytes())
+    with open(directory / "chunks.jsonl", "ab") as journal:
+        journal.write(b'{"file":"chunk_00000010.arrow","first":10,"count":4,"bytes":1}\n{"file":"chu')
     (directory / ".tmp-manifest.json").write_text("{")
+    assert len(store.reader(11)) == 10  # as a reader sees a live episode between a chunk and its commit
     assert store.recover(11) == 10
     names = sorted(p.name for p in directory.iterdir())
-    assert names == [".lock", "chunk_00000000.arrow", "chunk_00000004.arrow", "chunk_00000008.arrow", "manifest.json"]
-    assert len(store.reader(11)) == 10
+    assert names == [".lock", "chunk_00000000.arrow", "chunk_00000004.arrow", "chunk_00000008.arrow", "chunks.jsonl",
+                     "manifest.json"]
+    reader = store.reader(11)
+    assert len(reader) == 10
+    np.testing.assert_array_equal(reader.column("frame_index"), np.arange(10))
+
+
+def test_a_commit_writes_as_much_at_the_200th_chunk_as_at_the_10th(tmp_path):
+    """The commit record does not grow with the episode: the manifest holds no chunk list, and
+    each chunk adds one line to the journal; the bytes each commit writes besides its chunk stay
+    flat (the manifest that listed every chunk grew by some 100 bytes a chunk)."""
+    store = FrameStore(tmp_path, chunk_size=1)
+    written: list[int] = []  # bytes the commit wrote besides its chunk
+    manifest_sizes: list[int] = []  # manifest.json on disk after the commit
+    manifest = store.episode_dir(15) / "manifest.json"
+
+    def committed(_count: int) -> None:
+        written.append(writer.last_commit_bytes)
+        manifest_sizes.append(manifest.stat().st_size)
+
+    writer = store.open_writer(15, on_commit=committed)
+    with writer:
+        for i in range(200):
+            writer.append(make_frame(i, cameras_every=1000, privileged=False))
+    assert len(written) == 200
+    assert max(written[10:]) - written[9] <= 4  # a digit more in the frame count and the chunk's place
+    assert max(manifest_sizes[10:]) - manifest_sizes[9] <= 2
+    assert len(store.manifest(15)["chunks"]) == 200 and len(store.reader(15)) == 200
+
+
+def _as_format_1(store: FrameStore, episode_id: int) -> None:
+    """Rewrite an episode as the store wrote it before the chunk journal: format 1, its chunk list
+    in the manifest (``indent=1``), no ``chunks.jsonl``."""
+    directory = store.episode_dir(episode_id)
+    manifest = {**store.manifest(episode_id), "format_version": 1}
+    (directory / "manifest.json").write_text(json.dumps(manifest, indent=1))
+    (directory / "chunks.jsonl").unlink()
+
+
+def test_episodes_written_before_the_chunk_journal_still_read(tmp_path):
+    store = FrameStore(tmp_path, chunk_size=4)
+    _write(store, 16, 10)
+    _as_format_1(store, 16)
+    assert store.committed_frames(16) == 10
+    assert store.recover(16) == 10
+    assert sorted(p.name for p in store.episode_dir(16).iterdir()) == [
+        ".lock", "chunk_00000000.arrow", "chunk_00000004.arrow", "chunk_00000008.arrow", "manifest.json"]
+    reader = store.reader(16)
+    assert len(reader) == 10 and reader.form == "jpeg"
+    np.testing.assert_array_equal(reader.column("frame_index"), np.arange(10))
+    assert reader.frame(9).state[0] == make_frame(9).state[0]
+
+
+def test_a_chunk_journal_short_of_the_committed_frames_is_an_error_naming_the_episode(tmp_path):
+    from storage.framestore import CorruptEpisode
+
+    store = FrameStore(tmp_path, chunk_size=4)
+    _write(store, 17, 10)
+    journal = store.episode_dir(17) / "chunks.jsonl"
+    journal.write_bytes(b"".join(journal.read_bytes().splitlines(keepends=True)[:2]))
+    with pytest.raises(CorruptEpisode, match="episode 17: its chunk journal covers 8 of its 10 committed frames"):
+        store.reader(17)
 
 
 def test_readers_share_across_threads(tmp_path):
