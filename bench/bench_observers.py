@@ -19,12 +19,22 @@ closes the run: the server serves both operators alike, and a figure that grows 
 episode's age (window after window, sockets or not) shows there rather than as a difference
 between the two.
 
+Before the first reported window, a warm-up window with no socket (``--warmup-seconds``, 10 s
+by default; its figures are printed as it ends but left out of the table) takes the server's
+start out of the figures: without it, two idle runs gave the first 0-socket window a p99 of 7.0
+and 7.8 ms against 0.2 to 2.1 ms for the end one. The loop's CPU per tick also fell window after
+window whatever the socket count (2.10 to 1.41 ms), so each line below the table compares a
+window against both 0-socket baselines, the start's (``-``) and the end's (``- end``), written
+``start / end``: a cost of the sockets shows in both, a drift with the episode's age as the two
+differing. The end baseline's own line compares it against the start's.
+
 Besides the wall-clock figures, each window reports CPU time, which a busy machine does not
 skew much: the control thread's per tick (``loop ms/tick``: what a socket would add to the tick
 itself) and that of the server's other threads per second (``rest ms/s``: the event loop, the
 feed's worker threads, the frame writer; what the sockets cost the loop's core).
 
-Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100] [--no-cap-window]
+Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100] [--warmup-seconds 10]
+                                      [--no-cap-window]
 """
 
 from __future__ import annotations
@@ -243,10 +253,29 @@ def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool)
             "p99": float(np.percentile(lateness, 99)) if lateness else float("nan"), **clients}
 
 
+def against_baselines(rows: list[dict]) -> list[str]:
+    """One line per window after the start baseline: its p99, loop CPU and rest CPU against both
+    0-socket baselines, the start's (``-``) and the end's (``- end``), written ``start / end``; the
+    end baseline's own line compares it against the start's (the drift over the run)."""
+    bases = {name: r for name, who in (("start", "-"), ("end", "- end")) for r in rows if r["who"] == who}
+    lines = []
+    for r in rows:
+        against = {name: b for name, b in bases.items() if b is not r}
+        if not against or r is bases.get("start"):
+            continue
+        p99, loop, rest = (" / ".join(format(r[key] - b[key], fmt) for b in against.values())
+                           for key, fmt in (("p99", "+.2f"), ("loop_ms_per_tick", "+.3f"), ("rest_ms_per_s", "+.1f")))
+        lines.append(f"{r['who']} x{r['n']}: p99 {p99} ms against 0 sockets ({' / '.join(against)}), "
+                     f"{r['dropped']} dropped ticks, loop CPU {loop} ms/tick, rest {rest} ms/s")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=30.0, help="length of each window (s)")
     parser.add_argument("--counts", default="0,20,100", help="observer sockets per window, comma-separated")
+    parser.add_argument("--warmup-seconds", type=float, default=10.0,
+                        help="an unreported window with no socket before the first reported one (s); 0: none")
     parser.add_argument("--camera-size", type=int, default=224, help="camera image size (pixels)")
     parser.add_argument("--cap-window", action=argparse.BooleanOptionalAction, default=True,
                         help="end with the worst case the caps allow: the station's cap filled by several users")
@@ -276,6 +305,10 @@ def main() -> None:
                 raise TimeoutError("the episode did not start")
             time.sleep(0.1)
         time.sleep(2.0)  # past the episode's first ticks (reset, first chunk)
+        if args.warmup_seconds > 0:  # the server's warm-up, in no reported window
+            warm = window(server, [world.other_operator_token], 0, args.warmup_seconds, pin)
+            print(f"  {'warm-up':>10}    0 sockets for {args.warmup_seconds:g} s (not in the table): "
+                  f"p99 {warm['p99']:.2f} ms, loop {warm['loop_ms_per_tick']:.3f} ms/tick", flush=True)
         plan = [("-", 0, [world.other_operator_token])] if 0 in counts else []
         plan += [(who, n, [world.operator_token if who == "assigned" else world.other_operator_token])
                  for n in counts if n for who in ("unassigned", "assigned")]
@@ -309,12 +342,10 @@ def main() -> None:
         print(f"{r['who']:>10} {r['users']:>5} {r['n']:>7} {r['accepted']:>5} {r['refused']:>7} {r['hz']:>7.1f} "
               f"{r['dropped']:>7} {r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {r['loop_ms_per_tick']:>12.3f} "
               f"{r['rest_ms_per_s']:>9.1f} {state:>22}")
-    base = rows[0] if rows and rows[0]["n"] == 0 else None
-    if base is not None:
-        for r in rows[1:]:
-            print(f"{r['who']} x{r['n']}: p99 {r['p99'] - base['p99']:+.2f} ms against 0 sockets, "
-                  f"{r['dropped']} dropped ticks, loop CPU {r['loop_ms_per_tick'] - base['loop_ms_per_tick']:+.3f} "
-                  f"ms/tick, rest {r['rest_ms_per_s'] - base['rest_ms_per_s']:+.1f} ms/s")
+    if args.warmup_seconds > 0:
+        print(f"after a {args.warmup_seconds:g} s warm-up window with no socket, not in the table")
+    for line in against_baselines(rows):
+        print(line)
     codes = sorted({c for r in rows for c in r["codes"]})
     for message in sorted({m for r in rows for m in r["messages"]}):
         print(f"refused with {codes}: {message}")
