@@ -19,8 +19,9 @@ The modes and the method's rules they encode:
 - ``demo``: every frame is human and labelled ``demo``; the clutch only pauses/resumes the arms.
 - ``eval``: no human input at all.
 - ``dagger`` (the simulator's oracle arm): the policy drives every tick and no human input is
-  taken, as in ``eval``; the scripted expert only labels the states the policy visits
-  (``rac_core.operators.DaggerOperator``), so the table is eval's under its own name.
+  taken, as in ``eval``; the scripted expert drives only in forks of the simulator from the
+  states the policy visits (``rac_core.operators.DaggerOperator``), so the table is eval's under
+  its own name.
 
 Task success, task failure and operator abort end the episode from any live phase.
 """
@@ -131,8 +132,8 @@ _REASONS: dict[tuple[ArbitrationMode | None, Event], str] = {
     (ArbitrationMode.EVAL, Event.CLUTCH_RELEASE): "eval episodes take no human input",
     (ArbitrationMode.EVAL, Event.MARK_CORRECTING): "eval episodes take no human input",
     (ArbitrationMode.EVAL, Event.END_INTERVENTION): "eval episodes take no human input",
-    **{(ArbitrationMode.DAGGER, event): "dagger episodes take no human input: the oracle labels every frame "
-       "and never takes over" for event in OPERATOR_EVENTS},
+    **{(ArbitrationMode.DAGGER, event): "dagger episodes take no human input: the oracle drives its segments in "
+       "forks of the simulator and never takes over" for event in OPERATOR_EVENTS},
     (ArbitrationMode.HG_DAGGER, Event.MARK_CORRECTING): (
         "hg_dagger has no recovery segment: every human frame is a correction"
     ),

@@ -29,11 +29,10 @@ class Frame:
     t_wall: float  # wall-clock time the tick actually ran (s since the epoch)
     t_sim: float  # simulation time (s); on a real robot the backend's clock
     state: np.ndarray  # float32 proprioception as the policy sees it (about 40-D)
-    # float32 14-D command applied after the safety filter; in a ``dagger`` episode instead the
-    # oracle's label (the expert's action in this state, rac_core.operators.OracleLabels): the
-    # policy drove and its executed action is not stored
+    # float32 14-D command applied after the safety filter (in a ``dagger`` episode's oracle
+    # segments the expert's, driven in a fork of the simulator: rac_core.operators.OracleLabels)
     action: np.ndarray
-    actor: Actor  # who produced the stored action (dagger: human, the oracle's label)
+    actor: Actor  # who produced the stored action (dagger's oracle segments: human)
     segment: SegmentKind  # the operator's label of this frame
     proposed_segment: SegmentKind | None = None  # the labeller's proposal, if any
     subtask: int = 0  # index of the sub-task being attempted

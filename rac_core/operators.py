@@ -16,8 +16,14 @@ the VR clutch uses, and follow the protocols' rules the way a trained operator w
   releases the clutch when the sub-task is done: the policy resumes.
 - :class:`DemoOperator` drives the whole episode with the expert (round-0 demonstrations).
 - :class:`DaggerOperator` never takes over: it is the oracle of protocol ``dagger`` (simulator
-  only), which labels every state the policy visits with the expert's action there;
-  :class:`OracleLabels` puts those labels into the recorded frames (each one a human frame).
+  only), which drives short segments of the expert's own trajectory in a fork of the simulator
+  from the states the policy visits; :class:`OracleLabels` records them beside the policy's
+  frames (each of theirs a human frame).
+
+Each takeover (the clutch engaging, and the mark from recovering to correcting) starts the expert
+with ``ScriptedExpert.take_over``: its targets continue the robot's motion, as a teleoperator's
+hand picks up a moving arm, rather than stopping the arm where it is and starting again (issue 26:
+with it, round 1 on pi_0 completed 76 of 80 interventions, against 93.4% before).
 
 Every operator records where it marked correcting (``marks``) so the automatic labeller's
 proposals can be scored against the operator's true split.
@@ -32,6 +38,7 @@ import numpy as np
 from rac_core.arbitration import Event, Phase
 from rac_core.backend import ARM_ACTION_DIM, ARMS, Backend, Observation, TaskState
 from rac_core.errors import InvalidInput
+from rac_core.frame import Frame
 from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.se3 import SO3
 from rac_core.station import EpisodeSpec, EpisodeSummary, HumanInput, Subscriber, TickRecord
@@ -64,6 +71,16 @@ class OperatorConfig:
     noise: float = 0.0  # expert noise of the operator's own motions
     recover: bool = True  # RaC rule 1: recover to the sub-task's start region first (False: "rule 2 only")
     seed: int = 0  # seeds the expert's noise
+    # dagger's oracle: a segment of the expert's own ticks from the state the policy reached, every
+    # this many policy ticks, this long: twice the policy's 16-action chunk, so each of its first 17
+    # frames carries a whole chunk of the expert's
+    label_every: int = 32
+    label_horizon: int = 32
+
+    def __post_init__(self) -> None:
+        for name in ("label_every", "label_horizon"):
+            if int(getattr(self, name)) < 1:
+                raise InvalidInput(f"{name} must be >= 1 ticks, got {getattr(self, name)}", field=name)
 
 
 @dataclass
@@ -235,10 +252,10 @@ class RacOperator(_ExpertOperator):
                 self._engaged_progress = task.progress
                 self._phase_since = self._tick
                 out.append(Event.CLUTCH_ENGAGE)
+                self.expert.take_over(observation)
                 if not self.config.recover:
                     # rule 2 only: both events apply in this tick, so no frame is labelled recovery
                     self.current.mark = self._tick
-                    self.expert.correct_from_here()
                     out.append(Event.MARK_CORRECTING)
         elif phase == Phase.RECOVERY:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.recover_timeout_s
@@ -248,7 +265,7 @@ class RacOperator(_ExpertOperator):
             if done or self.expert.in_start_region(task.subtask, observation) or timed_out:
                 self.current.mark = self._tick
                 self._phase_since = self._tick
-                self.expert.correct_from_here()
+                self.expert.take_over(observation)
                 out.append(Event.MARK_CORRECTING)
         elif phase == Phase.CORRECTION:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.correct_timeout_s
@@ -276,7 +293,7 @@ class HgDaggerOperator(_ExpertOperator):
                 self.interventions.append(Intervention(start=self._tick, mark=self._tick, reason=reason))
                 self._engaged_progress = task.progress
                 self._phase_since = self._tick
-                self.expert.correct_from_here()
+                self.expert.take_over(observation)
                 out.append(Event.CLUTCH_ENGAGE)
         elif phase == Phase.CORRECTION:
             timed_out = (self._tick - self._phase_since) * self.dt > self.config.correct_timeout_s
@@ -299,8 +316,9 @@ class DemoOperator(_ExpertOperator):
         return self.expert.act(observation)
 
 
-# A label "differs" from the executed action past these gaps (m on a tool position, rad on a tool
-# rotation, gripper units): well above float32 rounding, well below a grasp's clearance.
+# The policy's executed action "differs" from the expert's at the same offset from the same state
+# past these gaps (m on a tool position, rad on a tool rotation, gripper units): well above float32
+# rounding, well below a grasp's clearance.
 LABEL_DIFF_M = 0.001
 LABEL_DIFF_RAD = 0.01
 LABEL_DIFF_GRIP = 0.05
@@ -308,125 +326,184 @@ LABEL_DIFF_GRIP = 0.05
 
 @dataclass
 class LabelStats:
-    """How the oracle's labels of one dagger episode compare with the actions the policy executed."""
+    """What the oracle recorded in one dagger episode, and how far the policy's actions were from its own."""
 
-    frames: int = 0  # frames labelled
-    differing: int = 0  # frames whose label differs from the executed action (LABEL_DIFF_*)
-    gap_mm_sum: float = 0.0  # sum over frames of the larger tool-position gap of the two arms (mm)
+    frames: int = 0  # oracle frames recorded (the expert's segments)
+    segments: int = 0  # oracle segments driven
+    compared: int = 0  # policy ticks compared with the expert's action at the same offset from the same state
+    differing: int = 0  # of those, ticks whose executed action differs from the expert's (LABEL_DIFF_*)
+    gap_mm_sum: float = 0.0  # sum over compared ticks of the larger tool-position gap of the two arms (mm)
 
     @property
     def mean_gap_mm(self) -> float:
-        """Mean tool-position gap between label and executed action (mm; 0 with no frames)."""
-        return self.gap_mm_sum / self.frames if self.frames else 0.0
+        """Mean tool-position gap between the policy's and the expert's actions (mm; 0 with none compared)."""
+        return self.gap_mm_sum / self.compared if self.compared else 0.0
 
     def as_dict(self) -> dict[str, float | int]:
-        """``{"frames", "differing", "mean_gap_mm"}`` (JSON types)."""
-        return {"frames": self.frames, "differing": self.differing, "mean_gap_mm": round(self.mean_gap_mm, 3)}
+        """``{"frames", "segments", "compared", "differing", "mean_gap_mm"}`` (JSON types)."""
+        return {"frames": self.frames, "segments": self.segments, "compared": self.compared,
+                "differing": self.differing, "mean_gap_mm": round(self.mean_gap_mm, 3)}
+
+
+@dataclass(frozen=True)
+class OracleTick:
+    """One tick of an oracle segment: what the expert saw, what it commanded (after the safety
+    filter and the backend's clipping), the task then and the limits that acted."""
+
+    observation: Observation
+    action: np.ndarray  # float64, 14-D
+    task: TaskState
+    safety: tuple[str, ...]
 
 
 class DaggerOperator(_ExpertOperator):
-    """The oracle of protocol ``dagger``: never takes over, labels every state the policy visits.
+    """The oracle of protocol ``dagger``: never takes over; from the states the policy reaches it
+    drives the expert's own next ``label_horizon`` ticks in a fork of the simulator.
 
     The policy drives every tick of a dagger episode (arbitration mode ``dagger`` takes no human
     input; the episode ends at task success, failure or the time limit, as an evaluation does).
-    :meth:`label` asks the scripted expert for the action it would command from the tick's
-    observation (its ``act`` on the same observation the policy acted on, for the sub-task of that
-    tick), as a DAgger expert labels the learner's states.
+    Every ``label_every`` ticks of the policy, :meth:`drive_segment` forks the simulator at the
+    state the policy reached (``SimBackend.fork``), lets the expert take over there as if it had
+    driven there (``ScriptedExpert.take_over``: its targets continue the tools' observed motion)
+    and drive ``label_horizon`` ticks, and restores the state: the policy goes on as if nothing
+    had run. :class:`OracleLabels` records those ticks as human correction frames beside the
+    policy's own, which the dataset then leaves out (an intervened episode adds only its human
+    frames).
 
-    The expert is stateful: its commanded targets move with speed and acceleration limits ahead
-    of the tools, and its step memory carries a grasp's closing and a seat's dwell from one call to
-    the next. So that each label is what the expert would command from the state the policy reached:
+    Why segments and not a label per tick (issue 26): the policy predicts a chunk of 16 absolute
+    targets from one state, and trains on a frame's next 16 stored actions. Labels computed tick
+    by tick on the states the policy went on to reach make that chunk the policy's own path with
+    the expert's lead added, not what the expert would do from the first state: two versions did
+    so (one continued the robot's command, one moved at the goal's planned speed) and one round of
+    either left pi_0 far worse (0.28 -> 0.10, 0.58 -> 0.17). A segment is the expert's own
+    trajectory from a state the policy reached, so each of its first ``label_horizon - chunk + 1``
+    frames carries the expert's whole chunk from there, as a demonstration's frames do.
 
-    - it is ``reset`` at the start of each episode (``begin_episode``), as every operator's is;
-    - each label is ``ScriptedExpert.act_from_state``: the action the expert would command from
-      the state the policy reached had it been driving there (moving towards its goals at its
-      planned speed), not a continuation of the policy's command: an earlier version continued
-      from the command the robot held, so the policy's errors carried into its labels, and one
-      round of them left the policy worse than pi_0 (issue 26: success 0.28 -> 0.10). The step
-      memory is kept: forgetting it every tick would restart each grasp and never finish a
-      seat's dwell;
-    - the label passes the workspace box and the gripper's per-tick rate from the gripper command
-      the robot holds, as a demonstration's actions do; its tools' rates are the expert's own
-      (speed and acceleration limited, far inside the safety limits).
-
-    ``stats`` compares the episode's labels with the executed actions. The labels are computed on
-    the loop's thread (a headless simulation's: a live station has no oracle).
+    The segment's actions pass a safety filter started from the command the robot holds, as a
+    human's would; its observations carry no camera images (the fork renders nothing). ``stats``
+    compares the policy's next executed actions with the segment's, offset by offset. All of it
+    runs on the loop's thread (a headless simulation's: a live station has no oracle).
     """
 
     def begin_episode(self, spec: EpisodeSpec, backend: Backend) -> None:
         super().begin_episode(spec, backend)
         action_spec = backend.action_spec
         self._filter = SafetyFilter(SafetyConfig.from_bounds(action_spec.low, action_spec.high))
-        self._held = np.asarray(backend.current_action(), dtype=np.float64)  # what the robot holds now
         self._last_subtask = backend.task_state().n_subtasks - 1
+        self._policy_ticks = 0
+        self._expected: list[np.ndarray] = []  # the last segment's actions the policy has not reached yet
         self.stats = LabelStats()
 
     def action(self, phase: Phase, observation: Observation, commanded: np.ndarray, now: float) -> np.ndarray | None:
         return None  # never asked: the policy drives every tick of a dagger episode
 
-    def label(self, observation: Observation, subtask: int, executed: np.ndarray) -> np.ndarray:
-        """The expert's 14-D action from ``observation`` in ``subtask`` (float64), from the tools'
-        observed motion; ``executed`` is this tick's action (the policy's)."""
-        proposed = self.expert.act_from_state(observation, subtask=min(int(subtask), self._last_subtask))
-        origin = proposed.copy()  # the tools' rates are the expert's own; the gripper's count from the robot's
-        grips = [a * ARM_ACTION_DIM + ARM_ACTION_DIM - 1 for a in range(len(ARMS))]
-        origin[grips] = self._held[grips]
-        self._filter.reset(origin)
-        label = self._filter.filter(proposed, Actor.HUMAN).action
+    def policy_tick(self, executed: np.ndarray) -> bool:
+        """Count one tick the policy executed (``executed``, its action); True when a segment is due
+        from the state it reached (after its first tick, then every ``label_every`` ticks)."""
         executed = np.asarray(executed, dtype=np.float64)
-        self._held = executed
-        self._count(label, executed)
-        return label
+        if self._expected:
+            self._compare(self._expected.pop(0), executed)
+        due = self._policy_ticks % self.config.label_every == 0
+        self._policy_ticks += 1
+        return due
 
-    def _count(self, label: np.ndarray, executed: np.ndarray) -> None:
+    def drive_segment(self, held: np.ndarray) -> list[OracleTick]:
+        """The expert's own next ``label_horizon`` ticks from the simulator's current state (fewer if
+        the task ends), in a fork: the simulator is left as it was. ``held`` is the command the
+        robot holds (the policy's last action), where the safety filter starts."""
+        backend = self.backend
+        ticks: list[OracleTick] = []
+        with backend.fork():
+            obs = backend.observe(images=False)
+            self.expert.take_over(obs)
+            self._filter.reset(np.asarray(held, dtype=np.float64))
+            for _ in range(self.config.label_horizon):
+                task = backend.task_state()
+                if task.done:
+                    break
+                proposed = self.expert.act(obs, subtask=min(task.subtask, self._last_subtask))
+                safe = self._filter.filter(proposed, Actor.HUMAN)
+                applied = backend.act(safe.action)
+                ticks.append(OracleTick(obs, np.asarray(applied.action, dtype=np.float64), task,
+                                        tuple(sorted(str(limit) for limit in safe.limits))))
+                obs = backend.observe(images=False)
+        self._expected = [t.action for t in ticks]
+        self.stats.segments += 1
+        self.stats.frames += len(ticks)
+        return ticks
+
+    def _compare(self, expert: np.ndarray, executed: np.ndarray) -> None:
         gaps_m, differs = [], False
         for a in range(len(ARMS)):
             i = a * ARM_ACTION_DIM
-            gap_m = float(np.linalg.norm(label[i : i + 3] - executed[i : i + 3]))
-            gap_rad = (SO3.exp(executed[i + 3 : i + 6]).inverse() @ SO3.exp(label[i + 3 : i + 6])).angle()
-            gap_grip = abs(float(label[i + 6] - executed[i + 6]))
+            gap_m = float(np.linalg.norm(expert[i : i + 3] - executed[i : i + 3]))
+            gap_rad = (SO3.exp(executed[i + 3 : i + 6]).inverse() @ SO3.exp(expert[i + 3 : i + 6])).angle()
+            gap_grip = abs(float(expert[i + 6] - executed[i + 6]))
             differs |= gap_m > LABEL_DIFF_M or gap_rad > LABEL_DIFF_RAD or gap_grip > LABEL_DIFF_GRIP
             gaps_m.append(gap_m)
-        self.stats.frames += 1
+        self.stats.compared += 1
         self.stats.differing += differs
         self.stats.gap_mm_sum += 1000.0 * max(gaps_m)
 
     def labelling(self, inner: Subscriber) -> OracleLabels:
-        """``inner`` (the recorder) behind this oracle: it records the labelled frames."""
+        """``inner`` (the recorder) behind this oracle: it records the policy's frames and the oracle's."""
         return OracleLabels(self, inner)
 
 
 class OracleLabels(Subscriber):
-    """A subscriber in front of another (the recorder) that hands it each tick as the oracle labelled it.
+    """A subscriber in front of another (the recorder) that adds the oracle's segments to the episode.
 
-    Design: the label replaces the action. Each frame keeps what the loop recorded (state,
-    privileged state, cameras, sub-task, phase ``policy``, clutch released, the safety limits that
-    acted on the executed action) but for three fields:
+    Design: each of the loop's ticks is passed on as it is (the policy's frame: its state, its
+    executed action, actor and segment ``policy``), and after the ticks the operator names
+    (:meth:`DaggerOperator.policy_tick`) the oracle's segment from the state that tick reached
+    follows, one frame per tick of it:
 
-    - ``action`` is the oracle's label, the training target; **the policy's executed action is
-      not stored** (``LabelStats`` summarises how far apart they were);
-    - ``actor`` is ``human``: the stored action is the oracle's, and its time is a human's;
-    - ``segment`` is ``correction`` (the expert's "correct from here", in every state): a human
-      kind, so dataset snapshots take the frame.
+    - ``state`` and ``privileged`` are the fork's, ``action`` the expert's command: a training
+      sample whose chunk is the expert's own trajectory from there;
+    - ``actor`` is ``human`` and ``segment`` ``correction`` (the expert's "correct from here"), a
+      human kind, so dataset snapshots take the frame, and the policy frames around each segment
+      end its range, so no chunk runs from one segment into the policy's ticks;
+    - ``t_sim`` is the fork's clock, ``t_wall`` the policy tick's, ``phase`` the loop's
+      (``policy``); no cameras;
+    - frames are numbered in the order passed on.
 
-    The episode's summary then says every frame was human and the episode intervened, so
-    Algorithm 1 (``rac_core.budget``) charges its full length to the round and adds all of it to
-    the dataset: a labelled frame costs what a RaC operator's frame costs. ``interventions`` stays
-    0: the oracle never took over.
+    The episode's summary then counts the oracle's frames as its human frames and says it
+    intervened, so Algorithm 1 (``rac_core.budget``) charges its full length (policy and oracle
+    frames) to the round and adds only the oracle's frames to the dataset. ``interventions`` stays
+    0: the oracle never took over. The record's ``observation`` stays the policy tick's, so what
+    subscribers watching the episode's world see (milestones) is the policy's world.
     """
 
     def __init__(self, operator: DaggerOperator, inner: Subscriber) -> None:
         self.operator = operator
         self.inner = inner
+        self._frames = 0
+        self._oracle_frames = 0
 
     def on_episode_start(self, spec: EpisodeSpec, first: Observation) -> None:
+        self._frames = self._oracle_frames = 0
         self.inner.on_episode_start(spec, first)
 
     def on_step(self, record: TickRecord) -> None:
         frame = record.frame
-        label = self.operator.label(record.observation, frame.subtask, frame.action)
-        labelled = replace(frame, action=label.astype(np.float32), actor=Actor.HUMAN, segment=SegmentKind.CORRECTION)
-        self.inner.on_step(replace(record, frame=labelled))
+        self._pass(record, frame)
+        if not self.operator.policy_tick(frame.action):
+            return
+        for tick in self.operator.drive_segment(held=frame.action):
+            oracle = replace(
+                frame, t_sim=tick.observation.t_sim, state=tick.observation.state,
+                privileged=tick.observation.privileged if tick.observation.privileged.size else None,
+                action=tick.action.astype(np.float32), actor=Actor.HUMAN, segment=SegmentKind.CORRECTION,
+                proposed_segment=None, subtask=tick.task.subtask, progress=tick.task.progress, clutch=False,
+                late_ms=0.0, safety=tick.safety, cameras={}, camera_times={},
+            )
+            self._oracle_frames += 1
+            self._pass(replace(record, record_cameras=False, stalled=False), oracle)
+
+    def _pass(self, record: TickRecord, frame: Frame) -> None:
+        self.inner.on_step(replace(record, frame=replace(frame, frame_index=self._frames)))
+        self._frames += 1
 
     def on_episode_end(self, summary: EpisodeSummary) -> None:
-        self.inner.on_episode_end(replace(summary, human_frames=summary.length, intervened=summary.length > 0))
+        self.inner.on_episode_end(replace(summary, length=self._frames, human_frames=self._oracle_frames,
+                                          intervened=self._oracle_frames > 0))

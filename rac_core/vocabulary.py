@@ -15,8 +15,8 @@ class Protocol(StrEnum):
     RAC = "rac"  # recovery then correction, episode ends with the intervention
     HG_DAGGER = "hg_dagger"  # corrections only, the policy resumes after hand-back
     BATCHED_DEMOS = "batched_demos"  # only full demonstrations, (K+1)*B frames
-    # simulator only: the policy drives every tick, the scripted expert labels every state it visits
-    # (each label a human frame): the upper bound of what on-policy data can do
+    # simulator only: the policy drives every tick; from the states it reaches the scripted expert drives
+    # short segments in forks of the simulator (each a human frame): the upper bound of on-policy data
     DAGGER = "dagger"
 
 

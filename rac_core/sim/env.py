@@ -28,6 +28,8 @@ observations carry ``object_to_eef`` differences for the same reason).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -424,6 +426,25 @@ class SimBackend(Backend):
     def time_up(self) -> bool:
         """The episode has run for ``episode_seconds``."""
         return self._ticks >= int(round(self.config.episode_seconds * self.config.control_hz))
+
+    @contextmanager
+    def fork(self) -> Iterator[SimBackend]:
+        """Run ahead and come back: on leaving the block the simulation is as it was on entering.
+
+        Inside, ``act`` and ``observe`` go on from the current state as usual; afterwards the
+        physics, the task's bookkeeping (progress, failure, the arms' lock timer), the tick count
+        and the held command are restored, so the episode continues as if nothing had run. The
+        dagger oracle drives its own segments this way from the states a policy reaches. Observe
+        with ``images=False`` inside: a render process keeps no forked frames apart.
+        """
+        t = self.task
+        data = self.physics.copy_data()
+        saved = (t.progress, t.failure, t.lock_time, self._ticks, dict(self._gripper_cmd), self._target.copy())
+        try:
+            yield self
+        finally:
+            self.physics.restore_data(data)
+            t.progress, t.failure, t.lock_time, self._ticks, self._gripper_cmd, self._target = saved
 
     def get_state(self) -> np.ndarray:
         """Snapshot of the full simulation (physics and task bookkeeping) for ``set_state``."""

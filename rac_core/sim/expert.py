@@ -154,13 +154,14 @@ class WorldView:
 
     def __init__(self, obs: Observation) -> None:
         st, pv = np.asarray(obs.state, dtype=float), np.asarray(obs.privileged, dtype=float)
-        self.tcp_pos, self.tcp_rot, self.tcp_vel, self.opening = {}, {}, {}, {}
+        self.tcp_pos, self.tcp_rot, self.tcp_vel, self.tcp_angvel, self.opening = {}, {}, {}, {}, {}
         for arm in ARMS:
             i = S[f"{arm}.ee_pos.x"]
             self.tcp_pos[arm] = st[i : i + 3] + scene.ARM_BASES[arm]
             self.tcp_rot[arm] = rotvec_to_mat(st[i + 3 : i + 6])
             v = S[f"{arm}.ee_linvel.x"]
             self.tcp_vel[arm] = st[v : v + 3]
+            self.tcp_angvel[arm] = st[v + 3 : v + 6]  # ee_angvel follows ee_linvel (world axes, rad/s)
             self.opening[arm] = float(st[S[f"{arm}.gripper_opening"]])
         self.obj_pos, self.obj_rot = {}, {}
         for k, name in enumerate(OBJECTS):
@@ -226,6 +227,11 @@ class WorldView:
         )
 
 
+def _tool_down(yaw: float) -> np.ndarray:
+    """The rotation of a tool pointing down, turned ``yaw`` about the vertical (the tool-down reference)."""
+    return rotvec_to_mat(np.array([0.0, 0.0, yaw]))
+
+
 class ScriptedExpert:
     """Completes the current sub-task from the current state; can also recover to its start region.
 
@@ -262,32 +268,31 @@ class ScriptedExpert:
         """Take over from whatever state the arms are in: the next ``act`` starts at the actual poses."""
         self.arms = {arm: _Arm() for arm in ARMS}
 
-    def act_from_state(self, obs: Observation, subtask: int | None = None) -> np.ndarray:
-        """Action (14-D) this expert would command from ``obs`` had it been driving there.
+    def take_over(self, obs: Observation) -> None:
+        """Start driving from ``obs``'s state as if this expert had driven there.
 
-        The commanded targets it keeps between calls belong to the trajectory it drove; a state
-        someone else drove to has none. This action takes them from the state: each arm moving
-        towards its goal at the speed ``act`` would reach there (four times the distance, up to
-        the goal's speed), its target that velocity times ``SERVO_LAG_S`` ahead of the tool, and
-        then one step of ``act``. The step memory (a grasp closing, a seat's dwell) is kept. A
-        DAgger oracle labels a learner's states this way: a label that continued the learner's
-        own command (or the tool's own motion) would differ from it by one acceleration-limited
-        step and carry the learner's errors. On the expert's own roll-outs it gives back the
-        expert's own action within about 1 mm (median; 5.6 mm at the 95th percentile, in the
-        accelerations).
+        Its commanded targets belong to the trajectory it drove, and a state someone else drove to
+        has none: they are taken from the tools' observed motion, as they stand on a demonstration
+        (each target leads its tool by the tool's velocity times ``SERVO_LAG_S``, moving at that
+        velocity; the yaw likewise by the angular velocity). The next ``act`` then accelerates
+        towards its goals within the expert's limits, so its actions continue the robot's motion
+        smoothly and the ones after it are the expert's own trajectory from here. Step memory
+        starts afresh, as in ``correct_from_here`` (which starts the targets at rest instead).
+
+        The commanded rotation starts tool down at the tool's yaw, as every rotation this expert
+        commands is (``_tool_down``), not at the tool's observed tilt: a target started there
+        loses its tilt only as fast as the yaw still to turn allows, so the labels copied the tilt
+        a contact gave the tool, and a policy trained on them learnt to command the tilt it sees
+        (issue 26: 33% of the oracle's frames held over 5 mrad; with tool-down targets the dagger
+        round's loss fell from 0.031 to 0.016 and its success rose from 0.51 to 0.67).
         """
-        k = self._subtask(subtask)
         w = WorldView(obs)
-        goals = self.plan(w, k)
+        self.arms = {arm: _Arm() for arm in ARMS}
         for arm in ARMS:
-            g, c, here = goals[arm], self.arms[arm], w.tcp_pos[arm]
-            v = (g.pos - here) * 4.0
-            vmax = g.speed * self.speed_scale
-            n = float(np.linalg.norm(v))
-            c.vel = v if n <= vmax else v * (vmax / n)
-            c.pos = here + c.vel * SERVO_LAG_S
-            c.rot = w.tcp_rot[arm].copy()
-        return self._track(w, goals)
+            c, v = self.arms[arm], w.tcp_vel[arm]
+            c.vel = v.copy()
+            c.pos = w.tcp_pos[arm] + v * SERVO_LAG_S
+            c.rot = _tool_down(w.tcp_yaw(arm) + float(w.tcp_angvel[arm][2]) * SERVO_LAG_S)
 
     # --- public API ----------------------------------------------------------------------------
     def act(self, obs: Observation | None = None, subtask: int | None = None) -> np.ndarray:
@@ -852,7 +857,9 @@ class ScriptedExpert:
             g = goals[arm]
             c = self.arms[arm]
             if c.pos is None or np.linalg.norm(c.pos - w.tcp_pos[arm]) > 0.05:
-                c.pos, c.rot, c.vel = w.tcp_pos[arm].copy(), w.tcp_rot[arm].copy(), np.zeros(3)
+                # resynchronised at the tool, tool down as in take_over (a stand-up pitches the tool on purpose)
+                rot = w.tcp_rot[arm].copy() if c.step.startswith("stand_") else _tool_down(w.tcp_yaw(arm))
+                c.pos, c.rot, c.vel = w.tcp_pos[arm].copy(), rot, np.zeros(3)
             vmax = g.speed * self.speed_scale
             err = g.pos - c.pos
             v_des = err * 4.0
@@ -868,7 +875,7 @@ class ScriptedExpert:
             if np.linalg.norm(step) > np.linalg.norm(err):
                 step = err
             c.pos = c.pos + step
-            r_goal = g.rot if g.rot is not None else rotvec_to_mat(np.array([0.0, 0.0, g.yaw]))
+            r_goal = g.rot if g.rot is not None else _tool_down(g.yaw)
             e = pin.log3(r_goal @ c.rot.T)
             en = np.linalg.norm(e)
             max_r = (g.rot_speed or self.max_rot_speed) * self.dt

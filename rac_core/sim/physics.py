@@ -132,6 +132,18 @@ class Physics:
         mujoco.mj_getState(self.model, self.data, out, spec)
         return out
 
+    def copy_data(self) -> mujoco.MjData:
+        """A copy of everything the simulation holds (state, controls, warm start and the derived
+        quantities as they stand), for ``restore_data``: unlike ``set_state``, which recomputes the
+        derived quantities, restoring it reads back exactly what was there."""
+        saved = mujoco.MjData(self.model)
+        mujoco.mj_copyData(saved, self.model, self.data)
+        return saved
+
+    def restore_data(self, saved: mujoco.MjData) -> None:
+        """Put back a copy from ``copy_data`` (into the same ``data`` object)."""
+        mujoco.mj_copyData(self.data, self.model, saved)
+
     def set_state(self, state: np.ndarray) -> None:
         """Restore a vector from ``get_state`` and recompute derived quantities."""
         mujoco.mj_setState(self.model, self.data, np.asarray(state, dtype=float), mujoco.mjtState.mjSTATE_INTEGRATION)

@@ -5,9 +5,11 @@ and a policy: the same loop, arbitration, safety filter, recorder and budget acc
 live station uses, only with a scripted human.
 
 Protocol ``dagger`` (simulator only) runs the policy alone in every episode of rounds k >= 1,
-with the scripted expert as an oracle that labels every tick: ``DaggerOperator`` in front of the
-recorder (``OracleLabels``) stores each frame with the expert's label as its action, a human
-frame, so the round's budget is charged one frame per label and every label enters the dataset.
+with the scripted expert as an oracle: ``DaggerOperator`` drives a short segment of the expert's
+own trajectory in a fork of the simulator from the state the policy reached every 32 ticks, and
+``OracleLabels`` in front of the recorder adds those segments to the episode as human correction
+frames. The episode is intervened, so the round is charged its whole length and the oracle's
+frames alone enter the dataset.
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class CollectReport:
     ledger_total: int
     round_status: str
     interventions: list[list[dict]] = field(default_factory=list)  # the operator's true splits per episode
-    # dagger: per episode, how the oracle's labels compared with the executed actions (LabelStats)
+    # dagger: per episode, the oracle's segments and how the policy's actions compared with them (LabelStats)
     labels: list[dict] = field(default_factory=list)
 
 

@@ -56,7 +56,7 @@ def arbitration_mode(protocol: Protocol, episode_mode: EpisodeMode) -> Arbitrati
     if episode_mode == EpisodeMode.EVAL:
         return ArbitrationMode.EVAL
     if protocol == Protocol.DAGGER:
-        # the oracle labels every tick from the simulator's expert: no person can, so a live
+        # the oracle drives the simulator's expert in forks of the simulator: no person can, so a live
         # station refuses it rather than record RaC episodes into a dagger round
         raise Conflict("a dagger round is labelled by the simulator's scripted expert, not at a station: "
                        "collect it with rac collect")

@@ -30,8 +30,8 @@ ARMS: dict[str, tuple[Protocol, bool]] = {  # arm -> (the experiment's protocol,
     "hg_dagger": (Protocol.HG_DAGGER, True),
     "rac_rule2_only": (Protocol.RAC, False),
     "rac": (Protocol.RAC, True),
-    # the oracle: the expert labels every state the policy visits (each label a human frame); the upper
-    # bound of on-policy data, which tells whether the learner or the operator limits RaC
+    # the oracle: from the states the policy visits the expert drives its own segments in forks of the
+    # simulator (each a human frame); the upper bound of on-policy data: does the learner or the operator limit RaC
     "dagger": (Protocol.DAGGER, True),
 }
 

@@ -241,9 +241,12 @@ class LearningLoop:
         every = [iv for ivs in report.interventions for iv in ivs]
         self.interventions[index] = (len(every), sum(iv.get("completed") is True for iv in every))
         labelled = ""
-        if report.labels:  # dagger: how often the oracle disagreed with the policy it watched
+        if report.labels:  # dagger: the oracle's segments, and how far the policy was from the expert
+            segs = sum(label["segments"] for label in report.labels)
+            compared = sum(label["compared"] for label in report.labels)
             differing = sum(label["differing"] for label in report.labels)
-            labelled = f" ({differing} of them labelled unlike the policy's action)"
+            labelled = (f" ({segs} oracle segments; {differing} of {compared} policy actions unlike the "
+                        f"expert's from the same state)")
         self.say(f"round {index}: {len(report.episodes)} episodes ({failed} left out: correction timed out), "
                  f"{human} human frames{labelled}, "
                  f"{report.charged} of {report.budget} budget frames charged, "

@@ -164,7 +164,7 @@ def test_dagger_policy_drives_every_tick_and_no_operator_event_takes_over() -> N
     decision = arbiter.tick()
     for future in futures:
         result = future.result(timeout=1)
-        assert not result.accepted and "oracle labels every frame" in result.reason
+        assert not result.accepted and "the oracle drives its segments" in result.reason
     assert decision.actor == Actor.POLICY and decision.phase == P.POLICY and arbiter.interventions == 0
     (end,) = run(arbiter, E.TASK_SUCCESS)
     assert end.ended and end.end_event == E.TASK_SUCCESS

@@ -1,4 +1,4 @@
-"""The dagger oracle on the real simulator: the policy drives, the scripted expert labels every tick."""
+"""The dagger oracle on the real simulator: the policy drives, the scripted expert drives its segments in forks."""
 
 from __future__ import annotations
 
@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from rac_core.arbitration import ArbitrationMode
-from rac_core.operators import DaggerOperator, DemoOperator
+from rac_core.operators import DaggerOperator
 from rac_core.scripted_policies import WeakExpertPolicy
 from rac_core.sim.env import SimBackend, SimConfig
+from rac_core.sim.expert import ScriptedExpert
 from rac_core.station import EpisodeSpec, StationConfig, StationLoop, Subscriber
 from rac_core.vocabulary import Actor, SegmentKind
 
@@ -36,87 +37,116 @@ def backend():
     b.close()
 
 
-def _replay(backend, spec, records):
-    """A fresh oracle labels the recorded ticks (their observations, sub-tasks and executed
-    actions) on a simulator reset to the episode's start: the labels it gives."""
-    backend.reset(spec.seed)
+def _expert_ticks(backend, seed, ticks):
+    """The noise-free expert drives ``ticks`` ticks from ``reset(seed)``: its actions."""
+    obs = backend.reset(seed)
+    expert = ScriptedExpert(backend, seed=seed)
+    actions = []
+    for _ in range(ticks):
+        actions.append(expert.act(obs))
+        backend.act(actions[-1])
+        obs = backend.observe()
+    return actions
+
+
+def test_from_the_experts_own_states_the_oracle_drives_on_as_the_expert_did(backend):
+    # the expert drives an episode; at six of its states the oracle takes over in a fork and
+    # drives its own 32 ticks: offset by offset they are the expert's next 32 actions, within a
+    # few millimetres (its targets continue the tools' observed motion, as the expert's did)
+    actions = _expert_ticks(backend, seed=4, ticks=720)
     oracle = DaggerOperator(backend)
-    oracle.begin_episode(spec, backend)
-    return oracle, [oracle.label(r.observation, r.frame.subtask, r.frame.action) for r in records]
+    backend.reset(4)
+    expert = ScriptedExpert(backend, seed=4)
+    oracle.begin_episode(EpisodeSpec(mode=ArbitrationMode.DAGGER, seed=4), backend)
+    gaps_mm, obs = [], backend.observe()
+    for t in range(720 - 32):
+        backend.act(expert.act(obs))
+        obs = backend.observe()
+        if t % 110 == 60:
+            segment = oracle.drive_segment(held=actions[t])
+            assert len(segment) == 32
+            np.testing.assert_array_equal(backend.observe().state, obs.state)  # the fork changed nothing
+            for k, tick in enumerate(segment):
+                own = actions[t + 1 + k]
+                gaps_mm.append(1000 * max(np.linalg.norm(tick.action[0:3] - own[0:3]),
+                                          np.linalg.norm(tick.action[7:10] - own[7:10])))
+                assert abs(tick.action[6] - own[6]) < 0.25 and abs(tick.action[13] - own[13]) < 0.25
+    gaps_mm = np.array(gaps_mm)
+    assert np.median(gaps_mm) < 2.0 and np.percentile(gaps_mm, 90) < 6.0, (np.median(gaps_mm), np.percentile(gaps_mm, 90))
+    assert oracle.stats.segments == 6 and oracle.stats.frames == 6 * 32
+    assert np.ptp(np.stack(actions)[:, :3], axis=0).max() > 0.05  # the arms moved: the check covers motion, not a hold
 
 
-def test_the_oracle_labels_the_experts_own_states_with_about_the_experts_own_actions(backend):
-    # the expert drives a demonstration; labelling its states as if it had been driving there
-    # gives back about what it did: the same gripper, targets mostly within a few millimetres
-    raw = Collect()
-    config = StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=8.0)
-    loop = StationLoop(backend, human=DemoOperator(backend), config=config, subscribers=[raw])
-    spec = EpisodeSpec(mode=ArbitrationMode.DEMO, seed=4)
-    loop.run_episode(spec)
-    assert len(raw.records) == 480
-    oracle, labels = _replay(backend, spec, raw.records)
-    labels, executed = np.stack(labels), np.stack([r.frame.action for r in raw.records])
-    gap_mm = 1000 * np.maximum(np.linalg.norm(labels[:, 0:3] - executed[:, 0:3], axis=1),
-                               np.linalg.norm(labels[:, 7:10] - executed[:, 7:10], axis=1))
-    # (the large gaps are the accelerations: from standstill the expert creeps, the label is at speed)
-    assert np.median(gap_mm) < 1.5 and (gap_mm < 5.0).mean() > 0.85, (np.median(gap_mm), (gap_mm < 5.0).mean())
-    assert np.abs(labels[:, [6, 13]] - executed[:, [6, 13]]).max() < 0.25  # a gripper flip differs by a tick at most
-    assert oracle.stats.frames == 480
-    assert np.ptp(executed[:, :3], axis=0).max() > 0.05  # the arms moved: the check covers motion, not a hold
-
-
-def test_a_stalled_policys_states_are_labelled_with_the_motion_the_expert_makes_there(backend):
-    # the policy holds the arms at home for a second; the expert would be on its way to the
-    # handle and the block: each label leads the tools towards them at the expert's speed, not a
-    # creep that continues the policy's standstill (the error a label continuing it would carry)
+def test_from_a_stalled_policys_state_the_oracle_drives_towards_the_goal_at_the_experts_speed(backend):
+    # the policy holds the arms at home; the expert would be on its way to the handle and the
+    # block: the oracle's segment from there moves both tools off, accelerating as the expert
+    # does from rest, not a creep that continues the policy's standstill
     obs = backend.reset(6)
     oracle = DaggerOperator(backend)
     oracle.begin_episode(EpisodeSpec(mode=ArbitrationMode.DAGGER, seed=6), backend)
     hold = np.asarray(backend.current_action(), dtype=np.float64)
-    leads = []
-    for _ in range(60):
-        label = oracle.label(obs, backend.task_state().subtask, hold)
-        leads.append([np.linalg.norm(label[i : i + 3] - hold[i : i + 3]) for i in (0, 7)])
+    for _ in range(30):
         backend.act(hold)
-        obs = backend.observe()
-    leads_mm = 1000 * np.array(leads)
-    assert leads_mm.min() > 5.0, leads_mm.min(axis=0)  # both arms, every tick
-    assert oracle.stats.differing == 60
+    before = backend.current_action()
+    segment = oracle.drive_segment(held=hold)
+    moved_mm = [1000 * np.linalg.norm(segment[-1].action[i : i + 3] - hold[i : i + 3]) for i in (0, 7)]
+    assert min(moved_mm) > 20.0, moved_mm  # both arms, within half a second
+    steps_mm = 1000 * np.linalg.norm(np.diff([t.action[7:10] for t in segment], axis=0), axis=1)
+    assert steps_mm[-1] > steps_mm[0]  # accelerating
+    np.testing.assert_array_equal(backend.current_action(), before)  # the robot still holds where it held
 
 
-def test_a_dagger_episode_runs_the_policy_and_records_the_oracles_labels_as_human_frames(backend):
+def test_a_dagger_episode_records_the_policys_ticks_and_the_oracles_segments(backend):
+    policy = lambda: WeakExpertPolicy(backend, failure_rate=1.0, seed=3)  # noqa: E731 (a mistake in every sub-task)
+    config = StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=15.0)
+    spec = EpisodeSpec(mode=ArbitrationMode.DAGGER, seed=2)
+    # the same episode without the oracle's segments: what the policy does alone
+    alone = Collect()
+    StationLoop(backend, policy=policy(), human=DaggerOperator(backend), config=config,
+                subscribers=[alone]).run_episode(spec)
+
     oracle = DaggerOperator(backend)
     labelled, raw = Collect(), Collect()
-    policy = WeakExpertPolicy(backend, failure_rate=1.0, seed=3)  # a mistake in every sub-task
-    config = StationConfig(control_hz=backend.control_hz, realtime=False, max_episode_s=15.0)
-    loop = StationLoop(backend, policy=policy, human=oracle, config=config,
+    loop = StationLoop(backend, policy=policy(), human=oracle, config=config,
                        subscribers=[oracle.labelling(labelled), raw])
-    spec = EpisodeSpec(mode=ArbitrationMode.DAGGER, seed=2)
     summary = loop.run_episode(spec)
 
     n = summary.length
-    assert n == len(labelled.records) == len(raw.records) > 0
-    # the policy drove every tick: no takeover, the loop's own frames are the policy's
+    # the forks changed nothing: the policy's episode is the one it drove alone
+    assert n == len(raw.records) == len(alone.records) > 0
+    for a, b in zip(alone.records, raw.records, strict=True):
+        assert np.array_equal(a.frame.state, b.frame.state) and np.array_equal(a.frame.action, b.frame.action)
     assert summary.interventions == 0 and summary.human_frames == 0 and not summary.intervened
-    assert all(r.frame.actor == Actor.POLICY and r.frame.phase == "policy" for r in raw.records)
-    # what the recorder gets: every frame the oracle's, a human correction frame; the episode intervened
-    assert all(r.frame.actor == Actor.HUMAN and r.frame.segment == SegmentKind.CORRECTION
-               and r.frame.phase == "policy" and not r.frame.clutch for r in labelled.records)
-    assert labelled.summary.human_frames == n and labelled.summary.intervened
+
+    frames = [r.frame for r in labelled.records]
+    assert [f.frame_index for f in frames] == list(range(len(frames)))
+    mine = [f for f in frames if f.actor == Actor.POLICY]
+    ours = [f for f in frames if f.actor == Actor.HUMAN]
+    # the policy's frames, as the loop recorded them, in order
+    assert len(mine) == n
+    for got, loop_frame in zip(mine, raw.records, strict=True):
+        assert np.array_equal(got.state, loop_frame.frame.state) and np.array_equal(got.action, loop_frame.frame.action)
+    # after policy ticks 0, 32, 64, ... a 32-tick segment of the oracle's, human correction frames
+    segments, i = [], 0
+    while i < len(frames):
+        if frames[i].actor == Actor.HUMAN:
+            j = i
+            while j < len(frames) and frames[j].actor == Actor.HUMAN:
+                j += 1
+            segments.append((sum(f.actor == Actor.POLICY for f in frames[:i]), j - i))
+            i = j
+        else:
+            i += 1
+    expected = list(range(1, n + 1, 32))
+    assert [at for at, _ in segments] == expected
+    assert all(length == 32 for _, length in segments[:-1]) and 0 < segments[-1][1] <= 32
+    assert all(f.segment == SegmentKind.CORRECTION and f.phase == "policy" and not f.clutch for f in ours)
+    assert len(ours) == oracle.stats.frames == labelled.summary.human_frames
+    assert labelled.summary.length == len(frames) and labelled.summary.intervened
     assert labelled.summary.interventions == 0 and labelled.summary.outcome == summary.outcome
-    for got, loop_frame in zip(labelled.records, raw.records, strict=True):
-        assert np.array_equal(got.frame.state, loop_frame.frame.state)
-        assert np.array_equal(got.frame.privileged, loop_frame.frame.privileged)
-        assert got.frame.action.dtype == np.float32 and got.frame.action.shape == (14,)
-
-    labels = np.stack([r.frame.action for r in labelled.records])
-    executed = np.stack([r.frame.action for r in raw.records])
-    gaps = np.abs(labels - executed).max(axis=1)
-    # the weak policy's mistakes: where it errs, the stored target is the expert's, not the policy's
-    assert (gaps > 1e-3).sum() >= 20, gaps.max()
-    assert oracle.stats.frames == n and 20 <= oracle.stats.differing < n
-
-    # each label is the expert's action given what the frame records and what the robot held:
-    # a fresh oracle, on a simulator reset to the start, gives the same labels
-    _, replayed = _replay(backend, spec, raw.records)
-    assert np.abs(np.stack(replayed).astype(np.float32) - labels).max() < 1e-6
+    # an oracle segment's first frame is the state the policy's tick reached; its actions are the
+    # expert's and differ from what the weak policy did from there
+    first = frames.index(ours[0])
+    assert np.array_equal(frames[first].state, raw.records[1].frame.state)
+    assert oracle.stats.compared == n - 1 and 0 < oracle.stats.differing <= oracle.stats.compared
+    assert oracle.stats.mean_gap_mm > 1.0

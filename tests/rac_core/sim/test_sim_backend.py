@@ -214,6 +214,37 @@ def test_snapshot_restores_the_simulation_exactly(backend: SimBackend) -> None:
     np.testing.assert_array_equal(backend.observe().state, after)
 
 
+def test_a_fork_runs_ahead_and_leaves_the_episode_as_it_was(backend: SimBackend) -> None:
+    # the same expert episode twice: once straight, once with a second expert grasping ahead in a
+    # fork at tick 120 (the dagger oracle's use); the episode after the fork is the straight one
+    def episode(fork_at: int) -> tuple[np.ndarray, float]:
+        obs = backend.reset(5)
+        expert = ScriptedExpert(backend, noise=1.0, seed=9)
+        states, ahead_moved = [], 0.0
+        for t in range(300):
+            backend.act(expert.act(obs))
+            obs = backend.observe()
+            if t == fork_at:
+                before = (backend.ticks, backend.task_state(), backend.current_action().copy())
+                with backend.fork():
+                    other = ScriptedExpert(backend)
+                    ahead = backend.observe(images=False)
+                    other.take_over(ahead)
+                    for _ in range(60):
+                        backend.act(other.act(ahead))
+                        ahead = backend.observe(images=False)
+                    ahead_moved = float(np.abs(ahead.state - obs.state).max())
+                assert (backend.ticks, backend.task_state()) == before[:2]
+                np.testing.assert_array_equal(backend.current_action(), before[2])
+            states.append(np.concatenate([obs.state, obs.privileged]))
+        return np.array(states), ahead_moved
+
+    straight, _ = episode(fork_at=-1)
+    forked, moved = episode(fork_at=120)
+    assert moved > 0.01  # the fork did run ahead (a second of motion)
+    np.testing.assert_array_equal(forked, straight)
+
+
 def test_other_control_rates_run_the_same_physics_time_per_tick() -> None:
     b = SimBackend(SimConfig(control_hz=30.0))
     b.connect()

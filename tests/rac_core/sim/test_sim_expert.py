@@ -8,7 +8,7 @@ import pinocchio as pin
 import pytest
 
 from rac_core.sim import scene
-from rac_core.sim.env import SimBackend
+from rac_core.sim.env import SimBackend, mat_to_rotvec
 from rac_core.sim.expert import ScriptedExpert, run_episode
 from rac_core.sim.physics import mat_to_quat
 
@@ -75,6 +75,35 @@ def test_correct_from_here_after_a_disturbance_finishes_the_sub_task(backend: Si
     t = _run_until(backend, expert, lambda: backend.task_state().progress >= 1, 1500)
     assert backend.task_state().progress >= 1, expert.steps
     assert not backend.task_state().failed
+    assert t < 1500
+
+
+def test_a_take_over_of_a_tilted_tool_commands_it_tool_down_and_finishes_the_sub_task(
+    backend: SimBackend,
+) -> None:
+    # A "policy" tilts the right tool while it holds the block; the expert taking over from there
+    # commands the tool down, as in every demonstration, instead of keeping the tilt it observes
+    # (labels that copy the tool's tilt teach a policy to copy its own).
+    obs = backend.reset(3)
+    expert = ScriptedExpert(backend, seed=3)
+    _run_until(backend, expert, lambda: expert.steps["right"].startswith(("wait", "align")), 600)
+    tilt = backend.current_action()
+    tilt[10:12] += [0.06, -0.04]  # the right tool's rotation vector, x and y
+    for _ in range(45):
+        backend.act(tilt)
+    obs = backend.observe()
+    observed = float(np.linalg.norm(mat_to_rotvec(backend.physics.tcp_pose_base("right")[1])[:2]))
+    assert observed > 0.03
+    expert.take_over(obs)
+    commanded = []
+    for _ in range(32):
+        a = expert.act(obs)
+        commanded.append(np.abs(a[[3, 4, 10, 11]]).max())
+        backend.act(a)
+        obs = backend.observe()
+    assert max(commanded) < 1e-9, commanded[:4]
+    t = _run_until(backend, expert, lambda: backend.task_state().progress >= 1, 1500)
+    assert backend.task_state().progress >= 1 and not backend.task_state().failed, expert.steps
     assert t < 1500
 
 

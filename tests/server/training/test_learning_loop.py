@@ -80,7 +80,7 @@ def test_rounds_are_sized_by_what_round_0s_demos_charged(sqlite_url, tmp_path):
     db.dispose()
 
 
-def test_a_dagger_round_rolls_out_the_previous_checkpoint_and_trains_on_every_label(sqlite_url, tmp_path):
+def test_a_dagger_round_rolls_out_the_previous_checkpoint_and_trains_on_the_oracles_frames(sqlite_url, tmp_path):
     from rac_core.vocabulary import EpisodeMode, Protocol
     from storage.models import Episode
     from storage.repositories import budget
@@ -99,14 +99,15 @@ def test_a_dagger_round_rolls_out_the_previous_checkpoint_and_trains_on_every_la
     with db.session() as s:
         rnd = budget.round_by_index(s, loop.experiment_id, 1)
         episodes = s.query(Episode).filter_by(round_id=rnd.id).all()
-        # 240-frame episodes until the 600-frame budget is charged, each driven by pi_0 alone
-        assert len(episodes) == 3 and rnd.charged == sum(e.length for e in episodes) == 720
+        # pi_0 drives 240 ticks alone; after ticks 0, 32, ..., 224 the oracle drives 32: 240 + 8 x 32 =
+        # 496 frames charged per episode until the 600-frame budget is, the oracle's 256 human frames
+        assert len(episodes) == 2 and rnd.charged == sum(e.length for e in episodes) == 992
         assert all(e.policy_checkpoint_id == first.checkpoint_id and e.mode == EpisodeMode.INTERVENTION
-                   and e.intervened and e.human_frames == e.length == 240 for e in episodes)
+                   and e.intervened and e.length == 496 and e.human_frames == 256 for e in episodes)
         assert rnd.status == RoundStatus.TRAINED
-    # every label is a human frame on the study's axis, and every one is in pi_1's dataset
-    assert second.intervention_frames == 720 and second.human_frames == first.human_frames + 720
-    assert second.dataset_frames == first.dataset_frames + 720
+    # every oracle frame is a human frame on the study's axis, and every one is in pi_1's dataset
+    assert second.intervention_frames == 512 and second.human_frames == first.human_frames + 512
+    assert second.dataset_frames == first.dataset_frames + 512
     assert second.interventions == 0  # the oracle never took over
-    assert any(line.startswith("round 1:") and "labelled unlike the policy's action" in line for line in said)
+    assert any(line.startswith("round 1:") and "16 oracle segments" in line for line in said)
     db.dispose()
