@@ -31,7 +31,10 @@ differing. The end baseline's own line compares it against the start's.
 Besides the wall-clock figures, each window reports CPU time, which a busy machine does not
 skew much: the control thread's per tick (``loop ms/tick``: what a socket would add to the tick
 itself) and that of the server's other threads per second (``rest ms/s``: the event loop, the
-feed's worker threads, the frame writer; what the sockets cost the loop's core).
+feed's worker threads, the frame writer; what the sockets cost the loop's core). ``gc`` counts
+the server process's garbage collections in the window, any thread's (a collection stops every
+thread, the loop's too), and the longest one's milliseconds: a window whose p99 stands out with a
+long collection in it shows the collector, not the sockets.
 
 Usage: python bench/bench_observers.py [--seconds 30] [--counts 0,20,100] [--warmup-seconds 10]
                                       [--no-cap-window]
@@ -41,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import json
 import os
 import shutil
@@ -206,6 +210,23 @@ class Server:
         self.app.state.db.dispose()
 
 
+class GcPauses:
+    """Every garbage collection of this process from now on: its generation and milliseconds."""
+
+    def __init__(self) -> None:
+        self.pauses: list[tuple[int, float]] = []
+        self._started: float | None = None
+        gc.callbacks.append(self._on)
+
+    def _on(self, phase: str, info: dict) -> None:  # the collecting thread holds the GIL: one at a time
+        if phase == "start":
+            self._started = time.perf_counter()
+        elif self._started is not None:
+            self.pauses.append((int(info["generation"]), (time.perf_counter() - self._started) * 1000))
+            self._started = None
+
+
+
 def _thread_cpu_s() -> dict[int, float]:
     """CPU time of each thread of this process so far (s), by native thread id (Linux; else empty)."""
     out = {}
@@ -222,7 +243,7 @@ def _thread_cpu_s() -> dict[int, float]:
     return out
 
 
-def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool) -> dict:
+def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool, collections: GcPauses) -> dict:
     """Run the clients (``n`` sockets shared out among ``tokens``' users) for one window; the loop's
     figures over it, the server's CPU time and what the clients saw."""
     stats = server.service.loop.stats
@@ -237,20 +258,22 @@ def window(server: Server, tokens: list[str], n: int, seconds: float, pin: bool)
     if not ready.strip():
         raise RuntimeError("the clients did not start")
     t0, ticks0, dropped0, late0 = time.monotonic(), stats.ticks, stats.dropped_ticks, stats.late_ticks
-    cpu0 = _thread_cpu_s()
+    cpu0, gc0 = _thread_cpu_s(), len(collections.pauses)
     out = proc.stdout.readline()
     elapsed = time.monotonic() - t0
     ticks, dropped, late = stats.ticks - ticks0, stats.dropped_ticks - dropped0, stats.late_ticks - late0
     cpu = {tid: s - cpu0.get(tid, 0.0) for tid, s in _thread_cpu_s().items()}
     loop_cpu = cpu.pop(loop_tid, float("nan"))
     lateness = list(stats.late_ms)[-ticks:] if ticks else []
+    pauses = collections.pauses[gc0:]
     proc.wait(30)
     clients = json.loads(out)
     return {"n": n, "hz": ticks / elapsed, "ticks": ticks, "dropped": dropped, "late": late,
             "loop_ms_per_tick": loop_cpu * 1000 / ticks if ticks else float("nan"),
             "rest_ms_per_s": sum(cpu.values()) * 1000 / elapsed if cpu else float("nan"),
             "p50": float(np.percentile(lateness, 50)) if lateness else float("nan"),
-            "p99": float(np.percentile(lateness, 99)) if lateness else float("nan"), **clients}
+            "p99": float(np.percentile(lateness, 99)) if lateness else float("nan"),
+            "gc_n": len(pauses), "gc_max_ms": max((ms for _, ms in pauses), default=0.0), **clients}
 
 
 def against_baselines(rows: list[dict]) -> list[str]:
@@ -294,6 +317,7 @@ def main() -> None:
         os.sched_setaffinity(0, {SERVER_CPU})  # before any thread starts: they all inherit it
     counts = [int(c) for c in args.counts.split(",")]
     root = Path(tempfile.mkdtemp(prefix="bench-observers-"))
+    collections = GcPauses()
     server = Server(root, args.camera_size)
     rows = []
     try:
@@ -306,7 +330,7 @@ def main() -> None:
             time.sleep(0.1)
         time.sleep(2.0)  # past the episode's first ticks (reset, first chunk)
         if args.warmup_seconds > 0:  # the server's warm-up, in no reported window
-            warm = window(server, [world.other_operator_token], 0, args.warmup_seconds, pin)
+            warm = window(server, [world.other_operator_token], 0, args.warmup_seconds, pin, collections)
             print(f"  {'warm-up':>10}    0 sockets for {args.warmup_seconds:g} s (not in the table): "
                   f"p99 {warm['p99']:.2f} ms, loop {warm['loop_ms_per_tick']:.3f} ms/tick", flush=True)
         plan = [("-", 0, [world.other_operator_token])] if 0 in counts else []
@@ -319,7 +343,7 @@ def main() -> None:
         if 0 in counts:
             plan.append(("- end", 0, [world.other_operator_token]))
         for who, n, tokens in plan:
-            row = window(server, tokens, n, args.seconds, pin)
+            row = window(server, tokens, n, args.seconds, pin, collections)
             row["who"] = who
             row["users"] = len(tokens)
             rows.append(row)
@@ -334,14 +358,15 @@ def main() -> None:
     print(f"caps: {server.settings.observers_per_user} per user, {server.settings.observers_per_station} per station")
     head = (f"{'observer':>10} {'users':>5} {'sockets':>7} {'open':>5} {'refused':>7} {'loop Hz':>7} {'dropped':>7} "
             f"{'late':>5} {'p50 ms':>6} {'p99 ms':>6} {'loop ms/tick':>12} {'rest ms/s':>9} "
-            f"{'GET /state p50/max ms':>22}")
+            f"{'gc n/max ms':>11} {'GET /state p50/max ms':>22}")
     print(head)
     print("-" * len(head))
     for r in rows:
         state = f"{np.median(r['state_ms']):.1f} / {max(r['state_ms']):.1f}" if r["state_ms"] else "-"
+        gc_figures = f"{r['gc_n']}/{r['gc_max_ms']:.1f}"
         print(f"{r['who']:>10} {r['users']:>5} {r['n']:>7} {r['accepted']:>5} {r['refused']:>7} {r['hz']:>7.1f} "
               f"{r['dropped']:>7} {r['late']:>5} {r['p50']:>6.2f} {r['p99']:>6.2f} {r['loop_ms_per_tick']:>12.3f} "
-              f"{r['rest_ms_per_s']:>9.1f} {state:>22}")
+              f"{r['rest_ms_per_s']:>9.1f} {gc_figures:>11} {state:>22}")
     if args.warmup_seconds > 0:
         print(f"after a {args.warmup_seconds:g} s warm-up window with no socket, not in the table")
     for line in against_baselines(rows):
