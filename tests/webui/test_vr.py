@@ -182,6 +182,8 @@ def _replay(ws, trace: list[dict], ticks: TickLog, expected: np.ndarray) -> tupl
         delay = t0 + seq / HZ - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        elif delay < -1 / HZ:  # starved by a loaded machine: go on at HZ from now, not in a burst
+            t0 -= delay  # that the socket's rate limit would answer with errors
         if i == move_at:
             move_sent = time.monotonic()
         if i == hold_at and hold_until == math.inf:
@@ -227,7 +229,7 @@ def test_a_replayed_trace_moves_the_end_effector_relative_to_the_latch(stack, ar
             phases, move_sent = _replay(ws, trace, ticks, expected)
     finally:
         service.loop.subscribers.remove(ticks)
-    service.request(Event.OPERATOR_ABORT)
+        _end_episode(service)  # the next test starts one of its own
     assert "recovery" in phases  # the clutch took over
 
     actors = [t[0] for t in ticks.ticks]
@@ -370,9 +372,19 @@ def test_the_vr_page_moves_the_arm_in_the_base_frame_rac_serve_uses(stack, brows
         if ticks in service.loop.subscribers:
             service.loop.subscribers.remove(ticks)
         page.close()
-        if service.loop.snapshot().running:
+        _end_episode(service)
+
+
+def _end_episode(service) -> None:
+    """Abort the running episode, if any, and wait until the station is idle."""
+    from rac_core.errors import Conflict
+
+    if service.loop.snapshot().running:
+        try:
             service.request(Event.OPERATOR_ABORT)
-        wait_until(lambda: not service.loop.busy, 30, "the episode ending")
+        except Conflict:  # it ended meanwhile
+            pass
+    wait_until(lambda: not service.loop.busy, 30, "the episode ending")
 
 
 def _left_position(sample) -> np.ndarray | None:
