@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 
@@ -156,11 +157,19 @@ def test_labeller_agrees_with_the_scripted_operators_split(tmp_path, sqlite_url)
     assert np.mean(errors) < 0.35
 
 
-def test_rac_collect_cli_prints_the_ledger(tmp_path):
+def _migrated_data_dir(tmp_path, template) -> str:
+    """``tmp_path/data`` holding the default database, migrated (a copy of the session's template:
+    what `rac db upgrade` writes, without an interpreter started for it); its URL."""
+    path = tmp_path / "data" / "rac.db"
+    path.parent.mkdir(parents=True)
+    shutil.copyfile(template, path)
+    return f"sqlite:///{path.resolve()}"
+
+
+def test_rac_collect_cli_prints_the_ledger(tmp_path, migrated_sqlite_template):
     env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data")}
     rac = [sys.executable, "-m", "server.cli"]
-    subprocess.run(rac + ["db", "upgrade"], env=env, check=True, capture_output=True)
-    db = Database(f"sqlite:///{(tmp_path / 'data' / 'rac.db').resolve()}")
+    db = Database(_migrated_data_dir(tmp_path, migrated_sqlite_template))
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     db.dispose()
     # seeds 100, 101 and 6 s: the first episode's intervention starts at 3.3 s (it is charged), the
@@ -189,7 +198,7 @@ def test_rac_collect_json_stays_clean_while_the_progress_bar_draws_on_stderr(sql
     assert re.search(r"\d+\.\d (episodes/s|s/episode)", result.stderr), result.stderr  # the rate, once known
 
 
-def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
+def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path, migrated_sqlite_template):
     """A collection killed mid-episode: the episode becomes incomplete, its frames stay, nothing is charged twice."""
     import signal
 
@@ -198,8 +207,7 @@ def test_sigkill_during_a_recording_episode_loses_nothing_committed(tmp_path):
 
     env = {**os.environ, "RAC_DATA_DIR": str(tmp_path / "data"), "RAC_FRAME_CHUNK_SIZE": "30"}
     rac = [sys.executable, "-m", "server.cli"]
-    subprocess.run(rac + ["db", "upgrade"], env=env, check=True, capture_output=True)
-    url = f"sqlite:///{(tmp_path / 'data' / 'rac.db').resolve()}"
+    url = _migrated_data_dir(tmp_path, migrated_sqlite_template)
     db = Database(url)
     exp_id = _experiment(db, Protocol.RAC, round_budget=100_000)
     store = FrameStore(tmp_path / "data" / "frames")
