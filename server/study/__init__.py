@@ -26,8 +26,9 @@ from server.study.config import ARMS, PROFILES, StudyConfig
 __all__ = ["ARMS", "PROFILES", "REPORT_JSON", "REPORT_MD", "Event", "Study", "StudyConfig", "StudyPaths",
            "available_cores", "run_study", "write_progress", "write_report"]
 
-# The runner and the report import the learning loop, torch and matplotlib; the config does not.
-# They load on first use, so the API (whose study routes read configs) starts without them.
+# The runner and the report import storage and the simulator (the steps' processes torch, the
+# figures matplotlib); the config does not. They load on first use, so the API (whose study routes
+# read configs) starts without them.
 _LAZY = {"Event": "runner", "Study": "runner", "StudyPaths": "runner", "available_cores": "runner",
          "REPORT_JSON": "publish", "REPORT_MD": "publish", "run_study": "publish", "write_progress": "publish",
          "write_report": "publish"}

@@ -34,17 +34,19 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from rac_core.errors import Conflict
 from rac_core.vocabulary import Protocol
-from server.training.learning_loop import CheckpointReport, LearningLoop
 from storage.db import Database
 from storage.framestore import FrameStore
 from storage.repositories.snapshots import ROUND0_FROM
 
 from server.study.config import ARMS, StudyConfig
 from server.study.state import HEARTBEAT_S
+
+if TYPE_CHECKING:  # the study's own process only hands steps out: torch loads in the step processes
+    from server.training.learning_loop import CheckpointReport, LearningLoop
 
 STATE_FILE = "study-state.json"
 ARMS_DIR = "arms"
@@ -112,6 +114,8 @@ class StepRunner:
         self.db, self.store = paths.open()
 
     def _loop(self, arm: str) -> LearningLoop:
+        from server.training.learning_loop import LearningLoop
+
         def event(kind: str, **fields: Any) -> Callable[..., None]:
             return lambda *a: self.emit({"arm": arm, "kind": kind, **{k: f(*a) for k, f in fields.items()}})
 

@@ -20,9 +20,11 @@ def test_importing_the_api_and_reading_a_study_config_loads_no_torch_or_matplotl
 
 
 def test_the_study_runner_still_loads_on_first_use():
-    code = "import sys; from server.study import run_study, REPORT_JSON; print(run_study.__module__, REPORT_JSON)"
+    """And without torch: `rac study run`'s own process hands its steps to processes that load it."""
+    code = ("import sys; from server.study import run_study, REPORT_JSON; print(run_study.__module__, REPORT_JSON, "
+            "'torch' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
-    assert done.stdout.split() == ["server.study.publish", "report.json"]
+    assert done.stdout.split() == ["server.study.publish", "report.json", "False"]
 
 
 # what `POST /experiments` checks: the README's sim-cpu experiment passes, a wrong preset is refused
