@@ -33,6 +33,7 @@ REMOTE = "other-machine:1"
 # no "device": the loop's own worker trains on the CPU, a remote worker on its own default
 TRAINING = {"policy": "sim-cpu", "policy_overrides": {"hidden": 64, "depth": 2}, "steps": 30, "batch_size": 32,
             "lr": 1e-3, "log_every": 10, "checkpoint_every": 1000}
+POLL_S = 0.1  # the loop's polls of a job another worker holds (s); its default second is idle test time
 PLAN = LoopPlan(demos=2, rounds=1, round_budget=1500, max_round_episodes=3, trials=2, eval_episode_s=3.0, training=TRAINING, workers=1)
 
 
@@ -74,6 +75,7 @@ def _run_with_remote_worker(db: Database, tmp_path, remote_store: FrameStore) ->
     said: list[str] = []
     loop = LearningLoop(db, FrameStore(tmp_path / "frames"), artifacts, PLAN, say=said.append,
                         on_stage=_remote_claims_first(db, "round 0: train"))
+    loop.wait_poll_s = POLL_S
     loop.create_experiment("remote")
     with _remote_worker(db, remote_store, artifacts) as outcomes:
         loop.run_round(0, None)
@@ -128,6 +130,7 @@ def test_an_arm_sharing_round0_on_postgres_takes_round1_from_a_remote_worker(pos
         said: list[str] = []
         arm = LearningLoop(db, store, artifacts, PLAN, say=said.append,
                            on_stage=_remote_claims_first(db, "round 1: train"))
+        arm.wait_poll_s = POLL_S
         arm.create_experiment("rac", config={ROUND0_FROM: source.experiment_id})
         shared = arm.share_round0(source.experiment_id, pi0.checkpoint_id)
         with _remote_worker(db, store, artifacts) as outcomes:
@@ -157,6 +160,7 @@ def test_the_loop_trains_a_job_itself_once_the_remote_worker_stops_heartbeating(
         loop = LearningLoop(db, FrameStore(tmp_path / "frames"), tmp_path / "artifacts", PLAN, say=said.append,
                             on_stage=dead_worker_claims)
         loop.worker.config = dataclasses.replace(loop.worker.config, stale_after_s=3.0)
+        loop.wait_poll_s = POLL_S
         loop.create_experiment("dead-remote")
         report = loop.run_round(0, None)
         assert any(line.startswith(f"round 0: training on worker {REMOTE}") for line in said), said
