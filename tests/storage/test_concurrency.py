@@ -99,7 +99,10 @@ def _round(db: Database) -> int:
 @pytest.mark.slow
 def test_eight_processes_charge_one_round_exactly(db):
     round_id = _round(db)
-    ctx = multiprocessing.get_context("spawn")
+    # fresh processes, none holding the parent's connections; forked from a server that imported this
+    # module once, so the eight cost one interpreter start-up, not eight
+    ctx = multiprocessing.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__])
     barrier = ctx.Barrier(PROCESSES)
     out = ctx.Queue()
     procs = [ctx.Process(target=station, args=(db.url, round_id, seed, barrier, out)) for seed in range(PROCESSES)]

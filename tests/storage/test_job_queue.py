@@ -43,7 +43,10 @@ def test_concurrent_workers_never_claim_the_same_job(db, db_url):
     with db.session() as s:
         for _ in range(40):
             job_queue.enqueue(s, exp_id)
-    ctx = mp.get_context("spawn")
+    # fresh processes, none holding the parent's connections, forked from a server that imported this
+    # module once: the four cost one interpreter start-up, not four
+    ctx = mp.get_context("forkserver")
+    ctx.set_forkserver_preload([__name__])
     queue = ctx.Queue()
     workers = [ctx.Process(target=_claim_all, args=(db_url, f"w{i}", queue)) for i in range(4)]
     for w in workers:
