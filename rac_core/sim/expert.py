@@ -121,6 +121,9 @@ class _Arm:
     grip: float = 0.0  # gripper command
     step: str = "idle"  # current step, for display and hysteresis
     dwell: int = 0  # consecutive calls spent in the current step
+    # the part being stood up was grasped tilted, tool down by its top (``_regrasp``), not across its
+    # axis as ``_stand_up`` grasps a part lying down: it is held while ``held_part`` says so
+    stand_in_hand: bool = False
 
 
 @dataclass(frozen=True)
@@ -608,7 +611,20 @@ class ScriptedExpert:
         r = w.obj_rot[part]
         height = scene.BLOCK_HALF[2] - 0.014 if part == "white_block" else 0.026  # grasp point above the origin (m)
         point = w.obj_pos[part] + r @ np.array([self.grasp_offset[name][0], 0.0, height])
-        return self._grasp_goals(w, arm, point, self._part_grasp_yaw(w, part), GRASP_WIDTH[part], name)
+        return self._grasp_goals(w, arm, point, self._grasp_yaw(w, part), GRASP_WIDTH[part], name)
+
+    def _grasp_yaw(self, w: WorldView, part: str) -> float:
+        """Tool yaw to grasp ``part`` with: ``_part_grasp_yaw``, or for a part leaning further than
+        ``HELD_TILT`` (into the socket, against its rim) the face-aligned yaw whose tool x points along
+        the lean towards the part's foot, as ``_stand_up`` grasps a lying part: the pads close on the
+        faces the lean leaves vertical, and the part held so is stood up in the hand with the last
+        joint near its home angle (pointing the tool x at the top, standing it up wound that joint
+        half a revolution, into its limit on the turn back for the next grasp)."""
+        if w.tilt(part) <= HELD_TILT:
+            return self._part_grasp_yaw(w, part)
+        axis = w.obj_rot[part][:, 2]
+        foot = float(np.arctan2(-axis[1], -axis[0]))
+        return min((w.yaw(part) + n * np.pi / 2 for n in range(4)), key=lambda a: abs(_wrap(a - foot)))
 
     def _regrasp(self, w: WorldView, arm: str, part: str, name: str) -> Goal | None:
         """Stand up ``part`` if it lies on its side, or put it down and grasp it again if ``arm``
@@ -620,6 +636,9 @@ class ScriptedExpert:
         if c.step.startswith("aside_") and c.step.endswith(f"_{name}") and w.opening[arm] < OPEN_WIDTH:
             return self._put_aside(w, arm, part, name)  # finish putting it down
         if w.held_part(arm) == part and self._tilt_in_grip(w, arm, part) > HELD_TILT:
+            if w.tilt(part) > HELD_TILT:  # tilted in the world too: stand it up in the hand
+                c.stand_in_hand = True
+                return self._stand_up(w, arm, part, name, in_hand=True)
             return self._put_aside(w, arm, part, name)
         return None
 
@@ -671,7 +690,7 @@ class ScriptedExpert:
         turn = 1.0 if arm == "right" else -1.0
         return np.array([-turn * d[1], turn * d[0], 0.0])
 
-    def _stand_up(self, w: WorldView, arm: str, part: str, name: str) -> Goal | None:
+    def _stand_up(self, w: WorldView, arm: str, part: str, name: str, in_hand: bool = False) -> Goal | None:
         """Stand a part that lies on its side (or upside down) upright on the table, as a person
         would with one hand: grasp it tool down across its axis, lift it, carry it to a free spot
         (``SET_DOWN_SPOTS``), turn it about the vertical until its axis points along
@@ -680,6 +699,12 @@ class ScriptedExpert:
         upside down is first laid on its side the same way (turned a quarter towards
         ``_pitch_dir`` and let go) and then stood up. ``None`` when the part is upright and nothing
         is under way.
+
+        ``in_hand``: the arm holds the part tilted, tool down near its top (the block leaning in
+        the socket, grasped as it leant): it is stood up from that grasp, which turns it about the
+        pads' axis as the grasp across the axis does a lying part. Put down and let go tilted, it
+        fell on its side and was stood up from there, which with the grasp and the turn to undo
+        took longer than a correction may.
         """
         c, tcp, rot = self.arms[arm], w.tcp_pos[arm], w.tcp_rot[arm]
         step = c.step[: -len(name) - 1] if c.step.endswith(f"_{name}") else ""
@@ -689,6 +714,7 @@ class ScriptedExpert:
         axis = w.obj_rot[part][:, 2]
         lying = w.tilt(part) > LYING_TILT and w.bottom(part) < 0.01
         if step == "stand_release":
+            c.stand_in_hand = False
             if w.opening[arm] < min(width + 0.012, 0.085):
                 return Goal(tcp.copy(), 0.0, 0.0, 0.02, f"stand_release_{name}", rot=rot.copy())
             step = "stand_back"
@@ -703,10 +729,11 @@ class ScriptedExpert:
                             f"stand_rise_{name}")
             step = ""
         turning = step in ("stand_lift", "stand_carry", "stand_yaw", "stand_turn", "stand_side", "stand_lower")
-        if not (lying or turning):
+        if not (lying or turning or in_hand):
             return None
         point = centre + np.array([0.0, 0.0, 0.004])
-        if not w.in_gripper(arm, point, width):
+        held = (c.stand_in_hand and w.held_part(arm) == part) or w.in_gripper(arm, point, width)
+        if not held:
             if turning and w.opening[arm] < OPEN_WIDTH:  # it slipped out on the way: let go, back off, start again
                 return Goal(tcp.copy(), 0.0, 0.0, 0.02, f"stand_release_{name}", rot=rot.copy())
             along = axis.copy()

@@ -209,7 +209,8 @@ def test_correct_from_here_turns_a_fallen_cap_over_and_seats_it(backend: SimBack
 
 def test_correct_from_here_puts_down_a_block_held_tilted_and_grasps_it_again(backend: SimBackend) -> None:
     # The policy's grasp left the block hanging at 30 degrees in the pads: lowered like that it
-    # would jam on the socket's rim. The expert sets it down on a free spot and grasps it square.
+    # would jam on the socket's rim. The expert stands it up in the hand on a free spot, lets go
+    # and grasps it square.
     backend.reset(0)
     expert = ScriptedExpert(backend, seed=1)
     _run_until(backend, expert, lambda: expert.steps["right"].startswith(("wait_block", "align_block")), 900)
@@ -226,8 +227,43 @@ def test_correct_from_here_puts_down_a_block_held_tilted_and_grasps_it_again(bac
     t = _run_until(backend, expert,
                    lambda: steps.add(expert.steps["right"]) or backend.task_state().progress >= 1, 1800)
     assert backend.task_state().progress >= 1, expert.steps
-    assert "aside_release_block" in steps  # it let go of the tilted block before inserting it
+    assert "stand_release_block" in steps  # it let go of the block, stood up, before inserting it
+    assert "approach_stand_block" not in steps  # it never fell over to be picked up lying
     assert t < 25 * 60
+
+
+def test_correct_from_here_stands_up_a_block_jammed_leaning_in_the_socket_in_the_hand(backend: SimBackend) -> None:
+    # The state pi_0 and pi_1 leave in most of their failed RaC interventions: the block let go
+    # over the socket with its foot in the cavity, leaning 50-55 degrees against the rim (pose
+    # from round 2, seed 2014). Grasped as it leans and put down, it fell on its side and the
+    # stand-up from there ran past the correction limit; now it is stood up in the hand.
+    backend.reset(0)
+    expert = ScriptedExpert(backend, seed=1)
+    _run_until(backend, expert, lambda: expert.steps["left"] == "hold"
+               and expert.steps["right"].startswith(("wait_block", "align_block")), 900)
+    assert expert.steps["left"] == "hold"
+    ps, rs = backend.physics.object_pose("blue_socket")
+    lean = rs @ pin.exp3(np.array([np.radians(53.5), 0.0, 0.0]))  # top towards the socket's -y, away from the handle
+    backend.physics.set_object_pose("white_block", ps + rs @ np.array([0.0027, -0.0126, 0.0618]), mat_to_quat(lean))
+    backend.physics.forward()
+    backend.act(backend.current_action())
+    for _ in range(30):
+        backend.act(backend.current_action())
+    assert 40 < _tilt_deg(backend, "white_block") < 65  # it rests leaning on the rim
+    assert backend.task_state().progress == 0
+    # as the RaC operator does: back to the sub-task's start region (rule 1), then correct from there
+    expert.correct_from_here()
+    _run_until(backend, expert, lambda: expert.in_start_region(0, backend.observe()), 8 * 60, recover=True)
+    assert expert.in_start_region(0, backend.observe()) and _tilt_deg(backend, "white_block") > 40
+    expert.correct_from_here()
+    steps = set()
+    t = _run_until(backend, expert,
+                   lambda: steps.add(expert.steps["right"]) or backend.task_state().progress >= 1, 1800)
+    assert backend.task_state().progress >= 1, (expert.steps, sorted(steps))
+    assert not backend.task_state().failed
+    assert "stand_turn_block" in steps  # turned upright in the pads
+    assert "approach_stand_block" not in steps  # it never fell over to be picked up lying
+    assert t < 25 * 60  # OperatorConfig.correct_timeout_s
 
 
 def test_recover_sets_a_held_block_down_instead_of_carrying_it_off(backend: SimBackend) -> None:
