@@ -37,14 +37,9 @@ def without_chromium() -> None:
     pytest.skip(missing)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[object]:
-    """A headless Debian Chromium (skips when it is not installed; fails then under RAC_REQUIRE_BROWSER).
-
-    One for the whole session: launching it and closing it cost about a second each on the 2-core
-    test machine, and the browser tests keep nothing in it between tests: ``new_page`` and
-    ``new_context`` give each test a context of its own (cookies, storage, cache).
-    """
+    """A headless Debian Chromium (skips when it is not installed; fails then under RAC_REQUIRE_BROWSER)."""
     if not chromium_available():
         without_chromium()
     from playwright.sync_api import sync_playwright
