@@ -67,6 +67,11 @@ SET_DOWN_SPOTS = np.array([[0.40, -0.15], [0.34, -0.22], [0.46, -0.21], [0.40, -
 SPOT_CLEARANCE = 0.10  # another object's centre this close to a spot makes it taken (m)
 STAND_UP_Z = 0.13  # tool height at which the expert turns a part it stands up (m)
 STAND_LOWER_S = 2.0  # lowering a stood-up part longer than this, it is let go once its bottom is near the table (s)
+# A tool-down turn by d about the vertical turns the arm's last joint by about -d. The policy can
+# leave that joint wound most of a revolution: a yaw the expert picks, and the other one half a
+# turn from it that closes the pads on the same faces, is one that leaves the joint at least this
+# far inside its limits, else the other way round (rad)
+WRIST_MARGIN = 0.4
 STAND_TURN_SPEED = 0.8  # rad/s of the tool while it turns a part to stand it up (slower than its usual turns)
 REST_GAP = 0.004  # a held part whose lowest point is this close above the table rests on it (m)
 YIELD_XY = 0.12  # the right arm working this close to the left arm's tool or goal makes the left one wait (m)
@@ -551,6 +556,7 @@ class ScriptedExpert:
             cand = target_yaw + n * np.pi / 2 + offset
             # Prefer the pads closing along the target's x axis (away from the left gripper).
             score = abs(_wrap(2 * (cand - (w.yaw("blue_socket") + np.pi / 2)))) * 10 + abs(_wrap(cand - tool))
+            score += 0.0 if self._wrist_room(w, arm, cand) else 100.0  # (the other way round: ``_within_wrist``)
             if best is None or score < best[0]:
                 best = (score, cand)
         return _nearest_equiv(best[1], tool, 2 * np.pi)
@@ -611,9 +617,28 @@ class ScriptedExpert:
         r = w.obj_rot[part]
         height = scene.BLOCK_HALF[2] - 0.014 if part == "white_block" else 0.026  # grasp point above the origin (m)
         point = w.obj_pos[part] + r @ np.array([self.grasp_offset[name][0], 0.0, height])
-        return self._grasp_goals(w, arm, point, self._grasp_yaw(w, part), GRASP_WIDTH[part], name)
+        return self._grasp_goals(w, arm, point, self._grasp_yaw(w, arm, part), GRASP_WIDTH[part], name)
 
-    def _grasp_yaw(self, w: WorldView, part: str) -> float:
+    def _wrist_after(self, w: WorldView, arm: str, yaw: float) -> float:
+        """About where ``arm``'s last joint ends up once its tool, pointing down, has turned the
+        short way to ``yaw`` (rad)."""
+        return float(self.backend.physics.joint_positions(arm)[6]) - _wrap(yaw - w.tcp_yaw(arm))
+
+    def _wrist_room(self, w: WorldView, arm: str, yaw: float) -> bool:
+        """Turning ``arm``'s tool to ``yaw`` leaves its last joint ``WRIST_MARGIN`` inside its limits."""
+        lo, hi = scene.XARM7_LIMITS[6]
+        return lo + WRIST_MARGIN < self._wrist_after(w, arm, yaw) < hi - WRIST_MARGIN
+
+    def _within_wrist(self, w: WorldView, arm: str, yaw: float) -> float:
+        """``yaw``, or the yaw half a turn from it (the pads on the same faces of a square part),
+        whichever ``arm``'s last joint can turn to (``_wrist_room``): the policy can hand over with
+        that joint wound near its limit, where turning on the short way stalls it for good."""
+        if self._wrist_room(w, arm, yaw):
+            return yaw
+        other = _nearest_equiv(yaw + np.pi, w.tcp_yaw(arm), 2 * np.pi)
+        return other if self._wrist_room(w, arm, other) else yaw
+
+    def _grasp_yaw(self, w: WorldView, arm: str, part: str) -> float:
         """Tool yaw to grasp ``part`` with: ``_part_grasp_yaw``, or for a part leaning further than
         ``HELD_TILT`` (into the socket, against its rim) the face-aligned yaw whose tool x points along
         the lean towards the part's foot, as ``_stand_up`` grasps a lying part: the pads close on the
@@ -621,7 +646,7 @@ class ScriptedExpert:
         joint near its home angle (pointing the tool x at the top, standing it up wound that joint
         half a revolution, into its limit on the turn back for the next grasp)."""
         if w.tilt(part) <= HELD_TILT:
-            return self._part_grasp_yaw(w, part)
+            return self._within_wrist(w, arm, self._part_grasp_yaw(w, part))
         axis = w.obj_rot[part][:, 2]
         foot = float(np.arctan2(-axis[1], -axis[0]))
         return min((w.yaw(part) + n * np.pi / 2 for n in range(4)), key=lambda a: abs(_wrap(a - foot)))
