@@ -33,8 +33,18 @@ migrate: install
 run: migrate
 	$(BIN)/rac serve
 
+# pytest-xdist workers: one per core, at most MAX_JOBS. Each test file runs whole on one worker
+# (--dist loadfile, in pyproject.toml) and the longest, tests/webui/test_console_browser.py, takes
+# about a ninth of the suite's test time, so past 8 or 9 workers it alone sets the wall time (and
+# each worker holds its own torch, MuJoCo and Chromium). `make test JOBS=1` runs one worker; JOBS=0
+# runs the suite in the pytest process itself. pytest's failure fails make (whose status is then 2).
+# (nproc counts the cores this process may use; without the OMP_* variables, which it obeys too.)
+MAX_JOBS := 8
+JOBS ?= $(shell n=$$(env -u OMP_NUM_THREADS -u OMP_THREAD_LIMIT nproc 2>/dev/null || echo 1); \
+	echo $$(( n < $(MAX_JOBS) ? n : $(MAX_JOBS) )))
+
 test: install
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+	$(BIN)/python -m pytest -n $(JOBS) $(PYTEST_ARGS)
 
 bench: install
 	for f in bench/*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done

@@ -17,6 +17,12 @@ from storage.db import Database
 from storage.repositories import users
 from tests.waiting import wait_until
 
+# Lock waits of this test's own database. pg_locks is cluster-wide, and a row-lock wait is on a
+# transaction id (no database column), so the waiter's session says which database it is in: a
+# wait in another test's database (another pytest-xdist worker) must not count as bob's.
+WAITING_HERE = ("SELECT count(*) FROM pg_locks l JOIN pg_stat_activity a ON a.pid = l.pid"
+                " WHERE NOT l.granted AND a.datname = current_database()")
+
 
 def _make(db: Database, name: str, role: Role) -> int:
     with db.session() as s:
@@ -89,9 +95,8 @@ def test_two_admins_demoting_each_other_at_once_leave_one_admin(db):
         thread.start()
         if not db.is_sqlite:  # there each transaction takes the database's write lock: bob's waits in BEGIN
             with db.engine.connect() as watcher:
-                wait_until(lambda: second or watcher.execute(
-                    text("SELECT count(*) FROM pg_locks WHERE NOT granted")).scalar(), 20,
-                    "bob's update waiting on the admins' row locks")
+                wait_until(lambda: second or watcher.execute(text(WAITING_HERE)).scalar(), 20,
+                           "bob's update waiting on the admins' row locks")
     thread.join(30)
     assert not thread.is_alive()
     assert isinstance(second[0], AdminLockout) and "last active admin" in second[0].message, second

@@ -45,6 +45,7 @@ def test_rac_serve_runs_a_live_uvicorn(tmp_path):
         "RAC_ADMIN_TOKEN": ADMIN_TOKEN,
         "RAC_HOST": "127.0.0.1",
         "RAC_PORT": str(port),
+        "RAC_VISER_PORT": str(_free_port()),  # not the default 8080, which a `make run` (or a test beside) may hold
     }
     env.pop("RAC_DATABASE_URL", None)
     proc = subprocess.Popen(_rac("serve"), env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
