@@ -3,14 +3,19 @@ tilted included), and "recover" to the start region."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pinocchio as pin
 import pytest
 
+from rac_core.operators import OperatorConfig
+from rac_core.safety import SafetyConfig, SafetyFilter
 from rac_core.sim import scene
 from rac_core.sim.env import SimBackend, mat_to_rotvec
 from rac_core.sim.expert import ScriptedExpert, run_episode
 from rac_core.sim.physics import mat_to_quat
+from rac_core.vocabulary import Actor
 
 
 @pytest.fixture(scope="module")
@@ -287,3 +292,38 @@ def test_recover_sets_a_held_block_down_instead_of_carrying_it_off(backend: SimB
     assert highest[0] < 0.005  # the socket never left the table
     assert backend.task_state().progress == 1 and not backend.task_state().failed  # the block stands in the socket
     assert backend.physics.gripper_opening("right") > 0.075
+
+
+HANDOVERS = Path(__file__).parent / "data"
+
+
+def test_correct_from_here_seats_the_cap_when_the_policy_hands_over_a_wound_wrist(backend: SimBackend) -> None:
+    # Recorded, not built: the simulator's state (SimBackend.get_state) when the RaC operator
+    # marked correcting in round 1 on pi_0, seed 1113 (data/README.md). The policy left the right
+    # arm's last joint wound 5.46 of its 2 pi rad; turning the short way to the cap's grasp yaw ran
+    # it into its limit and the tool stalled in approach_cap until the correction timed out.
+    rec = np.load(HANDOVERS / "rac_pi0_seed1113_wound_wrist.npz")
+    backend.reset(int(rec["seed"]))
+    assert rec["state"].shape == backend.get_state().shape, "the scene changed since the state was recorded"
+    backend.set_state(rec["state"])
+    subtask = int(rec["subtask"])
+    assert backend.task_state().progress == subtask == 1  # seat_cap
+    assert backend.physics.joint_positions("right")[6] > scene.XARM7_LIMITS[6][1] - 1.0
+    # as RacOperator corrects: the expert takes over the arms' motion at the mark, its actions go
+    # through the station's safety filter from the command the robot held
+    config = OperatorConfig()
+    expert = ScriptedExpert(backend, noise=config.noise)
+    obs = backend.observe()
+    expert.take_over(obs)
+    safety = SafetyFilter(SafetyConfig.from_bounds(backend.action_spec.low, backend.action_spec.high))
+    safety.reset(rec["held"])
+    limit = int(config.correct_timeout_s * backend.control_hz)
+    steps = set()
+    for _ in range(limit):
+        if backend.task_state().progress > subtask:
+            break
+        backend.act(safety.filter(expert.act(obs), Actor.HUMAN).action)
+        obs = backend.observe()
+        steps.add(expert.steps["right"])
+    assert backend.task_state().progress > subtask, (expert.steps, sorted(steps))
+    assert not backend.task_state().failed
