@@ -490,8 +490,9 @@ class ScriptedExpert:
         if seated:
             return bool(abs(rel[0]) < INSERT_TOL_XY and abs(rel[1]) < INSERT_TOL_XY
                         and abs(rel[2] - seat_z) < SEAT_TOL_Z and (rb.T @ w.obj_rot["pink_cap"])[2, 2] > UPRIGHT_COS)
+        # (its cavity facing the block: a block leaning into a cap lying upturned is not capped)
         return bool(abs(rel[0]) < scene.SOCKET_INNER and abs(rel[1]) < scene.SOCKET_INNER
-                    and seat_z - 0.005 < rel[2] < scene.BLOCK_HALF[2])
+                    and seat_z - 0.005 < rel[2] < scene.BLOCK_HALF[2] and (rb.T @ w.obj_rot["pink_cap"])[2, 2] > 0.0)
 
     def _handle_yaw(self, w: WorldView, ref: float) -> float:
         # Pads close across the handle, i.e. along the socket's x axis.
@@ -616,6 +617,8 @@ class ScriptedExpert:
         """Grasp the block below its top or the cap around its top plate, tool down; ``None`` once held."""
         r = w.obj_rot[part]
         height = scene.BLOCK_HALF[2] - 0.014 if part == "white_block" else 0.026  # grasp point above the origin (m)
+        if part == "white_block" and r[2, 2] < 0.0:  # upside down: below its (symmetric) top, the end that is up
+            height = -height
         point = w.obj_pos[part] + r @ np.array([self.grasp_offset[name][0], 0.0, height])
         return self._grasp_goals(w, arm, point, self._grasp_yaw(w, arm, part), GRASP_WIDTH[part], name)
 
@@ -628,6 +631,16 @@ class ScriptedExpert:
         """Turning ``arm``'s tool to ``yaw`` leaves its last joint ``WRIST_MARGIN`` inside its limits."""
         lo, hi = scene.XARM7_LIMITS[6]
         return lo + WRIST_MARGIN < self._wrist_after(w, arm, yaw) < hi - WRIST_MARGIN
+
+    def _wrist_turn(self, w: WorldView, arm: str, turn: float) -> float:
+        """The turn about the vertical to command now for a tool-down turn of ``turn`` (rad): all of
+        it, or, when that would take the last joint within ``WRIST_MARGIN`` of a limit, at most a
+        radian of the way round the other side (each call takes up from the tool's yaw, so the tool
+        keeps turning that way until the short turn is the one that leaves room)."""
+        lo, hi = scene.XARM7_LIMITS[6]
+        if lo + WRIST_MARGIN < float(self.backend.physics.joint_positions(arm)[6]) - turn < hi - WRIST_MARGIN:
+            return turn
+        return float(np.clip(turn - 2 * np.pi * np.sign(turn), -1.0, 1.0))
 
     def _within_wrist(self, w: WorldView, arm: str, yaw: float) -> float:
         """``yaw``, or the yaw half a turn from it (the pads on the same faces of a square part),
@@ -715,6 +728,16 @@ class ScriptedExpert:
         turn = 1.0 if arm == "right" else -1.0
         return np.array([-turn * d[1], turn * d[0], 0.0])
 
+    def _face_dir(self, w: WorldView, arm: str, part: str) -> np.ndarray:
+        """The horizontal normal of one of ``part``'s side faces nearest ``_pitch_dir``: the tool x
+        of the grasp that lays an upright or upturned part on its side. Unsnapped, the pads close
+        across a corner (34 degrees off, the 70 mm cap spans 49 mm, wider than the open pads) and
+        land on its rim."""
+        out = self._pitch_dir(arm, w.centre(part))
+        yaw = min((w.yaw(part) + n * np.pi / 2 for n in range(4)),
+                  key=lambda a: abs(_wrap(a - float(np.arctan2(out[1], out[0])))))
+        return np.array([np.cos(yaw), np.sin(yaw), 0.0])
+
     def _stand_up(self, w: WorldView, arm: str, part: str, name: str, in_hand: bool = False) -> Goal | None:
         """Stand a part that lies on its side (or upside down) upright on the table, as a person
         would with one hand: grasp it tool down across its axis, lift it, carry it to a free spot
@@ -763,16 +786,20 @@ class ScriptedExpert:
                 return Goal(tcp.copy(), 0.0, 0.0, 0.02, f"stand_release_{name}", rot=rot.copy())
             along = axis.copy()
             along[2] = 0.0
-            along = along / np.linalg.norm(along) if np.linalg.norm(along) > 0.3 else self._pitch_dir(arm, centre)
+            along = along / np.linalg.norm(along) if np.linalg.norm(along) > 0.3 else self._face_dir(w, arm, part)
             # tool x along the part's axis, towards its bottom: turned, the tool's x then points down,
             # which keeps the last joint near its home angle (the other sign turns it half a revolution)
             yaw = _nearest_equiv(float(np.arctan2(-along[1], -along[0])), w.tcp_yaw(arm), 2 * np.pi)
+            yaw = w.tcp_yaw(arm) + self._wrist_turn(w, arm, yaw - w.tcp_yaw(arm))  # (a wound wrist: the long way)
             g = self._grasp_goals(w, arm, point, yaw, width, f"stand_{name}")
             if g is not None:
                 return g
         out = self._pitch_dir(arm, centre)
         side = step == "stand_side" or (step not in ("stand_turn", "stand_lower") and axis[2] < -0.7)
-        target = out if side else np.array([0.0, 0.0, 1.0])
+        # laid on its side about the pads' own axis (the one that holds it), towards ``out``
+        down = np.cross(rot[:, 1], np.array([0.0, 0.0, 1.0]))
+        down = down / max(float(np.linalg.norm(down)), 1e-9) * (1.0 if down @ out >= 0.0 else -1.0)
+        target = down if side else np.array([0.0, 0.0, 1.0])
         high = np.array([tcp[0], tcp[1], STAND_UP_Z])
         if tcp[2] < STAND_UP_Z - 0.015 and step in ("", "stand_lift"):
             return Goal(high, 0.0, 1.0, 0.1, f"stand_lift_{name}", rot=rot.copy())
@@ -786,7 +813,8 @@ class ScriptedExpert:
             delta = _wrap(float(np.arctan2(out[1], out[0]) - np.arctan2(flat[1], flat[0])))
             # (further off, its axis would point the tool back at the arm when it is pitched)
             if abs(delta) > (0.15 if step == "stand_yaw" else np.pi / 4):
-                return Goal(high, 0.0, 1.0, 0.1, f"stand_yaw_{name}", rot=pin.exp3(np.array([0.0, 0.0, delta])) @ rot,
+                turn = self._wrist_turn(w, arm, delta)
+                return Goal(high, 0.0, 1.0, 0.1, f"stand_yaw_{name}", rot=pin.exp3(np.array([0.0, 0.0, turn])) @ rot,
                             rot_speed=STAND_TURN_SPEED)
         cross = np.cross(axis, target)
         angle = float(np.arctan2(np.linalg.norm(cross), axis @ target))
