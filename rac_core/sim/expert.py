@@ -74,6 +74,9 @@ STAND_LOWER_S = 2.0  # lowering a stood-up part longer than this, it is let go o
 WRIST_MARGIN = 0.4
 STAND_TURN_SPEED = 0.8  # rad/s of the tool while it turns a part to stand it up (slower than its usual turns)
 REST_GAP = 0.004  # a held part whose lowest point is this close above the table rests on it (m)
+# recovering, the right arm carries its part aside rather than lower it closer than this to the left
+# tool (m): there its palm meets the left gripper (the expert inserts the block 80-83 mm from it)
+SET_DOWN_APART_XY = 0.075
 YIELD_XY = 0.12  # the right arm working this close to the left arm's tool or goal makes the left one wait (m)
 BLOCKED_Z = 0.006  # a tool this far above the target it is lowered to is blocked: what it holds rests (m)
 # a part lowered onto a free spot of the table rests there once blocked only this low: higher, the
@@ -326,8 +329,13 @@ class ScriptedExpert:
         goals = {}
         for arm, (pos, yaw) in self.start_poses(w, k).items():
             keep = arm == "left" and k >= 1 and self._holds_socket(w)
-            g = None if keep else self._let_go(w, arm, "recover")
             apart = float(np.linalg.norm(w.tcp_pos["left"][:2] - w.tcp_pos["right"][:2]))
+            if arm == "left" and not keep and self._right_lets_go_beside(w, apart):
+                # an opened gripper is wider, and the right one, setting its part down beside it,
+                # slides along the socket's lead-in into it: hold on until the right has let go
+                goals[arm] = Goal(w.tcp_pos["left"].copy(), w.tcp_yaw("left"), 1.0, 0.05, "recover_hold")
+                continue
+            g = None if keep else self._let_go(w, arm, "recover")
             if arm == "left" and g is None and apart < YIELD_XY:
                 # the arms are close: the right one leaves first (both rising side by side lock them together)
                 g = Goal(w.tcp_pos["left"].copy(), w.tcp_yaw("left"), float(keep), 0.05, "recover_yield")
@@ -339,6 +347,17 @@ class ScriptedExpert:
                     g = Goal(pos, yaw, grip, 0.25, "recover_move")
             goals[arm] = g
         return self._track(w, goals)
+
+    def _right_lets_go_beside(self, w: WorldView, apart: float) -> bool:
+        """The right arm, close to the left one, still closes on something while the left has not
+        begun to open."""
+        return (apart < YIELD_XY and w.opening["right"] < OPEN_WIDTH and w.opening["left"] < OPEN_WIDTH
+                and self.arms["left"].step != "recover_release")
+
+    def _close_to_left(self, w: WorldView) -> bool:
+        """The right tool is so close to the left one that lowering a part there runs its palm into
+        the left gripper: it carries the part aside instead."""
+        return float(np.linalg.norm(w.tcp_pos["left"][:2] - w.tcp_pos["right"][:2])) < SET_DOWN_APART_XY
 
     def _over_other(self, w: WorldView, part: str) -> bool:
         """Another object lies under ``part`` (its top below the part's bottom, its centre within a
@@ -374,7 +393,8 @@ class ScriptedExpert:
         part = w.held_part(arm)
         if part is None or c.step == f"{name}_release":
             return Goal(here.copy(), yaw, 0.0, 0.02, f"{name}_release")
-        if part in GRASP_WIDTH and (c.step.startswith("aside_")
+        beside = name == "recover" and arm == "right" and self._close_to_left(w)
+        if part in GRASP_WIDTH and (c.step.startswith("aside_") or beside
                                     or (w.bottom(part) >= REST_GAP and self._over_other(w, part))):
             return self._put_aside(w, arm, part, SHORT_NAME[part])  # not onto another part's edge: onto a free spot
         lowering = c.step == f"{name}_set_down"

@@ -297,15 +297,54 @@ def test_recover_sets_a_held_block_down_instead_of_carrying_it_off(backend: SimB
 HANDOVERS = Path(__file__).parent / "data"
 
 
+def _restore_handover(backend: SimBackend, name: str):
+    """The recorded hand-over ``name`` (data/README.md), restored into ``backend``."""
+    rec = np.load(HANDOVERS / name)
+    backend.reset(int(rec["seed"]))
+    assert rec["state"].shape == backend.get_state().shape, "the scene changed since the state was recorded"
+    backend.set_state(rec["state"])
+    return rec
+
+
+def test_recovery_beside_the_left_gripper_carries_the_block_aside_without_a_collision_lock(
+        backend: SimBackend) -> None:
+    # Recorded: the state when the RaC operator took over in round 2 on pi_1, seed 2142
+    # (data/README.md): the policy stalled with the block over the socket, the right tool 5.5 cm
+    # from the left one holding the socket's handle. Lowering the block there ran the right palm
+    # into the left gripper and the arms locked (0.52 s): the episode failed in recovery, as six of
+    # the round's 108 interventions did.
+    rec = _restore_handover(backend, "rac_pi1_seed2142_block_beside_left.npz")
+    subtask = int(rec["subtask"])
+    assert backend.task_state().progress == subtask == 0  # insert_block
+    config = OperatorConfig()
+    expert = ScriptedExpert(backend, noise=config.noise)
+    obs = backend.observe()
+    expert.take_over(obs)
+    safety = SafetyFilter(SafetyConfig.from_bounds(backend.action_spec.low, backend.action_spec.high))
+    safety.reset(rec["held"])
+    # as RacOperator recovers: until the sub-task's start region (or the recovery's time limit)
+    for _ in range(int(config.recover_timeout_s * backend.control_hz)):
+        if expert.in_start_region(subtask, obs) or backend.task_state().failed:
+            break
+        backend.act(safety.filter(expert.recover_action(obs), Actor.HUMAN).action)
+        obs = backend.observe()
+    assert not backend.task_state().failed, backend.task_state()
+    assert expert.in_start_region(subtask, obs), expert.steps
+    expert.take_over(obs)  # then corrects
+    for _ in range(int(config.correct_timeout_s * backend.control_hz)):
+        if backend.task_state().progress > subtask or backend.task_state().failed:
+            break
+        backend.act(safety.filter(expert.act(obs), Actor.HUMAN).action)
+        obs = backend.observe()
+    assert backend.task_state().progress > subtask and not backend.task_state().failed, expert.steps
+
+
 def test_correct_from_here_seats_the_cap_when_the_policy_hands_over_a_wound_wrist(backend: SimBackend) -> None:
     # Recorded, not built: the simulator's state (SimBackend.get_state) when the RaC operator
     # marked correcting in round 1 on pi_0, seed 1113 (data/README.md). The policy left the right
     # arm's last joint wound 5.46 of its 2 pi rad; turning the short way to the cap's grasp yaw ran
     # it into its limit and the tool stalled in approach_cap until the correction timed out.
-    rec = np.load(HANDOVERS / "rac_pi0_seed1113_wound_wrist.npz")
-    backend.reset(int(rec["seed"]))
-    assert rec["state"].shape == backend.get_state().shape, "the scene changed since the state was recorded"
-    backend.set_state(rec["state"])
+    rec = _restore_handover(backend, "rac_pi0_seed1113_wound_wrist.npz")
     subtask = int(rec["subtask"])
     assert backend.task_state().progress == subtask == 1  # seat_cap
     assert backend.physics.joint_positions("right")[6] > scene.XARM7_LIMITS[6][1] - 1.0
