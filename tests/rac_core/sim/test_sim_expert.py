@@ -306,6 +306,18 @@ def _restore_handover(backend: SimBackend, name: str):
     return rec
 
 
+def _take_over(backend: SimBackend, rec):
+    """As RacOperator takes over: the expert drives the arms from here, its actions go through the
+    station's safety filter from the command the robot held."""
+    config = OperatorConfig()
+    expert = ScriptedExpert(backend, noise=config.noise)
+    obs = backend.observe()
+    expert.take_over(obs)
+    safety = SafetyFilter(SafetyConfig.from_bounds(backend.action_spec.low, backend.action_spec.high))
+    safety.reset(rec["held"])
+    return config, expert, safety, obs
+
+
 def test_recovery_beside_the_left_gripper_carries_the_block_aside_without_a_collision_lock(
         backend: SimBackend) -> None:
     # Recorded: the state when the RaC operator took over in round 2 on pi_1, seed 2142
@@ -316,12 +328,7 @@ def test_recovery_beside_the_left_gripper_carries_the_block_aside_without_a_coll
     rec = _restore_handover(backend, "rac_pi1_seed2142_block_beside_left.npz")
     subtask = int(rec["subtask"])
     assert backend.task_state().progress == subtask == 0  # insert_block
-    config = OperatorConfig()
-    expert = ScriptedExpert(backend, noise=config.noise)
-    obs = backend.observe()
-    expert.take_over(obs)
-    safety = SafetyFilter(SafetyConfig.from_bounds(backend.action_spec.low, backend.action_spec.high))
-    safety.reset(rec["held"])
+    config, expert, safety, obs = _take_over(backend, rec)
     # as RacOperator recovers: until the sub-task's start region (or the recovery's time limit)
     for _ in range(int(config.recover_timeout_s * backend.control_hz)):
         if expert.in_start_region(subtask, obs) or backend.task_state().failed:
@@ -348,14 +355,8 @@ def test_correct_from_here_seats_the_cap_when_the_policy_hands_over_a_wound_wris
     subtask = int(rec["subtask"])
     assert backend.task_state().progress == subtask == 1  # seat_cap
     assert backend.physics.joint_positions("right")[6] > scene.XARM7_LIMITS[6][1] - 1.0
-    # as RacOperator corrects: the expert takes over the arms' motion at the mark, its actions go
-    # through the station's safety filter from the command the robot held
-    config = OperatorConfig()
-    expert = ScriptedExpert(backend, noise=config.noise)
-    obs = backend.observe()
-    expert.take_over(obs)
-    safety = SafetyFilter(SafetyConfig.from_bounds(backend.action_spec.low, backend.action_spec.high))
-    safety.reset(rec["held"])
+    # as RacOperator corrects: the expert takes over the arms' motion at the mark
+    config, expert, safety, obs = _take_over(backend, rec)
     limit = int(config.correct_timeout_s * backend.control_hz)
     steps = set()
     for _ in range(limit):
