@@ -243,6 +243,11 @@ def _tool_down(yaw: float) -> np.ndarray:
     return rotvec_to_mat(np.array([0.0, 0.0, yaw]))
 
 
+def _tools_apart(w: WorldView) -> float:
+    """Horizontal distance between the two tools (m)."""
+    return float(np.linalg.norm(w.tcp_pos["left"][:2] - w.tcp_pos["right"][:2]))
+
+
 class ScriptedExpert:
     """Completes the current sub-task from the current state; can also recover to its start region.
 
@@ -329,7 +334,7 @@ class ScriptedExpert:
         goals = {}
         for arm, (pos, yaw) in self.start_poses(w, k).items():
             keep = arm == "left" and k >= 1 and self._holds_socket(w)
-            apart = float(np.linalg.norm(w.tcp_pos["left"][:2] - w.tcp_pos["right"][:2]))
+            apart = _tools_apart(w)
             if arm == "left" and not keep and self._right_lets_go_beside(w, apart):
                 # an opened gripper is wider, and the right one, setting its part down beside it,
                 # slides along the socket's lead-in into it: hold on until the right has let go
@@ -357,7 +362,7 @@ class ScriptedExpert:
     def _close_to_left(self, w: WorldView) -> bool:
         """The right tool is so close to the left one that lowering a part there runs its palm into
         the left gripper: it carries the part aside instead."""
-        return float(np.linalg.norm(w.tcp_pos["left"][:2] - w.tcp_pos["right"][:2])) < SET_DOWN_APART_XY
+        return _tools_apart(w) < SET_DOWN_APART_XY
 
     def _over_other(self, w: WorldView, part: str) -> bool:
         """Another object lies under ``part`` (its top below the part's bottom, its centre within a
