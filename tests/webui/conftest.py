@@ -132,10 +132,21 @@ def gui_input(page, label: str):
 
 
 def press(page, name: str) -> None:
-    """Click a console button; force: the panel re-renders at 10 Hz, so it is never "stable"."""
+    """Click a console button; force: the panel re-renders at 10 Hz, so it is never "stable".
+
+    A pointer click waits for the page to take the input in, which needs a rendered frame; a
+    loaded CI machine once kept headless Chromium from taking a click in for 30 s. The button's
+    click event is then dispatched to it directly: the same handler, and what the button does is
+    asserted by the caller either way.
+    """
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     button = page.get_by_role("button", name=name)
     button.wait_for(timeout=30_000)
-    button.click(force=True)
+    try:
+        button.click(force=True, timeout=20_000)
+    except PlaywrightTimeout:
+        button.dispatch_event("click", timeout=30_000)
 
 
 REFUSED = "Unknown or revoked token."  # the console's answer to a token it does not know (or an empty one)

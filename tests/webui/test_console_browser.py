@@ -60,14 +60,37 @@ def wait_for_phase(stack, token: str, phase: str, timeout: float = 20.0) -> dict
 
 
 OVERHEAD_DIGEST = """async () => {
-  // the overhead view is the first camera image of the Cameras panel; digest the JPEG it shows
-  const img = document.querySelector("img[src^='blob:']");
-  if (!img) return null;
-  const bytes = new Uint8Array(await (await fetch(img.src)).arrayBuffer());
-  let h = 0;
-  for (const x of bytes) h = (h * 31 + x) >>> 0;
-  return [bytes.length, h];
+  // the overhead view is the first camera image of the Cameras panel; digest the JPEG it shows. The
+  // page replaces it at the camera view rate and revokes the blob it replaced, which a read on a
+  // loaded machine may outlast: read the newest one again then, a few times, within this one call.
+  for (let attempt = 0; attempt < 20; attempt++) {
+    const img = document.querySelector("img[src^='blob:']");
+    if (!img) return null;
+    try {
+      const bytes = new Uint8Array(await (await fetch(img.src)).arrayBuffer());
+      let h = 0;
+      for (const x of bytes) h = (h * 31 + x) >>> 0;
+      return [bytes.length, h];
+    } catch (e) {
+      await new Promise(resolve => setTimeout(resolve, 10));
+    }
+  }
+  return null;
 }"""
+
+BLOB_IMAGES = "() => document.querySelectorAll(\"img[src^='blob:']\").length"
+
+
+def camera_diagnosis(page, stack) -> str:
+    """What the console sent and what the page shows, for a failure message."""
+    try:
+        shown = page.evaluate(BLOB_IMAGES)
+    except Exception as exc:  # the page itself is stuck or gone
+        shown = f"unknown ({type(exc).__name__})"
+    latest = stack.service.latest
+    return (f"the console published {dict(stack.console.published)} images, the station's newest frame is "
+            f"{latest.seq} ({'with' if latest.observation is not None else 'without'} an observation), "
+            f"the page shows {shown} camera images")
 
 
 def shown_frames(page) -> int:
@@ -81,14 +104,15 @@ def shown_frames(page) -> int:
     return int(match.group(1))
 
 
-def overhead_digest(page, timeout: float = 20.0):
+def overhead_digest(page, stack, timeout: float = 60.0):
     def digest():
         try:
             return page.evaluate(OVERHEAD_DIGEST)
-        except Exception:  # the blob was replaced while being read: read the new one
+        except Exception:  # the page navigated or re-rendered mid-read: read again
             return None
 
-    return wait_for(digest, lambda d: d is not None, timeout, "no camera image arrived", 0.1)
+    return wait_for(digest, lambda d: d is not None, timeout,
+                    lambda: f"no camera image arrived: {camera_diagnosis(page, stack)}", 0.1)
 
 
 def test_operator_drives_the_station_from_the_console(stack, browser, artifacts):
@@ -112,9 +136,10 @@ def test_operator_drives_the_station_from_the_console(stack, browser, artifacts)
         assert state["snapshot"]["running"] and state["snapshot"]["mode"] == "rac"
         page.get_by_text("PHASE: POLICY").wait_for(timeout=10_000)
 
-        first, frames_before = overhead_digest(page), shown_frames(page)
-        wait_for(lambda: overhead_digest(page), lambda digest: digest != first, 20,
-                 "the overhead view did not change while the policy ran", 0.2)
+        first, frames_before = overhead_digest(page, stack), shown_frames(page)
+        wait_for(lambda: overhead_digest(page, stack), lambda digest: digest != first, 30,
+                 lambda: f"the overhead view did not change while the policy ran: {camera_diagnosis(page, stack)}",
+                 0.2)
         wait_for(lambda: shown_frames(page), lambda frames: frames > frames_before, 20,
                  "the frame count stood still while the policy ran", 0.2)
         assert "▶ now 1. insert_block" in page.locator("#rac-status").inner_text()
