@@ -69,6 +69,9 @@ class PolicyConfig:
     # existed take their preset's value (``from_dict``)
     request_at: int | None = None
     normalization: str = "mean_std"  # per-feature normalisation of state, privileged and actions
+    # no normalised training value farther than this from 0: a feature's scale is at least its range over this
+    # (None: its std, or half its range; see rac_core.policy.normalize)
+    normalization_bound: float | None = None
     action_frame: str = "absolute"  # "absolute": the network predicts the robot's targets; "relative": per arm, position and rotation vector as offsets from the tool pose in the chunk's state (rotation offsets wrapped to (-pi, pi]), gripper absolute; "relative_topdown": position offsets, the tool-down target yaw as (cos 2yaw, sin 2yaw) (a parallel gripper is symmetric under a half turn; tilt is not modelled), gripper absolute
     state_dropped: tuple[int, ...] = ()  # state features the network never sees (zero after normalisation), e.g. the last gripper command, which invites copying the policy's own past actions
     privileged_dropped: tuple[int, ...] = ()  # privileged features the network never sees (zero after normalisation)
@@ -91,6 +94,9 @@ class PolicyConfig:
                 f"normalization must be one of {NORMALIZATIONS}, got {self.normalization!r}",
                 field="normalization",
             )
+        if self.normalization_bound is not None and not self.normalization_bound > 0:
+            raise InvalidInput(f"normalization_bound must be positive, got {self.normalization_bound!r}",
+                               field="normalization_bound")
         if self.action_frame not in ACTION_FRAMES:
             raise InvalidInput(
                 f"action_frame must be one of {ACTION_FRAMES}, got {self.action_frame!r}", field="action_frame"

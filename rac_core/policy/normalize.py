@@ -11,6 +11,13 @@ never used, a rotation axis that stays fixed) gets scale 1, so it normalises to 
 (0 for ``mean_std`` and ``min_max`` alike) instead of dividing by zero, and un-normalises
 to exactly its constant value.
 
+``bound`` (``PolicyConfig.normalization_bound``): no normalised training value lies farther than
+this from 0. A feature that is almost always one value (a tool-down rotation axis that a few
+tilted corrections move) has a tiny std, which puts those few frames tens of units out and lets
+them dominate the loss; with a bound its scale is at least its range divided by the bound. A
+feature spread like a bell curve (range within about 8 std over 50,000 samples) keeps its std
+for any bound of 10 or more.
+
 Action statistics count only real chunk steps (``action_mask``); padded steps are ignored.
 """
 
@@ -107,10 +114,12 @@ class _Accumulator:
 class Normalizer:
     """Applies and inverts the per-feature transform of each key (``state``, ``privileged``, ``actions``)."""
 
-    def __init__(self, stats: Mapping[str, FeatureStats], mode: str = "mean_std"):
+    def __init__(self, stats: Mapping[str, FeatureStats], mode: str = "mean_std", bound: float | None = None):
         if mode not in NORMALIZATIONS:
             raise InvalidInput(f"normalisation mode must be one of {NORMALIZATIONS}, got {mode!r}")
-        self.mode = mode
+        if bound is not None and not bound > 0:
+            raise InvalidInput(f"normalisation bound must be positive, got {bound!r}")
+        self.mode, self.bound = mode, bound
         self.stats = dict(stats)
         self._offset: dict[str, np.ndarray] = {}
         self._scale: dict[str, np.ndarray] = {}
@@ -120,6 +129,8 @@ class Normalizer:
                 offset, spread = st.mean, st.std
             else:
                 offset, spread = (st.max + st.min) / 2.0, (st.max - st.min) / 2.0
+            if bound is not None:
+                spread = np.maximum(spread, (st.max - st.min) / bound)
             self._offset[key] = offset.astype(np.float32)
             self._scale[key] = np.where(spread < _ZERO_SCALE, 1.0, spread).astype(np.float32)
             self._constant[key] = spread < _ZERO_SCALE
@@ -160,14 +171,17 @@ class Normalizer:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python form stored in checkpoints."""
-        return {"mode": self.mode, "stats": {k: v.to_dict() for k, v in self.stats.items()}}
+        return {"mode": self.mode, "bound": self.bound, "stats": {k: v.to_dict() for k, v in self.stats.items()}}
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Normalizer:
-        return cls({k: FeatureStats.from_dict(v) for k, v in data["stats"].items()}, mode=data["mode"])
+        """A stored normaliser (one written before ``bound`` existed has none)."""
+        return cls({k: FeatureStats.from_dict(v) for k, v in data["stats"].items()}, mode=data["mode"],
+                   bound=data.get("bound"))
 
 
-def compute_stats(samples: Iterable[Mapping[str, Any]], mode: str = "mean_std") -> Normalizer:
+def compute_stats(samples: Iterable[Mapping[str, Any]], mode: str = "mean_std",
+                  bound: float | None = None) -> Normalizer:
     """Statistics over training samples (``{"state": (S,), "privileged": (P,), "actions": (H, A),
     "action_mask": (H,)}``; leading batch axes are allowed). Images are ignored."""
     accs: dict[str, _Accumulator] = {}
@@ -190,10 +204,11 @@ def compute_stats(samples: Iterable[Mapping[str, Any]], mode: str = "mean_std") 
             accs.setdefault(key, _Accumulator()).add(rows, key)
     if "actions" not in accs or "state" not in accs:
         raise InvalidInput("training samples must contain 'state' and 'actions'")
-    return Normalizer({k: acc.result(k) for k, acc in accs.items()}, mode=mode)
+    return Normalizer({k: acc.result(k) for k, acc in accs.items()}, mode=mode, bound=bound)
 
 
-def compute_stats_from_dataset(dataset: Any, mode: str = "mean_std", max_samples: int = 50_000) -> Normalizer:
+def compute_stats_from_dataset(dataset: Any, mode: str = "mean_std", max_samples: int = 50_000,
+                               bound: float | None = None) -> Normalizer:
     """Statistics over a map-style dataset, reading at most ``max_samples`` evenly spaced samples.
 
     A dataset may provide ``lowdim(index)`` returning the sample without images; it is used
@@ -204,7 +219,7 @@ def compute_stats_from_dataset(dataset: Any, mode: str = "mean_std", max_samples
         raise InvalidInput("cannot compute normalisation statistics of an empty dataset")
     indices = np.unique(np.linspace(0, n - 1, num=min(n, max_samples)).round().astype(int))
     getter = getattr(dataset, "lowdim", None) or dataset.__getitem__
-    return compute_stats((getter(int(i)) for i in indices), mode=mode)
+    return compute_stats((getter(int(i)) for i in indices), mode=mode, bound=bound)
 
 
 # ---------------------------------------------------------------------------------------------

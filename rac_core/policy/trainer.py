@@ -224,7 +224,8 @@ class Trainer:
             return self.normalizer
         box: list[Any] = [None]
         if ctx.rank == 0:
-            box[0] = compute_stats_from_dataset(self.dataset, mode=self.policy_config.normalization).to_dict()
+            box[0] = compute_stats_from_dataset(self.dataset, mode=self.policy_config.normalization,
+                                                bound=self.policy_config.normalization_bound).to_dict()
         if ctx.active:
             dist.broadcast_object_list(box, src=0)
         return Normalizer.from_dict(box[0])

@@ -78,3 +78,32 @@ def test_bad_training_data_is_refused():
         compute_stats([{"actions": np.zeros((2, 3))}])
     with pytest.raises(InvalidInput, match="no normalisation statistics"):
         compute_stats(_samples(rng, n=3)).normalize("velocity", np.zeros(3))
+
+
+def _tool_down_with_a_few_tilts(rng, n=4_000, tilted=8):
+    """Rotation-axis actions as an on-policy round gives them: exactly 0 (tool down) but in a few
+    corrections that tilt the tool by up to 0.3 rad; beside them a bell-curved position."""
+    rx = np.zeros(n)
+    rx[rng.choice(n, tilted, replace=False)] = rng.uniform(0.1, 0.3, tilted)
+    position = rng.normal(0.4, 0.05, n)
+    return [{"state": np.array([p]), "actions": np.array([[p, r]])} for p, r in zip(position, rx, strict=True)]
+
+
+def test_a_bound_keeps_a_rarely_moved_feature_from_dwarfing_the_others():
+    samples = _tool_down_with_a_few_tilts(np.random.default_rng(3))
+    actions = np.concatenate([s["actions"] for s in samples]).astype(np.float32)
+    plain = compute_stats(samples).normalize("actions", actions)
+    assert np.abs(plain[:, 1]).max() > 20  # the few tilts lie tens of units out: they dominate a squared loss
+
+    bounded = compute_stats(samples, bound=10.0)
+    z = bounded.normalize("actions", actions)
+    assert np.abs(z[:, 1]).max() <= 10.0 + 1e-5
+    np.testing.assert_allclose(z[:, 0], plain[:, 0])  # the bell-curved position keeps its std
+    np.testing.assert_allclose(bounded.unnormalize("actions", z), actions, rtol=1e-5, atol=1e-6)
+    again = Normalizer.from_dict(bounded.to_dict())  # the checkpoint's normaliser applies the same bound
+    np.testing.assert_allclose(again.normalize("actions", actions), z)
+    old = bounded.to_dict()
+    del old["bound"]  # a checkpoint written before the bound existed
+    np.testing.assert_allclose(Normalizer.from_dict(old).normalize("actions", actions), plain)
+    with pytest.raises(InvalidInput, match="bound must be positive"):
+        compute_stats(samples, bound=0.0)

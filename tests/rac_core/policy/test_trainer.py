@@ -119,6 +119,15 @@ def test_padded_steps_stay_out_of_statistics_and_loss(tmp_path):
     assert result.loss < 10.0  # normalised 1000s in the loss would give values around 1e5
 
 
+def test_the_configured_normalisation_bound_reaches_the_checkpoint_and_the_policy(tmp_path):
+    bounded = CFG.replace(normalization_bound=2.0)
+    result = _train(tmp_path, "bound", 2, dataset=SyntheticChunks(bounded, 10), policy_config=bounded)
+    payload = load_checkpoint(result.checkpoint)
+    assert payload["normalizer"]["bound"] == 2.0 and payload["policy_config"]["normalization_bound"] == 2.0
+    with pytest.raises(InvalidInput, match="normalization_bound must be positive"):
+        CFG.replace(normalization_bound=-1.0)
+
+
 def test_a_camera_free_dataset_is_read_once_then_batched_from_memory(tmp_path):
     class Counting(SyntheticChunks):
         def lowdim(self, i):
