@@ -327,6 +327,11 @@ class ScriptedExpert:
         opens, and only then rises and moves away. Carrying a part to the start pose would lift
         the socket off the table, pull the block out of the socket and drop parts from a height,
         where they land on their side.
+
+        Each tool turns to its start yaw as correction turns it (``_wrist_turn``): the long way
+        round, unwinding the last joint, where the short way would take that joint into its
+        limit. Turned the short way from a wrist the policy left wound, the IK turned the tool
+        with the other joints instead and the arm flailed its way home, contorted.
         """
         obs = obs if obs is not None else self.backend.observe()
         k = self._subtask(subtask)
@@ -346,6 +351,8 @@ class ScriptedExpert:
                 g = Goal(w.tcp_pos["left"].copy(), w.tcp_yaw("left"), float(keep), 0.05, "recover_yield")
             if g is None:
                 here, grip = w.tcp_pos[arm], float(keep)
+                # (a wound wrist: the long way)
+                yaw = w.tcp_yaw(arm) + self._wrist_turn(w, arm, _wrap(yaw - w.tcp_yaw(arm)))
                 if np.linalg.norm(here[:2] - pos[:2]) > 0.03 and here[2] < SAFE_Z - 0.01 and pos[2] >= SAFE_Z - 0.05:
                     g = Goal(np.array([here[0], here[1], SAFE_Z]), yaw, grip, 0.2, "recover_rise")
                 else:

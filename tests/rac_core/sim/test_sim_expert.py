@@ -306,15 +306,15 @@ def _restore_handover(backend: SimBackend, name: str):
     return rec
 
 
-def _take_over(backend: SimBackend, rec):
+def _take_over(backend: SimBackend, held: np.ndarray):
     """As RacOperator takes over: the expert drives the arms from here, its actions go through the
-    station's safety filter from the command the robot held."""
+    station's safety filter from the command the robot ``held``."""
     config = OperatorConfig()
     expert = ScriptedExpert(backend, noise=config.noise)
     obs = backend.observe()
     expert.take_over(obs)
     safety = SafetyFilter(SafetyConfig.from_bounds(backend.action_spec.low, backend.action_spec.high))
-    safety.reset(rec["held"])
+    safety.reset(held)
     return config, expert, safety, obs
 
 
@@ -328,7 +328,7 @@ def test_recovery_beside_the_left_gripper_carries_the_block_aside_without_a_coll
     rec = _restore_handover(backend, "rac_pi1_seed2142_block_beside_left.npz")
     subtask = int(rec["subtask"])
     assert backend.task_state().progress == subtask == 0  # insert_block
-    config, expert, safety, obs = _take_over(backend, rec)
+    config, expert, safety, obs = _take_over(backend, rec["held"])
     # as RacOperator recovers: until the sub-task's start region (or the recovery's time limit)
     for _ in range(int(config.recover_timeout_s * backend.control_hz)):
         if expert.in_start_region(subtask, obs) or backend.task_state().failed:
@@ -356,7 +356,7 @@ def test_correct_from_here_seats_the_cap_when_the_policy_hands_over_a_wound_wris
     assert backend.task_state().progress == subtask == 1  # seat_cap
     assert backend.physics.joint_positions("right")[6] > scene.XARM7_LIMITS[6][1] - 1.0
     # as RacOperator corrects: the expert takes over the arms' motion at the mark
-    config, expert, safety, obs = _take_over(backend, rec)
+    config, expert, safety, obs = _take_over(backend, rec["held"])
     limit = int(config.correct_timeout_s * backend.control_hz)
     steps = set()
     for _ in range(limit):
@@ -367,3 +367,37 @@ def test_correct_from_here_seats_the_cap_when_the_policy_hands_over_a_wound_wris
         steps.add(expert.steps["right"])
     assert backend.task_state().progress > subtask, (expert.steps, sorted(steps))
     assert not backend.task_state().failed
+
+
+def test_recovery_unwinds_a_wound_wrist_and_keeps_the_target_by_the_tool(backend: SimBackend) -> None:
+    # The policy can hand over with the right arm's last joint wound most of a revolution, which
+    # the tool's rotation vector does not show (it wraps). Recovering, the short turn to the home
+    # yaw ran that joint into its limit and the IK turned the tool with the other joints: the
+    # targets the robot got led the tool by 48 mm (median; 140 mm 90th percentile), and the arm
+    # reached home after 4.8 s in a contorted posture (the base turned half a revolution, the
+    # wrist still wound 1.6 rad). Turned the long way, as correction turns it (``_wrist_turn``),
+    # the wrist unwinds: 14 mm median, 77 mm 90th percentile, home after 3.1 s.
+    backend.reset(7)
+    q = np.array(scene.HOME_Q)
+    q[0] = 0.5  # turned away from home, so that recovery has to move the arm too
+    q[6] = scene.XARM7_LIMITS[6][1] - 0.3  # wound: 0.3 rad short of its limit
+    physics = backend.physics
+    physics.data.qpos[physics.arm_qpos["right"]] = q
+    physics.set_joint_targets("right", q)
+    physics.forward()
+    config, expert, safety, obs = _take_over(backend, backend.current_action())
+    assert not expert.in_start_region(0, obs)
+    leads = []  # how far each target the robot got was from the tool (m)
+    for _ in range(int(config.recover_timeout_s * backend.control_hz)):  # as RacOperator recovers
+        if expert.in_start_region(0, obs):
+            break
+        tool = physics.tcp_pose_base("right")[0]
+        applied = backend.act(safety.filter(expert.recover_action(obs), Actor.HUMAN).action)
+        leads.append(float(np.linalg.norm(applied.action[7:10] - tool)))
+        obs = backend.observe()
+    assert expert.in_start_region(0, obs), expert.steps
+    # (recovering from an unwound wrist, moving at its speed, the target leads by 12-15 mm)
+    assert np.median(leads) < 0.025 and np.percentile(leads, 90) < 0.1, np.percentile(leads, [50, 90, 100])
+    q = physics.joint_positions("right")
+    assert abs(q[6] - scene.HOME_Q[6]) < 0.5, q  # unwound
+    assert np.abs(q - scene.HOME_Q).max() < 0.5, q  # and the arm in its home posture
