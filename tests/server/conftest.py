@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import copy
 import itertools
+import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -228,6 +230,29 @@ def app(tmp_path, sqlite_url) -> Iterator[FastAPI]:
         yield application
     finally:
         application.state.db.dispose()
+
+
+@pytest.fixture(scope="session")
+def _published_openapi(tmp_path_factory, migrated_sqlite_template) -> dict[str, Any]:
+    """The OpenAPI document of a test app, built once per session.
+
+    FastAPI builds it from the app's routes and models alone (no setting enters it), so every app
+    the ``app`` fixture creates publishes this same document; building it takes about 0.3 s.
+    """
+    root = tmp_path_factory.mktemp("openapi-app")
+    path = root / "rac.db"
+    shutil.copyfile(migrated_sqlite_template, path)
+    application = create_app(make_settings(root / "data", f"sqlite:///{path}"))
+    try:
+        return application.openapi()
+    finally:
+        application.state.db.dispose()
+
+
+@pytest.fixture
+def openapi_doc(_published_openapi) -> dict[str, Any]:
+    """What ``app.openapi()`` returns for the ``app`` fixture's app (a copy: a test may edit it)."""
+    return copy.deepcopy(_published_openapi)
 
 
 @pytest.fixture

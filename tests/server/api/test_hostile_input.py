@@ -39,10 +39,9 @@ def _resolve(doc: dict, schema: dict) -> dict:
     return schema
 
 
-def body_operations(app) -> list[tuple[str, str, dict, dict]]:
+def body_operations(doc: dict) -> list[tuple[str, str, dict, dict]]:
     """``(method, path with ids filled in, example body, body schema)`` of every operation that takes
-    a JSON body, from the app's own OpenAPI document."""
-    doc = app.openapi()
+    a JSON body, from the app's own OpenAPI document ``doc``."""
     out = []
     for path, operations in doc["paths"].items():
         for method, op in operations.items():
@@ -70,9 +69,9 @@ def _counts(api: Api) -> dict[str, int]:
 # -- unencodable text ----------------------------------------------------------------------------
 
 
-def test_a_lone_surrogate_gets_a_422_naming_the_field_on_every_route_with_a_body(app, admin, world):
+def test_a_lone_surrogate_gets_a_422_naming_the_field_on_every_route_with_a_body(openapi_doc, admin, world):
     world.episode()  # ids 1 exist for most resources, so a body that passed would reach the route
-    operations = body_operations(app)
+    operations = body_operations(openapi_doc)
     assert len(operations) >= 15, [op[:2] for op in operations]
     before = _counts(admin)
     for method, path, example, schema in operations:
@@ -264,10 +263,10 @@ def _types(prop: dict) -> set[str]:
     return {o.get("type") for o in options if o.get("type") and o.get("type") != "null"}
 
 
-def test_numbers_and_flags_of_every_request_body_take_only_their_own_json_type(app, admin, world):
+def test_numbers_and_flags_of_every_request_body_take_only_their_own_json_type(openapi_doc, admin, world):
     world.episode()
     checked = set()
-    for method, path, example, schema in body_operations(app):
+    for method, path, example, schema in body_operations(openapi_doc):
         for name, prop in schema.get("properties", {}).items():
             kinds = _types(prop) & set(WRONG)
             if not kinds:
@@ -301,18 +300,18 @@ def test_an_integer_written_with_a_zero_fraction_is_that_integer(supervisor, wor
     assert too_big.status_code == 422 and "round_budget" in too_big.json()["message"]
 
 
-def test_every_bound_the_server_checks_is_in_the_schema_as_json_schema_says_it(app):
+def test_every_bound_the_server_checks_is_in_the_schema_as_json_schema_says_it(openapi_doc):
     # pydantic writes bounds it cannot place as its own "ge"/"le" keys, which no client reads
-    text = json.dumps(app.openapi())
+    text = json.dumps(openapi_doc)
     assert '"ge":' not in text and '"le":' not in text
-    seed = app.openapi()["components"]["schemas"]["EpisodeStart"]["properties"]["seed"]["anyOf"][0]
+    seed = openapi_doc["components"]["schemas"]["EpisodeStart"]["properties"]["seed"]["anyOf"][0]
     assert (seed["minimum"], seed["maximum"]) == (0, 2**31 - 1)
 
 
-def test_a_path_name_with_a_control_or_tag_character_is_refused_as_the_schema_says(app, supervisor):
+def test_a_path_name_with_a_control_or_tag_character_is_refused_as_the_schema_says(openapi_doc, supervisor):
     import re
 
-    spec = app.openapi()["paths"]["/api/v1/studies/{name}"]["get"]["parameters"]
+    spec = openapi_doc["paths"]["/api/v1/studies/{name}"]["get"]["parameters"]
     pattern = next(p for p in spec if p["name"] == "name")["schema"]["pattern"]
     assert not re.fullmatch(pattern, "a\x00b") and re.fullmatch(pattern, "pilot study")
     r = supervisor.get("/studies/a%00b")
@@ -322,8 +321,8 @@ def test_a_path_name_with_a_control_or_tag_character_is_refused_as_the_schema_sa
     assert r.status_code == 422 and "holds U+E0041 TAG LATIN CAPITAL LETTER A" in r.json()["message"], r.text
 
 
-def test_the_openapi_document_lists_the_answers_a_body_can_get(app):
-    doc = app.openapi()
+def test_the_openapi_document_lists_the_answers_a_body_can_get(openapi_doc):
+    doc = openapi_doc
     for path, operations in doc["paths"].items():
         for method, op in operations.items():
             if "requestBody" in op:
@@ -331,17 +330,17 @@ def test_the_openapi_document_lists_the_answers_a_body_can_get(app):
                 assert "RAC_MAX_BODY_BYTES" in op["responses"]["413"]["description"]
 
 
-def test_a_name_of_only_spaces_is_refused_by_the_schema_too(app, supervisor):
+def test_a_name_of_only_spaces_is_refused_by_the_schema_too(openapi_doc, supervisor):
     import re
 
-    pattern = _resolve(app.openapi(), {"$ref": "#/components/schemas/TaskCreate"})["properties"]["name"]["pattern"]
+    pattern = _resolve(openapi_doc, {"$ref": "#/components/schemas/TaskCreate"})["properties"]["name"]["pattern"]
     assert re.fullmatch(pattern, "shirt hanging") and not re.fullmatch(pattern, " ")
     r = supervisor.post("/tasks", json={"name": " ", "subtasks": ["a"]})
     assert r.status_code == 422 and "body.name" in r.json()["message"]
 
 
-def _property(app, component: str, name: str) -> dict:
-    return _resolve(app.openapi(), {"$ref": f"#/components/schemas/{component}"})["properties"][name]
+def _property(doc: dict, component: str, name: str) -> dict:
+    return _resolve(doc, {"$ref": f"#/components/schemas/{component}"})["properties"][name]
 
 
 @pytest.mark.parametrize(
@@ -353,8 +352,8 @@ def _property(app, component: str, name: str) -> dict:
         ("/users", {"name": "\ufeff ", "role": "operator"}, "body.name", "\ufeff "),
     ],
 )
-def test_a_name_of_a_bom_or_odd_whitespace_is_refused_as_the_schema_says(app, admin, route, body, field, text):
-    pattern = _property(app, "TaskCreate", "name")["pattern"]
+def test_a_name_of_a_bom_or_odd_whitespace_is_refused_as_the_schema_says(openapi_doc, admin, route, body, field, text):
+    pattern = _property(openapi_doc, "TaskCreate", "name")["pattern"]
     assert not re.fullmatch(pattern, text)  # what a client reading the schema is told
     before = _counts(admin)
     r = admin.post(route, json=body)
@@ -370,8 +369,8 @@ def test_a_bom_or_odd_whitespace_around_a_name_is_trimmed(supervisor):
     assert supervisor.post("/tasks", json={"name": "shirt", "subtasks": ["a"]}).status_code == 409
 
 
-def test_a_name_is_measured_as_sent_as_the_schema_says(app, supervisor):
-    assert _property(app, "TaskCreate", "name")["maxLength"] == 128
+def test_a_name_is_measured_as_sent_as_the_schema_says(openapi_doc, supervisor):
+    assert _property(openapi_doc, "TaskCreate", "name")["maxLength"] == 128
     before = supervisor.get("/tasks").json()["total"]
     r = supervisor.post("/tasks", json={"name": "t" * 128 + " ", "subtasks": ["a"]})
     assert r.status_code == 422 and "body.name" in r.json()["message"]
@@ -412,8 +411,8 @@ def _server_takes(model, field: str, text: str) -> bool:
 
 @pytest.mark.skipif(shutil.which("node") is None, reason="node runs ECMA-262's regular expressions")
 @pytest.mark.parametrize(("model", "field"), [(TaskCreate, "name"), (EpisodeExclude, "reason")])
-def test_the_published_pattern_and_the_server_agree_on_every_character(app, model, field):
-    schema = _property(app, model.__name__, field)
+def test_the_published_pattern_and_the_server_agree_on_every_character(openapi_doc, model, field):
+    schema = _property(openapi_doc, model.__name__, field)
     out = subprocess.run(["node", "-e", _ECMA_VERDICTS, schema["pattern"], str(schema["maxLength"])],
                          input=json.dumps(_FORMS), capture_output=True, text=True, check=True, timeout=300).stdout
     ecma = json.loads(out)
@@ -440,8 +439,8 @@ def test_the_published_pattern_and_the_server_agree_on_every_character(app, mode
         ("/users", {"name": "ali\ufeffce", "role": "operator"}, "body.name"),  # a BOM inside
     ],
 )
-def test_a_name_with_a_format_character_is_refused_naming_the_field(app, admin, route, body, field):
-    assert not re.fullmatch(_property(app, "UserCreate", "name")["pattern"], "al\u200bice")
+def test_a_name_with_a_format_character_is_refused_naming_the_field(openapi_doc, admin, route, body, field):
+    assert not re.fullmatch(_property(openapi_doc, "UserCreate", "name")["pattern"], "al\u200bice")
     before = _counts(admin)
     r = admin.post(route, json=body)
     assert r.status_code == 422, r.text
@@ -461,8 +460,8 @@ def test_a_name_with_a_format_character_is_refused_naming_the_field(app, admin, 
          "body.name: holds U+E0067 TAG LATIN SMALL LETTER G, a format character"),
     ],
 )
-def test_a_name_with_a_format_character_past_the_plane_is_refused_naming_it(app, admin, route, body, words):
-    pattern = _property(app, "UserCreate", "name")["pattern"]
+def test_a_name_with_a_format_character_past_the_plane_is_refused_naming_it(openapi_doc, admin, route, body, words):
+    pattern = _property(openapi_doc, "UserCreate", "name")["pattern"]
     assert not re.fullmatch(pattern, "al\U000e0041ice") and re.fullmatch(pattern, "\U0001f916 bot")
     before = _counts(admin)
     r = admin.post(route, json=body)

@@ -32,8 +32,8 @@ def _schema(doc: dict, ref_or_schema: dict) -> dict:
     return ref_or_schema
 
 
-def test_the_schema_refuses_a_nul_in_keys_and_strings_at_every_depth(app):
-    doc = app.openapi()
+def test_the_schema_refuses_a_nul_in_keys_and_strings_at_every_depth(openapi_doc):
+    doc = openapi_doc
     config = doc["components"]["schemas"]["ExperimentCreate"]["properties"]["config"]
     assert config["type"] == "object" and config["propertyNames"] == {"pattern": NO_NUL_PATTERN}
     value = _schema(doc, config["additionalProperties"])  # what a value may be, at any depth

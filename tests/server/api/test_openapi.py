@@ -13,8 +13,8 @@ def _resolve(doc, schema):
     return schema
 
 
-def test_openapi_document_describes_auth_examples_and_responses(app):
-    doc = app.openapi()
+def test_openapi_document_describes_auth_examples_and_responses(openapi_doc):
+    doc = openapi_doc
     assert doc["info"]["title"] == "RaC console API"
     assert any(s.get("scheme", "").lower() == "bearer" for s in doc["components"]["securitySchemes"].values())
     scrape = doc["paths"].pop("/metrics")["get"]  # Prometheus' conventional path, outside the versioned API
@@ -38,8 +38,8 @@ def test_openapi_document_describes_auth_examples_and_responses(app):
                 assert content, where
 
 
-def test_list_routes_share_the_page_shape(app):
-    doc = app.openapi()
+def test_list_routes_share_the_page_shape(openapi_doc):
+    doc = openapi_doc
     for path, operations in doc["paths"].items():
         get = operations.get("get")
         if not get or not any(p["name"] == "limit" for p in get.get("parameters", [])):

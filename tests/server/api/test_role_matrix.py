@@ -162,7 +162,7 @@ def expected_status(route: Route, caller: str) -> int:
     return route.ok if RANK[caller] >= RANK[route.min_role] else 403
 
 
-def test_the_matrix_covers_every_route(app):
+def test_the_matrix_covers_every_route(openapi_doc):
     """Every route of the resource routers is listed above, and each is served by the app."""
     declared = {
         (method, _normalise(route.path))
@@ -175,7 +175,7 @@ def test_the_matrix_covers_every_route(app):
     assert declared == {(r.method, _normalise(r.path)) for r in ROUTES}
     served = {
         (method.upper(), _normalise(path.removeprefix(API)))
-        for path, operations in app.openapi()["paths"].items()
+        for path, operations in openapi_doc["paths"].items()
         for method in operations
     }
     assert declared <= served

@@ -25,10 +25,10 @@ def test_operator_labels_an_episode_of_their_station(operator, world):
     assert operator.get(f"/segments/{cor.json()['id']}").status_code == 404
 
 
-def test_the_documented_update_applies_to_the_documented_segment(app, supervisor, world):
+def test_the_documented_update_applies_to_the_documented_segment(openapi_doc, supervisor, world):
     # /docs offers these two bodies; the update used to move the start to 181, past the end (180),
     # and got a 422 (schemathesis ST202 sent one example after the other)
-    schemas = app.openapi()["components"]["schemas"]
+    schemas = openapi_doc["components"]["schemas"]
     episode_id = world.episode(length=400)
     created = supervisor.post(f"/episodes/{episode_id}/segments", json=schemas["SegmentCreate"]["examples"][0])
     assert created.status_code == 201, created.text

@@ -48,8 +48,8 @@ def test_every_driving_route_tells_not_live_from_unknown(supervisor: Api, world,
 
 
 @pytest.mark.parametrize(("method", "route"), [(m, r) for m, r, _ in DRIVING], ids=[r for _, r, _ in DRIVING])
-def test_the_schema_publishes_what_404_and_409_mean_there(app, method, route):
-    responses = app.openapi()["paths"][f"/api/v1/stations/{{station_id}}/{route}"][method]["responses"]
+def test_the_schema_publishes_what_404_and_409_mean_there(openapi_doc, method, route):
+    responses = openapi_doc["paths"][f"/api/v1/stations/{{station_id}}/{route}"][method]["responses"]
     assert responses["404"]["description"].startswith("No station with this id")
     assert "registered but not live" in responses["409"]["description"]
 

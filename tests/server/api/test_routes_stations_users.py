@@ -85,7 +85,7 @@ def test_the_last_active_admin_is_kept_whoever_asks(admin, api, callers):
     assert r.status_code == 409 and "last active admin" in r.json()["message"]
 
 
-def test_the_openapi_document_says_when_a_user_change_is_refused(app):
-    refused = app.openapi()["paths"]["/api/v1/users/{user_id}"]["patch"]["responses"]["409"]
+def test_the_openapi_document_says_when_a_user_change_is_refused(openapi_doc):
+    refused = openapi_doc["paths"]["/api/v1/users/{user_id}"]["patch"]["responses"]["409"]
     assert "last active admin" in refused["description"] and "themselves" in refused["description"]
     assert refused["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorBody"}

@@ -64,12 +64,12 @@ def test_a_study_whose_heartbeat_went_quiet_is_listed_as_stopped(sqlite_url, sup
         db.dispose()
 
 
-def test_an_unknown_study_is_a_404_and_the_routes_are_documented(app, api, supervisor):
+def test_an_unknown_study_is_a_404_and_the_routes_are_documented(openapi_doc, api, supervisor):
     missing = supervisor.get("/studies/nope")
     assert missing.status_code == 404 and "'nope' has no report" in missing.json()["message"]
     assert supervisor.get("/studies").json() == []
     assert api.get("/studies").status_code == 401
-    paths = app.openapi()["paths"]
+    paths = openapi_doc["paths"]
     one = paths["/api/v1/studies/{name}"]["get"]
     assert "404" in one["responses"] and one["responses"]["200"]["content"]["application/json"]["schema"]
     assert "/api/v1/studies" in paths
