@@ -16,7 +16,9 @@ this from 0. A feature that is almost always one value (a tool-down rotation axi
 tilted corrections move) has a tiny std, which puts those few frames tens of units out and lets
 them dominate the loss; with a bound its scale is at least its range divided by the bound. A
 feature spread like a bell curve (range within about 8 std over 50,000 samples) keeps its std
-for any bound of 10 or more.
+for any bound of 10 or more. Off by default: on the dagger aggregate of issue 26 (right-arm tilt
+axes at |z| 92 and 136) a bound of 10 did not win back the sub-task the round had cost (sub-task
+1 at 0.37 against 0.52 unbounded, 100 trials each).
 
 Action statistics count only real chunk steps (``action_mask``); padded steps are ignored.
 """
